@@ -1,0 +1,44 @@
+# Two commands do everything on a fresh machine:
+#   make demo   — the main job on the built-in synthetic scenarios
+#   make test   — the test suite (full environment, then the core-only environment)
+VENV ?= .venv
+CORE_VENV ?= .venv-core
+PY := $(VENV)/bin/python
+PYTEST_ARGS ?=
+
+.PHONY: demo test test-full test-core test-fast bench lint install install-core clean
+
+$(VENV)/.installed: pyproject.toml scripts/install.sh
+	scripts/install.sh $(VENV) full
+	touch $@
+
+$(CORE_VENV)/.installed: pyproject.toml scripts/install.sh
+	scripts/install.sh $(CORE_VENV) core
+	touch $@
+
+install: $(VENV)/.installed
+install-core: $(CORE_VENV)/.installed
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/rectify reproduce --preset quick --out results/quick
+
+test: test-full test-core
+
+test-full: $(VENV)/.installed
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+# The core alone (numpy 2, no dataset extras), a regular wheel install: the tests that need no extra.
+test-core: $(CORE_VENV)/.installed
+	$(CORE_VENV)/bin/python -m pytest -m "not slow and not needs_extra" -q $(PYTEST_ARGS)
+
+test-fast: $(VENV)/.installed
+	$(PY) -m pytest -m "not slow" -q $(PYTEST_ARGS)
+
+bench: $(VENV)/.installed
+	$(PY) bench/run.py
+
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check .
+
+clean:
+	rm -rf $(VENV) $(CORE_VENV) build dist *.egg-info

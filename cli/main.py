@@ -1,0 +1,72 @@
+"""The ``rectify`` command line: ``rectify prepare|show-scenario|train|eval|reproduce|audit``.
+
+Each subcommand lives in its own module under :mod:`rectify.cli` exposing
+``register(subparsers) -> argparse.ArgumentParser`` and ``run(args) -> int``. User errors
+(:class:`rectify.errors.RectifyError`, bad arguments) exit non-zero with one line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from rectify import __version__
+from rectify.errors import RectifyError
+
+# subcommand name -> module (imported lazily so ``rectify --help`` stays fast)
+SUBCOMMANDS: dict[str, str] = {
+    "prepare": "rectify.cli.prepare",
+    "show-scenario": "rectify.cli.show",
+    "train": "rectify.cli.train",
+    "eval": "rectify.cli.evaluate",
+    "reproduce": "rectify.cli.reproduce",
+    "audit": "rectify.cli.audit",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2, like argparse but without the usage dump
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="rectify", description="Closed-loop training and evaluation of trajectory predictors.")
+    parser.add_argument("--version", action="version", version=f"rectify {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for name, module in SUBCOMMANDS.items():
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name != module:
+                raise
+            continue  # subcommand not built yet
+        sub_parser = mod.register(sub)
+        sub_parser.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except RectifyError as e:
+        sys.stderr.write(f"rectify {args.command}: error: {e}\n")
+        return 1
+    except KeyboardInterrupt:
+        sys.stderr.write(f"rectify {args.command}: interrupted\n")
+        return 130
+    except (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as e:
+        sys.stderr.write(f"rectify {args.command}: error: {e}\n")
+        return 1
+    finally:
+        if os.environ.get("RECTIFY_DEBUG"):
+            pass
+
+
+if __name__ == "__main__":  # torchrl switches multiprocessing to spawn: keep the entry point guarded
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Built-in procedural scenario generator (the default data source)."""

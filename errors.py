@@ -1,0 +1,45 @@
+"""Exceptions raised by rectify.
+
+One flat hierarchy. Every error a user can cause derives from :class:`RectifyError`, so the CLI
+turns it into a one-line message and a non-zero exit instead of a traceback. Input-validation
+errors also derive from the builtin they refine (``ValueError``, ``RuntimeError``, ...), so code
+written against plain Python exceptions keeps working.
+"""
+
+from __future__ import annotations
+
+
+class RectifyError(Exception):
+    """Base class of every error rectify raises on purpose (bad input, bad state, bad file)."""
+
+
+class ScenarioValidationError(RectifyError, ValueError):
+    """A scenario's tensors violate the schema (shape, dtype, NaN, target, dt). Names the field."""
+
+
+class HorizonError(RectifyError, ValueError):
+    """A horizon is not a positive multiple of ``dt`` or does not divide ``H_pred``."""
+
+
+class ActionError(RectifyError, ValueError):
+    """An action has the wrong keys, shape or dtype, or holds NaN/inf."""
+
+
+class EpisodeFinishedError(RectifyError, RuntimeError):
+    """``step`` was called on an episode that already terminated; call ``reset`` first."""
+
+
+class DatasetError(RectifyError, ValueError):
+    """A prepared dataset or raw data file is missing, truncated, corrupt or of another version."""
+
+
+class CheckpointError(RectifyError, ValueError):
+    """A checkpoint file is missing, corrupt, or does not match the model it is loaded into."""
+
+
+class UnsafePickleError(DatasetError):
+    """A pickle asked to construct something other than numpy arrays and builtin containers."""
+
+
+class DependencyNotInstalled(RectifyError, ImportError):
+    """An optional dependency (an extra such as ``rectify[nuscenes]``) is missing."""
