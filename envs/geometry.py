@@ -1,0 +1,106 @@
+"""Oriented boxes: corners and the exact strict-overlap test used for collisions.
+
+Boxes are ``[..., 5]`` tensors ``(x, y, length, width, yaw)``: centre in metres, ``length`` along
+the heading, ``width`` across it, ``yaw`` in radians counter-clockwise from the x-axis. Every
+function is pure torch, broadcasts over the leading dims, runs on any device and has no Python
+loop over boxes.
+
+Overlap semantics (the collision metric of ``CONTRACTS.md``): *strict* overlap — the interiors
+intersect. Boxes that only touch (share an edge or a vertex) do not collide. A numerical band of
+``eps`` metres (default :data:`TOUCH_TOLERANCE` = 1e-6 m, plus float rounding: ~1e-7 of the
+coordinates' magnitude in float32) separates the two: on every separating axis the projected
+intervals must overlap by more than ``eps``. Outside that band the answer is exact (the test
+suite checks it against shapely's ``intersects and not touches`` in float64 with a 1e-4 m band).
+
+Degenerate boxes: a zero-width (or zero-length) box is a segment and collides with a box whose
+interior it crosses (as shapely's ``LineString`` does); a zero-size box is a point and collides
+with a box that strictly contains it. Two collinear segments never collide (their Minkowski
+difference has no interior). NaN coordinates never collide.
+"""
+
+from __future__ import annotations
+
+import torch
+
+TOUCH_TOLERANCE = 1e-6  # metres: projected overlap at most this is "touching", not a collision
+
+
+def box_corners(boxes: torch.Tensor) -> torch.Tensor:
+    """Corners of oriented boxes, counter-clockwise from front-left: ``[..., 4, 2]`` metres.
+
+    Order: front-left, rear-left, rear-right, front-right (front = +length/2 along the heading,
+    left = +width/2 to the left of it), same frame as the boxes' centres.
+
+    Args:
+        boxes: [..., 5] ``(x, y, length, width, yaw)``.
+    """
+    _check_boxes(boxes, "boxes")
+    x, y, length, width, yaw = boxes.unbind(-1)
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    hl, hw = length / 2, width / 2
+    sign_l = boxes.new_tensor([1.0, -1.0, -1.0, 1.0])
+    sign_w = boxes.new_tensor([1.0, 1.0, -1.0, -1.0])
+    dl = hl[..., None] * sign_l  # [..., 4] offsets along the heading
+    dw = hw[..., None] * sign_w  # [..., 4] offsets across it
+    cx = x[..., None] + dl * c[..., None] - dw * s[..., None]
+    cy = y[..., None] + dl * s[..., None] + dw * c[..., None]
+    return torch.stack([cx, cy], dim=-1)
+
+
+def obb_overlap(a: torch.Tensor, b: torch.Tensor, *, eps: float = TOUCH_TOLERANCE) -> torch.Tensor:
+    """Whether oriented boxes strictly overlap (separating-axis test), broadcasting ``a`` and ``b``.
+
+    Two convex polygons have intersecting interiors iff their projections overlap (by more than
+    ``eps``) on every edge normal of both; for rectangles those are the 4 axes of the two frames.
+    Projections are computed relative to ``a``'s centre so large absolute coordinates do not cost
+    precision beyond that of the centre difference. Symmetric: ``obb_overlap(a, b) ==
+    obb_overlap(b, a)`` bit for bit.
+
+    Args:
+        a: [..., 5] boxes ``(x, y, length, width, yaw)``, metres / radians.
+        b: [..., 5] boxes, broadcastable with ``a``.
+        eps: touching tolerance in metres (>= 0).
+
+    Returns:
+        [...] bool (the broadcast batch shape); True where the interiors intersect.
+    """
+    _check_boxes(a, "a")
+    _check_boxes(b, "b")
+    if not eps >= 0:
+        raise ValueError(f"obb_overlap: eps must be >= 0 metres, got {eps!r}")
+    dtype = torch.promote_types(a.dtype, b.dtype)
+    if not dtype.is_floating_point:
+        dtype = torch.get_default_dtype()
+    a, b = torch.broadcast_tensors(a.to(dtype), b.to(dtype))
+    xa, ya, la, wa, yaw_a = a.unbind(-1)
+    xb, yb, lb, wb, yaw_b = b.unbind(-1)
+    ca, sa = torch.cos(yaw_a), torch.sin(yaw_a)
+    cb, sb = torch.cos(yaw_b), torch.sin(yaw_b)
+    # Relative rotation, written so that swapping a and b only flips the sign of s (|.| below).
+    c = (ca * cb + sa * sb).abs()
+    s = (sa * cb - ca * sb).abs()
+    dx, dy = xb - xa, yb - ya
+    hla, hwa, hlb, hwb = la.abs() / 2, wa.abs() / 2, lb.abs() / 2, wb.abs() / 2
+    # Centre offset projected on each box's axes.
+    d_ua = (dx * ca + dy * sa).abs()
+    d_va = (-dx * sa + dy * ca).abs()
+    d_ub = (dx * cb + dy * sb).abs()
+    d_vb = (-dx * sb + dy * cb).abs()
+    # On each axis: |offset| < radius_a + radius_b - eps.
+    sep_ua = d_ua < hla + (hlb * c + hwb * s) - eps
+    sep_va = d_va < hwa + (hlb * s + hwb * c) - eps
+    sep_ub = d_ub < hlb + (hla * c + hwa * s) - eps
+    sep_vb = d_vb < hwb + (hla * s + hwa * c) - eps
+    return sep_ua & sep_va & sep_ub & sep_vb
+
+
+def _check_boxes(boxes: torch.Tensor, name: str) -> None:
+    if not torch.is_tensor(boxes):
+        raise TypeError(f"{name} must be a torch.Tensor of boxes [..., 5], got {type(boxes).__name__}")
+    if boxes.dim() == 0 or boxes.shape[-1] != 5:
+        raise ValueError(
+            f"{name} must have shape [..., 5] = (x, y, length, width, yaw), got {tuple(boxes.shape)}"
+        )
+
+
+__all__ = ["TOUCH_TOLERANCE", "box_corners", "obb_overlap"]
