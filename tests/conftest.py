@@ -1,0 +1,28 @@
+"""Shared test setup: ``tests/`` on ``sys.path`` (so ``from factories import make_scenario`` works)
+and every test starting and ending with the same global RNG state (tests must not leak seeds)."""
+
+from __future__ import annotations
+
+import random
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+_TESTS = str(Path(__file__).resolve().parent)
+if _TESTS not in sys.path:
+    sys.path.insert(0, _TESTS)
+
+
+@pytest.fixture(autouse=True)
+def _restore_rng_state():
+    """Restore the torch / numpy / random global RNG state after each test."""
+    torch_state = torch.random.get_rng_state()
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    yield
+    torch.random.set_rng_state(torch_state)
+    np.random.set_state(np_state)
+    random.setstate(py_state)
