@@ -1,0 +1,518 @@
+"""LMFormer-D: the decoder-only lane-based motion prediction transformer the paper trains.
+
+LMFormer (Yadav et al. 2025) is query-centric: every scene element is encoded in its own local
+frame and its pose relative to the target enters as a separate embedding; lanes exchange
+information along the lane graph; a lane-aware cross-attention prioritises lanes close to the
+trajectory being refined; learnable mode queries pass through stacked layers that refine the
+trajectory layer by layer. LMFormer-D (the paper, Sec. III-C) strips the encoder layers. Here one
+config covers both: ``encoder_layers=0`` is LMFormer-D, ``encoder_layers>0`` the full LMFormer
+(self-attention over agent and lane tokens, edge-biased on the lane graph, plus lane-graph
+message passing, before the same decoder).
+
+Tokens (all from the env observation, target-centric frame, see docs/ARCHITECTURE.md):
+    * target and agents: per history step the motion vector, the position relative to "now", the
+      heading relative to "now" and the velocity — all in the agent's own current frame — plus
+      attributes (length, width, kind one-hot); pose embedding of the agent's current position
+      and heading in the target frame.
+    * lanes: each of the ``P - 1`` segments of a lane as (start, end, length, heading) in the
+      lane's own frame (origin at its first point, x along first -> last point), max-pooled;
+      lane attributes; pose embedding of the lane frame in the target frame; one round of
+      message passing along successor / predecessor / neighbour edges.
+
+Decoder layer (pre-norm): mode self-attention -> cross-attention to agent tokens (target always
+included, so a row is never fully masked) -> lane-aware cross-attention to lane tokens (a learned
+always-valid null token guards rows without lanes; the bias is ``-softplus(a_h) * d / 10`` where
+``d`` is the closest approach of the current trajectory to the lane, plus a learned per-lane
+prior) -> feed-forward -> head. Layer 0 refines a constant-velocity anchor; layer ``i`` adds a
+residual to layer ``i - 1``'s trajectory and sees it (detached) as an embedding.
+
+Masked slots are zeroed before encoding and masked out of every attention and aggregation, so
+padding never changes the output; nothing depends on slot order (sum/mean/max aggregations and
+attention only).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from rectify.policies.layers import (
+    MLP,
+    FeedForward,
+    LaneGraphConv,
+    MultiHeadAttention,
+    mask_to_bias,
+    rotate_into,
+    to_local,
+)
+from torch import Tensor, nn
+
+OBSERVATION_KEYS = (
+    "target_history",
+    "target_history_mask",
+    "target_size",
+    "agents_history",
+    "agents_history_mask",
+    "agents_attributes",
+    "agents_mask",
+    "lanes",
+    "lanes_mask",
+    "lanes_attributes",
+    "lanes_adjacency",
+    "lanes_valid",
+)
+
+_POS_SCALE = 20.0  # metres; keeps pose features O(1) within the 60 m observation radius
+_SEG_SCALE = 10.0  # metres; lane-local segment coordinates
+_AGENT_STEP_FEATURES = 9  # motion(2), rel. position(2), rel. heading(2), velocity(2), valid(1)
+_SEGMENT_FEATURES = 7  # start(2), end(2), length(1), heading cos/sin(2)
+
+
+@dataclass(frozen=True)
+class LMFormerConfig:
+    """Architecture of LMFormer-D / LMFormer.
+
+    Attributes:
+        hidden_dim: token width ``D``; must be divisible by ``num_heads``.
+        num_heads: attention heads.
+        decoder_layers: stacked refinement layers (each emits a trajectory).
+        encoder_layers: 0 = LMFormer-D; > 0 = full LMFormer with that many encoder layers.
+        num_modes: ``M`` learnable mode queries.
+        pred_steps: ``T_pred`` predicted steps (12 = 6 s at 0.5 s).
+        history_steps: ``T_h`` observed steps (5 = 2 s at 0.5 s); the agent encoder's input width.
+        max_agents, max_lanes, points_per_lane: the observation's sizes (documentation and the
+            example inputs of FLOP counting; the model itself accepts any ``N``, ``L``, ``P``).
+        ffn_mult: feed-forward hidden width = ``ffn_mult * hidden_dim``.
+        dropout: dropout in attention and feed-forward blocks (training only).
+        min_scale: lower bound added to the Laplace scale (metres).
+        lane_bias_points: trajectory points used for the lane-aware distance bias.
+    """
+
+    hidden_dim: int = 128
+    num_heads: int = 8
+    decoder_layers: int = 3
+    encoder_layers: int = 0
+    num_modes: int = 5
+    pred_steps: int = 12
+    history_steps: int = 5
+    max_agents: int = 16
+    max_lanes: int = 32
+    points_per_lane: int = 20
+    ffn_mult: int = 4
+    dropout: float = 0.1
+    min_scale: float = 1e-2
+    lane_bias_points: int = 4
+
+    def __post_init__(self) -> None:
+        positive = ("hidden_dim", "num_heads", "decoder_layers", "num_modes", "pred_steps",
+                    "history_steps", "max_agents", "max_lanes", "ffn_mult", "lane_bias_points")
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"LMFormerConfig.{name} must be a positive int, got {value!r}")
+        if not isinstance(self.encoder_layers, int) or self.encoder_layers < 0:
+            raise ValueError(f"LMFormerConfig.encoder_layers must be an int >= 0, got {self.encoder_layers!r}")
+        if self.points_per_lane < 2:
+            raise ValueError(f"LMFormerConfig.points_per_lane must be >= 2, got {self.points_per_lane}")
+        if self.hidden_dim % self.num_heads:
+            raise ValueError(f"LMFormerConfig.hidden_dim ({self.hidden_dim}) must be divisible by "
+                             f"num_heads ({self.num_heads})")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"LMFormerConfig.dropout must be in [0, 1), got {self.dropout}")
+        if not self.min_scale > 0.0:
+            raise ValueError(f"LMFormerConfig.min_scale must be > 0, got {self.min_scale}")
+
+    def to_dict(self) -> dict:
+        """Plain dict (checkpoints hold only plain values)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: Mapping) -> LMFormerConfig:
+        return cls(**dict(values))
+
+
+#: LMFormer-D as trained in the paper (about 1.2M parameters; the paper: 1.207M).
+DEFAULT = LMFormerConfig()
+#: A small LMFormer-D for CPU-bound demos and tests.
+TINY = LMFormerConfig(hidden_dim=64, num_heads=4, decoder_layers=2, ffn_mult=2)
+#: The full LMFormer: the same decoder behind encoder layers (the paper: 2.234M parameters).
+LMFORMER = LMFormerConfig(encoder_layers=4)
+
+PRESETS: dict[str, LMFormerConfig] = {"default": DEFAULT, "tiny": TINY, "lmformer": LMFORMER}
+
+
+def preset(name: str) -> LMFormerConfig:
+    """The named preset config (``"default"``, ``"tiny"``, ``"lmformer"``)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown LMFormer preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]
+
+
+def _unit_heading(cos: Tensor, sin: Tensor) -> tuple[Tensor, Tensor]:
+    """Normalise (cos, sin); degenerate (zero) headings become (1, 0)."""
+    norm = torch.sqrt(cos * cos + sin * sin)
+    ok = norm > 1e-6
+    safe = torch.where(ok, norm, torch.ones_like(norm))
+    return torch.where(ok, cos / safe, torch.ones_like(cos)), torch.where(ok, sin / safe, torch.zeros_like(sin))
+
+
+class AgentEncoder(nn.Module):
+    """History ``[B, A, T_h, 6]`` + attributes ``[B, A, 6]`` -> tokens ``[B, A, D]``."""
+
+    def __init__(self, cfg: LMFormerConfig) -> None:
+        super().__init__()
+        d = cfg.hidden_dim
+        self.history_steps = cfg.history_steps
+        self.feature_mlp = MLP(_AGENT_STEP_FEATURES * cfg.history_steps + 6, d, d, norm=True)
+        self.pose_mlp = MLP(5, d, d, norm=True)
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, history: Tensor, step_mask: Tensor, attributes: Tensor, slot_mask: Tensor) -> Tensor:
+        if history.shape[-2] != self.history_steps:
+            raise ValueError(f"observation has {history.shape[-2]} history steps, the model was "
+                             f"built for history_steps={self.history_steps}")
+        valid = step_mask & slot_mask[..., None]  # [B, A, T]
+        hist = torch.where(valid[..., None], history, torch.zeros_like(history))
+        attributes = torch.where(slot_mask[..., None], attributes, torch.zeros_like(attributes))
+        xy, vel = hist[..., :2], hist[..., 4:6]
+        cos_t, sin_t = _unit_heading(hist[..., 2], hist[..., 3])
+        cos0, sin0 = _unit_heading(hist[..., -1, 2], hist[..., -1, 3])  # current heading [B, A]
+        origin = xy[..., -1, :]
+        rel = to_local(xy, origin, cos0, sin0)  # [B, A, T, 2]
+        motion = rel[..., 1:, :] - rel[..., :-1, :]
+        motion = motion * (valid[..., 1:] & valid[..., :-1])[..., None]
+        motion = torch.cat([torch.zeros_like(motion[..., :1, :]), motion], dim=-2)
+        rel_cos = cos_t * cos0[..., None] + sin_t * sin0[..., None]
+        rel_sin = sin_t * cos0[..., None] - cos_t * sin0[..., None]
+        vel_local = rotate_into(vel, cos0, sin0)
+        v = valid.to(history.dtype)
+        steps = torch.cat([motion, rel / _POS_SCALE, torch.stack([rel_cos, rel_sin], -1) * v[..., None],
+                           vel_local / 10.0, v[..., None]], dim=-1)  # [B, A, T, 9]
+        features = torch.cat([steps.flatten(-2), attributes], dim=-1)
+        dist = origin.norm(dim=-1, keepdim=True)
+        pose = torch.cat([origin / _POS_SCALE, cos0[..., None], sin0[..., None], dist / _POS_SCALE], -1)
+        pose = pose * slot_mask[..., None]
+        return self.norm(self.feature_mlp(features) + self.pose_mlp(pose))
+
+
+class LaneEncoder(nn.Module):
+    """Lanes ``[B, L, P, 2]`` -> tokens ``[B, L, D]`` (segment features in the lane frame)."""
+
+    def __init__(self, cfg: LMFormerConfig) -> None:
+        super().__init__()
+        d = cfg.hidden_dim
+        self.segment_mlp = MLP(_SEGMENT_FEATURES, d, d, norm=True)
+        self.lane_proj = nn.Linear(d + 3, d)
+        self.pose_mlp = MLP(5, d, d, norm=True)
+        self.norm = nn.LayerNorm(d)
+        self.graph = LaneGraphConv(d)
+
+    def forward(self, lanes: Tensor, point_valid: Tensor, attributes: Tensor, lane_valid: Tensor,
+                adjacency: Tensor) -> Tensor:
+        pts = torch.where(point_valid[..., None], lanes, torch.zeros_like(lanes))
+        attributes = torch.where(lane_valid[..., None], attributes, torch.zeros_like(attributes))
+        p = pts.shape[-2]
+        # lane frame: origin at the first valid point, x along first -> last valid point
+        idx = torch.arange(p, device=lanes.device)
+        first = torch.where(point_valid, p - idx, 0).argmax(-1)  # [B, L]
+        last = torch.where(point_valid, idx + 1, 0).argmax(-1)
+        gather = lambda i: torch.gather(pts, 2, i[..., None, None].expand(*i.shape, 1, 2))[..., 0, :]  # noqa: E731
+        origin, end = gather(first), gather(last)
+        chord = end - origin
+        cos, sin = _unit_heading(chord[..., 0], chord[..., 1])
+        local = to_local(pts, origin, cos, sin)  # [B, L, P, 2]
+        seg_valid = point_valid[..., 1:] & point_valid[..., :-1]
+        start, stop = local[..., :-1, :], local[..., 1:, :]
+        vec = stop - start
+        length = vec.norm(dim=-1, keepdim=True)
+        direction = torch.where(length > 1e-6, vec / length.clamp_min(1e-6), torch.zeros_like(vec))
+        seg = torch.cat([start / _SEG_SCALE, stop / _SEG_SCALE, length, direction], dim=-1)
+        seg = seg * seg_valid[..., None]
+        seg_tok = self.segment_mlp(seg)  # [B, L, P-1, D]
+        pooled = torch.where(seg_valid[..., None], seg_tok, torch.full_like(seg_tok, float("-inf"))).amax(-2)
+        pooled = torch.where(seg_valid.any(-1, keepdim=True), pooled, torch.zeros_like(pooled))
+        total = (length[..., 0] * seg_valid).sum(-1, keepdim=True)  # [B, L, 1] metres
+        lane_feat = torch.cat([pooled, attributes[..., :1], attributes[..., 1:2] / 10.0, total / 50.0], -1)
+        pose = torch.cat([origin / _POS_SCALE, cos[..., None], sin[..., None], total / 50.0], -1)
+        pose = pose * lane_valid[..., None]
+        tokens = self.norm(self.lane_proj(lane_feat) + self.pose_mlp(pose))
+        return self.graph(tokens, adjacency)
+
+
+class EncoderLayer(nn.Module):
+    """Full-LMFormer encoder layer: joint self-attention over [target, agents, lanes] with a
+    learned per-head bias on lane-graph edges, feed-forward, then lane-graph message passing."""
+
+    def __init__(self, cfg: LMFormerConfig) -> None:
+        super().__init__()
+        d = cfg.hidden_dim
+        self.num_heads = cfg.num_heads
+        self.norm = nn.LayerNorm(d)
+        self.attn = MultiHeadAttention(d, cfg.num_heads, cfg.dropout)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.ffn = FeedForward(d, cfg.ffn_mult * d, cfg.dropout)
+        self.edge_bias = nn.Parameter(torch.zeros(3, cfg.num_heads))
+        self.graph = LaneGraphConv(d)
+
+    def forward(self, tokens: Tensor, key_bias: Tensor, adjacency: Tensor, num_lanes: int) -> Tensor:
+        """tokens ``[B, S, D]`` (lanes last); key_bias ``[B, 1, 1, S]``; adjacency ``[B, 3, L, L]``."""
+        b, s, _ = tokens.shape
+        lane_bias = torch.einsum("brij,rh->bhij", adjacency, self.edge_bias)  # [B, H, L, L]
+        bias = key_bias.expand(b, self.num_heads, s, s).clone()
+        bias[:, :, s - num_lanes:, s - num_lanes:] += lane_bias
+        x = self.norm(tokens)
+        tokens = tokens + self.drop(self.attn(x, x, bias))
+        tokens = self.ffn(tokens)
+        lanes = self.graph(tokens[:, s - num_lanes:], adjacency)
+        return torch.cat([tokens[:, : s - num_lanes], lanes], dim=1)
+
+
+class DecoderLayer(nn.Module):
+    """Mode self-attention -> agent cross-attention -> lane-aware cross-attention -> FFN -> head."""
+
+    def __init__(self, cfg: LMFormerConfig) -> None:
+        super().__init__()
+        d, h = cfg.hidden_dim, cfg.num_heads
+        self.num_heads = h
+        self.pred_steps = cfg.pred_steps
+        self.min_scale = cfg.min_scale
+        self.norm_self = nn.LayerNorm(d)
+        self.self_attn = MultiHeadAttention(d, h, cfg.dropout)
+        self.norm_agent = nn.LayerNorm(d)
+        self.agent_attn = MultiHeadAttention(d, h, cfg.dropout)
+        self.norm_lane = nn.LayerNorm(d)
+        self.lane_attn = MultiHeadAttention(d, h, cfg.dropout)
+        self.lane_prior = nn.Linear(d, h)  # per-lane, per-head prior logit
+        self.distance_weight = nn.Parameter(torch.zeros(h))  # softplus(0) ~ 0.69 per 10 m
+        self.null_bias = nn.Parameter(torch.zeros(h))
+        self.drop = nn.Dropout(cfg.dropout)
+        self.ffn = FeedForward(d, cfg.ffn_mult * d, cfg.dropout)
+        self.head_norm = nn.LayerNorm(d)
+        self.head = MLP(d, d, 4 * cfg.pred_steps)
+
+    def forward(self, q: Tensor, agents: Tensor, agent_bias: Tensor, lanes: Tensor, lane_valid: Tensor,
+                lane_distance: Tensor, previous: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """q ``[B, M, D]``; agents ``[B, 1+N, D]``; lanes ``[B, 1+L, D]`` (null token first);
+        lane_distance ``[B, M, L]`` metres; previous ``[B, M, T, 2]`` -> (q, loc, scale)."""
+        b, m, _ = q.shape
+        x = self.norm_self(q)
+        q = q + self.drop(self.self_attn(x, x, None))
+        q = q + self.drop(self.agent_attn(self.norm_agent(q), agents, agent_bias))
+        # lane-aware bias [B, H, M, 1+L]: closeness to the current trajectory + learned prior
+        w = F.softplus(self.distance_weight)[None, :, None, None]
+        lane_bias = self.lane_prior(lanes[:, 1:]).transpose(1, 2)[:, :, None, :] - w * lane_distance[:, None] / 10.0
+        lane_bias = torch.where(lane_valid[:, None, None, :], lane_bias, torch.full_like(lane_bias, float("-inf")))
+        null = self.null_bias[None, :, None, None].expand(b, -1, m, 1)
+        bias = torch.cat([null, lane_bias], dim=-1)
+        q = q + self.drop(self.lane_attn(self.norm_lane(q), lanes, bias))
+        q = self.ffn(q)
+        out = self.head(self.head_norm(q)).view(b, m, self.pred_steps, 4)
+        loc = previous + out[..., :2]
+        scale = F.softplus(out[..., 2:]) + self.min_scale
+        return q, loc, scale
+
+
+class LMFormerD(nn.Module):
+    """LMFormer-D (``encoder_layers=0``) or LMFormer; a trainable :class:`Predictor`.
+
+    Call it on a batched observation (dict or TensorDict, keys of docs/ARCHITECTURE.md, ``[B, …]``).
+
+    Returns a dict with
+        ``loc`` ``[B, M, T_pred, 2]`` metres, target-centric: Laplace location (final layer);
+        ``scale`` ``[B, M, T_pred, 2]`` metres: Laplace scale (> 0);
+        ``logits`` ``[B, M]``: mode logits;
+        ``trajectories`` = ``loc``; ``scores`` = ``softmax(logits)``;
+        and with ``return_layers=True`` also ``layer_loc``/``layer_scale`` ``[B, D, M, T_pred, 2]``
+        (every decoder layer's output, the last equal to ``loc``/``scale``) for deep supervision.
+    """
+
+    def __init__(self, config: LMFormerConfig = DEFAULT) -> None:
+        super().__init__()
+        if not isinstance(config, LMFormerConfig):
+            raise TypeError(f"LMFormerD expects an LMFormerConfig, got {type(config).__name__}")
+        self.config = config
+        self.num_modes = config.num_modes
+        d = config.hidden_dim
+        self.agent_encoder = AgentEncoder(config)
+        self.lane_encoder = LaneEncoder(config)
+        self.target_type = nn.Parameter(torch.zeros(d))
+        self.null_lane = nn.Parameter(torch.zeros(d))
+        self.encoder = nn.ModuleList(EncoderLayer(config) for _ in range(config.encoder_layers))
+        self.mode_queries = nn.Parameter(torch.randn(config.num_modes, d) * 0.5)
+        self.trajectory_embed = MLP(2 * config.pred_steps, d, d)
+        self.decoder = nn.ModuleList(DecoderLayer(config) for _ in range(config.decoder_layers))
+        self.logit_norm = nn.LayerNorm(d)
+        self.logit_head = MLP(d, d, 1)
+
+    def forward(self, observation: Mapping[str, Tensor], *, return_layers: bool = False) -> dict[str, Tensor]:
+        missing = [k for k in OBSERVATION_KEYS if k not in observation]
+        if missing:
+            raise KeyError(f"observation lacks keys {missing}; LMFormerD needs {list(OBSERVATION_KEYS)}")
+        th = observation["target_history"]
+        if th.dim() != 3:
+            raise ValueError(f"target_history must be batched [B, T_h, 6], got shape {tuple(th.shape)}")
+        b = th.shape[0]
+        th_mask = observation["target_history_mask"].bool()
+        size = observation["target_size"]
+        target_attr = torch.cat([size, torch.ones_like(size[:, :1]), torch.zeros_like(size[:, :1]).expand(b, 3)], -1)
+        all_valid = torch.ones(b, 1, dtype=torch.bool, device=th.device)
+        target_tok = self.agent_encoder(th[:, None], th_mask[:, None], target_attr[:, None], all_valid)
+        target_tok = target_tok + self.target_type
+        agents_mask = observation["agents_mask"].bool()
+        agent_tok = self.agent_encoder(observation["agents_history"], observation["agents_history_mask"].bool(),
+                                       observation["agents_attributes"], agents_mask)
+        lane_valid = observation["lanes_valid"].bool()
+        point_valid = observation["lanes_mask"].bool() & lane_valid[..., None]
+        pair = lane_valid[:, None, :, None] & lane_valid[:, None, None, :]
+        adjacency = (observation["lanes_adjacency"].bool() & pair).to(th.dtype)
+        lane_tok = self.lane_encoder(observation["lanes"], point_valid, observation["lanes_attributes"],
+                                     lane_valid, adjacency)
+
+        agent_keys = torch.cat([all_valid, agents_mask], dim=1)
+        if self.encoder:
+            tokens = torch.cat([target_tok, agent_tok, lane_tok], dim=1)
+            key_bias = mask_to_bias(torch.cat([agent_keys, lane_valid], dim=1), tokens.dtype)
+            for layer in self.encoder:
+                tokens = layer(tokens, key_bias, adjacency, lane_tok.shape[1])
+            n1 = agent_keys.shape[1]
+            agents, lane_tok = tokens[:, :n1], tokens[:, n1:]
+        else:
+            agents = torch.cat([target_tok, agent_tok], dim=1)
+        agent_bias = mask_to_bias(agent_keys, agents.dtype)
+        lanes = torch.cat([self.null_lane.expand(b, 1, -1), lane_tok], dim=1)
+
+        # lane points for the distance bias; invalid points pushed far away
+        lane_pts = torch.where(point_valid[..., None], observation["lanes"], torch.full_like(observation["lanes"], 1e4))
+        trajectory = self._anchor(th, th_mask)  # [B, M, T, 2]
+        q = self.mode_queries[None] + agents[:, :1]  # [B, M, D]
+        layer_loc, layer_scale = [], []
+        for i, layer in enumerate(self.decoder):
+            if i > 0:
+                q = q + self.trajectory_embed(trajectory.detach().flatten(-2) / _POS_SCALE)
+            distance = self._lane_distance(trajectory.detach(), lane_pts)
+            q, trajectory, scale = layer(q, agents, agent_bias, lanes, lane_valid, distance, trajectory)
+            layer_loc.append(trajectory)
+            layer_scale.append(scale)
+        logits = self.logit_head(self.logit_norm(q))[..., 0]
+        out = {"loc": trajectory, "scale": scale, "logits": logits, "trajectories": trajectory,
+               "scores": torch.softmax(logits, dim=-1)}
+        if return_layers:
+            out["layer_loc"] = torch.stack(layer_loc, dim=1)
+            out["layer_scale"] = torch.stack(layer_scale, dim=1)
+        return out
+
+    def _anchor(self, history: Tensor, mask: Tensor) -> Tensor:
+        """Constant-velocity anchor ``[B, M, T, 2]`` from the target's last motion vector."""
+        cfg = self.config
+        if history.shape[1] >= 2:
+            step = (history[:, -1, :2] - history[:, -2, :2]) * (mask[:, -1] & mask[:, -2])[:, None]
+        else:
+            step = torch.zeros_like(history[:, 0, :2])
+        t = torch.arange(1, cfg.pred_steps + 1, device=history.device, dtype=history.dtype)
+        return (t[:, None] * step[:, None, :])[:, None].expand(-1, cfg.num_modes, -1, -1)
+
+    def _lane_distance(self, trajectory: Tensor, lane_pts: Tensor) -> Tensor:
+        """Closest approach ``[B, M, L]`` (m) of a subset of trajectory points to each lane."""
+        b, m, t, _ = trajectory.shape
+        _, n_lanes, p, _ = lane_pts.shape
+        k = min(self.config.lane_bias_points, t)
+        steps = torch.linspace(t - 1, 0, k, device=trajectory.device).round().long()
+        pts = trajectory[:, :, steps].reshape(b, m * k, 2)
+        with torch.no_grad():
+            d2 = (pts.square().sum(-1)[:, :, None] + lane_pts.reshape(b, n_lanes * p, 2).square().sum(-1)[:, None]
+                  - 2.0 * torch.matmul(pts, lane_pts.reshape(b, n_lanes * p, 2).transpose(1, 2)))
+            d2 = d2.view(b, m, k, n_lanes, p).amin(dim=(2, 4))
+            return d2.clamp_min(0.0).sqrt()
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+def random_observation(batch_size: int, config: LMFormerConfig = DEFAULT, *,
+                       num_agents: int | None = None, num_lanes: int | None = None,
+                       points_per_lane: int | None = None, generator: torch.Generator | None = None,
+                       device: torch.device | str = "cpu", padded_garbage: bool = False) -> dict[str, Tensor]:
+    """A random valid batched observation with padding (for tests, benchmarks, FLOP counting).
+
+    Each row has a random number of valid agents (0 … N) and lanes (0 … L) in the first slots;
+    the rest are padding (zeros, or random values if ``padded_garbage``). Lanes are smooth
+    polylines, agents drive roughly straight; adjacency links random valid lane pairs.
+    """
+    g = generator if generator is not None else torch.Generator().manual_seed(0)
+    n = config.max_agents if num_agents is None else num_agents
+    n_l = config.max_lanes if num_lanes is None else num_lanes
+    p = config.points_per_lane if points_per_lane is None else points_per_lane
+    t = config.history_steps
+    bsz = batch_size
+
+    def rand(*shape: int) -> Tensor:
+        return torch.rand(*shape, generator=g)
+
+    def randn(*shape: int) -> Tensor:
+        return torch.randn(*shape, generator=g)
+
+    def track(shape: tuple[int, ...], start: Tensor, yaw: Tensor, speed: Tensor) -> Tensor:
+        tt = torch.arange(t, dtype=torch.float32) - (t - 1)  # ... -1, 0 (now)
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        step = 0.5 * speed
+        x = start[..., 0:1] + c[..., None] * step[..., None] * tt
+        y = start[..., 1:2] + s[..., None] * step[..., None] * tt
+        cc, ss = c[..., None].expand(*shape, t), s[..., None].expand(*shape, t)
+        return torch.stack([x, y, cc, ss, cc * speed[..., None], ss * speed[..., None]], -1)
+
+    tspeed = rand(bsz) * 15.0
+    target_history = track((bsz,), torch.zeros(bsz, 2), torch.zeros(bsz), tspeed)
+    target_history = target_history + torch.cat([randn(bsz, t, 2) * 0.05, torch.zeros(bsz, t, 4)], -1)
+    target_history[:, -1, :2] = 0.0
+    agents_history = track((bsz, n), randn(bsz, n, 2) * 25.0, rand(bsz, n) * 6.2832, rand(bsz, n) * 12.0)
+    n_valid = torch.randint(0, n + 1, (bsz,), generator=g)
+    agents_mask = torch.arange(n)[None] < n_valid[:, None]
+    agents_history_mask = agents_mask[..., None] & (rand(bsz, n, t) > 0.15)
+    agents_history_mask[..., -1] = agents_mask
+    kind = torch.randint(0, 4, (bsz, n), generator=g)
+    agents_attributes = torch.cat([1.0 + 4.0 * rand(bsz, n, 1), 0.5 + 1.5 * rand(bsz, n, 1),
+                                   F.one_hot(kind, 4).float()], -1)
+
+    l_valid = torch.randint(0, n_l + 1, (bsz,), generator=g)
+    lanes_valid = torch.arange(n_l)[None] < l_valid[:, None]
+    start = randn(bsz, n_l, 2) * 25.0
+    yaw0 = rand(bsz, n_l) * 6.2832
+    curv = randn(bsz, n_l) * 0.02
+    ds = 2.0 + 2.0 * rand(bsz, n_l)
+    arc = torch.arange(p, dtype=torch.float32) * ds[..., None]  # [B, L, P]
+    yaw = yaw0[..., None] + curv[..., None] * arc
+    dx = torch.cos(yaw) * ds[..., None]
+    dy = torch.sin(yaw) * ds[..., None]
+    lanes = start[..., None, :] + torch.stack([dx.cumsum(-1) - dx[..., :1], dy.cumsum(-1) - dy[..., :1]], -1)
+    lanes_mask = lanes_valid[..., None].expand(bsz, n_l, p).clone()
+    lanes_attributes = torch.stack([(rand(bsz, n_l) > 0.8).float(), 5.0 + 10.0 * rand(bsz, n_l)], -1)
+    pair = lanes_valid[:, None, :, None] & lanes_valid[:, None, None, :]
+    succ = rand(bsz, n_l, n_l) > 0.9
+    neigh = rand(bsz, n_l, n_l) > 0.9
+    neigh = neigh | neigh.transpose(1, 2)
+    lanes_adjacency = torch.stack([succ, succ.transpose(1, 2), neigh], 1) & pair
+
+    obs = {
+        "target_history": target_history, "target_history_mask": torch.ones(bsz, t, dtype=torch.bool),
+        "target_size": torch.stack([4.0 + rand(bsz), 1.8 + 0.2 * rand(bsz)], -1),
+        "agents_history": agents_history, "agents_history_mask": agents_history_mask,
+        "agents_attributes": agents_attributes, "agents_mask": agents_mask,
+        "lanes": lanes, "lanes_mask": lanes_mask, "lanes_attributes": lanes_attributes,
+        "lanes_adjacency": lanes_adjacency, "lanes_valid": lanes_valid,
+    }
+    # padded slots hold zeros (the env's convention) or garbage (to test that masks are obeyed)
+    agent_pad = ~agents_mask
+    lane_pad = ~lanes_valid
+    for key, pad in (("agents_history", agent_pad[..., None, None]), ("agents_attributes", agent_pad[..., None]),
+                     ("lanes", lane_pad[..., None, None]), ("lanes_attributes", lane_pad[..., None])):
+        fill = randn(*obs[key].shape) * 50.0 if padded_garbage else torch.zeros_like(obs[key])
+        obs[key] = torch.where(pad, fill, obs[key])
+    if not padded_garbage:
+        step_pad = ~agents_history_mask
+        obs["agents_history"] = torch.where(step_pad[..., None], 0.0, obs["agents_history"])
+    return {k: v.to(device) for k, v in obs.items()}
