@@ -1,1 +1,95 @@
-"""rectify subpackage."""
+"""Data sources and prepared datasets.
+
+``load_scenarios(data, split)`` is the one entry point the envs, the trainer and the evaluator
+use: ``data="synthetic"`` gives the built-in default synthetic dataset (generated on first use
+and cached under ``$RECTIFY_CACHE``, default ``~/.cache/rectify``), anything else is the path of
+a folder written by ``rectify prepare``. The storage API (:mod:`rectify.envs.sources.storage`)
+is re-exported lazily, so importing an adapter does not import tensordict.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rectify.envs.sources.storage import ScenarioSet
+
+SYNTHETIC = "synthetic"
+# `rectify prepare synthetic` options of the default dataset (512 train / 128 val / 128 test).
+SYNTHETIC_DEFAULT_ARGV: tuple[str, ...] = ("--num-train", "512", "--num-val", "128", "--num-test", "128",
+                                           "--seed", "0")
+_STORAGE_NAMES = ("PreparedSplits", "PreparedDataset", "ScenarioSet", "write_dataset", "open_dataset")
+
+
+def cache_dir() -> Path:
+    """``$RECTIFY_CACHE`` or ``~/.cache/rectify``."""
+    return Path(os.environ.get("RECTIFY_CACHE") or Path.home() / ".cache" / "rectify").expanduser()
+
+
+def _synthetic_default_args() -> argparse.Namespace:
+    from rectify.envs.sources.synthetic import prepare as synthetic_prepare
+
+    parser = argparse.ArgumentParser(prog="rectify prepare synthetic")
+    synthetic_prepare.add_prepare_arguments(parser)
+    known = {a for action in parser._actions for a in action.option_strings}
+    argv: list[str] = []
+    for flag, value in zip(SYNTHETIC_DEFAULT_ARGV[::2], SYNTHETIC_DEFAULT_ARGV[1::2]):
+        if flag in known:
+            argv += [flag, value]
+    return parser.parse_args(argv)
+
+
+def synthetic_default_dataset(*, progress: bool = False) -> Path:
+    """Path of the default synthetic dataset, generating and caching it on first use.
+
+    The cache folder is named after the schema version and a hash of the generator options, so
+    a change of either makes a fresh dataset instead of reusing a stale one.
+    """
+    from rectify.envs.scenario import SCHEMA_VERSION
+    from rectify.envs.sources.storage import MANIFEST, write_dataset
+    from rectify.envs.sources.synthetic import prepare as synthetic_prepare
+    from rectify.errors import DatasetError
+
+    args = _synthetic_default_args()
+    key = json.dumps(vars(args), sort_keys=True, default=str)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:12]
+    path = cache_dir() / f"synthetic-v{SCHEMA_VERSION}-{digest}"
+    if not (path / MANIFEST).is_file():
+        try:
+            write_dataset(path, synthetic_prepare.prepare_splits(args), progress=progress)
+        except DatasetError:
+            if not (path / MANIFEST).is_file():  # not just another process finishing first
+                raise
+    return path
+
+
+def load_scenarios(data: str | Path = SYNTHETIC, split: str | None = None) -> ScenarioSet:
+    """Scenarios of ``split`` (default: the dataset's ``eval_split``) of a dataset.
+
+    Args:
+        data: ``"synthetic"`` (the cached default synthetic dataset) or a prepared folder.
+        split: split name; ``None`` uses the manifest's ``eval_split``.
+
+    Raises:
+        DatasetError: the folder is not a readable prepared dataset, or has no such split.
+    """
+    from rectify.envs.sources.storage import open_dataset
+
+    path = synthetic_default_dataset() if str(data) == SYNTHETIC else Path(data)
+    return open_dataset(path).split(split)
+
+
+def __getattr__(name: str):
+    if name in _STORAGE_NAMES:
+        from rectify.envs.sources import storage
+
+        return getattr(storage, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = ["SYNTHETIC", "cache_dir", "load_scenarios", "synthetic_default_dataset", *_STORAGE_NAMES]
