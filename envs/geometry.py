@@ -74,24 +74,23 @@ def obb_overlap(a: torch.Tensor, b: torch.Tensor, *, eps: float = TOUCH_TOLERANC
     a, b = torch.broadcast_tensors(a.to(dtype), b.to(dtype))
     xa, ya, la, wa, yaw_a = a.unbind(-1)
     xb, yb, lb, wb, yaw_b = b.unbind(-1)
+    la, wa, lb, wb = la.abs(), wa.abs(), lb.abs(), wb.abs()
     ca, sa = torch.cos(yaw_a), torch.sin(yaw_a)
     cb, sb = torch.cos(yaw_b), torch.sin(yaw_b)
-    # Relative rotation, written so that swapping a and b only flips the sign of s (|.| below).
-    c = (ca * cb + sa * sb).abs()
-    s = (sa * cb - ca * sb).abs()
-    dx, dy = xb - xa, yb - ya
-    hla, hwa, hlb, hwb = la.abs() / 2, wa.abs() / 2, lb.abs() / 2, wb.abs() / 2
-    # Centre offset projected on each box's axes.
-    d_ua = (dx * ca + dy * sa).abs()
-    d_va = (-dx * sa + dy * ca).abs()
-    d_ub = (dx * cb + dy * sb).abs()
-    d_vb = (-dx * sb + dy * cb).abs()
-    # On each axis: |offset| < radius_a + radius_b - eps.
-    sep_ua = d_ua < hla + (hlb * c + hwb * s) - eps
-    sep_va = d_va < hwa + (hlb * s + hwb * c) - eps
-    sep_ub = d_ub < hlb + (hla * c + hwa * s) - eps
-    sep_vb = d_vb < hwb + (hla * s + hwa * c) - eps
-    return sep_ua & sep_va & sep_ub & sep_vb
+    # |cos|, |sin| of the relative rotation; plain ops so that swapping a and b is bit-exact.
+    c = (ca * cb + sa * sb).abs_()
+    s = (sa * cb - ca * sb).abs_()
+    # Doubled centre offset (compare full sides instead of halves: fewer kernels).
+    dx = (xb - xa).mul_(2)
+    dy = (yb - ya).mul_(2)
+    e2 = 2 * eps
+    # Axis by axis: 2|offset . axis| < own side + other box's projected extent - 2 eps.
+    # The right-hand sides share one operation order, so the test is symmetric in a and b.
+    ok = torch.addcmul(dx * ca, dy, sa).abs_() < torch.addcmul(torch.addcmul(la - e2, lb, c), wb, s)
+    ok &= torch.addcmul(dy * ca, dx, sa, value=-1).abs_() < torch.addcmul(torch.addcmul(wa - e2, lb, s), wb, c)
+    ok &= torch.addcmul(dx * cb, dy, sb).abs_() < torch.addcmul(torch.addcmul(lb - e2, la, c), wa, s)
+    ok &= torch.addcmul(dy * cb, dx, sb, value=-1).abs_() < torch.addcmul(torch.addcmul(wb - e2, la, s), wa, c)
+    return ok
 
 
 def _check_boxes(boxes: torch.Tensor, name: str) -> None:
