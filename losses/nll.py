@@ -1,0 +1,260 @@
+"""The closed-loop objective (paper Eq. 1, CONTRACTS.md "The objective") as a loss module.
+
+For every sample ``s`` of a rollout (``s = 0`` open loop, ``s >= 1`` closed loop)::
+
+    reg_s = sum_{t in gt_mask} sum_{x,y} [ log(2 b) + |y - mu| / b ]      (best mode m*, Laplace)
+    cls_s = -log softmax(logits)[m*]                                     ("cross_entropy", default)
+          | -log sum_m softmax(logits)_m prod_t L_m^t  (loc/scale detached) ("mixture")
+    J_rollout = sum_s lambda_s (reg_s + w_cls * cls_s)
+
+and the loss is the mean of ``J_rollout`` over the rollouts of the batch. ``m*`` is THE best mode
+of the contract (``rectify.envs.core.best_mode``: argmin over modes of the mean displacement over
+``gt_mask``), so the mode the env executes in training is the mode that is regressed.
+
+Why cross-entropy to the best mode is the default: it trains the classifier on exactly the
+winner the regression and the env use, its gradient is bounded from the first step (the mixture
+NLL's classification gradient is the posterior responsibility, which for a fresh model with
+broad scales is close to uniform and for a trained one collapses to the one-hot best mode
+anyway), and it is the HiVT/LMFormer convention. ``"mixture"`` is the literal negative log of
+Eq. 1's inner sum, with loc/scale detached so that only the mode logits learn from it (QCNet).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict
+from torch import Tensor, nn
+
+try:  # THE best-mode rule lives in the sim core (CONTRACTS.md: one function, used everywhere)
+    from rectify.envs.core import best_mode
+except ImportError:  # pragma: no cover - only while envs/core.py is missing
+
+    def best_mode(trajectories: Tensor, gt_future: Tensor, gt_mask: Tensor) -> Tensor:
+        """Identical fallback of ``rectify.envs.core.best_mode`` ([B, M, T, 2] -> [B])."""
+        with torch.no_grad():
+            d = torch.linalg.vector_norm(trajectories - gt_future[:, None], dim=-1)
+            m = gt_mask[:, None].to(d.dtype)
+            return ((d * m).sum(-1) / m.sum(-1).clamp_min(1.0)).argmin(-1)
+
+
+NestedKey = str | tuple[str, ...]
+Reduction = Literal["mean", "sum", "none"]
+
+
+def laplace_nll(loc: Tensor, scale: Tensor, target: Tensor, mask: Tensor) -> Tensor:
+    """Laplace negative log-likelihood summed over the masked steps and both coordinates.
+
+    Args:
+        loc, scale: ``[..., T, 2]`` (scale > 0, metres).
+        target: ``[..., T, 2]`` (broadcastable to ``loc``).
+        mask: ``[..., T]`` bool (broadcastable); False steps contribute exactly nothing.
+
+    Returns:
+        ``[...]``: ``sum_{t in mask} sum_xy log(2 b) + |target - loc| / b``.
+    """
+    nll = torch.log(2.0 * scale) + (target - loc).abs() / scale  # [..., T, 2]
+    nll = torch.where(mask[..., None], nll, torch.zeros_like(nll))  # where, not *: no 0 * inf
+    return nll.sum(dim=(-1, -2))
+
+
+def _clamp_scale(scale: Tensor, min_scale: float) -> Tensor:
+    """Clamp in place on a clone under no_grad: values are bounded, gradients pass unchanged."""
+    scale = scale.clone()
+    with torch.no_grad():
+        scale.clamp_(min=min_scale)
+    return scale
+
+
+class ClosedLoopNLL(nn.Module):
+    """Weighted winner-takes-all Laplace NLL over open- and closed-loop samples.
+
+    Args:
+        classification: ``"cross_entropy"`` (default, see the module docstring) or ``"mixture"``.
+        classification_weight: ``w_cls`` multiplying the classification term.
+        lambdas: the per-sample weight ``lambda_s``: ``"uniform"`` (1 for every ``s``, default),
+            ``"linear-decay"`` (``(S - s) / S``, needs ``num_samples``) or a sequence
+            ``(lambda_0, lambda_1, …)`` indexed by ``sample_index``.
+        num_samples: ``S`` for ``"linear-decay"`` (ignored otherwise).
+        min_scale: the Laplace scale is clamped to at least this (metres) without blocking its
+            gradient.
+        reduction: ``"mean"`` — mean over rollouts of ``J_rollout``; ``"sum"`` — sum over rollouts;
+            ``"none"`` — ``J`` per rollout (rollout layout: ``[B]``) or per sample (flat layout:
+            ``[N]``, ``lambda_s`` applied).
+
+    Input layouts (a TensorDict or a plain mapping; keys set by :class:`ClosedLoopNLL._AcceptedKeys`):
+        rollout: ``loc``/``scale`` ``[B, S, M, T, 2]``, ``logits`` ``[B, S, M]``, ``gt_future``
+            ``[B, S, T, 2]``, ``gt_mask`` ``[B, S, T]``, ``sample_index`` ``[B, S]`` (optional:
+            ``0 … S-1`` when the key is absent).
+        flat: ``loc``/``scale`` ``[N, M, T, 2]``, ``logits`` ``[N, M]``, ``gt_future`` ``[N, T, 2]``,
+            ``gt_mask`` ``[N, T]``, ``sample_index`` ``[N]`` (required). With a ``rollout_id``
+            key ``[N]`` (int) the mean is over the distinct rollouts; without it every sample
+            counts as its own rollout, i.e. the mean is over samples — for complete rollouts
+            of ``S`` samples that is ``1/S`` times the per-rollout mean, the same optimum.
+
+    Returns:
+        TensorDict with ``loss_regression``, ``loss_classification`` (both λ-weighted and
+        reduced, the latter before ``w_cls``) and ``loss = loss_regression + w_cls *
+        loss_classification``.
+
+    Examples:
+        >>> import torch
+        >>> loss_fn = ClosedLoopNLL()
+        >>> td = {"loc": torch.zeros(4, 5, 12, 2), "scale": torch.ones(4, 5, 12, 2),
+        ...       "logits": torch.zeros(4, 5), "gt_future": torch.zeros(4, 12, 2),
+        ...       "gt_mask": torch.ones(4, 12, dtype=torch.bool),
+        ...       "sample_index": torch.zeros(4, dtype=torch.long)}
+        >>> round(float(loss_fn(td)["loss"]), 3)  # 24 * log 2 + log 5
+        18.245
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Input keys (nested keys allowed, e.g. ``("labels", "gt_future")``)."""
+
+        loc: NestedKey = "loc"
+        scale: NestedKey = "scale"
+        logits: NestedKey = "logits"
+        gt_future: NestedKey = "gt_future"
+        gt_mask: NestedKey = "gt_mask"
+        sample_index: NestedKey | None = "sample_index"
+        rollout_id: NestedKey | None = None
+
+    def __init__(self, *, classification: Literal["cross_entropy", "mixture"] = "cross_entropy",
+                 classification_weight: float = 1.0, lambdas: str | Sequence[float] = "uniform",
+                 num_samples: int | None = None, min_scale: float = 1e-3,
+                 reduction: Reduction = "mean", keys: _AcceptedKeys | Mapping | None = None) -> None:
+        super().__init__()
+        if classification not in ("cross_entropy", "mixture"):
+            raise ValueError(f"classification must be 'cross_entropy' or 'mixture', got {classification!r}")
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
+        if not classification_weight >= 0.0:
+            raise ValueError(f"classification_weight must be >= 0, got {classification_weight}")
+        if not min_scale > 0.0:
+            raise ValueError(f"min_scale must be > 0, got {min_scale}")
+        self.classification = classification
+        self.classification_weight = float(classification_weight)
+        self.min_scale = float(min_scale)
+        self.reduction = reduction
+        self.lambdas = self._lambda_table(lambdas, num_samples)
+        if keys is None:
+            keys = self._AcceptedKeys()
+        elif isinstance(keys, Mapping):
+            keys = self._AcceptedKeys(**keys)
+        self.in_keys_ = keys
+
+    @staticmethod
+    def _lambda_table(lambdas: str | Sequence[float], num_samples: int | None) -> Tensor | None:
+        """None = uniform (1 for every index); else a 1-D tensor indexed by ``sample_index``."""
+        if isinstance(lambdas, str):
+            if lambdas == "uniform":
+                return None
+            if lambdas == "linear-decay":
+                if num_samples is None or num_samples < 1:
+                    raise ValueError("lambdas='linear-decay' needs num_samples = S >= 1 (H_pred / H_step)")
+                return (num_samples - torch.arange(num_samples, dtype=torch.float32)) / num_samples
+            raise ValueError(f"lambdas must be 'uniform', 'linear-decay' or a sequence of floats, got {lambdas!r}")
+        table = torch.as_tensor(list(lambdas), dtype=torch.float32)
+        if table.dim() != 1 or table.numel() == 0 or not bool((table >= 0).all()) or not bool(torch.isfinite(table).all()):
+            raise ValueError(f"lambdas sequence must be non-empty, finite and >= 0, got {list(lambdas)}")
+        return table
+
+    def set_keys(self, **keys: NestedKey | None) -> None:
+        """Change input keys (torchrl style), e.g. ``set_keys(gt_future=("labels", "gt_future"))``."""
+        for name, value in keys.items():
+            if not hasattr(self.in_keys_, name):
+                raise ValueError(f"unknown key {name!r}; accepted: {list(vars(self.in_keys_))}")
+            setattr(self.in_keys_, name, value)
+
+    def _get(self, data: Mapping, name: str) -> Tensor:
+        key = getattr(self.in_keys_, name)
+        try:
+            if isinstance(key, tuple) and not isinstance(data, TensorDict):
+                value = data
+                for part in key:
+                    value = value[part]
+                return value
+            return data[key]
+        except KeyError:
+            raise KeyError(f"ClosedLoopNLL needs {name!r} under key {key!r}; make sure the policy's / "
+                           f"collector's out_keys match, or change it with loss.set_keys({name}=...)") from None
+
+    def forward(self, data: Mapping) -> TensorDict:
+        k = self.in_keys_
+        loc, scale, logits = self._get(data, "loc"), self._get(data, "scale"), self._get(data, "logits")
+        gt, mask = self._get(data, "gt_future"), self._get(data, "gt_mask").bool()
+        rollout = loc.dim() == 5
+        if loc.dim() not in (4, 5) or loc.shape[-1] != 2:
+            raise ValueError(f"loc must be [N, M, T, 2] (flat) or [B, S, M, T, 2] (rollouts), got {list(loc.shape)}")
+        lead = loc.shape[:-3]  # [N] or [B, S]
+        m, t = loc.shape[-3], loc.shape[-2]
+        expected = {"scale": (scale, (*lead, m, t, 2)), "logits": (logits, (*lead, m)),
+                    "gt_future": (gt, (*lead, t, 2)), "gt_mask": (mask, (*lead, t))}
+        for name, (value, shape) in expected.items():
+            if tuple(value.shape) != tuple(shape):
+                raise ValueError(f"{name} has shape {list(value.shape)} but loc {list(loc.shape)} needs "
+                                 f"{list(shape)}; prediction and labels must share the leading dims and T_pred")
+        empty = ~mask.any(-1)
+        if bool(empty.any()):
+            raise ValueError(f"gt_mask selects no step for {int(empty.sum())} sample(s) (e.g. index "
+                             f"{tuple(int(i) for i in empty.nonzero()[0])}); drop such samples (a sample "
+                             f"beyond the horizon has no label) or fix the label construction")
+        if k.sample_index is not None and (not rollout or self._has(data, "sample_index")):
+            sample_index = self._get(data, "sample_index").long()
+            if tuple(sample_index.shape) != tuple(lead):
+                raise ValueError(f"sample_index has shape {list(sample_index.shape)}, expected {list(lead)}")
+        elif rollout:
+            sample_index = torch.arange(lead[1], device=loc.device).expand(lead)
+        else:
+            sample_index = torch.zeros(lead, dtype=torch.long, device=loc.device)
+        weight = self._weights(sample_index).to(loc.dtype)
+
+        flat = (-1, m, t)
+        loc_f, scale_f = loc.reshape(*flat, 2), _clamp_scale(scale.reshape(*flat, 2), self.min_scale)
+        gt_f, mask_f, logits_f = gt.reshape(-1, t, 2), mask.reshape(-1, t), logits.reshape(-1, m)
+        best = best_mode(loc_f.detach(), gt_f, mask_f)  # [N'] int64
+        idx = best[:, None, None, None].expand(-1, 1, t, 2)
+        reg = laplace_nll(loc_f.gather(1, idx)[:, 0], scale_f.gather(1, idx)[:, 0], gt_f, mask_f)
+        log_pi = torch.log_softmax(logits_f, dim=-1)
+        if self.classification == "cross_entropy":
+            cls = -log_pi.gather(1, best[:, None])[:, 0]
+        else:
+            ll = -laplace_nll(loc_f.detach(), scale_f.detach(), gt_f[:, None], mask_f[:, None])  # [N', M]
+            cls = -torch.logsumexp(log_pi + ll, dim=-1)
+        reg, cls = reg.view(lead) * weight, cls.view(lead) * weight
+
+        if rollout:
+            reg, cls = reg.sum(1), cls.sum(1)  # J per rollout [B]
+            count = lead[0]
+        elif k.rollout_id is not None:
+            count = int(torch.unique(self._get(data, "rollout_id")).numel())
+        else:
+            count = lead[0]
+        if self.reduction == "mean":
+            reg, cls = reg.sum() / count, cls.sum() / count
+        elif self.reduction == "sum":
+            reg, cls = reg.sum(), cls.sum()
+        loss = reg + self.classification_weight * cls
+        return TensorDict({"loss_regression": reg, "loss_classification": cls, "loss": loss},
+                          batch_size=loss.shape)
+
+    def _has(self, data: Mapping, name: str) -> bool:
+        try:
+            self._get(data, name)
+        except KeyError:
+            return False
+        return True
+
+    def _weights(self, sample_index: Tensor) -> Tensor:
+        if bool((sample_index < 0).any()):
+            raise ValueError("sample_index must be >= 0")
+        if self.lambdas is None:
+            return torch.ones(sample_index.shape, device=sample_index.device)
+        if int(sample_index.max()) >= self.lambdas.numel():
+            raise ValueError(f"sample_index {int(sample_index.max())} has no lambda: the schedule has "
+                             f"{self.lambdas.numel()} entries (set num_samples / lambdas for S samples)")
+        return self.lambdas.to(sample_index.device)[sample_index]
