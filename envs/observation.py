@@ -1,0 +1,294 @@
+"""The observation a predictor sees: target-centric, fixed-size, masked, finitely bounded.
+
+Frame
+    Target-centric frame of the *current simulation time*: origin at the target's (simulated)
+    position, x-axis along its (simulated) heading (:mod:`rectify.envs.frames`). ``T_h =
+    round(history_s / dt) + 1`` steps ending at now (5 at dt = 0.5 s, history 2 s).
+
+Layout (per scenario; batched ``[B, …]`` on the torch path)
+
+==========================  ===============  =======  ===============================================
+key                         shape            dtype    meaning
+==========================  ===============  =======  ===============================================
+``target_history``          ``[T_h, 6]``     float32  x, y, cos ψ, sin ψ, vx, vy of the target
+                                                      (simulated where the sim ran, logged before)
+``target_history_mask``     ``[T_h]``        bool     valid steps (False only before the log starts)
+``target_size``             ``[2]``          float32  length, width (m)
+``agents_history``          ``[N, T_h, 6]``  float32  same features, N nearest other agents (log)
+``agents_history_mask``     ``[N, T_h]``     bool     valid steps of used slots
+``agents_attributes``       ``[N, 6]``       float32  length, width, one-hot kind (vehicle,
+                                                      pedestrian, cyclist, static)
+``agents_mask``             ``[N]``          bool     slot used: agent valid now, within radius
+``lanes``                   ``[L, P, 2]``    float32  L nearest lanes, each resampled to P points
+                                                      equally spaced along its whole length
+``lanes_mask``              ``[L, P]``       bool     all True for a used slot, False for padding
+``lanes_attributes``        ``[L, 2]``       float32  in_intersection (0/1), speed limit (m/s, 0
+                                                      unknown)
+``lanes_adjacency``         ``[3, L, L]``    bool     [0] successor (j continues i), [1] predecessor
+                                                      (j precedes i), [2] neighbour, used slots only
+``lanes_valid``             ``[L]``          bool     slot used: lane within ``lane_radius``
+==========================  ===============  =======  ===============================================
+
+Agents are sorted by distance at now (nearest first); lanes by the distance from the target to
+their nearest point (point-to-segment). Padded slots and masked steps hold exact zeros.
+
+Bounds (:func:`observation_bounds`): positions are clipped to ``±coordinate_bound`` m, velocities
+to ``±velocity_bound`` m/s, sizes to ``[0, size_bound]`` m, speed limits to ``[0,
+velocity_bound]``; cos/sin lie in ``[-1, 1]``, one-hots and flags in ``[0, 1]``. So an
+observation stays inside its space whatever action was executed before.
+
+The observation never contains labels or any logged future of the target.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from rectify.envs.frames import expand_frame, heading_to_frame, to_frame, vector_to_frame
+from rectify.envs.scenario import AgentKind, Scenario
+
+Tensor = torch.Tensor
+NUM_KINDS = len(AgentKind)
+
+
+@dataclass(frozen=True)
+class ObservationConfig:
+    """Sizes and bounds of the observation (see the module docstring for the layout).
+
+    Attributes:
+        history_s: seconds of history, ``T_h = round(history_s / dt) + 1`` steps.
+        max_agents: ``N`` slots for other agents.
+        max_lanes: ``L`` slots for lanes.
+        points_per_lane: ``P`` resampled points per lane (>= 2).
+        agent_radius: metres; agents farther than this from the target (at now) are masked.
+        lane_radius: metres; lanes whose nearest point is farther are masked.
+        coordinate_bound: metres; positions are clipped to ``±coordinate_bound``.
+        velocity_bound: m/s; velocities (and speed limits) are clipped to this.
+        size_bound: metres; agent lengths/widths are clipped to ``[0, size_bound]``.
+    """
+
+    history_s: float = 2.0
+    max_agents: int = 16
+    max_lanes: int = 32
+    points_per_lane: int = 20
+    agent_radius: float = 60.0
+    lane_radius: float = 60.0
+    coordinate_bound: float = 200.0
+    velocity_bound: float = 60.0
+    size_bound: float = 50.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.history_s) and self.history_s >= 0):
+            raise ValueError(f"ObservationConfig.history_s must be >= 0 s, got {self.history_s!r}")
+        for name, low in (("max_agents", 1), ("max_lanes", 1), ("points_per_lane", 2)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
+                raise ValueError(f"ObservationConfig.{name} must be an int >= {low}, got {v!r}")
+        for name in ("agent_radius", "lane_radius", "coordinate_bound", "velocity_bound", "size_bound"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"ObservationConfig.{name} must be a finite positive number, got {v!r}")
+
+    def history_steps(self, dt: float) -> int:
+        """``T_h`` at time step ``dt``."""
+        return int(round(self.history_s / dt)) + 1
+
+
+def observation_bounds(config: ObservationConfig, dt: float) -> dict[str, tuple[tuple[int, ...], torch.dtype, float, float]]:
+    """Per key: ``(shape, dtype, low, high)`` of one (unbatched) observation — for env spaces.
+
+    The bound is the loosest over the key's features (e.g. ``target_history`` mixes positions,
+    cos/sin and velocities: ``±max(coordinate_bound, velocity_bound)``).
+    """
+    th, n, lanes, p = config.history_steps(dt), config.max_agents, config.max_lanes, config.points_per_lane
+    feat = max(config.coordinate_bound, config.velocity_bound, 1.0)
+    c = config.coordinate_bound
+    f32, b = torch.float32, torch.bool
+    return {
+        "target_history": ((th, 6), f32, -feat, feat),
+        "target_history_mask": ((th,), b, 0, 1),
+        "target_size": ((2,), f32, 0.0, config.size_bound),
+        "agents_history": ((n, th, 6), f32, -feat, feat),
+        "agents_history_mask": ((n, th), b, 0, 1),
+        "agents_attributes": ((n, 2 + NUM_KINDS), f32, 0.0, max(config.size_bound, 1.0)),
+        "agents_mask": ((n,), b, 0, 1),
+        "lanes": ((lanes, p, 2), f32, -c, c),
+        "lanes_mask": ((lanes, p), b, 0, 1),
+        "lanes_attributes": ((lanes, 2), f32, 0.0, max(config.velocity_bound, 1.0)),
+        "lanes_adjacency": ((3, lanes, lanes), b, 0, 1),
+        "lanes_valid": ((lanes,), b, 0, 1),
+    }
+
+
+def _features(xy: Tensor, yaw: Tensor, vel: Tensor, origin: Tensor, frame_yaw: Tensor,
+              config: ObservationConfig) -> Tensor:
+    """``[..., 6]`` = clipped (x, y, cos, sin, vx, vy) in the frame; origin/yaw already broadcastable."""
+    pos = to_frame(xy, origin, frame_yaw).clamp(-config.coordinate_bound, config.coordinate_bound)
+    rel = heading_to_frame(yaw, frame_yaw)
+    v = vector_to_frame(vel, frame_yaw).clamp(-config.velocity_bound, config.velocity_bound)
+    return torch.cat((pos, torch.cos(rel)[..., None], torch.sin(rel)[..., None], v), dim=-1)
+
+
+def _pad_to(x: Tensor, dim: int, size: int) -> Tensor:
+    """Zero-pad ``x`` along ``dim`` to ``size`` (no-op if already that size)."""
+    missing = size - x.shape[dim]
+    if missing <= 0:
+        return x
+    shape = list(x.shape)
+    shape[dim] = missing
+    return torch.cat((x, x.new_zeros(shape)), dim=dim)
+
+
+def point_segment_distance(points: Tensor, mask: Tensor, query: Tensor) -> Tensor:
+    """Distance from ``query [B, 2]`` to polylines ``points [B, L, P, 2]`` (prefix ``mask [B, L, P]``).
+
+    Returns ``[B, L]`` metres; ``inf`` for lanes with no valid point. A single valid point counts
+    as a point.
+    """
+    q = query[:, None, None, :]
+    a, b = points[:, :, :-1], points[:, :, 1:]
+    seg_ok = mask[:, :, :-1] & mask[:, :, 1:]
+    ab = b - a
+    len2 = (ab * ab).sum(-1)
+    t = (((q - a) * ab).sum(-1) / len2.clamp_min(1e-12)).clamp(0.0, 1.0)
+    closest = a + t[..., None] * ab
+    d_seg = torch.linalg.vector_norm(q - closest, dim=-1).masked_fill(~seg_ok, math.inf)
+    d_pt = torch.linalg.vector_norm(q - points, dim=-1).masked_fill(~mask, math.inf)
+    return torch.minimum(d_seg.amin(-1), d_pt.amin(-1))
+
+
+def resample_polylines(points: Tensor, mask: Tensor, num: int) -> Tensor:
+    """Resample polylines ``[..., P0, 2]`` (prefix ``mask [..., P0]``) to ``num`` points equally
+    spaced by arc length, first and last valid points included. Lanes with < 2 valid points give
+    copies of their first point (or zeros). Batched torch (cumulative length + searchsorted).
+    """
+    lead = points.shape[:-2]
+    p0 = points.shape[-2]
+    pts = points.reshape(-1, p0, 2)
+    m = mask.reshape(-1, p0)
+    n_valid = m.sum(-1)
+    seg = torch.linalg.vector_norm(pts[:, 1:] - pts[:, :-1], dim=-1) * (m[:, 1:] & m[:, :-1])
+    cum = torch.cat((seg.new_zeros(seg.shape[0], 1), seg.cumsum(-1)), dim=-1)  # [R, P0] nondecreasing
+    total = cum[:, -1:]
+    frac = torch.linspace(0.0, 1.0, num, device=points.device, dtype=points.dtype)
+    s = total * frac  # [R, num]
+    idx = torch.searchsorted(cum.contiguous(), s.contiguous(), right=True) - 1
+    hi = (n_valid - 2).clamp_min(0)[:, None]
+    idx = torch.minimum(idx.clamp_min(0), hi)
+    nxt = torch.minimum(idx + 1, (n_valid - 1).clamp_min(0)[:, None])
+    c0 = cum.gather(1, idx)
+    length = seg.gather(1, idx.clamp_max(max(p0 - 2, 0))) if p0 > 1 else torch.zeros_like(s)
+    t = ((s - c0) / length.clamp_min(1e-9)).clamp(0.0, 1.0)
+    a = pts.gather(1, idx[..., None].expand(-1, -1, 2))
+    b = pts.gather(1, nxt[..., None].expand(-1, -1, 2))
+    out = a + t[..., None] * (b - a)
+    out = out * (n_valid > 0)[:, None, None]
+    return out.reshape(*lead, num, 2)
+
+
+def build_observation(scenario: Scenario, target_xy: Tensor, target_yaw: Tensor, target_vel: Tensor,
+                      time_index: Tensor, config: ObservationConfig) -> tuple[dict[str, Tensor], tuple[Tensor, Tensor]]:
+    """The batched observation at ``time_index`` and its frame.
+
+    Args:
+        scenario: batched scenario ``[B]``.
+        target_xy: [B, T, 2] metres, scenario-local: the target's track (simulated up to now).
+        target_yaw: [B, T] radians. target_vel: [B, T, 2] m/s, scenario-local.
+        time_index: [B] int64, the current simulation step of each scenario.
+        config: sizes and bounds.
+
+    Returns:
+        ``(observation, (origin [B, 2], yaw [B]))`` — the dict laid out as in the module docstring
+        (each value ``[B, …]``) and the target-centric frame (scenario-local). Differentiable in
+        the target track (positions/frames); discrete choices (which agents/lanes) are not.
+    """
+    dev = target_xy.device
+    bsz, num_steps = target_xy.shape[0], target_xy.shape[1]
+    ar = torch.arange(bsz, device=dev)
+    th = config.history_steps(scenario.dt)
+    origin = target_xy[ar, time_index]  # [B, 2]
+    fyaw = target_yaw[ar, time_index]  # [B]
+
+    # ---- time window [B, T_h]
+    steps = time_index[:, None] - (th - 1) + torch.arange(th, device=dev)
+    in_log = (steps >= 0) & (steps < num_steps)
+    steps_c = steps.clamp(0, num_steps - 1)
+
+    # ---- target history
+    o2, y2 = expand_frame(origin, fyaw, 1)
+    t_xy = target_xy.gather(1, steps_c[..., None].expand(-1, -1, 2))
+    t_yaw = target_yaw.gather(1, steps_c)
+    t_vel = target_vel.gather(1, steps_c[..., None].expand(-1, -1, 2))
+    target_hist = _features(t_xy, t_yaw, t_vel, o2, y2, config) * in_log[..., None]
+    tgt = scenario.target
+    target_size = scenario.size[ar, tgt].clamp(0.0, config.size_bound)
+
+    # ---- other agents: N nearest valid now, within radius (log replay)
+    num_agents = scenario.num_agents
+    valid_now = scenario.valid[ar, :, time_index]  # [B, A]
+    xy_now = scenario.xy[ar, :, time_index]  # [B, A, 2]
+    dist = torch.linalg.vector_norm(xy_now - origin.detach()[:, None], dim=-1)
+    usable = valid_now & (dist <= config.agent_radius)
+    usable[ar, tgt] = False
+    dist = dist.masked_fill(~usable, math.inf)
+    k = min(config.max_agents, num_agents)
+    d_sel, a_idx = torch.topk(dist, k, dim=1, largest=False)  # sorted nearest first
+    a_used = torch.isfinite(d_sel)  # [B, k]
+    a_hist_steps = steps_c[:, None, :].expand(-1, k, -1)
+    sel_valid = scenario.valid.gather(1, a_idx[..., None].expand(-1, -1, num_steps))
+    a_hmask = sel_valid.gather(2, a_hist_steps) & in_log[:, None] & a_used[..., None]
+    sel = a_idx[..., None, None]
+    a_xy = scenario.xy.gather(1, sel.expand(-1, -1, num_steps, 2)).gather(2, a_hist_steps[..., None].expand(-1, -1, -1, 2))
+    a_vel = scenario.vel.gather(1, sel.expand(-1, -1, num_steps, 2)).gather(2, a_hist_steps[..., None].expand(-1, -1, -1, 2))
+    a_yaw = scenario.yaw.gather(1, a_idx[..., None].expand(-1, -1, num_steps)).gather(2, a_hist_steps)
+    o3, y3 = expand_frame(origin, fyaw, 2)
+    a_feat = _features(a_xy, a_yaw, a_vel, o3, y3, config) * a_hmask[..., None]
+    a_size = scenario.size.gather(1, a_idx[..., None].expand(-1, -1, 2)).clamp(0.0, config.size_bound)
+    a_kind = torch.nn.functional.one_hot(scenario.kind.gather(1, a_idx).clamp(0, NUM_KINDS - 1), NUM_KINDS)
+    a_attr = torch.cat((a_size, a_kind.to(a_size.dtype)), dim=-1) * a_used[..., None]
+
+    # ---- lanes: L nearest by point-to-segment distance, resampled to P points
+    num_lanes = scenario.num_lanes
+    ld = point_segment_distance(scenario.lanes, scenario.lanes_mask, origin.detach())
+    ld = ld.masked_fill(ld > config.lane_radius, math.inf)
+    kl = min(config.max_lanes, num_lanes)
+    ld_sel, l_idx = torch.topk(ld, kl, dim=1, largest=False)
+    l_used = torch.isfinite(ld_sel)  # [B, kl]
+    p0 = scenario.lanes.shape[2]
+    l_pts = scenario.lanes.gather(1, l_idx[..., None, None].expand(-1, -1, p0, 2))
+    l_msk = scenario.lanes_mask.gather(1, l_idx[..., None].expand(-1, -1, p0))
+    res = resample_polylines(l_pts, l_msk, config.points_per_lane)  # scenario frame
+    lanes = to_frame(res, o3, y3).clamp(-config.coordinate_bound, config.coordinate_bound) * l_used[..., None, None]
+    l_attr = torch.stack((
+        scenario.lane_in_intersection.gather(1, l_idx).to(lanes.dtype),
+        scenario.lane_speed_limit.gather(1, l_idx).clamp(0.0, config.velocity_bound),
+    ), dim=-1) * l_used[..., None]
+    pair = l_used[:, :, None] & l_used[:, None, :]
+    succ = scenario.lane_successors.gather(1, l_idx[..., None].expand(-1, -1, num_lanes)).gather(
+        2, l_idx[:, None, :].expand(-1, kl, -1)) & pair
+    neigh = scenario.lane_neighbors.gather(1, l_idx[..., None].expand(-1, -1, num_lanes)).gather(
+        2, l_idx[:, None, :].expand(-1, kl, -1)) & pair
+    adjacency = torch.stack((succ, succ.transpose(1, 2), neigh), dim=1)
+
+    n, lmax = config.max_agents, config.max_lanes
+    obs = {
+        "target_history": target_hist,
+        "target_history_mask": in_log,
+        "target_size": target_size,
+        "agents_history": _pad_to(a_feat, 1, n),
+        "agents_history_mask": _pad_to(a_hmask, 1, n),
+        "agents_attributes": _pad_to(a_attr, 1, n),
+        "agents_mask": _pad_to(a_used, 1, n),
+        "lanes": _pad_to(lanes, 1, lmax),
+        "lanes_mask": _pad_to(l_used[..., None].expand(-1, -1, config.points_per_lane), 1, lmax),
+        "lanes_attributes": _pad_to(l_attr, 1, lmax),
+        "lanes_adjacency": _pad_to(_pad_to(adjacency, 2, lmax), 3, lmax),
+        "lanes_valid": _pad_to(l_used, 1, lmax),
+    }
+    return obs, (origin, fyaw)
+
+
+__all__ = ["NUM_KINDS", "ObservationConfig", "build_observation", "observation_bounds",
+           "point_segment_distance", "resample_polylines"]

@@ -1,0 +1,58 @@
+"""The ``Predictor`` protocol: what any trajectory predictor must look like to run in rectify.
+
+A predictor maps a batched observation (``dict`` / ``TensorDict`` of ``[B, …]`` tensors laid out
+as in :mod:`rectify.envs.observation`) to at least the contract's action:
+
+- ``trajectories`` ``[B, M, T_pred, 2]`` float32 waypoints (metres, target-centric, at ``dt``),
+- ``scores`` ``[B, M]`` float32 mode probabilities (non-negative, summing to 1);
+
+trainable ones add ``loc``, ``scale`` ``[B, M, T_pred, 2]`` and ``logits`` ``[B, M]``.
+
+Oracles (labels)
+    The observation never contains the logged future. A predictor that needs it (the
+    ``log-replay`` oracle) sets ``requires_labels = True`` and takes ``labels=`` (the dict of
+    :func:`rectify.envs.core.labels`: ``gt_future``, ``gt_mask``, ``sample_index``, batched).
+    Drivers (the eval loop, env adapters) call :func:`predict`, which passes the labels exactly
+    when the predictor asks for them — in the Gymnasium env they are the ``info`` of the previous
+    ``reset`` / ``step``. Every other predictor is called as ``predictor(observation)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Protocol, runtime_checkable
+
+import torch
+
+Tensor = torch.Tensor
+
+
+@runtime_checkable
+class Predictor(Protocol):
+    """Observation batch -> action (see the module docstring). ``num_modes`` is ``M``."""
+
+    num_modes: int
+
+    def __call__(self, observation: Mapping[str, Tensor]) -> Mapping[str, Tensor]: ...
+
+
+def requires_labels(predictor: object) -> bool:
+    """Whether ``predictor`` must be given the current labels (an oracle)."""
+    return bool(getattr(predictor, "requires_labels", False))
+
+
+def predict(predictor: Predictor, observation: Mapping[str, Tensor],
+            labels: Mapping[str, Tensor] | None = None) -> Mapping[str, Tensor]:
+    """Call ``predictor``, handing it ``labels`` only if it :func:`requires_labels`.
+
+    Raises:
+        ValueError: the predictor is an oracle and ``labels`` is None.
+    """
+    if requires_labels(predictor):
+        if labels is None:
+            raise ValueError(f"{type(predictor).__name__} is an oracle and needs labels=...; pass the current sample's labels")
+        return predictor(observation, labels=labels)
+    return predictor(observation)
+
+
+__all__ = ["Predictor", "predict", "requires_labels"]
