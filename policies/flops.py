@@ -18,10 +18,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+from rectify.policies.layers import math_attention
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
-
-from rectify.policies.layers import math_attention
 
 
 @dataclass(frozen=True)
