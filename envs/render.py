@@ -1,0 +1,282 @@
+"""Top-down pictures of a scenario (matplotlib, no pyplot: safe headless and in worker processes).
+
+``draw_scenario(ax, scenario, ...)`` draws into any matplotlib axes: the drivable area (polygons
+with holes; the raster when a scenario has no polygons), lane centerlines, agents as oriented
+boxes coloured by kind, the target highlighted with its history and logged future, and
+optionally predicted modes and an executed path. Everything is in the scenario-local frame
+(metres); the view auto-zooms around the target.
+
+``render_frame(scenario, ..., size=(W, H))`` returns an RGB ``uint8 [H, W, 3]`` image, reusing
+one figure per size so recording an episode costs one draw per frame (the Gymnasium env's
+``render()`` calls it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection, PolyCollection
+from matplotlib.figure import Figure
+from matplotlib.patches import PathPatch
+from matplotlib.path import Path as MplPath
+from rectify.envs.scenario import AgentKind, Scenario
+
+KIND_COLORS: dict[int, str] = {
+    int(AgentKind.VEHICLE): "#4c72b0",
+    int(AgentKind.PEDESTRIAN): "#dd8452",
+    int(AgentKind.CYCLIST): "#55a868",
+    int(AgentKind.STATIC): "#7f7f7f",
+}
+TARGET_COLOR = "#c44e52"
+HISTORY_COLOR = "#c44e52"
+FUTURE_COLOR = "#2ca02c"
+PREDICTION_COLOR = "#9467bd"
+EXECUTED_COLOR = "#ff7f0e"
+DRIVABLE_COLOR = "#e6e6e6"
+BACKGROUND_COLOR = "#ffffff"
+LANE_COLOR = "#a0a0a0"
+MIN_HALF_EXTENT = 20.0  # metres: the smallest auto-zoom half-width
+MAX_HALF_EXTENT = 150.0
+MARGIN = 8.0  # metres around the target's track, predictions and executed path
+
+
+def _np(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
+
+
+def box_corners(xy: np.ndarray, yaw: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Corners ``[N, 4, 2]`` of boxes centred at ``xy [N, 2]`` with heading ``yaw [N]`` and
+    ``size [N, 2]`` = (length, width), counter-clockwise from front-left."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    hl, hw = size[:, 0] / 2, size[:, 1] / 2
+    local = np.stack([np.stack([hl, hw], -1), np.stack([-hl, hw], -1),
+                      np.stack([-hl, -hw], -1), np.stack([hl, -hw], -1)], 1)  # [N, 4, 2]
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], 1)  # [N, 2, 2]
+    return np.einsum("nij,nkj->nki", rot, local) + xy[:, None, :]
+
+
+def _ring_signed_area(ring: np.ndarray) -> float:
+    x, y = ring[:, 0], ring[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+
+
+def _drivable_path(polys: np.ndarray, mask: np.ndarray, hole: np.ndarray) -> MplPath | None:
+    """One compound path: exteriors counter-clockwise, holes clockwise (fills right under both
+    the non-zero and the even-odd rule)."""
+    verts, codes = [], []
+    for g in range(polys.shape[0]):
+        ring = polys[g][mask[g]]
+        if len(ring) < 3:
+            continue
+        ccw = _ring_signed_area(ring) > 0
+        if ccw == bool(hole[g]):
+            ring = ring[::-1]
+        verts.append(np.concatenate([ring, ring[:1]]))
+        codes.append([MplPath.MOVETO] + [MplPath.LINETO] * (len(ring) - 1) + [MplPath.CLOSEPOLY])
+    if not verts:
+        return None
+    return MplPath(np.concatenate(verts), np.concatenate(codes))
+
+
+def _single(scenario: Scenario, batch_index: int) -> Scenario:
+    return scenario[batch_index] if scenario.is_batched else scenario
+
+
+def view_window(scenario: Scenario, *, executed=None, target_track=None, predictions=None,
+                batch_index: int = 0) -> tuple[float, float, float]:
+    """``(cx, cy, half_extent)`` metres of the auto-zoom square around the target: centred on the
+    bounding box of its whole logged track (plus the simulated track, the executed path and, if
+    given, the predictions), at least :data:`MIN_HALF_EXTENT`. Without predictions the window is
+    the same for every frame of an episode, so recorded videos do not jitter."""
+    s = _single(scenario, batch_index)
+    xy, _ = s.target_track()
+    pts = [_np(xy)]
+    for extra in (target_track[0] if target_track is not None else None, executed, predictions):
+        if extra is not None:
+            pts.append(_np(extra).reshape(-1, 2))
+    pts = np.concatenate(pts)
+    pts = pts[np.isfinite(pts).all(-1)]
+    lo, hi = pts.min(0), pts.max(0)
+    centre = (lo + hi) / 2
+    half = float(np.clip((hi - lo).max() / 2 + MARGIN, MIN_HALF_EXTENT, MAX_HALF_EXTENT))
+    return float(centre[0]), float(centre[1]), half
+
+
+def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, predictions=None,
+                  scores=None, executed=None, target_track=None, show_future: bool = True,
+                  show_history: bool = True, show_agent_history: bool = True, show_lanes: bool = True,
+                  window: tuple[float, float, float] | None = None, batch_index: int = 0,
+                  title: str | None = None) -> None:
+    """Draw one scenario top-down into ``ax`` (scenario-local frame, metres).
+
+    Args:
+        scenario: a single scenario, or a batch (``batch_index`` picks one).
+        time_index: the step shown (agents' boxes); default ``scenario.current``.
+        predictions: ``[M, T_pred, 2]`` predicted modes, scenario-local frame.
+        scores: ``[M]`` mode probabilities (line opacity); default uniform.
+        executed: ``[k, 2]`` the executed path, scenario-local frame.
+        target_track: ``(xy [T, 2], yaw [T])`` the simulated target track to draw instead of
+            the logged one (history and box); the logged future is still drawn from the log.
+        show_future: draw the target's logged future after ``time_index``.
+        window: ``(cx, cy, half_extent)``; default :func:`view_window`.
+    """
+    s = _single(scenario, batch_index)
+    t = int(s.current) if time_index is None else int(time_index)
+    if not 0 <= t < s.num_steps:
+        raise ValueError(f"time_index must lie in 0…{s.num_steps - 1}, got {t}")
+    tgt = int(s.target)
+    ax.set_facecolor(BACKGROUND_COLOR)
+
+    # drivable area
+    path = _drivable_path(_np(s.drivable_polygons), _np(s.drivable_polygons_mask), _np(s.drivable_polygons_hole))
+    if path is not None:
+        ax.add_patch(PathPatch(path, facecolor=DRIVABLE_COLOR, edgecolor="#bdbdbd", linewidth=0.6, zorder=0))
+    else:
+        _draw_raster(ax, s)
+
+    # lanes
+    if show_lanes and s.num_lanes:
+        lanes, lmask = _np(s.lanes), _np(s.lanes_mask)
+        inter = _np(s.lane_in_intersection)
+        segs = [lanes[i][lmask[i]] for i in range(len(lanes)) if lmask[i].sum() >= 2]
+        styles = [inter[i] for i in range(len(lanes)) if lmask[i].sum() >= 2]
+        if segs:
+            ax.add_collection(LineCollection(
+                segs, colors=[("#c8b27a" if st else LANE_COLOR) for st in styles], linewidths=0.7,
+                linestyles="--", zorder=1))
+            # a small mark at each lane's end shows the driving direction
+            ends = np.array([seg[-1] for seg in segs])
+            ax.scatter(ends[:, 0], ends[:, 1], s=4, c=LANE_COLOR, marker="o", linewidths=0, zorder=1)
+
+    xy, yaw, valid = _np(s.xy), _np(s.yaw), _np(s.valid)
+    size, kind = _np(s.size), _np(s.kind)
+    if target_track is not None:
+        xy = xy.copy()
+        yaw = yaw.copy()
+        xy[tgt] = _np(target_track[0])
+        yaw[tgt] = _np(target_track[1])
+
+    # other agents' recent history (faint), then boxes
+    if show_agent_history:
+        trails = [xy[a, : t + 1][valid[a, : t + 1]] for a in range(len(xy)) if a != tgt]
+        trails = [tr for tr in trails if len(tr) >= 2]
+        if trails:
+            ax.add_collection(LineCollection(trails, colors="#9db4d6", linewidths=0.8, alpha=0.7, zorder=2))
+    shown = np.nonzero(valid[:, t])[0]
+    if len(shown):
+        corners = box_corners(xy[shown, t], yaw[shown, t], size[shown])
+        faces = [TARGET_COLOR if a == tgt else KIND_COLORS.get(int(kind[a]), "#333333") for a in shown]
+        ax.add_collection(PolyCollection(corners, facecolors=faces, edgecolors="#222222", linewidths=0.6,
+                                         zorder=4))
+        # heading tick: a line from the centre to the front
+        front = (corners[:, 0] + corners[:, 3]) / 2
+        ax.add_collection(LineCollection(np.stack([xy[shown, t], front], 1), colors="#222222",
+                                         linewidths=0.6, zorder=4.1))
+
+    # target history and logged future
+    if show_history:
+        hist = xy[tgt, : t + 1]
+        ax.plot(hist[:, 0], hist[:, 1], "-", color=HISTORY_COLOR, linewidth=1.6, zorder=3)
+        ax.plot(hist[:, 0], hist[:, 1], "o", color=HISTORY_COLOR, markersize=2.0, zorder=3)
+    if show_future and t + 1 < s.num_steps:
+        fut = _np(s.xy)[tgt, t:]
+        ax.plot(fut[:, 0], fut[:, 1], "--", color=FUTURE_COLOR, linewidth=1.4, zorder=3)
+        ax.plot(fut[1:, 0], fut[1:, 1], "o", color=FUTURE_COLOR, markersize=1.8, zorder=3)
+
+    # predictions and executed path
+    if predictions is not None:
+        pred = _np(predictions).reshape(-1, _np(predictions).shape[-2], 2)
+        w = np.full(len(pred), 1.0 / max(len(pred), 1)) if scores is None else _np(scores).reshape(-1)
+        alpha = 0.25 + 0.75 * (w / max(float(w.max()), 1e-9))
+        start = xy[tgt, t]
+        segs = [np.concatenate([start[None], p]) for p in pred]
+        colors = [(0.58, 0.40, 0.74, float(a)) for a in alpha]
+        ax.add_collection(LineCollection(segs, colors=colors, linewidths=1.2, zorder=5))
+        ends = pred[:, -1]
+        ax.scatter(ends[:, 0], ends[:, 1], s=8, c=colors, marker="x", linewidths=0.8, zorder=5)
+    if executed is not None:
+        ex = _np(executed).reshape(-1, 2)
+        ax.plot(ex[:, 0], ex[:, 1], "-", color=EXECUTED_COLOR, linewidth=2.0, zorder=6)
+
+    cx, cy, half = window if window is not None else view_window(
+        s, predictions=predictions, executed=executed, target_track=target_track)
+    ax.set_xlim(cx - half, cx + half)
+    ax.set_ylim(cy - half, cy + half)
+    ax.set_aspect("equal", adjustable="box")
+    if title:
+        ax.set_title(title, fontsize=8)
+
+
+def _draw_raster(ax, s: Scenario) -> None:
+    from rectify.envs.raster import unpack_bits
+
+    h, w = (int(v) for v in s.raster_shape)
+    if h == 0 or w == 0:
+        return
+    cells = unpack_bits(s.drivable_bits[:h], w)
+    ox, oy = (float(v) for v in s.raster_origin)
+    res = float(s.raster_resolution)
+    rgba = np.zeros((h, w, 4), np.float32)
+    rgba[cells] = (0.9, 0.9, 0.9, 1.0)
+    ax.imshow(rgba, origin="lower", extent=(ox, ox + w * res, oy, oy + h * res), interpolation="nearest",
+              zorder=0)
+
+
+# --------------------------------------------------------------------------------------- frames
+_CANVASES: dict[tuple[int, int, int], tuple[Figure, FigureCanvasAgg]] = {}
+
+
+def _canvas(width: int, height: int, dpi: int) -> tuple[Figure, FigureCanvasAgg]:
+    key = (width, height, dpi)
+    if key not in _CANVASES:
+        fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi)
+        canvas = FigureCanvasAgg(fig)
+        fig.add_axes((0, 0, 1, 1))
+        _CANVASES[key] = (fig, canvas)
+    return _CANVASES[key]
+
+
+def render_frame(scenario: Scenario, *, size: Sequence[int] = (480, 480), dpi: int = 100,
+                 **draw_kwargs) -> np.ndarray:
+    """Render ``scenario`` to an RGB image ``uint8 [H, W, 3]`` (``size = (W, H)`` pixels).
+
+    Keyword arguments go to :func:`draw_scenario` (``time_index``, ``predictions``, ``scores``,
+    ``executed``, ``target_track``, ...). The figure for each size is created once and reused.
+    """
+    width, height = int(size[0]), int(size[1])
+    if width < 16 or height < 16:
+        raise ValueError(f"size must be at least 16×16 pixels, got {width}×{height}")
+    fig, canvas = _canvas(width, height, int(dpi))
+    ax = fig.axes[0]
+    ax.clear()
+    ax.set_axis_off()
+    window = draw_kwargs.pop("window", None)
+    if window is None:
+        s = _single(scenario, draw_kwargs.get("batch_index", 0))
+        window = view_window(s, executed=draw_kwargs.get("executed"),
+                             target_track=draw_kwargs.get("target_track"))
+    draw_scenario(ax, scenario, window=window, **draw_kwargs)
+    # fill the whole canvas at equal scale: the shorter side spans the window
+    cx, cy, half = window
+    ax.set_aspect("auto")
+    ax.set_xlim(cx - half * width / min(width, height), cx + half * width / min(width, height))
+    ax.set_ylim(cy - half * height / min(width, height), cy + half * height / min(width, height))
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def save_png(path, scenario: Scenario, *, size: Sequence[int] = (900, 900), dpi: int = 150,
+             title: str | None = None, **draw_kwargs) -> None:
+    """Draw ``scenario`` with a legend-like title into a PNG file (used by ``rectify show-scenario``)."""
+    fig = Figure(figsize=(size[0] / dpi, size[1] / dpi), dpi=dpi)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    draw_scenario(ax, scenario, title=title, **draw_kwargs)
+    ax.tick_params(labelsize=6)
+    ax.set_xlabel("x (m, scenario-local)", fontsize=7)
+    ax.set_ylabel("y (m)", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
