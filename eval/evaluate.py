@@ -1,0 +1,379 @@
+"""Closed-loop evaluation across replanning horizons, batched on the simulation core.
+
+For every evaluation ``H_step`` each scenario is rolled out for ``H_pred`` = 6 s: the predictor
+is queried from the current simulated state, the first ``H_step`` of one of its modes is executed
+(:func:`rectify.envs.core.execute_prediction`), and it is queried again from the new state, until
+the 6 s are executed. Each scenario is expanded into ``1 + K`` rollouts that share every
+predictor call (one batch of ``B · (1 + K)`` rows):
+
+* row 0, **k = 1**: the most likely mode (``argmax`` of ``scores``) is executed at every replan →
+  ``collision_pct``, ``offroad_rate``, ``ADE_1``, ``FDE_1``, ``MR_1``.
+* rows 1 … K, **k = K** (``mode_matching``):
+
+  - ``"slot"`` (default): rollout ``m`` starts with the ``m``-th most likely mode of the first
+    (open-loop) prediction and follows *that mode slot* at every later replan. With ``K`` equal
+    to the predictor's number of modes this is simply "rollout m follows slot m".
+  - ``"nearest"``: rollout ``m`` starts the same way; at each later replan it follows the new mode
+    whose first waypoints are nearest (mean L2 over ``min(H_step, H_pred − H_step)`` steps, in the
+    scenario frame) to the not-yet-executed continuation of the mode it executed before.
+
+  → ``minADE_K``, ``minFDE_K``, ``MR_K`` over the K executed paths.
+
+At ``H_step = H_pred`` there is one prediction and the executed path of each rollout *is* the
+predicted mode, so the metrics equal standard open-loop evaluation (nuScenes devkit, top-K modes).
+
+The chosen mode is handed to the core as a single-mode action (``[N, 1, T, 2]``, score 1), so the
+core only executes; the selection rule lives here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from rectify.envs.horizons import EVAL_H_STEPS, H_PRED_DEFAULT, Horizons, h_step_key
+from rectify.envs.scenario import AgentKind, Scenario
+from rectify.errors import CheckpointError
+from rectify.eval.metrics import MISS_THRESHOLD_M, MetricAccumulator, displacement_errors
+
+BASELINES = ("constant-velocity", "lane-following", "log-replay")
+DEFAULT_COLLISION_KINDS = (int(AgentKind.VEHICLE), int(AgentKind.PEDESTRIAN), int(AgentKind.CYCLIST))
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """How :func:`evaluate` rolls scenarios out.
+
+    Attributes:
+        eval_h_steps: evaluation ``H_step`` values in seconds (each must divide ``h_pred``).
+        k: per-mode rollouts for the k-metrics (``minADE_k`` …); 0 evaluates k = 1 only.
+        batch_size: scenarios per core batch (each is expanded to ``1 + k`` rollouts).
+        device: torch device for the core and the predictor.
+        mode_matching: ``"slot"`` or ``"nearest"`` (see the module docstring).
+        collision_kinds: :class:`AgentKind` values whose boxes count as collisions.
+        h_pred: prediction / rollout horizon in seconds.
+        miss_threshold: metres; a path misses when its largest pointwise error is ``≥`` this.
+        num_scenarios: evaluate only the first N scenarios (``None``: all).
+    """
+
+    eval_h_steps: tuple[float, ...] = EVAL_H_STEPS
+    k: int = 5
+    batch_size: int = 64
+    device: str = "cpu"
+    mode_matching: Literal["slot", "nearest"] = "slot"
+    collision_kinds: tuple[int, ...] = DEFAULT_COLLISION_KINDS
+    h_pred: float = H_PRED_DEFAULT
+    miss_threshold: float = MISS_THRESHOLD_M
+    num_scenarios: int | None = None
+
+    def __post_init__(self) -> None:
+        if not self.eval_h_steps:
+            raise ValueError("EvalConfig.eval_h_steps must name at least one H_step")
+        object.__setattr__(self, "eval_h_steps", tuple(float(h) for h in self.eval_h_steps))
+        if len(set(self.eval_h_steps)) != len(self.eval_h_steps):
+            raise ValueError(f"EvalConfig.eval_h_steps has duplicates: {self.eval_h_steps}")
+        for h in self.eval_h_steps:
+            if not (math.isfinite(h) and 0 < h <= self.h_pred):
+                raise ValueError(f"EvalConfig.eval_h_steps: {h} s must lie in (0, h_pred={self.h_pred}]")
+        if not isinstance(self.k, int) or self.k < 0:
+            raise ValueError(f"EvalConfig.k must be a non-negative int, got {self.k!r}")
+        if not isinstance(self.batch_size, int) or self.batch_size < 1:
+            raise ValueError(f"EvalConfig.batch_size must be a positive int, got {self.batch_size!r}")
+        if self.mode_matching not in ("slot", "nearest"):
+            raise ValueError(f"EvalConfig.mode_matching must be 'slot' or 'nearest', got {self.mode_matching!r}")
+        kinds = tuple(int(k) for k in self.collision_kinds)
+        if any(k not in {int(a) for a in AgentKind} for k in kinds):
+            raise ValueError(f"EvalConfig.collision_kinds must hold AgentKind values, got {self.collision_kinds}")
+        object.__setattr__(self, "collision_kinds", kinds)
+        if not self.miss_threshold > 0:
+            raise ValueError(f"EvalConfig.miss_threshold must be positive, got {self.miss_threshold!r}")
+        if self.num_scenarios is not None and (not isinstance(self.num_scenarios, int) or self.num_scenarios < 1):
+            raise ValueError(f"EvalConfig.num_scenarios must be a positive int or None, got {self.num_scenarios!r}")
+
+
+@dataclass
+class RolloutTrace:
+    """One scenario's k = 1 rollout at one ``H_step``, for plots (scenario frame, CPU tensors).
+
+    Attributes:
+        executed_xy: ``[T_pred, 2]`` executed target positions after ``current``.
+        logged_xy: ``[T_pred, 2]`` the log at the same steps.
+        predictions: ``[S, M, T_pred, 2]`` every replan's predicted modes.
+        scores: ``[S, M]`` their probabilities.
+        replan_xy: ``[S, 2]`` target position at each replan.
+        collision / offroad: ``[T_pred]`` bool per executed step.
+        displacement: ``[T_pred]`` metres.
+    """
+
+    executed_xy: torch.Tensor
+    logged_xy: torch.Tensor
+    predictions: torch.Tensor
+    scores: torch.Tensor
+    replan_xy: torch.Tensor
+    collision: torch.Tensor
+    offroad: torch.Tensor
+    displacement: torch.Tensor
+
+
+@dataclass
+class _RolloutResult:
+    displacement: torch.Tensor  # [B, R, T_pred]
+    collision: torch.Tensor  # [B, R, T_pred]
+    offroad: torch.Tensor  # [B, R, T_pred]
+    executed_xy: torch.Tensor  # [B, R, T_pred, 2]
+    logged_xy: torch.Tensor  # [B, R, T_pred, 2]
+    predictions: list[torch.Tensor] = field(default_factory=list)  # S × [B, M, T, 2] (k = 1 row, scenario frame)
+    scores: list[torch.Tensor] = field(default_factory=list)  # S × [B, M]
+    replan_xy: list[torch.Tensor] = field(default_factory=list)  # S × [B, 2]
+
+
+# ---------------------------------------------------------------------------- predictors
+def _needs_labels(predictor: Any) -> bool:
+    """Oracles (log replay) declare ``requires_labels = True`` (``needs_labels`` also accepted)."""
+    from rectify.policies.protocol import requires_labels
+
+    return requires_labels(predictor) or bool(getattr(predictor, "needs_labels", False))
+
+
+def _call_predictor(predictor: Callable, obs: Mapping[str, torch.Tensor], lab: Mapping | None) -> tuple[torch.Tensor, torch.Tensor]:
+    out = predictor(obs, labels=lab) if lab is not None else predictor(obs)
+    try:
+        traj, scores = out["trajectories"], out["scores"]
+    except (KeyError, TypeError) as e:
+        raise ValueError("a predictor must return a mapping with 'trajectories' and 'scores'") from e
+    if traj.dim() != 4 or traj.shape[-1] != 2 or scores.shape != traj.shape[:2]:
+        raise ValueError(f"predictor returned trajectories {list(traj.shape)} / scores {list(scores.shape)}; "
+                         "expected [B, M, T_pred, 2] / [B, M]")
+    return traj, scores
+
+
+class _EvalMode:
+    """``torch.no_grad()`` and ``eval()`` for the duration of an evaluation; restores training mode."""
+
+    def __init__(self, predictor: Any):
+        self.module = predictor if isinstance(predictor, torch.nn.Module) else None
+        self.no_grad = torch.no_grad()
+
+    def __enter__(self):
+        self.was_training = self.module.training if self.module is not None else False
+        if self.module is not None:
+            self.module.eval()
+        self.no_grad.__enter__()
+
+    def __exit__(self, *exc):
+        self.no_grad.__exit__(*exc)
+        if self.module is not None and self.was_training:
+            self.module.train()
+
+
+def make_baseline(name: str, *, dt: float, num_modes: int, h_pred: float = H_PRED_DEFAULT):
+    """A built-in baseline predictor by CLI name (``constant-velocity`` | ``lane-following`` | ``log-replay``)."""
+    from rectify.policies.baselines import make_predictor
+
+    pred_steps = Horizons.create(h_pred, dt, h_pred).pred_steps
+    return make_predictor(name, pred_steps=pred_steps, dt=dt, num_modes=max(num_modes, 1))
+
+
+def load_predictor_checkpoint(path: str | Path, *, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, str]:
+    """Build the LMFormerD saved in ``path`` (``{"config": dict, "model": state_dict, "name": str}``).
+
+    Returns ``(model in eval mode on device, name)``; the name is the checkpoint's ``name`` entry or
+    the file stem. Raises :class:`CheckpointError` on a missing, corrupt or mismatching file.
+    """
+    from rectify.collectors.checkpoint import load_checkpoint
+    from rectify.policies.lmformer import LMFormerConfig, LMFormerD
+
+    path = Path(path)
+    ckpt = load_checkpoint(path, map_location="cpu")
+    cfg = ckpt["config"]
+    if not isinstance(cfg, Mapping):
+        raise CheckpointError(f"checkpoint {path}: 'config' must be a dict of LMFormerConfig fields, got {type(cfg).__name__}")
+    known = {f.name for f in dataclasses.fields(LMFormerConfig)}
+    unknown = sorted(set(cfg) - known)
+    if unknown:
+        raise CheckpointError(f"checkpoint {path}: config has fields LMFormerConfig does not know: {unknown}")
+    try:
+        config = LMFormerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+        model = LMFormerD(config)
+        model.load_state_dict(ckpt["model"])
+    except (TypeError, ValueError, RuntimeError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"checkpoint {path} does not match LMFormerD: {first}") from e
+    name = str(ckpt.get("name") or path.stem)
+    return model.to(device).eval(), name
+
+
+# ---------------------------------------------------------------------------- the rollout
+def _sim_config(h_step: float, config: EvalConfig):
+    from rectify.envs.core import SimConfig
+
+    return SimConfig(h_step=h_step, h_pred=config.h_pred, mode_selection="most_likely", detach=True,
+                     collision_kinds=tuple(AgentKind(k) for k in config.collision_kinds))
+
+
+def _from_frame(xy: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """Target-centric ``xy [N, ..., 2]`` → scenario frame, for a frame ``origin [N, 2]``, ``yaw [N]``."""
+    from rectify.envs.frames import from_frame
+
+    extra = xy.dim() - 2
+    o = origin.reshape(origin.shape[0], *([1] * extra), 2)
+    y = yaw.reshape(yaw.shape[0], *([1] * extra))
+    return from_frame(xy, o, y)
+
+
+def _rollout(predictor: Callable, scenario: Scenario, h_step: float, config: EvalConfig, *,
+             record: bool = False) -> _RolloutResult:
+    """Roll a batch ``[B]`` of scenarios out as ``B · (1 + k)`` rows; see the module docstring."""
+    from rectify.envs.core import execute_prediction, labels, observe, reset
+
+    k = config.k
+    rows = 1 + k
+    b = len(scenario)
+    hz = Horizons.create(h_step, scenario.dt, config.h_pred)
+    sim = _sim_config(h_step, config)
+    device = torch.device(config.device)
+    expanded = scenario[torch.arange(b).repeat_interleave(rows)] if rows > 1 else scenario
+    expanded = expanded.to(device)
+    n = b * rows
+    row_kind = torch.arange(n, device=device) % rows  # 0: k = 1; j ≥ 1: rollout j − 1
+    rollout_rows = row_kind > 0
+    state = reset(expanded, sim)
+    ar = torch.arange(n, device=device)
+    slot = torch.zeros(n, dtype=torch.long, device=device)  # mode slot followed by each k-row
+    prev_cont = None  # [N, T − step, 2] continuation of the executed mode, scenario frame
+    chunks: dict[str, list[torch.Tensor]] = {"displacement": [], "collision": [], "offroad": [],
+                                             "executed_xy": [], "logged_xy": []}
+    result = _RolloutResult(*(torch.empty(0),) * 5)
+    needs_labels = _needs_labels(predictor)
+    for s in range(hz.num_samples):
+        obs, (origin, yaw) = observe(state, sim)
+        lab = labels(state, sim) if needs_labels else None
+        traj, scores = _call_predictor(predictor, obs, lab)
+        num_modes = traj.shape[1]
+        if k > num_modes:
+            raise ValueError(f"k={k} rollouts need at least k modes, the predictor returns {num_modes}")
+        mode = scores.argmax(-1)
+        if k:
+            if s == 0:
+                ranked = scores.topk(k, dim=-1).indices  # [N, k], most likely first
+                slot = ranked.gather(1, (row_kind - 1).clamp(min=0).unsqueeze(1)).squeeze(1)
+            elif config.mode_matching == "nearest":
+                new_xy = _from_frame(traj, origin, yaw)  # [N, M, T, 2]
+                n_cmp = min(hz.step_steps, hz.pred_steps - hz.step_steps)
+                dist = displacement_errors(new_xy[:, :, :n_cmp], prev_cont[:, None, :n_cmp]).mean(-1)
+                slot = dist.argmin(-1)
+            mode = torch.where(rollout_rows, slot, mode)
+        chosen = traj[ar, mode]  # [N, T, 2] target-centric
+        if config.mode_matching == "nearest" and k:
+            prev_cont = _from_frame(chosen[:, hz.step_steps:], origin, yaw)
+        if record:
+            sel = ar[::rows]
+            result.predictions.append(_from_frame(traj[sel], origin[sel], yaw[sel]).cpu())
+            result.scores.append(scores[sel].cpu())
+            result.replan_xy.append(origin[sel].cpu())
+        one = torch.ones(n, 1, dtype=scores.dtype, device=device)
+        state, step = execute_prediction(state, chosen.unsqueeze(1), one, sim, labels=lab)
+        for key in chunks:
+            chunks[key].append(getattr(step, key))
+    for key, parts in chunks.items():
+        full = torch.cat(parts, dim=1)
+        setattr(result, key, full.reshape(b, rows, *full.shape[1:]))
+    return result
+
+
+def _batches(scenarios: Any, indices: Sequence[int], batch_size: int):
+    for start in range(0, len(indices), batch_size):
+        idx = list(indices[start:start + batch_size])
+        if hasattr(scenarios, "batch"):
+            yield scenarios.batch(idx)
+        else:
+            yield scenarios[torch.as_tensor(idx)]
+
+
+def _num(scenarios: Any, config: EvalConfig) -> int:
+    total = len(scenarios)
+    return total if config.num_scenarios is None else min(total, config.num_scenarios)
+
+
+def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfig = EvalConfig(), *,
+                          indices: Sequence[int] | None = None, progress: bool = True,
+                          ) -> dict[str, MetricAccumulator]:
+    """Like :func:`evaluate` but returns the mergeable accumulators (one per ``h_step`` key).
+
+    ``indices`` selects a shard of the scenarios (default: the first ``config.num_scenarios``),
+    so processes can evaluate disjoint shards and ``merge`` the accumulators.
+    """
+    if indices is None:
+        indices = range(_num(scenarios, config))
+    indices = list(indices)
+    if isinstance(predictor, torch.nn.Module):
+        predictor.to(config.device)
+    accs = {h_step_key(h): MetricAccumulator(k=config.k, miss_threshold=config.miss_threshold)
+            for h in config.eval_h_steps}
+    num_batches = math.ceil(len(indices) / config.batch_size)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=num_batches * len(config.eval_h_steps), desc="eval", unit="batch", leave=False)
+    with _EvalMode(predictor):
+        for batch in _batches(scenarios, indices, config.batch_size):
+            for h in config.eval_h_steps:
+                r = _rollout(predictor, batch, h, config)
+                accs[h_step_key(h)].update(r.displacement[:, 0], r.collision[:, 0], r.offroad[:, 0],
+                                           r.displacement[:, 1:] if config.k else None)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(f"H_step={h:g}")
+    if bar is not None:
+        bar.close()
+    return accs
+
+
+def evaluate(predictor: Callable, scenarios: Any, config: EvalConfig = EvalConfig(), *,
+             progress: bool = True) -> dict[str, dict[str, float | int]]:
+    """Closed-loop metrics per evaluation ``H_step``: ``{"6.0": {"collision_pct": …, "num_scenarios": n}, …}``.
+
+    Args:
+        predictor: any :class:`~rectify.policies.protocol.Predictor` (batched observation →
+            ``trajectories [B, M, T_pred, 2]``, ``scores [B, M]``, target-centric); one exposing
+            ``requires_labels = True`` (log replay) also gets ``labels=`` (never used otherwise).
+            ``nn.Module`` predictors run under ``eval()`` and ``torch.no_grad()``.
+        scenarios: a :class:`~rectify.envs.sources.storage.ScenarioSet` (``len``, ``.batch(idx)``)
+            or a batched :class:`Scenario`.
+        config: :class:`EvalConfig`.
+        progress: show a tqdm bar.
+    """
+    accs = evaluate_accumulators(predictor, scenarios, config, progress=progress)
+    return {h: acc.compute() for h, acc in accs.items()}
+
+
+def rollout_traces(predictor: Callable, scenario: Scenario, h_steps: Sequence[float],
+                   config: EvalConfig = EvalConfig()) -> list[dict[str, RolloutTrace]]:
+    """The k = 1 rollout of each scenario of ``scenario`` (single or batched) at each ``H_step``.
+
+    Returns one ``{h_step_key: RolloutTrace}`` per scenario (for :func:`rectify.eval.report.plot_qualitative`).
+    """
+    batch = scenario if scenario.is_batched else Scenario.stack([scenario])
+    cfg = dataclasses.replace(config, k=0)
+    out: list[dict[str, RolloutTrace]] = [{} for _ in range(len(batch))]
+    if isinstance(predictor, torch.nn.Module):
+        predictor.to(cfg.device)
+    with _EvalMode(predictor):
+        for h in h_steps:
+            r = _rollout(predictor, batch, float(h), cfg, record=True)
+            preds = torch.stack(r.predictions, 1)  # [B, S, M, T, 2]
+            scores = torch.stack(r.scores, 1)
+            replan = torch.stack(r.replan_xy, 1)
+            for i in range(len(batch)):
+                out[i][h_step_key(h)] = RolloutTrace(
+                    executed_xy=r.executed_xy[i, 0].cpu(), logged_xy=r.logged_xy[i, 0].cpu(),
+                    predictions=preds[i], scores=scores[i], replan_xy=replan[i],
+                    collision=r.collision[i, 0].cpu(), offroad=r.offroad[i, 0].cpu(),
+                    displacement=r.displacement[i, 0].cpu())
+    return out

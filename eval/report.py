@@ -1,0 +1,358 @@
+"""Evaluation reports: ``metrics.json``, the paper-style table (markdown, CSV), plots, seed aggregates.
+
+Everything takes the contract's results layout (``../shared/CONTRACTS.md``)::
+
+    results = {"<model>": {"<h_step>": {"collision_pct": ..., ..., "num_scenarios": n}}}
+
+with ``h_step`` keys from :func:`rectify.envs.horizons.h_step_key` (``"6.0"``, ``"1.5"``). The
+table is laid out like the paper's Tables III–VII: one row per (model, metric), one column per
+evaluation ``H_step`` (longest first). Seed aggregation (:func:`aggregate_runs`) uses the sample
+standard deviation (ddof = 1); reductions are ``100 · (baseline − ours) / baseline``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rectify.eval.metrics import metric_names
+
+# Metric display order and how many decimals the table shows (paper: collisions .2f, k=5 .3f).
+METRIC_DIGITS: dict[str, int] = {
+    "collision_pct": 2, "offroad_rate": 3, "ADE_1": 3, "FDE_1": 3, "MR_1": 3,
+    "minADE_5": 3, "minFDE_5": 3, "MR_5": 3,
+}
+METRIC_LABELS: dict[str, str] = {
+    "collision_pct": "Collisions (%)", "offroad_rate": "OffRoad", "ADE_1": "ADE_1", "FDE_1": "FDE_1",
+    "MR_1": "MR_1",
+}
+
+
+# ---------------------------------------------------------------------------- helpers
+def _h_columns(results: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """All ``h_step`` keys of any model, longest horizon first (the paper's column order)."""
+    keys = {h for per_model in results.values() for h in per_model}
+    return sorted(keys, key=lambda h: -float(h))
+
+
+def _metric_rows(results: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> list[str]:
+    present: list[str] = []
+    for per_model in results.values():
+        for metrics in per_model.values():
+            for key in metrics:
+                if key != "num_scenarios" and key not in present:
+                    present.append(key)
+    known = [m for m in metric_names(5) if m in present]
+    extra = [m for m in present if m not in known]
+    return known + extra
+
+
+def _fmt(value: Any, digits: int) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, str):
+        return value
+    v = float(value)
+    return "nan" if math.isnan(v) else f"{v:.{digits}f}"
+
+
+def table_rows(results: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> tuple[list[str], list[list[str]]]:
+    """``(header, rows)`` of the paper-style table: ``Model | Metric | 6.0 (s) | …``.
+
+    Cells hold numbers, or pre-formatted strings (``format_mean_std``) which pass through.
+    """
+    hs = _h_columns(results)
+    header = ["Model", "Metric", *[f"{h} (s)" for h in hs]]
+    rows = []
+    for metric in _metric_rows(results):
+        for model, per_model in results.items():
+            digits = METRIC_DIGITS.get(metric, 3)
+            cells = [_fmt(per_model.get(h, {}).get(metric), digits) for h in hs]
+            rows.append([model, METRIC_LABELS.get(metric, metric), *cells])
+    return header, rows
+
+
+def markdown_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]], *, title: str | None = None) -> str:
+    """The results as a markdown table (rows model × metric, columns eval ``H_step``)."""
+    header, rows = table_rows(results)
+    lines = [f"**{title}**", ""] if title else []
+    lines.append("| " + " | ".join(header) + " |")
+    lines.append("|" + "|".join([":--", ":--"] + ["--:"] * (len(header) - 2)) + "|")
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    n = {m: {h: v.get("num_scenarios") for h, v in per.items()} for m, per in results.items()}
+    counts = sorted({c for per in n.values() for c in per.values() if c is not None})
+    if counts:
+        lines += ["", f"Scenarios per cell: {', '.join(map(str, counts))}."]
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(results: Mapping[str, Mapping[str, Mapping[str, Any]]], path: str | Path) -> Path:
+    """The same table as CSV, with full-precision numbers (no rounding)."""
+    hs = _h_columns(results)
+    path = Path(path)
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["model", "metric", *hs])
+        for metric in _metric_rows(results):
+            for model, per_model in results.items():
+                w.writerow([model, metric, *[per_model.get(h, {}).get(metric, "") for h in hs]])
+    return path
+
+
+def write_metrics_json(results: Mapping[str, Mapping[str, Mapping[str, Any]]], path: str | Path) -> Path:
+    """``metrics.json`` in the contract schema (NaN written as ``null``, so strict JSON readers work)."""
+    def clean(x):
+        if isinstance(x, Mapping):
+            return {str(k): clean(v) for k, v in x.items()}
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        return x
+    path = Path(path)
+    path.write_text(json.dumps(clean(results), indent=2) + "\n")
+    return path
+
+
+# ---------------------------------------------------------------------------- plots
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; never open a window
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_metric_vs_h_step(results: Mapping[str, Mapping[str, Mapping[str, Any]]], path: str | Path, *,
+                          metric: str = "collision_pct", ylabel: str = "Collisions (%)") -> Path:
+    """A line per model of ``metric`` against eval ``H_step`` (x axis reversed: replanning gets
+    more frequent to the right, like the paper's tables read)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 3.6), dpi=120)
+    for model, per_model in results.items():
+        hs = sorted((float(h) for h in per_model if metric in per_model[h]), reverse=True)
+        ys = [per_model[repr(h)][metric] for h in hs]
+        ax.plot(hs, ys, marker="o", label=model)
+    ax.set_xlabel("eval $H_{step}$ (s)")
+    ax.set_ylabel(ylabel)
+    ax.invert_xaxis()
+    all_h = sorted({float(h) for per in results.values() for h in per})
+    ax.set_xticks(all_h)
+    ax.set_xticklabels([f"{h:g}" for h in all_h])
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"{ylabel} over 6 s closed-loop rollouts", fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _draw_scene_fallback(ax, scenario, t: int) -> None:
+    """Road polygons, lane centerlines and agent boxes at step ``t`` (used without envs.render)."""
+    from matplotlib.patches import Polygon
+
+    polys = scenario.drivable_polygons.numpy()
+    pmask = scenario.drivable_polygons_mask.numpy()
+    holes = scenario.drivable_polygons_hole.numpy()
+    for g in range(polys.shape[0]):
+        ring = polys[g][pmask[g]]
+        if len(ring) >= 3:
+            ax.add_patch(Polygon(ring, closed=True, facecolor="white" if holes[g] else "0.9",
+                                 edgecolor="0.6", lw=0.6, zorder=0 if not holes[g] else 0.5))
+    lanes, lmask = scenario.lanes.numpy(), scenario.lanes_mask.numpy()
+    for i in range(lanes.shape[0]):
+        pts = lanes[i][lmask[i]]
+        if len(pts) >= 2:
+            ax.plot(pts[:, 0], pts[:, 1], color="0.75", lw=0.6, ls="--", zorder=1)
+    xy, yaw, size = scenario.xy.numpy(), scenario.yaw.numpy(), scenario.size.numpy()
+    valid, kind, target = scenario.valid.numpy(), scenario.kind.numpy(), int(scenario.target)
+    colors = {0: "tab:blue", 1: "tab:orange", 2: "tab:purple", 3: "0.4"}
+    for a in range(xy.shape[0]):
+        if a == target or not valid[a, t]:
+            continue
+        ax.add_patch(Polygon(_box(xy[a, t], yaw[a, t], size[a]), closed=True, facecolor=colors.get(int(kind[a]), "0.5"),
+                             alpha=0.6, edgecolor="k", lw=0.4, zorder=3))
+
+
+def _box(center, yaw, size) -> np.ndarray:
+    c, s = math.cos(float(yaw)), math.sin(float(yaw))
+    half_l, half_w = float(size[0]) / 2, float(size[1]) / 2
+    corners = np.array([[half_l, half_w], [-half_l, half_w], [-half_l, -half_w], [half_l, -half_w]])
+    return corners @ np.array([[c, s], [-s, c]]) + np.asarray(center)
+
+
+def _draw_scene(ax, scenario, t: int) -> None:
+    try:
+        from rectify.envs.render import draw_scenario
+    except ImportError:
+        _draw_scene_fallback(ax, scenario, t)
+        return
+    try:
+        draw_scenario(ax, scenario, t=t, show_target=False)
+    except TypeError:  # another signature: draw what we know how to draw
+        _draw_scene_fallback(ax, scenario, t)
+
+
+def plot_qualitative(scenario, traces: Mapping[str, Mapping[str, Any]], path: str | Path, *,
+                     extent_m: float | None = None) -> Path:
+    """Panels like the paper's Fig. 3: one row per model, one column per eval ``H_step``.
+
+    Args:
+        scenario: the single (unbatched) :class:`~rectify.envs.scenario.Scenario` shown.
+        traces: ``{model: {h_step_key: RolloutTrace}}`` (from
+            :func:`rectify.eval.evaluate.rollout_traces`), all of the same scenario.
+        extent_m: half-width of the view around the target's path; default fits the paths.
+
+    Each panel: the scene at the current time (agents at ``current``), the logged future of the
+    target (black dashed), every replan's predicted modes (thin, one colour per replan, most likely
+    mode solid), the executed k = 1 path (thick red), the target's final box, and a title with the
+    model, ``H_step`` and whether it collided / left the road.
+    """
+    plt = _pyplot()
+    from matplotlib.patches import Polygon
+
+    models = list(traces)
+    hs = sorted({h for per in traces.values() for h in per}, key=lambda h: -float(h))
+    fig, axes = plt.subplots(len(models), len(hs), figsize=(3.3 * len(hs), 3.3 * len(models)), dpi=110,
+                             squeeze=False)
+    t_now = int(scenario.current)
+    log_xy, log_yaw = scenario.target_track()
+    log_xy = log_xy.numpy()
+    fut = log_xy[t_now:]
+    size = scenario.size.numpy()[int(scenario.target)]
+    # view: around the logged and executed paths
+    pts = [fut] + [tr.executed_xy.numpy() for per in traces.values() for tr in per.values()]
+    allp = np.concatenate(pts)
+    centre = (allp.min(0) + allp.max(0)) / 2
+    half = extent_m or max(15.0, 0.6 * float((allp.max(0) - allp.min(0)).max()) + 5.0)
+    cmap = plt.get_cmap("viridis")
+    for r, model in enumerate(models):
+        for c, h in enumerate(hs):
+            ax = axes[r][c]
+            tr = traces[model].get(h)
+            _draw_scene(ax, scenario, t_now)
+            if tr is not None:
+                num_s = tr.predictions.shape[0]
+                for s in range(num_s):
+                    color = cmap(s / max(num_s - 1, 1))
+                    best = int(tr.scores[s].argmax())
+                    for m in range(tr.predictions.shape[1]):
+                        p = tr.predictions[s, m].numpy()
+                        ax.plot(p[:, 0], p[:, 1], color=color, lw=1.2 if m == best else 0.6,
+                                alpha=0.9 if m == best else 0.45, zorder=4)
+                ex = np.concatenate([log_xy[t_now:t_now + 1], tr.executed_xy.numpy()])
+                ax.plot(ex[:, 0], ex[:, 1], color="tab:red", lw=2.2, zorder=6, label="executed (k=1)")
+                rp = tr.replan_xy.numpy()
+                ax.scatter(rp[:, 0], rp[:, 1], s=10, color="tab:red", edgecolor="k", lw=0.4, zorder=7)
+                end_yaw = float(np.arctan2(*(ex[-1] - ex[-2])[::-1])) if len(ex) > 1 else float(log_yaw[t_now])
+                ax.add_patch(Polygon(_box(ex[-1], end_yaw, size), closed=True, facecolor="tab:red",
+                                     alpha=0.5, edgecolor="k", lw=0.6, zorder=6))
+                flags = []
+                if bool(tr.collision.any()):
+                    flags.append("COLLISION")
+                if bool(tr.offroad.any()):
+                    flags.append("off-road")
+                status = ", ".join(flags) if flags else "ok"
+            else:
+                status = "not evaluated"
+            ax.plot(fut[:, 0], fut[:, 1], color="k", ls="--", lw=1.2, zorder=5, label="log")
+            ax.add_patch(Polygon(_box(log_xy[t_now], float(log_yaw[t_now]), size), closed=True,
+                                 facecolor="tab:green", edgecolor="k", lw=0.6, zorder=6))
+            ax.set_xlim(centre[0] - half, centre[0] + half)
+            ax.set_ylim(centre[1] - half, centre[1] + half)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(f"{model}, $H_{{step}}$={float(h):g} s\n{status}", fontsize=8)
+    axes[0][0].legend(loc="lower left", fontsize=6)
+    fig.suptitle(f"{scenario.meta[0].scenario_id}: executed path (red) and predicted modes per replan "
+                 "(early → late: purple → yellow)", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_report(results: Mapping[str, Mapping[str, Mapping[str, Any]]], out_dir: str | Path, *,
+                 title: str | None = None) -> dict[str, Path]:
+    """Write ``metrics.json``, ``metrics.md``, ``metrics.csv`` and ``collisions.png`` into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {
+        "json": write_metrics_json(results, out / "metrics.json"),
+        "csv": write_csv(results, out / "metrics.csv"),
+    }
+    (out / "metrics.md").write_text(markdown_table(results, title=title))
+    paths["markdown"] = out / "metrics.md"
+    paths["collisions_plot"] = plot_metric_vs_h_step(results, out / "collisions.png")
+    return paths
+
+
+# ---------------------------------------------------------------------------- seed aggregation
+def aggregate_runs(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Mean and sample σ (ddof = 1) over runs of the same nested metrics layout.
+
+    Args:
+        runs: e.g. ``[{"6.0": {"collision_pct": 3.1, ...}, ...}, ...]`` — any nesting of dicts with
+            numeric leaves, the same keys in every run (missing leaves are skipped).
+
+    Returns:
+        ``{"mean": <same nesting>, "std": <same nesting>}``; ``std`` is NaN for a single run.
+        Every numeric leaf is aggregated alike (``num_scenarios`` too: its mean is the count when
+        all runs used the same scenarios).
+    """
+    if not runs:
+        raise ValueError("aggregate_runs needs at least one run")
+
+    def walk(parts: list[Any]) -> tuple[Any, Any]:
+        if isinstance(parts[0], Mapping):
+            keys = list(parts[0])
+            for p in parts[1:]:
+                keys += [k for k in p if k not in keys]
+            means, stds = {}, {}
+            for k in keys:
+                sub = [p[k] for p in parts if k in p]
+                means[k], stds[k] = walk(sub)
+            return means, stds
+        values = np.array([float("nan") if v is None else float(v) for v in parts], dtype=np.float64)
+        mean = float(values.mean())
+        std = float(values.std(ddof=1)) if len(values) > 1 else float("nan")
+        return mean, std
+
+    mean, std = walk(list(runs))
+    return {"mean": mean, "std": std}
+
+
+def reduction_pct(baseline: float, ours: float) -> float:
+    """``100 · (baseline − ours) / baseline`` (NaN when the baseline is 0)."""
+    return 100.0 * (baseline - ours) / baseline if baseline else float("nan")
+
+
+def format_mean_std(mean: float, std: float, digits: int = 2) -> str:
+    """``"3.14 (±0.11)"`` like the paper's cells; just the mean when σ is NaN (one run)."""
+    if mean is None or math.isnan(mean):
+        return "nan"
+    if std is None or math.isnan(std):
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} (±{std:.{digits}f})"
+
+
+def mean_std_table(aggregated: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, dict[str, str]]]:
+    """``{model: {"mean": results, "std": results}}`` → a results-shaped dict of formatted cells
+    (feed it to :func:`markdown_table`)."""
+    out: dict[str, dict[str, dict[str, str]]] = {}
+    for model, agg in aggregated.items():
+        out[model] = {}
+        for h, metrics in agg["mean"].items():
+            out[model][h] = {
+                m: (v if m == "num_scenarios" else
+                    format_mean_std(v, agg["std"][h][m], METRIC_DIGITS.get(m, 3)))
+                for m, v in metrics.items()}
+    return out
