@@ -1,0 +1,50 @@
+"""``rectify show-scenario DIR --index I [--split S] [--time-index T] --out scene.png``.
+
+Draws one scenario of a prepared dataset (or of the built-in default with ``DIR = synthetic``)
+top-down: drivable area, lanes, agents as oriented boxes, the target's history (red) and logged
+future (green). Coordinates are the scenario-local frame in metres.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rectify.errors import DatasetError
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "show-scenario", help="draw a scenario top-down into a PNG", description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("data", metavar="DIR", help="a prepared dataset folder, or 'synthetic'")
+    parser.add_argument("--index", type=int, default=0, help="scenario index in the split (default: 0)")
+    parser.add_argument("--split", default=None, help="split name (default: the dataset's eval split)")
+    parser.add_argument("--time-index", type=int, default=None,
+                        help="time step whose boxes are drawn (default: the scenario's current step)")
+    parser.add_argument("--size", type=int, nargs=2, default=(900, 900), metavar=("W", "H"),
+                        help="image size in pixels (default: 900 900)")
+    parser.add_argument("--out", type=Path, default=Path("scene.png"), help="PNG to write (default: scene.png)")
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    from rectify.envs.render import save_png
+    from rectify.envs.sources import load_scenarios
+
+    scenarios = load_scenarios(args.data, args.split)
+    n = len(scenarios)
+    if not -n <= args.index < n:
+        raise DatasetError(f"--index {args.index} is out of range: split {scenarios.name!r} of {args.data} "
+                           f"has {n} scenarios")
+    scenario = scenarios[args.index]
+    t = int(scenario.current) if args.time_index is None else args.time_index
+    if not 0 <= t < scenario.num_steps:
+        raise DatasetError(f"--time-index {t} is out of range 0…{scenario.num_steps - 1}")
+    m = scenario.meta[0]
+    title = (f"{m.source} {m.scenario_id} ({m.map_name}) · split {scenarios.name} #{args.index} · "
+             f"t = {t * scenario.dt:.1f} s of {(scenario.num_steps - 1) * scenario.dt:.1f} s")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    save_png(args.out, scenario, size=args.size, time_index=t, title=title)
+    print(f"wrote {args.out}")
+    return 0
