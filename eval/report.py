@@ -129,20 +129,19 @@ def _pyplot():
 
 def plot_metric_vs_h_step(results: Mapping[str, Mapping[str, Mapping[str, Any]]], path: str | Path, *,
                           metric: str = "collision_pct", ylabel: str = "Collisions (%)") -> Path:
-    """A line per model of ``metric`` against eval ``H_step`` (x axis reversed: replanning gets
-    more frequent to the right, like the paper's tables read)."""
+    """A line per model of ``metric`` against eval ``H_step``, the paper's column order (6 s on the
+    left, replanning more often to the right; evenly spaced like the tables' columns)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 3.6), dpi=120)
+    columns = _h_columns(results)
+    pos = {h: i for i, h in enumerate(columns)}
     for model, per_model in results.items():
-        hs = sorted((float(h) for h in per_model if metric in per_model[h]), reverse=True)
-        ys = [per_model[repr(h)][metric] for h in hs]
-        ax.plot(hs, ys, marker="o", label=model)
+        hs = [h for h in columns if h in per_model and per_model[h].get(metric) is not None]
+        ax.plot([pos[h] for h in hs], [float(per_model[h][metric]) for h in hs], marker="o", label=model)
     ax.set_xlabel("eval $H_{step}$ (s)")
     ax.set_ylabel(ylabel)
-    ax.invert_xaxis()
-    all_h = sorted({float(h) for per in results.values() for h in per})
-    ax.set_xticks(all_h)
-    ax.set_xticklabels([f"{h:g}" for h in all_h])
+    ax.set_xticks(range(len(columns)))
+    ax.set_xticklabels([f"{float(h):g}" for h in columns])
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"{ylabel} over 6 s closed-loop rollouts", fontsize=10)
@@ -187,16 +186,14 @@ def _box(center, yaw, size) -> np.ndarray:
     return corners @ np.array([[c, s], [-s, c]]) + np.asarray(center)
 
 
-def _draw_scene(ax, scenario, t: int) -> None:
+def _draw_scene(ax, scenario, t: int, window: tuple[float, float, float]) -> None:
+    """The scene at step ``t`` via :func:`rectify.envs.render.draw_scenario` (fallback: our own)."""
     try:
         from rectify.envs.render import draw_scenario
     except ImportError:
         _draw_scene_fallback(ax, scenario, t)
         return
-    try:
-        draw_scenario(ax, scenario, t=t, show_target=False)
-    except TypeError:  # another signature: draw what we know how to draw
-        _draw_scene_fallback(ax, scenario, t)
+    draw_scenario(ax, scenario, time_index=t, window=window, show_future=False)
 
 
 def plot_qualitative(scenario, traces: Mapping[str, Mapping[str, Any]], path: str | Path, *,
@@ -236,7 +233,7 @@ def plot_qualitative(scenario, traces: Mapping[str, Mapping[str, Any]], path: st
         for c, h in enumerate(hs):
             ax = axes[r][c]
             tr = traces[model].get(h)
-            _draw_scene(ax, scenario, t_now)
+            _draw_scene(ax, scenario, t_now, (float(centre[0]), float(centre[1]), float(half)))
             if tr is not None:
                 num_s = tr.predictions.shape[0]
                 for s in range(num_s):
