@@ -224,3 +224,48 @@ def test_manifest_lists_every_file_with_its_size(tmp_path):
     for rel, info in m["files"].items():
         assert (out / rel).stat().st_size == info["size"]
     assert not any("_chunks" in f for f in m["files"])
+
+
+_KILLED_WRITER = r"""
+import sys, time
+sys.path.insert(0, sys.argv[3])
+from factories import make_scenario
+from rectify.envs.sources.storage import PreparedSplits, write_dataset
+
+def slow():
+    for i in range(100):
+        if i == 3:
+            open(sys.argv[2], "w").close()  # tell the parent we are mid-write
+            time.sleep(60)
+        yield make_scenario(scenario_id=f"k{i}")
+
+write_dataset(sys.argv[1], PreparedSplits("factory", {"train": slow()}, "train"), progress=False, chunk_size=2)
+"""
+
+
+def test_killed_write_leaves_nothing_loadable(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out, flag = tmp_path / "ds", tmp_path / "flag"
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(out), str(flag),
+                             str(Path(__file__).resolve().parents[2])])
+    try:
+        deadline = time.monotonic() + 60
+        while not flag.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert flag.exists(), "the writer never reached the middle of the write"
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert not out.exists()
+    leftovers = [p for p in tmp_path.iterdir() if p.name.startswith("ds.tmp-")]
+    assert len(leftovers) == 1 and not (leftovers[0] / MANIFEST).exists()
+    with pytest.raises(DatasetError):
+        open_dataset(out)
+    with pytest.raises(DatasetError, match="no manifest.json"):
+        open_dataset(leftovers[0])
