@@ -17,7 +17,8 @@ from rectify.envs.observation import (
 from rectify.envs.scenario import AgentKind, Scenario
 
 
-def _observe(scenario: Scenario, config: ObservationConfig = ObservationConfig(), time_index=None):
+def _observe(scenario: Scenario, config: ObservationConfig | None = None, time_index=None):
+    config = config or ObservationConfig()
     sc = scenario if scenario.is_batched else Scenario.stack([scenario])
     xy, yaw = sc.target_track()
     vel = sc.vel[torch.arange(len(sc)), sc.target]
