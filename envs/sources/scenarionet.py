@@ -49,6 +49,7 @@ from rectify.envs.sources.windows import (
     infer_successors,
     lanes_union,
     resample_tracks,
+    split_lanes,
     target_bounds,
     window_config_from_args,
     window_starts,
@@ -255,10 +256,10 @@ def scenarios_from_file(path: str | Path, cfg: WindowConfig = DEFAULT_WINDOW, *,
     meta = data["metadata"]
     t0 = raw.times[0]
     grid = t0 + np.arange(int(np.floor((raw.times[-1] - t0) / cfg.dt + 1e-6)) + 1) * cfg.dt
-    xy, yaw, vel, valid = resample_tracks(raw.times, raw.xy, raw.yaw, raw.valid, grid, vel=raw.vel,
-                                          snap_s=min(0.25 * cfg.dt, 0.02))
+    xy, yaw, vel, valid = resample_tracks(raw.times, raw.xy, raw.yaw, raw.valid, grid, vel=raw.vel)
     tracks = Tracks(xy, yaw, vel, valid, raw.size, raw.kind, raw.ids, grid)
     lanes, lane_polys, bare, edges = parse_map(data, path)
+    pieces = split_lanes(lanes, cfg.lane_piece_m, cfg.lane_spacing_m)
     index = {k: i for i, k in enumerate(tracks.ids)}
     ttp = meta.get("tracks_to_predict")
     candidates = None
@@ -281,9 +282,9 @@ def scenarios_from_file(path: str | Path, cfg: WindowConfig = DEFAULT_WINDOW, *,
                 area = area_from_edges(edges, pts, bounds)
             else:
                 area = area_full
-            yield build_scenario(tracks, target, start, cfg, lanes=lanes, area=area, source=SOURCE,
+            yield build_scenario(tracks, target, start, cfg, lanes=pieces, area=area, source=SOURCE,
                                  scenario_id=f"{scene_id}/{tracks.ids[target]}/{start * cfg.dt:g}",
-                                 map_name=map_name, bounds=bounds)
+                                 map_name=map_name, bounds=bounds, presplit=True)
 
 
 def load_scenarios(directory: str | Path, cfg: WindowConfig = DEFAULT_WINDOW, *,

@@ -39,7 +39,6 @@ from rectify.envs.raster import (
     drivable_lookup,
     pack_bits,
     raster_window,
-    rasterize,
 )
 from rectify.envs.scenario import AgentKind, Scenario, ScenarioMeta
 
@@ -186,7 +185,7 @@ class Tracks:
 
 def resample_tracks(times_src: np.ndarray, xy: np.ndarray, yaw: np.ndarray, valid: np.ndarray,
                     times_dst: np.ndarray, vel: np.ndarray | None = None,
-                    snap_s: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                    snap_s: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Linearly interpolate tracks ``[A, S, …]`` sampled at ``times_src [S]`` onto ``times_dst [T]``.
 
     A destination step is valid when it lies within ``snap_s`` of a valid source sample (that
@@ -492,6 +491,31 @@ def _polygonal(g: sg.base.BaseGeometry) -> sg.base.BaseGeometry:
     return shapely.union_all(polys) if polys else sg.Polygon()
 
 
+def scanline_rasterize(rings: Sequence[np.ndarray], origin: tuple[float, float], resolution: float,
+                       shape: tuple[int, int]) -> np.ndarray:
+    """Cells ``[H, W]`` whose centre lies inside the rings under the even-odd rule (exteriors and
+    holes alike) — the same cells as :func:`rectify.envs.raster.rasterize` of the polygons, by a
+    scanline fill that costs O(H · edges) instead of a point-in-polygon test per cell."""
+    h, w = shape
+    cells = np.zeros((h, w + 1), dtype=np.int32)
+    if not rings or h == 0 or w == 0:
+        return np.zeros((h, w), dtype=bool)
+    a = np.concatenate([np.asarray(r, dtype=np.float64) for r in rings])
+    b = np.concatenate([np.roll(np.asarray(r, dtype=np.float64), -1, axis=0) for r in rings])
+    ys = origin[1] + (np.arange(h) + 0.5) * resolution  # [H] row centres
+    lo, hi = np.minimum(a[:, 1], b[:, 1]), np.maximum(a[:, 1], b[:, 1])
+    for r0 in range(0, h, 256):  # chunks of rows bound the [rows, edges] temporaries
+        y = ys[r0:r0 + 256, None]
+        cross = (y >= lo) & (y < hi)  # half-open: a vertex on the scanline counts once
+        rr, ee = np.nonzero(cross)
+        t = (y[rr, 0] - a[ee, 1]) / (b[ee, 1] - a[ee, 1])
+        x = a[ee, 0] + t * (b[ee, 0] - a[ee, 0])
+        # first column whose centre is right of the crossing
+        col = np.clip(np.ceil((x - origin[0]) / resolution - 0.5), 0, w).astype(np.int64)
+        np.add.at(cells, (rr + r0, col), 1)
+    return (np.cumsum(cells[:, :w], axis=1) % 2).astype(bool)
+
+
 def drivable_from_geometry(area: sg.base.BaseGeometry, bounds: tuple[float, float, float, float],
                            offset: np.ndarray, resolution: float = DEFAULT_RESOLUTION) -> dict[str, np.ndarray]:
     """Clip ``area`` (global frame) to ``bounds`` and give the Scenario's drivable fields, local frame.
@@ -524,7 +548,7 @@ def drivable_from_geometry(area: sg.base.BaseGeometry, bounds: tuple[float, floa
         holes = [False]
     lb = (bounds[0] - offset[0], bounds[1] - offset[1], bounds[2] - offset[0], bounds[3] - offset[1])
     origin, shape = raster_window(lb, resolution)
-    cells = rasterize(local, origin, resolution, shape)
+    cells = scanline_rasterize(rings, origin, resolution, shape)
     return {"drivable_polygons": polys, "drivable_polygons_mask": mask,
             "drivable_polygons_hole": np.asarray(holes, dtype=bool), "drivable_bits": pack_bits(cells),
             "raster_origin": np.asarray(origin), "raster_resolution": np.float32(resolution),
@@ -541,11 +565,12 @@ def target_bounds(tracks: Tracks, target: int, start: int, cfg: WindowConfig) ->
 
 def build_scenario(tracks: Tracks, target: int, start: int, cfg: WindowConfig, *, lanes: LaneGraph,
                    area: sg.base.BaseGeometry, source: str, scenario_id: str, map_name: str = "",
-                   bounds: tuple[float, float, float, float] | None = None) -> Scenario:
+                   bounds: tuple[float, float, float, float] | None = None, presplit: bool = False) -> Scenario:
     """One scenario: the window ``[start, start + T)`` of ``tracks`` around ``target``.
 
     ``lanes`` and ``area`` are in the global frame (uncropped is fine: they are split/cropped to
-    ``bounds``, default :func:`target_bounds`). Agents with no valid step in the window are
+    ``bounds``, default :func:`target_bounds`; pass ``presplit=True`` with lanes already cut by
+    :func:`split_lanes` to skip the split when many windows share one map). Agents with no valid step in the window are
     dropped; the target becomes agent 0. The scenario-local origin is the target's position at
     ``current``, rounded to the centimetre.
     """
@@ -560,7 +585,7 @@ def build_scenario(tracks: Tracks, target: int, start: int, cfg: WindowConfig, *
     yaw = np.where(valid, tracks.yaw[order][:, sl], 0.0)
     vel = np.where(valid[..., None], tracks.vel[order][:, sl], 0.0)
 
-    pieces = crop_lanes(split_lanes(lanes, cfg.lane_piece_m, cfg.lane_spacing_m), bounds)
+    pieces = crop_lanes(lanes if presplit else split_lanes(lanes, cfg.lane_piece_m, cfg.lane_spacing_m), bounds)
     n_l = len(pieces)
     if n_l:
         p = max(len(c) for c in pieces.centerlines)
