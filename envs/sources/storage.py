@@ -207,7 +207,8 @@ def _write_split(folder: Path, split: str, scenarios: Iterable[Scenario], *, pro
     bar = _progress(progress, split)
     with open(folder / "meta.jsonl", "w", encoding="utf-8") as meta_file:
         for s in _singles(scenarios, split):
-            s = s.to("cpu")
+            if s.device.type != "cpu":
+                s = s.to("cpu")
             all_sizes.append(_sizes_of(s))
             dts.append(float(s.dt))
             meta_file.write(json.dumps({**s.meta[0].to_dict(), "dt": float(s.dt)}) + "\n")
@@ -316,6 +317,10 @@ class ScenarioSet:
 
     def __len__(self) -> int:
         return self._count
+
+    def __reduce__(self):
+        # pickled by reference (worker processes reopen the memmaps instead of copying data)
+        return _reopen_split, (str(self.path.parent), self.name)
 
     @property
     def sizes(self) -> dict[str, torch.Tensor]:
@@ -447,6 +452,10 @@ class PreparedDataset:
                 raise DatasetError(f"{folder / 'tensors'}: expected {count} scenarios with fields "
                                    f"{list(TENSOR_FIELDS)}; missing {missing}, batch size {list(td.batch_size)}")
         return ScenarioSet(folder, name, count, metas, dts, td)
+
+
+def _reopen_split(root: str, name: str) -> ScenarioSet:
+    return open_dataset(root).split(name)
 
 
 def open_dataset(path: str | Path, *, verify: str = "sizes") -> PreparedDataset:

@@ -269,3 +269,16 @@ def test_killed_write_leaves_nothing_loadable(tmp_path):
         open_dataset(out)
     with pytest.raises(DatasetError, match="no manifest.json"):
         open_dataset(leftovers[0])
+
+
+def test_scenario_set_pickles_by_reference(tmp_path):
+    import pickle
+
+    scenarios = _variety(3)
+    out = write_dataset(tmp_path / "ds", _prepared(scenarios, []), progress=False)
+    train = open_dataset(out).split("train")
+    blob = pickle.dumps(train)
+    assert len(blob) < 1000  # a reference, not the tensors
+    again = pickle.loads(blob)
+    assert len(again) == 3
+    _assert_same(again[2], scenarios[2])
