@@ -286,7 +286,8 @@ def _rollout(predictor: Callable, scenario: Scenario, h_step: float, config: Eva
     return result
 
 
-def _batches(scenarios: Any, indices: Sequence[int], batch_size: int):
+def iter_batches(scenarios: Any, indices: Sequence[int], batch_size: int):
+    """Batched :class:`Scenario` s of ``indices`` from a ScenarioSet (``.batch``) or a batched Scenario."""
     for start in range(0, len(indices), batch_size):
         idx = list(indices[start:start + batch_size])
         if hasattr(scenarios, "batch"):
@@ -322,7 +323,7 @@ def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfi
 
         bar = tqdm(total=num_batches * len(config.eval_h_steps), desc="eval", unit="batch", leave=False)
     with _EvalMode(predictor):
-        for batch in _batches(scenarios, indices, config.batch_size):
+        for batch in iter_batches(scenarios, indices, config.batch_size):
             for h in config.eval_h_steps:
                 r = _rollout(predictor, batch, h, config)
                 accs[h_step_key(h)].update(r.displacement[:, 0], r.collision[:, 0], r.offroad[:, 0],

@@ -1,0 +1,164 @@
+"""``rectify eval``: closed-loop evaluation of one or more predictors across replanning horizons.
+
+    rectify eval (--checkpoint C [C ...] | --predictor constant-velocity|lane-following|log-replay [...])
+                 [--data synthetic|DIR] [--split S] [--eval-h-steps 6,3,2,1.5,1,0.5] [--k 5]
+                 --out DIR [--name N ...] [--num-scenarios N] [--device cpu] [--batch-size 64]
+                 [--mode-matching slot|nearest] [--panels 2] [--no-progress]
+
+Checkpoints and built-in predictors may be mixed; all models are evaluated on the same scenarios
+and reported side by side. ``DIR`` receives ``metrics.json`` (contract schema), ``metrics.md``,
+``metrics.csv``, ``collisions.png`` and ``qualitative_<i>.png`` panels (rows: models, columns:
+``H_step`` 6 / 2 / 0.5 s) of the scenarios on which the models disagree most.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from rectify.cli.args import add_list_option, flatten, float_list, str_list
+from rectify.errors import RectifyError
+
+QUALITATIVE_H_STEPS = (6.0, 2.0, 0.5)  # the paper's Fig. 3 columns
+PANEL_CANDIDATES = 32  # scenarios scanned to pick the qualitative panels
+
+
+class EvalUsageError(RectifyError, ValueError):
+    """Inconsistent ``rectify eval`` options (kept local: a usage error of this command only)."""
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    from rectify.envs.horizons import EVAL_H_STEPS
+    from rectify.eval.evaluate import BASELINES
+
+    p = subparsers.add_parser(
+        "eval", help="closed-loop evaluation across replanning horizons",
+        description="Roll every scenario out for 6 s in closed loop, re-predicting every eval H_step, "
+                    "and report collisions, off-road rate, ADE/FDE/MR (k=1) and minADE/minFDE/MR (k=K).")
+    add_list_option(p, "--checkpoint", str_list, default=None, metavar="C",
+                    help="LMFormerD checkpoint(s) written by rectify train")
+    add_list_option(p, "--predictor", str_list, default=None, metavar="NAME",
+                    help=f"built-in predictor(s): {', '.join(BASELINES)}")
+    p.add_argument("--data", default="synthetic", help="'synthetic' or a prepared dataset folder (default: synthetic)")
+    p.add_argument("--split", default=None, help="split to evaluate (default: the dataset's eval split)")
+    add_list_option(p, "--eval-h-steps", float_list, default=None, metavar="H",
+                    help=f"evaluation H_step values in seconds (default: {','.join(f'{h:g}' for h in EVAL_H_STEPS)})")
+    p.add_argument("--k", type=int, default=5, help="per-mode rollouts for minADE_k/minFDE_k/MR_k (default: 5)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    add_list_option(p, "--name", str_list, default=None, metavar="N",
+                    help="display names, one per model (checkpoints first, then predictors)")
+    p.add_argument("--num-scenarios", type=int, default=None, metavar="N", help="evaluate the first N scenarios")
+    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    p.add_argument("--batch-size", type=int, default=64, help="scenarios per core batch (default: 64)")
+    p.add_argument("--mode-matching", choices=("slot", "nearest"), default="slot",
+                   help="how the k per-mode rollouts pick a mode at each replan (default: slot)")
+    p.add_argument("--panels", type=int, default=2, help="qualitative panel figures to draw (default: 2; 0: none)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    return p
+
+
+def _models(args: argparse.Namespace, dt: float, k: int) -> list[tuple[str, object]]:
+    from rectify.eval.evaluate import BASELINES, load_predictor_checkpoint, make_baseline
+
+    checkpoints = flatten(args.checkpoint) or []
+    predictors = flatten(args.predictor) or []
+    if not checkpoints and not predictors:
+        raise EvalUsageError("give at least one --checkpoint or --predictor")
+    unknown = [p for p in predictors if p not in BASELINES]
+    if unknown:
+        raise EvalUsageError(f"unknown --predictor {', '.join(unknown)}; choose from {', '.join(BASELINES)}")
+    models: list[tuple[str, object]] = []
+    for c in checkpoints:
+        model, name = load_predictor_checkpoint(c, device=args.device)
+        models.append((name, model))
+    for p in predictors:
+        models.append((p, make_baseline(p, dt=dt, num_modes=max(k, 1))))
+    names = flatten(args.name)
+    if names is not None:
+        if len(names) != len(models):
+            raise EvalUsageError(f"--name gives {len(names)} names for {len(models)} models")
+        models = [(n, m) for n, (_, m) in zip(names, models)]
+    seen: dict[str, int] = {}
+    unique = []
+    for name, model in models:  # two checkpoints with the same stored name stay distinguishable
+        seen[name] = seen.get(name, 0) + 1
+        unique.append((name if seen[name] == 1 else f"{name}-{seen[name]}", model))
+    return unique
+
+
+def _pick_panels(models, scenarios, config, count: int) -> list[int]:
+    """Indices of the scenarios where the models disagree most at the qualitative H_steps:
+    collision outcomes first, then the spread of their ADE_1."""
+    import torch
+    from rectify.eval.evaluate import iter_batches, rollout_traces
+
+    n = min(len(scenarios), PANEL_CANDIDATES, config.num_scenarios or len(scenarios))
+    batch = next(iter_batches(scenarios, list(range(n)), n))
+    collided = []
+    ade = []
+    for _, model in models:
+        per = rollout_traces(model, batch, QUALITATIVE_H_STEPS, config)
+        collided.append(torch.tensor([[float(tr.collision.any()) for tr in p.values()] for p in per]))
+        ade.append(torch.tensor([[float(tr.displacement.mean()) for tr in p.values()] for p in per]))
+    col, a = torch.stack(collided), torch.stack(ade)  # [models, n, H]
+    spread_col = (col.amax(0) - col.amin(0)).sum(-1) + col.sum((0, 2)) * 1e-3
+    spread_ade = (a.amax(0) - a.amin(0)).mean(-1)
+    score = spread_col * 1e3 + spread_ade
+    return score.argsort(descending=True)[:count].tolist()
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from rectify.envs.horizons import EVAL_H_STEPS, Horizons
+    from rectify.envs.sources import load_scenarios
+    from rectify.eval import report
+    from rectify.eval.evaluate import EvalConfig, evaluate, rollout_traces
+
+    h_steps = tuple(flatten(args.eval_h_steps) or EVAL_H_STEPS)
+    try:
+        config = EvalConfig(eval_h_steps=h_steps, k=args.k, batch_size=args.batch_size, device=args.device,
+                            mode_matching=args.mode_matching, num_scenarios=args.num_scenarios)
+    except ValueError as e:
+        raise EvalUsageError(str(e)) from e
+    if args.panels < 0:
+        raise EvalUsageError(f"--panels must be >= 0, got {args.panels}")
+    scenarios = load_scenarios(args.data, args.split)
+    if len(scenarios) == 0:
+        raise EvalUsageError(f"{args.data} split {scenarios.name!r} has no scenarios")
+    dt = getattr(scenarios, "dt", None) or scenarios[0].dt
+    for h in h_steps:
+        Horizons.create(h, dt, config.h_pred)  # HorizonError (one line) before any work
+    models = _models(args, dt, config.k)
+    n = min(len(scenarios), config.num_scenarios or len(scenarios))
+    print(f"rectify eval: {len(models)} model(s) × {n} scenarios of {args.data} "
+          f"[{getattr(scenarios, 'name', args.split)}] × H_step {', '.join(f'{h:g}' for h in h_steps)} s, k={config.k}",
+          file=sys.stderr)
+
+    results = {name: evaluate(model, scenarios, config, progress=args.progress) for name, model in models}
+    out = Path(args.out)
+    paths = report.write_report(results, out, title=f"Closed-loop evaluation on {args.data}")
+
+    qual_h = tuple(h for h in QUALITATIVE_H_STEPS if _valid(h, dt, config.h_pred))
+    if args.panels and qual_h:
+        cfg = dataclasses.replace(config, k=0)
+        for i, idx in enumerate(_pick_panels(models, scenarios, cfg, args.panels)):
+            sc = scenarios[idx]
+            traces = {name: rollout_traces(model, sc, qual_h, cfg)[0] for name, model in models}
+            paths[f"qualitative_{i}"] = report.plot_qualitative(sc, traces, out / f"qualitative_{i}.png")
+    sys.stdout.write(report.markdown_table(results))
+    for key, path in paths.items():
+        print(f"  {key}: {path}", file=sys.stderr)
+    return 0
+
+
+def _valid(h: float, dt: float, h_pred: float) -> bool:
+    from rectify.envs.horizons import Horizons
+    from rectify.errors import HorizonError
+
+    try:
+        Horizons.create(h, dt, h_pred)
+        return True
+    except HorizonError:
+        return False
