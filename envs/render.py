@@ -268,6 +268,23 @@ def render_frame(scenario: Scenario, *, size: Sequence[int] = (480, 480), dpi: i
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
+def legend_handles(*, predictions: bool = False, executed: bool = False) -> list:
+    """Proxy artists naming the colours :func:`draw_scenario` uses."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [Patch(facecolor=TARGET_COLOR, edgecolor="#222222", label="target")]
+    handles += [Patch(facecolor=KIND_COLORS[int(k)], edgecolor="#222222", label=k.name.lower())
+                for k in AgentKind]
+    handles += [Line2D([], [], color=HISTORY_COLOR, marker="o", markersize=2, label="target history"),
+                Line2D([], [], color=FUTURE_COLOR, linestyle="--", label="logged future")]
+    if predictions:
+        handles.append(Line2D([], [], color=PREDICTION_COLOR, label="predicted modes"))
+    if executed:
+        handles.append(Line2D([], [], color=EXECUTED_COLOR, linewidth=2, label="executed"))
+    return handles
+
+
 def save_png(path, scenario: Scenario, *, size: Sequence[int] = (900, 900), dpi: int = 150,
              title: str | None = None, **draw_kwargs) -> None:
     """Draw ``scenario`` with a legend-like title into a PNG file (used by ``rectify show-scenario``)."""
@@ -275,6 +292,9 @@ def save_png(path, scenario: Scenario, *, size: Sequence[int] = (900, 900), dpi:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     draw_scenario(ax, scenario, title=title, **draw_kwargs)
+    ax.legend(handles=legend_handles(predictions=draw_kwargs.get("predictions") is not None,
+                                     executed=draw_kwargs.get("executed") is not None),
+              loc="upper right", fontsize=6, framealpha=0.85)
     ax.tick_params(labelsize=6)
     ax.set_xlabel("x (m, scenario-local)", fontsize=7)
     ax.set_ylabel("y (m)", fontsize=7)
