@@ -123,6 +123,8 @@ class SimState:
         target_vel: [B, T, 2] m/s, scenario-local.
         time_index: [B] int64: the current simulation step (``current + sample_index · k``).
         sample_index: the index ``s`` of the next prediction (``0 … S``; ``S`` = done).
+        log_xy: [B, T, 2] the target's *logged* track (a cache of ``scenario.target_track()``;
+            filled by :func:`reset`, recomputed when None).
     """
 
     scenario: Scenario
@@ -131,6 +133,7 @@ class SimState:
     target_vel: Tensor
     time_index: Tensor
     sample_index: int = 0
+    log_xy: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -142,6 +145,10 @@ class SimState:
 
     def replace(self, **changes) -> SimState:
         return dataclasses.replace(self, **changes)
+
+    def logged_xy(self) -> Tensor:
+        """[B, T, 2] the target's logged positions, scenario-local."""
+        return self.log_xy if self.log_xy is not None else self.scenario.target_track()[0]
 
 
 @dataclass(frozen=True)
@@ -190,7 +197,7 @@ def reset(scenario: Scenario, config: SimConfig) -> SimState:
     bsz = len(scenario)
     idx = scenario.target.reshape(bsz, 1, 1, 1).expand(bsz, 1, scenario.num_steps, 2)
     vel = scenario.vel.gather(1, idx).squeeze(1)
-    return SimState(scenario, xy.clone(), yaw.clone(), vel.clone(), scenario.current.clone(), 0)
+    return SimState(scenario, xy.clone(), yaw.clone(), vel.clone(), scenario.current.clone(), 0, log_xy=xy)
 
 
 def is_done(state: SimState, config: SimConfig) -> bool:
@@ -223,7 +230,7 @@ def labels(state: SimState, config: SimConfig) -> dict[str, Tensor]:
         raise EpisodeFinishedError(f"the rollout is done after {hz.num_samples} samples; no labels for sample {state.sample_index}")
     scenario = state.scenario
     dev, bsz = state.device, state.batch_size
-    log_xy, _ = scenario.target_track()
+    log_xy = state.logged_xy()
     j = torch.arange(1, hz.pred_steps + 1, device=dev)
     steps = state.time_index[:, None] + j  # [B, T_pred]
     mask = steps <= (scenario.current[:, None] + hz.pred_steps)
@@ -264,7 +271,7 @@ def _check_action(trajectories: Tensor, scores: Tensor, bsz: int, pred_steps: in
         raise ActionError(f"trajectories must have shape [B={bsz}, M, T_pred={pred_steps}, 2], got {list(trajectories.shape)}")
     if scores.shape != trajectories.shape[:2]:
         raise ActionError(f"scores must have shape [B, M] = {list(trajectories.shape[:2])}, got {list(scores.shape)}")
-    if not bool(torch.isfinite(trajectories).all()) or not bool(torch.isfinite(scores).all()):
+    if not bool(torch.isfinite(trajectories).all() & torch.isfinite(scores).all()):  # one sync
         raise ActionError("action holds NaN or inf (trajectories or scores); the state was not changed")
 
 
@@ -326,14 +333,14 @@ def execute_prediction(state: SimState, trajectories: Tensor, scores: Tensor, co
             raise ActionError(f"mode_selection={ms} but the action has only {trajectories.shape[1]} modes")
         mode = torch.full((bsz,), ms, dtype=torch.int64, device=dev)
 
-    chosen = trajectories[ar, mode].clamp(-WAYPOINT_BOUND, WAYPOINT_BOUND)  # [B, T_pred, 2]
+    n_use = min(k + 1, hz.pred_steps)  # executed waypoints + the next planned one (for heading)
+    chosen = trajectories[ar, mode, :n_use].clamp(-WAYPOINT_BOUND, WAYPOINT_BOUND)  # [B, n_use, 2]
     if config.detach:
         chosen = chosen.detach()
     chosen = chosen.to(state.target_xy.dtype)
     origin, yaw = frame(state)
     # delta model: w_0 = 0 is the current position; p_{t+j} = p_t + Σ R (w_i − w_{i−1})
-    n_use = min(k + 1, hz.pred_steps)  # executed waypoints + the next planned one (for heading)
-    w = torch.cat((chosen.new_zeros(bsz, 1, 2), chosen[:, :n_use]), dim=1)
+    w = torch.cat((chosen.new_zeros(bsz, 1, 2), chosen), dim=1)
     deltas = rotate(w[:, 1:] - w[:, :-1], yaw[:, None])
     path = (origin[:, None] + deltas.cumsum(1)).clamp(-POSITION_BOUND, POSITION_BOUND)  # [B, n_use, 2]
     if n_use == k:  # no planned waypoint beyond (S = 1): duplicate the last one (never used)
@@ -351,7 +358,7 @@ def execute_prediction(state: SimState, trajectories: Tensor, scores: Tensor, co
 
     # ---- metrics (no grad)
     with torch.no_grad():
-        log_xy, _ = scenario.target_track()
+        log_xy = state.logged_xy()
         logged = log_xy.gather(1, steps[..., None].expand(-1, -1, 2))
         ex = executed.detach()
         displacement = torch.linalg.vector_norm(ex - logged, dim=-1)

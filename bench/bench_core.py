@@ -1,0 +1,98 @@
+"""Benchmark of the simulation core: step throughput and observation cost.
+
+``step``: one :func:`rectify.envs.core.execute_prediction` of ``H_step = dt`` (k = 1 executed step)
+with mode selection, collision (32 agents, SAT) and off-road checks, in scenario-steps/s.
+``observe``: one :func:`rectify.envs.core.observe` (called once per replan), in scenarios/s.
+Measured at B = 1, 64, 1024 with 1 and 2 torch threads (figures printed, never asserted).
+
+    .venv/bin/python -m rectify.bench.bench_core          # or: python bench/bench_core.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from rectify.envs import core
+from rectify.envs.scenario import Scenario
+
+
+def _scenario_batch(bsz: int, num_agents: int = 32) -> Scenario:
+    tests = Path(__file__).resolve().parent.parent / "tests"
+    sys.path.insert(0, str(tests))
+    try:
+        from factories import make_scenario
+    finally:
+        sys.path.remove(str(tests))
+    one = Scenario.stack([make_scenario(num_agents=num_agents, num_lanes=4)])
+    # replicate without B python-level stacks
+    return one.replace(meta=one.meta * bsz, **{k: v.expand(bsz, *v.shape[1:]).contiguous() for k, v in one.tensors().items()})
+
+
+def _time(fn, min_time: float, min_reps: int = 3) -> float:
+    fn()  # warm-up
+    reps, start = 0, time.perf_counter()
+    while True:
+        fn()
+        reps += 1
+        elapsed = time.perf_counter() - start
+        if elapsed >= min_time and reps >= min_reps:
+            return elapsed / reps
+
+
+def run(quick: bool = False) -> dict:
+    """Returns ``{"step": {threads: {B: scenario-steps/s}}, "observe": {threads: {B: scenarios/s}}}``."""
+    sizes = (1, 64, 1024)
+    threads = (1, 2)
+    min_time = 0.2 if quick else 1.0
+    cfg_step = core.SimConfig(h_step=0.5, mode_selection="most_likely")
+    cfg_gt = core.SimConfig(h_step=0.5, mode_selection="ground_truth")
+    out: dict = {"step": {}, "step_ground_truth": {}, "observe": {}, "num_agents": 32}
+    old = torch.get_num_threads()
+    try:
+        for nt in threads:
+            torch.set_num_threads(nt)
+            for key in out:
+                if key != "num_agents":
+                    out[key][nt] = {}
+            for bsz in sizes:
+                sc = _scenario_batch(bsz)
+                state = core.reset(sc, cfg_step)
+                g = torch.Generator().manual_seed(0)
+                traj = torch.randn(bsz, 5, 12, 2, generator=g)
+                scores = torch.softmax(torch.randn(bsz, 5, generator=g), -1)
+                with torch.no_grad():
+                    t = _time(lambda: core.execute_prediction(state, traj, scores, cfg_step), min_time)
+                    out["step"][nt][bsz] = bsz / t
+                    t = _time(lambda: core.execute_prediction(state, traj, scores, cfg_gt), min_time)
+                    out["step_ground_truth"][nt][bsz] = bsz / t
+                    t = _time(lambda: core.observe(state, cfg_step), min_time)
+                    out["observe"][nt][bsz] = bsz / t
+    finally:
+        torch.set_num_threads(old)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="short timing windows")
+    parser.add_argument("--json", action="store_true", help="print the raw dict as JSON")
+    args = parser.parse_args(argv)
+    res = run(args.quick)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return
+    for key, unit in (("step", "scenario-steps/s (most_likely)"), ("step_ground_truth", "scenario-steps/s (ground_truth)"),
+                      ("observe", "observations/s")):
+        for nt, row in res[key].items():
+            cells = "  ".join(f"B={b}: {v:>10,.0f}" for b, v in row.items())
+            print(f"{key:<18} threads={nt}  {cells}   {unit}")
+
+
+if __name__ == "__main__":
+    main()
