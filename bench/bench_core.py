@@ -11,13 +11,13 @@ Measured at B = 1, 64, 1024 with 1 and 2 torch threads (figures printed, never a
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
 from pathlib import Path
 
 import torch
-
 from rectify.envs import core
 from rectify.envs.scenario import Scenario
 
@@ -67,12 +67,12 @@ def run(quick: bool = False) -> dict:
                 traj = torch.randn(bsz, 5, 12, 2, generator=g)
                 scores = torch.softmax(torch.randn(bsz, 5, generator=g), -1)
                 with torch.no_grad():
-                    t = _time(lambda: core.execute_prediction(state, traj, scores, cfg_step), min_time)
-                    out["step"][nt][bsz] = bsz / t
-                    t = _time(lambda: core.execute_prediction(state, traj, scores, cfg_gt), min_time)
-                    out["step_ground_truth"][nt][bsz] = bsz / t
-                    t = _time(lambda: core.observe(state, cfg_step), min_time)
-                    out["observe"][nt][bsz] = bsz / t
+                    for key, fn in (
+                        ("step", functools.partial(core.execute_prediction, state, traj, scores, cfg_step)),
+                        ("step_ground_truth", functools.partial(core.execute_prediction, state, traj, scores, cfg_gt)),
+                        ("observe", functools.partial(core.observe, state, cfg_step)),
+                    ):
+                        out[key][nt][bsz] = bsz / _time(fn, min_time)
     finally:
         torch.set_num_threads(old)
     return out
