@@ -9,7 +9,6 @@ is re-exported lazily, so importing an adapter does not import tensordict.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
@@ -21,8 +20,8 @@ if TYPE_CHECKING:
 
 SYNTHETIC = "synthetic"
 # `rectify prepare synthetic` options of the default dataset (512 train / 128 val / 128 test).
-SYNTHETIC_DEFAULT_ARGV: tuple[str, ...] = ("--num-train", "512", "--num-val", "128", "--num-test", "128",
-                                           "--seed", "0")
+# the default synthetic dataset: split -> number of scenarios (consecutive generator indices)
+SYNTHETIC_DEFAULT_SPLITS: dict[str, int] = {"train": 512, "val": 128, "test": 128}
 _STORAGE_NAMES = ("PreparedSplits", "PreparedDataset", "ScenarioSet", "write_dataset", "open_dataset")
 
 
@@ -31,37 +30,48 @@ def cache_dir() -> Path:
     return Path(os.environ.get("RECTIFY_CACHE") or Path.home() / ".cache" / "rectify").expanduser()
 
 
-def _synthetic_default_args() -> argparse.Namespace:
-    from rectify.envs.sources.synthetic import prepare as synthetic_prepare
+def synthetic_default_prepared(splits: dict[str, int] | None = None, config=None):
+    """The default synthetic dataset as :class:`PreparedSplits` (lazy generators).
 
-    parser = argparse.ArgumentParser(prog="rectify prepare synthetic")
-    synthetic_prepare.add_prepare_arguments(parser)
-    known = {a for action in parser._actions for a in action.option_strings}
-    argv: list[str] = []
-    for flag, value in zip(SYNTHETIC_DEFAULT_ARGV[::2], SYNTHETIC_DEFAULT_ARGV[1::2]):
-        if flag in known:
-            argv += [flag, value]
-    return parser.parse_args(argv)
+    Split ``k`` holds generator indices following those of the splits before it, so the splits
+    never share a scenario; the evaluation split is ``test``.
+    """
+    import dataclasses
+
+    from rectify.envs.sources.storage import PreparedSplits
+    from rectify.envs.sources.synthetic import SyntheticConfig, generate
+
+    splits = dict(SYNTHETIC_DEFAULT_SPLITS if splits is None else splits)
+    config = SyntheticConfig() if config is None else config
+    gens, start = {}, 0
+    for name, num in splits.items():
+        gens[name] = generate(config, num, start=start)
+        start += num
+    cfg = {"generator": dataclasses.asdict(config), "splits": splits}
+    return PreparedSplits("synthetic", gens, "test" if "test" in splits else next(iter(splits)),
+                          json.loads(json.dumps(cfg)))
 
 
 def synthetic_default_dataset(*, progress: bool = False) -> Path:
     """Path of the default synthetic dataset, generating and caching it on first use.
 
-    The cache folder is named after the schema version and a hash of the generator options, so
-    a change of either makes a fresh dataset instead of reusing a stale one.
+    The cache folder is named after the schema version and a hash of the generator config and
+    split sizes, so a change of either makes a fresh dataset instead of reusing a stale one.
     """
+    import dataclasses
+
     from rectify.envs.scenario import SCHEMA_VERSION
     from rectify.envs.sources.storage import MANIFEST, write_dataset
-    from rectify.envs.sources.synthetic import prepare as synthetic_prepare
+    from rectify.envs.sources.synthetic import SyntheticConfig
     from rectify.errors import DatasetError
 
-    args = _synthetic_default_args()
-    key = json.dumps(vars(args), sort_keys=True, default=str)
+    key = json.dumps({"generator": dataclasses.asdict(SyntheticConfig()), "splits": SYNTHETIC_DEFAULT_SPLITS},
+                     sort_keys=True, default=str)
     digest = hashlib.sha256(key.encode()).hexdigest()[:12]
     path = cache_dir() / f"synthetic-v{SCHEMA_VERSION}-{digest}"
     if not (path / MANIFEST).is_file():
         try:
-            write_dataset(path, synthetic_prepare.prepare_splits(args), progress=progress)
+            write_dataset(path, synthetic_default_prepared(), progress=progress)
         except DatasetError:
             if not (path / MANIFEST).is_file():  # not just another process finishing first
                 raise
@@ -92,4 +102,5 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["SYNTHETIC", "cache_dir", "load_scenarios", "synthetic_default_dataset", *_STORAGE_NAMES]
+__all__ = ["SYNTHETIC", "SYNTHETIC_DEFAULT_SPLITS", "cache_dir", "load_scenarios", "synthetic_default_dataset",
+           "synthetic_default_prepared", *_STORAGE_NAMES]

@@ -282,3 +282,26 @@ def test_scenario_set_pickles_by_reference(tmp_path):
     again = pickle.loads(blob)
     assert len(again) == 3
     _assert_same(again[2], scenarios[2])
+
+
+def test_load_scenarios_synthetic_generates_once_into_the_cache(tmp_path, monkeypatch):
+    pytest.importorskip("rectify.envs.sources.synthetic.generator")
+    from rectify.envs import sources
+    from rectify.envs.sources import storage
+    from rectify.envs.sources.synthetic import SyntheticConfig, generate_scenario
+
+    monkeypatch.setenv("RECTIFY_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(sources, "SYNTHETIC_DEFAULT_SPLITS", {"train": 2, "val": 1, "test": 2})
+    test = load_scenarios("synthetic")
+    assert len(test) == 2 and test.name == "test"
+    (folder,) = (tmp_path / "cache").iterdir()
+    assert folder.name.startswith(f"synthetic-v{SCHEMA_VERSION}-")
+    # test scenario 0 is generator index 3 (after 2 train and 1 val scenarios)
+    _assert_same(test[0], generate_scenario(SyntheticConfig(), 3))
+    assert open_dataset(folder).splits == {"train": 2, "val": 1, "test": 2}
+
+    def no_write(*a, **k):
+        raise AssertionError("the cached dataset should be reused")
+
+    monkeypatch.setattr(storage, "write_dataset", no_write)
+    assert len(load_scenarios("synthetic", "train")) == 2
