@@ -100,6 +100,9 @@ class WindowConfig:
     max_gap_s: float = field(default=0.5, metadata={"help": "interpolate across gaps up to this long (s)"})
     raster_resolution: float = field(default=0.25, metadata={"help": "drivable raster cell size (m)"})
     max_targets_per_window: int = field(default=0, metadata={"help": "0 = every eligible target"})
+    min_target_on_road: float = field(default=0.8, metadata={
+        "help": "share of a target's window positions that must lie on the map's drivable area "
+                "(sample maps are cropped: a target driving off the map would count as off-road); 0 disables"})
 
     def __post_init__(self) -> None:
         for name in ("history_s", "future_s", "dt", "stride_s", "map_radius", "lane_spacing",
@@ -113,6 +116,8 @@ class WindowConfig:
                 raise ValueError(f"{type(self).__name__}.{name}={v} must be a multiple of dt={self.dt}")
         if self.min_target_displacement < 0:
             raise ValueError(f"{type(self).__name__}.min_target_displacement must be >= 0")
+        if not 0 <= self.min_target_on_road <= 1:
+            raise ValueError(f"{type(self).__name__}.min_target_on_road must lie in [0, 1], got {self.min_target_on_road!r}")
         if self.max_targets_per_window < 0:
             raise ValueError(f"{type(self).__name__}.max_targets_per_window must be >= 0")
 
@@ -221,12 +226,24 @@ def _build_scene(tracks: Sequence[_Track], grid: np.ndarray, max_gap: float) -> 
     return scene
 
 
-def _eligible_targets(scene: _Scene, start: int, config: WindowConfig) -> list[int]:
-    """Vehicles valid over ``[start, start + T)`` that move at least ``min_target_displacement``."""
+def _on_road(map_data: _MapData, xy: np.ndarray) -> np.ndarray:
+    """Whether global points ``[..., 2]`` lie on the drivable area."""
+    if map_data.drivable.is_empty:
+        return np.zeros(xy.shape[:-1], dtype=bool)
+    return shapely.contains_xy(map_data.drivable, xy[..., 0], xy[..., 1])
+
+
+def _eligible_targets(scene: _Scene, start: int, config: WindowConfig, map_data: _MapData | None = None) -> list[int]:
+    """Vehicles valid over ``[start, start + T)`` that move at least ``min_target_displacement``
+    (and stay on the drivable area for ``min_target_on_road`` of the window)."""
     sl = slice(start, start + config.num_steps)
     ok = scene.valid[:, sl].all(1) & (scene.kind == int(AgentKind.VEHICLE))
     disp = np.linalg.norm(scene.xy[:, sl][:, -1] - scene.xy[:, sl][:, 0], axis=-1)
-    cand = np.nonzero(ok & (disp >= config.min_target_displacement))[0]
+    ok &= disp >= config.min_target_displacement
+    if map_data is not None and config.min_target_on_road > 0:
+        idx = np.nonzero(ok)[0]
+        ok[idx] = _on_road(map_data, scene.xy[idx, sl]).mean(1) >= config.min_target_on_road
+    cand = np.nonzero(ok)[0]
     cand = cand[np.argsort(-disp[cand], kind="stable")]
     if config.max_targets_per_window:
         cand = cand[:config.max_targets_per_window]
@@ -241,6 +258,7 @@ class _MapData:
     drivable: BaseGeometry
     _flat: np.ndarray = field(init=False, repr=False)
     _owner: np.ndarray = field(init=False, repr=False)
+    raster: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)  # global origin, cells
 
     def __post_init__(self) -> None:
         pts = [p for p in self.lanes.points]
@@ -266,6 +284,31 @@ def _subgraph(g: LaneGraph, keep: Sequence[int]) -> LaneGraph:
                      neighbors=[[remap[j] for j in g.neighbors[i] if j in remap] for i in keep],
                      in_intersection=[g.in_intersection[i] for i in keep],
                      speed_limit=[g.speed_limit[i] for i in keep], keys=[g.keys[i] for i in keep])
+
+
+def _ensure_raster(map_data: _MapData, points: np.ndarray, config: WindowConfig) -> None:
+    """Rasterize the drivable area once for a log: every valid position ± ``map_radius``, on a grid
+    aligned to multiples of the resolution in the global frame (so windows crop it exactly)."""
+    res = config.raster_resolution
+    lo = np.floor((points.min(0) - config.map_radius - res) / res) * res
+    hi = points.max(0) + config.map_radius + res
+    (ox, oy), shape = raster_window((lo[0], lo[1], hi[0], hi[1]), res)
+    map_data.raster = (np.array([ox, oy]), rasterize(map_data.drivable, (ox, oy), res, shape))
+
+
+def _crop_raster(map_data: _MapData, lo: np.ndarray, hi: np.ndarray, offset: np.ndarray, res: float):
+    """The cells of the log raster covering ``[lo, hi]`` (global): local origin, packed bits, (H, W)."""
+    origin, cells = map_data.raster
+    c0 = np.floor((lo - origin) / res + 1e-9).astype(int)
+    c1 = np.ceil((hi - origin) / res - 1e-9).astype(int)
+    w, h = max(int(c1[0] - c0[0]), 1), max(int(c1[1] - c0[1]), 1)
+    out = np.zeros((h, w), dtype=bool)
+    rows = slice(max(c0[1], 0), min(c0[1] + h, cells.shape[0]))
+    cols = slice(max(c0[0], 0), min(c0[0] + w, cells.shape[1]))
+    if rows.stop > rows.start and cols.stop > cols.start:
+        out[rows.start - c0[1]:rows.stop - c0[1], cols.start - c0[0]:cols.stop - c0[0]] = cells[rows, cols]
+    local = origin + c0 * res - offset
+    return (float(local[0]), float(local[1])), pack_bits(out), (h, w)
 
 
 def _rings(area: BaseGeometry) -> list[tuple[np.ndarray, bool]]:
@@ -325,8 +368,7 @@ def _cut(scene: _Scene, start: int, target: int, map_data: _MapData, config: Win
     for i, (r, _) in enumerate(rings):
         polys[i, :len(r)] = r
         poly_mask[i, :len(r)] = True
-    origin, shape = raster_window(tuple(np.concatenate([lo - offset, hi - offset])), config.raster_resolution)
-    bits = pack_bits(rasterize(area, origin, config.raster_resolution, shape))
+    origin, bits, shape = _crop_raster(map_data, lo, hi, offset, config.raster_resolution)
     return Scenario.create(
         dt=config.dt,
         meta=ScenarioMeta(source, scenario_id, map_name, (float(offset[0]), float(offset[1]))),
@@ -349,9 +391,10 @@ def _log_windows(scene: _Scene, map_data: _MapData, config: WindowConfig, summar
     if total < config.num_steps:
         summary.too_short.append(log_id)
         return []
+    _ensure_raster(map_data, scene.xy[scene.valid], config)
     out = []
     for start in range(0, total - config.num_steps + 1, config.stride_steps):
-        for tgt in _eligible_targets(scene, start, config):
+        for tgt in _eligible_targets(scene, start, config, map_data):
             out.append(_cut(scene, start, tgt, map_data, config, source=source,
                             scenario_id=f"{log_id}/{start * config.dt:.1f}s/{scene.ids[tgt]}", map_name=map_name))
     if not out:
@@ -486,11 +529,14 @@ def load_motion_forecasting(scenario_path: Path, map_path: Path, config: AV2Conf
     scene = _build_scene(tracks, grid, config.max_gap_s)
     ids = [str(sc.focal_track_id)] + (scored if config.scored_targets else [])
     summary.logs += 1
+    _ensure_raster(map_data, scene.xy[scene.valid], config)
     out = []
     for tid in ids:
         i = scene.ids.index(tid)
         if not scene.valid[i].all() or scene.kind[i] != int(AgentKind.VEHICLE):
             continue  # a scored pedestrian/cyclist, or a track ending before the window does
+        if config.min_target_on_road > 0 and _on_road(map_data, scene.xy[i]).mean() < config.min_target_on_road:
+            continue  # drives off the (cropped) map
         out.append(_cut(scene, 0, i, map_data, config, source="av2", scenario_id=f"{sc.scenario_id}/{tid}",
                         map_name=str(sc.city_name)))
     if not out:
@@ -643,7 +689,9 @@ def prepare_splits(args: argparse.Namespace):
 
     config = config_from_args(AV2Config, args)
     summary = PrepareSummary()
-    scenarios = load_av2(args.dir, config, summary)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the summary line below says the same
+        scenarios = load_av2(args.dir, config, summary)
     print(summary.report("av2"))
     return PreparedSplits(source="av2", splits={"all": scenarios}, eval_split="all",
                           config={**asdict(config), "dir": str(args.dir)})
