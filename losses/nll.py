@@ -216,6 +216,7 @@ class ClosedLoopNLL(nn.Module):
         flat = (-1, m, t)
         loc_f, scale_f = loc.reshape(*flat, 2), _clamp_scale(scale.reshape(*flat, 2), self.min_scale)
         gt_f, mask_f, logits_f = gt.reshape(-1, t, 2), mask.reshape(-1, t), logits.reshape(-1, m)
+        gt_f = torch.where(mask_f[..., None], gt_f, torch.zeros_like(gt_f))  # padding may hold anything
         best = best_mode(loc_f.detach(), gt_f, mask_f)  # [N'] int64
         idx = best[:, None, None, None].expand(-1, 1, t, 2)
         reg = laplace_nll(loc_f.gather(1, idx)[:, 0], scale_f.gather(1, idx)[:, 0], gt_f, mask_f)
