@@ -1,0 +1,208 @@
+"""The TorchRL shell over the simulation core: ``TargetReplayTorchEnv`` (B rollouts in lockstep).
+
+This module imports torchrl (which switches multiprocessing to ``spawn`` process-wide), so
+``rectify.envs`` exposes :class:`TargetReplayTorchEnv` lazily and ``import rectify`` never
+loads it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from rectify.envs import core
+from rectify.envs.gym_env import ACTION_BOUND, load_source, make_sim_config
+from rectify.envs.observation import ObservationConfig, observation_bounds
+from rectify.errors import ActionError, EpisodeFinishedError
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+LABELS = "labels"
+
+
+class TargetReplayTorchEnv(EnvBase):
+    """``B`` closed-loop log-replay rollouts stepped together, in torch on ``device``.
+
+    Same simulation, keyword arguments and reward as :class:`rectify.envs.gym_env.TargetReplayEnv`
+    (see its docstring for the observation layout), as a TorchRL ``EnvBase`` with
+    ``batch_size=[B]``. Nothing in the loop leaves torch: scenarios are batched once per reset and
+    moved to ``device``; observations, labels and flags stay on it.
+
+    TensorDict layout (per rollout; every entry has the leading ``[B]``):
+
+    - action (input, root): ``"trajectories"`` ``[M, T_pred, 2]`` float32 and ``"scores"``
+      ``[M]`` float32 — the contract's action, as ``torchrl.envs.GymEnv("TargetReplay-v0")``
+      lays it out, so one policy module drives both envs;
+    - observation: the 12 observation keys at the root (bool masks as ``Binary`` specs),
+      ``("labels", "gt_future")`` ``[T_pred, 2]``, ``("labels", "gt_mask")`` ``[T_pred]``,
+      ``("labels", "sample_index")`` ``[]`` int64 (the labels of the sample the observation
+      belongs to; after the last step zeros / False / ``S``), ``"scenario_index"`` ``[]`` int64,
+      ``"collision"``, ``"offroad"`` ``[1]`` bool (during the step just executed; False at reset)
+      and ``"displacement"`` ``[1]`` float32 (mean over the step, m), shaped like the reward;
+    - reward ``[1]`` float32: ``−displacement − collision_penalty · collision −
+      offroad_penalty · offroad``; done / terminated ``[1]`` bool after ``S`` steps.
+
+    All B rollouts start and end together (every rollout has ``S`` steps), so a reset always
+    resets the whole batch; a partial ``"_reset"`` mask raises ``ValueError`` unless the rollouts
+    it leaves out are done as well. ``reset`` draws the B scenarios from the env's
+    ``torch.Generator`` (seeded by ``set_seed``); a ``"scenario_index"`` ``[B]`` entry in the
+    reset input picks them instead. Bad actions raise :class:`rectify.errors.ActionError`
+    (wrong shape/dtype, NaN/inf), ``step`` after the end :class:`EpisodeFinishedError`.
+
+    Args:
+        batch_size: ``[B]`` (an int is accepted).
+        data, split, h_step, h_pred, num_modes, mode_selection, detach, observation,
+        collision_penalty, offroad_penalty, scenarios: as for ``TargetReplayEnv``.
+        device: where the simulation runs and the TensorDicts live.
+        seed: initial seed of the scenario generator (``set_seed`` changes it).
+    """
+
+    def __init__(self, batch_size: int | Sequence[int] = (1,), data: str | Path = "synthetic",
+                 split: str | None = None, *, h_step: float = 2.0, h_pred: float = 6.0, num_modes: int = 5,
+                 mode_selection: str | int = "most_likely", detach: bool = True,
+                 observation: ObservationConfig | Mapping | None = None, collision_penalty: float = 10.0,
+                 offroad_penalty: float = 0.0, scenarios: Any = None, device: str | torch.device = "cpu",
+                 seed: int = 0) -> None:
+        bs = [batch_size] if isinstance(batch_size, int) else list(batch_size)
+        if len(bs) != 1 or not isinstance(bs[0], int) or bs[0] < 1:
+            raise ValueError(f"batch_size must be [B] with B >= 1, got {batch_size!r}")
+        if not isinstance(num_modes, int) or isinstance(num_modes, bool) or num_modes < 1:
+            raise ValueError(f"num_modes must be an int >= 1, got {num_modes!r}")
+        if isinstance(mode_selection, int) and not isinstance(mode_selection, bool) and mode_selection >= num_modes:
+            raise ValueError(f"mode_selection={mode_selection} is not a slot of num_modes={num_modes}")
+        for name, v in (("collision_penalty", collision_penalty), ("offroad_penalty", offroad_penalty)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number, got {v!r}")
+        super().__init__(device=torch.device(device), batch_size=torch.Size(bs))
+        self.config = make_sim_config(h_step, h_pred, mode_selection, detach, observation)
+        self.scenarios = load_source(data, split, scenarios)
+        self.horizons = self.config.horizons(self.scenarios.dt)
+        self.num_modes = num_modes
+        self.collision_penalty = float(collision_penalty)
+        self.offroad_penalty = float(offroad_penalty)
+        self._generator = torch.Generator().manual_seed(int(seed))
+        self._sim: core.SimState | None = None
+        self._labels: dict[str, torch.Tensor] | None = None
+        self._make_specs()
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        bsz = self.batch_size
+        dev = self.device
+        hz = self.horizons
+        obs = {}
+        for key, (shape, dtype, low, high) in observation_bounds(self.config.observation, self.scenarios.dt).items():
+            full = (*bsz, *shape)
+            if dtype == torch.bool:
+                obs[key] = Binary(n=shape[-1], shape=full, device=dev, dtype=torch.bool)
+            else:
+                obs[key] = Bounded(low=float(low), high=float(high), shape=full, device=dev, dtype=torch.float32)
+        obs[LABELS] = Composite(
+            gt_future=Unbounded(shape=(*bsz, hz.pred_steps, 2), device=dev, dtype=torch.float32),
+            gt_mask=Binary(n=hz.pred_steps, shape=(*bsz, hz.pred_steps), device=dev, dtype=torch.bool),
+            sample_index=Bounded(low=0, high=hz.num_samples, shape=bsz, device=dev, dtype=torch.int64),
+            shape=bsz, device=dev)
+        obs["scenario_index"] = Bounded(low=0, high=len(self.scenarios) - 1, shape=bsz, device=dev, dtype=torch.int64)
+        obs["collision"] = Binary(n=1, shape=(*bsz, 1), device=dev, dtype=torch.bool)
+        obs["offroad"] = Binary(n=1, shape=(*bsz, 1), device=dev, dtype=torch.bool)
+        obs["displacement"] = Unbounded(shape=(*bsz, 1), device=dev, dtype=torch.float32)
+        self.observation_spec = Composite(obs, shape=bsz, device=dev)
+        m, t = self.num_modes, hz.pred_steps
+        self.action_spec = Composite(
+            trajectories=Bounded(low=-ACTION_BOUND, high=ACTION_BOUND, shape=(*bsz, m, t, 2), device=dev,
+                                 dtype=torch.float32),
+            scores=Bounded(low=0.0, high=1.0, shape=(*bsz, m), device=dev, dtype=torch.float32),
+            shape=bsz, device=dev)
+        self.reward_spec = Unbounded(shape=(*bsz, 1), device=dev, dtype=torch.float32)
+        self.done_spec = Composite(
+            done=Binary(n=1, shape=(*bsz, 1), device=dev, dtype=torch.bool),
+            terminated=Binary(n=1, shape=(*bsz, 1), device=dev, dtype=torch.bool),
+            shape=bsz, device=dev)
+
+    # ------------------------------------------------------------------ EnvBase hooks
+    def _set_seed(self, seed: int | None) -> None:
+        self._generator = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        bsz = self.batch_size[0]
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(bsz)
+            if not bool(mask.all()) and self._sim is not None and not core.is_done(self._sim, self.config):
+                raise ValueError("TargetReplayTorchEnv resets all B rollouts together (they share S steps); "
+                                 "a partial '_reset' while some rollouts are running is not supported")
+        if tensordict is not None and "scenario_index" in tensordict.keys():
+            index = tensordict.get("scenario_index").reshape(bsz).to("cpu", torch.int64)
+            if bool((index < 0).any()) or bool((index >= len(self.scenarios)).any()):
+                raise ValueError(f"scenario_index must lie in [0, {len(self.scenarios)}), got {index.tolist()}")
+        else:
+            index = torch.randint(len(self.scenarios), (bsz,), generator=self._generator)
+        scenario = self.scenarios.batch(index.tolist()).to(self.device)
+        self._sim = core.reset(scenario, self.config)
+        self._scenario_index = index.to(self.device)
+        zeros = torch.zeros(bsz, 1, dtype=torch.bool, device=self.device)
+        out = self._observation()
+        out.update({"collision": zeros, "offroad": zeros.clone(),
+                    "displacement": torch.zeros(bsz, 1, device=self.device),
+                    "done": zeros.clone(), "terminated": zeros.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        sim = self._sim
+        if sim is None:
+            raise EpisodeFinishedError("step() before reset(): call reset() first")
+        if core.is_done(sim, self.config):
+            raise EpisodeFinishedError(f"the rollouts terminated after {self.horizons.num_samples} steps; call reset()")
+        traj, scores = self._check_action(tensordict)
+        new_sim, result = core.execute_prediction(sim, traj, scores, self.config, labels=self._labels)
+        self._sim = new_sim
+        collision = result.collision.any(-1, keepdim=True)
+        offroad = result.offroad.any(-1, keepdim=True)
+        displacement = result.displacement.mean(-1, keepdim=True).to(torch.float32)
+        reward = (-displacement - self.collision_penalty * collision.to(torch.float32)
+                  - self.offroad_penalty * offroad.to(torch.float32))
+        done = torch.full_like(collision, core.is_done(new_sim, self.config))
+        out = self._observation()
+        out.update({"collision": collision, "offroad": offroad, "displacement": displacement,
+                    "reward": reward, "done": done, "terminated": done.clone()})
+        return out
+
+    # ------------------------------------------------------------------ helpers
+    def _observation(self) -> TensorDictBase:
+        sim = self._sim
+        bsz, hz, dev = self.batch_size[0], self.horizons, self.device
+        obs, _ = core.observe(sim, self.config)
+        if core.is_done(sim, self.config):
+            self._labels = None
+            lab = {"gt_future": torch.zeros(bsz, hz.pred_steps, 2, device=dev),
+                   "gt_mask": torch.zeros(bsz, hz.pred_steps, dtype=torch.bool, device=dev),
+                   "sample_index": torch.full((bsz,), hz.num_samples, dtype=torch.int64, device=dev)}
+        else:
+            self._labels = core.labels(sim, self.config)
+            lab = dict(self._labels)
+        # detach=False keeps obs/labels in the graph of earlier actions; TensorDict carries them.
+        obs = {k: obs[k] for k in self.observation_spec.keys() if isinstance(k, str) and k in obs}
+        return TensorDict({**obs, LABELS: TensorDict(lab, batch_size=[bsz], device=dev),
+                           "scenario_index": self._scenario_index}, batch_size=[bsz], device=dev)
+
+    def _check_action(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        keys = tensordict.keys()
+        missing = [k for k in ("trajectories", "scores") if k not in keys]
+        if missing:
+            raise ActionError(f"the input TensorDict lacks the action keys {missing} (at its root)")
+        traj, scores = tensordict.get("trajectories"), tensordict.get("scores")
+        expected = {"trajectories": self.action_spec["trajectories"].shape, "scores": self.action_spec["scores"].shape}
+        for key, value in (("trajectories", traj), ("scores", scores)):
+            if not value.dtype.is_floating_point:
+                raise ActionError(f"action {key!r} must be floating point (float32), got {value.dtype}")
+            if value.shape != expected[key]:
+                raise ActionError(f"action {key!r} must have shape {list(expected[key])}, got {list(value.shape)}")
+        if not bool(torch.isfinite(traj).all()) or not bool(torch.isfinite(scores).all()):
+            raise ActionError("the action holds NaN or inf; the state was not changed")
+        return traj.to(self.device, torch.float32), scores.to(self.device, torch.float32)
+
+
+__all__ = ["LABELS", "TargetReplayTorchEnv"]
