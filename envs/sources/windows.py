@@ -144,6 +144,8 @@ def parse_kind(name: str) -> AgentKind:
     Unknown types are STATIC (never targets, not counted as collisions by default).
     """
     n = name.lower()
+    if n.startswith(("movable_object", "static_object", "traffic_cone", "traffic_barrier", "static")):
+        return AgentKind.STATIC
     if any(k in n for k in ("bicycle", "motorcycle", "cyclist", "motorcyclist")):
         return AgentKind.CYCLIST
     if n.startswith(("vehicle", "car", "bus", "truck", "trailer", "construction_vehicle", "school_bus",
