@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -30,7 +31,14 @@ def cache_dir() -> Path:
     return Path(os.environ.get("RECTIFY_CACHE") or Path.home() / ".cache" / "rectify").expanduser()
 
 
-def synthetic_default_prepared(splits: dict[str, int] | None = None, config=None):
+def _workers() -> int:
+    try:
+        return max(1, min(4, len(os.sched_getaffinity(0))))
+    except AttributeError:  # not on Linux
+        return max(1, min(4, os.cpu_count() or 1))
+
+
+def synthetic_default_prepared(splits: dict[str, int] | None = None, config=None, *, workers: int = 1):
     """The default synthetic dataset as :class:`PreparedSplits` (lazy generators).
 
     Split ``k`` holds generator indices following those of the splits before it, so the splits
@@ -45,33 +53,41 @@ def synthetic_default_prepared(splits: dict[str, int] | None = None, config=None
     config = SyntheticConfig() if config is None else config
     gens, start = {}, 0
     for name, num in splits.items():
-        gens[name] = generate(config, num, start=start)
+        gens[name] = generate(config, num, start=start, workers=workers)
         start += num
     cfg = {"generator": dataclasses.asdict(config), "splits": splits}
     return PreparedSplits("synthetic", gens, "test" if "test" in splits else next(iter(splits)),
                           json.loads(json.dumps(cfg)))
 
 
-def synthetic_default_dataset(*, progress: bool = False) -> Path:
+def synthetic_default_dataset(*, progress: bool | None = None) -> Path:
     """Path of the default synthetic dataset, generating and caching it on first use.
 
-    The cache folder is named after the schema version and a hash of the generator config and
-    split sizes, so a change of either makes a fresh dataset instead of reusing a stale one.
+    The cache folder is named after the schema version and a hash of the generator config, the
+    split sizes and the generator's source code, so a change of any of them makes a fresh
+    dataset instead of reusing a stale one. ``progress=None`` shows a bar when stderr is a
+    terminal.
     """
     import dataclasses
 
     from rectify.envs.scenario import SCHEMA_VERSION
+    from rectify.envs.sources import synthetic
     from rectify.envs.sources.storage import MANIFEST, write_dataset
     from rectify.envs.sources.synthetic import SyntheticConfig
     from rectify.errors import DatasetError
 
     key = json.dumps({"generator": dataclasses.asdict(SyntheticConfig()), "splits": SYNTHETIC_DEFAULT_SPLITS},
                      sort_keys=True, default=str)
-    digest = hashlib.sha256(key.encode()).hexdigest()[:12]
+    h = hashlib.sha256(key.encode())
+    for src in sorted(Path(synthetic.__file__).parent.glob("*.py")):
+        h.update(src.read_bytes())
+    digest = h.hexdigest()[:12]
     path = cache_dir() / f"synthetic-v{SCHEMA_VERSION}-{digest}"
     if not (path / MANIFEST).is_file():
         try:
-            write_dataset(path, synthetic_default_prepared(), progress=progress)
+            if progress is None:
+                progress = sys.stderr.isatty()
+            write_dataset(path, synthetic_default_prepared(workers=_workers()), progress=progress)
         except DatasetError:
             if not (path / MANIFEST).is_file():  # not just another process finishing first
                 raise
