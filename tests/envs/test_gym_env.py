@@ -257,3 +257,23 @@ def test_record_video_writes_an_episode(scenarios, tmp_path):
         _, _, terminated, _, info = env.step(_log_action(env.unwrapped, info))
     env.close()
     assert list(tmp_path.glob("*.mp4"))
+
+
+def test_data_can_be_a_prepared_folder(tmp_path):
+    from rectify.envs.sources.storage import PreparedSplits, write_dataset
+
+    scen = _scenarios(2)
+    path = write_dataset(tmp_path / "ds", PreparedSplits("factory", {"train": scen[:1], "test": scen}, "test"),
+                         progress=False)
+    env = gym.make("TargetReplay-v0", data=str(path))  # split=None: the manifest's eval split
+    assert len(env.unwrapped.scenarios) == 2
+    _, info = env.reset(seed=0)
+    obs, reward, *_ = env.step(_log_action(env.unwrapped, info))
+    assert env.observation_space.contains(obs) and abs(reward) < 1e-3
+    assert len(TargetReplayEnv(data=path, split="train").scenarios) == 1
+    envs = gym.make_vec("TargetReplay-v0", num_envs=2, vectorization_mode="async", data=str(path))
+    try:
+        obs, info = envs.reset(seed=0)
+        assert obs["lanes"].shape[0] == 2 and info["sample_index"].tolist() == [0, 0]
+    finally:
+        envs.close()
