@@ -63,7 +63,26 @@ def rollout(scenario: Scenario, config: core.SimConfig, predictor=None):
     return states, results
 
 
-def assert_reproduces_log(scenario: Scenario, h_step: float, mode_selection="ground_truth") -> None:
+def _angle_error(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    err = (a - b).remainder(2 * math.pi)
+    return torch.minimum(err, 2 * math.pi - err)
+
+
+def _heading_rule(xy: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
+    """The core's documented heading rule applied to a whole track ``[B, T, 2]`` (no holding)."""
+    central = torch.zeros_like(xy)
+    central[:, 1:-1] = xy[:, 2:] - xy[:, :-2]
+    one_sided = torch.zeros_like(xy)
+    one_sided[:, 2:] = 3 * xy[:, 2:] - 4 * xy[:, 1:-1] + xy[:, :-2]
+    steps = torch.arange(xy.shape[1])[None]
+    d = torch.where((steps < end[:, None])[..., None], central, one_sided)
+    return torch.atan2(d[..., 1], d[..., 0])
+
+
+def assert_reproduces_log(scenario: Scenario, h_step: float, mode_selection="ground_truth",
+                          heading_tol: float = 1e-2) -> None:
+    """Positions within 1e-3 m, headings within ``heading_tol`` of the log (where moving), no
+    collision, no off-road, at every executed step; headings always follow the documented rule."""
     cfg = core.SimConfig(h_step=h_step, mode_selection=mode_selection)
     states, results = rollout(scenario, cfg)
     sc = states[0].scenario
@@ -72,14 +91,15 @@ def assert_reproduces_log(scenario: Scenario, h_step: float, mode_selection="gro
     log_xy, log_yaw = sc.target_track()
     bsz = len(sc)
     speed = sc.vel[torch.arange(bsz), sc.target].norm(dim=-1)  # [B, T]
+    rule = _heading_rule(log_xy.double(), sc.current + hz.pred_steps).float()
     for res in results:
         assert res.displacement.max() < 1e-3, (h_step, res.displacement.max())
         torch.testing.assert_close(res.executed_xy, log_xy.gather(1, res.time_index[..., None].expand(-1, -1, 2)),
                                    atol=1e-3, rtol=0)
-        err = (res.executed_yaw - log_yaw.gather(1, res.time_index)).remainder(2 * math.pi)
-        err = torch.minimum(err, 2 * math.pi - err)
         moving = speed.gather(1, res.time_index) > cfg.speed_threshold
-        assert (err[moving] < 1e-2).all(), (h_step, err.max())
+        err = _angle_error(res.executed_yaw, log_yaw.gather(1, res.time_index))
+        assert (err[moving] < heading_tol).all(), (h_step, err[moving].max())
+        assert (_angle_error(res.executed_yaw, rule.gather(1, res.time_index))[moving] < 1e-3).all()
         assert not res.collision.any() and not res.offroad.any()
     final = states[-1]
     assert (final.time_index == sc.current + hz.pred_steps).all()
@@ -104,16 +124,22 @@ def test_log_replay_standing_target_holds_heading():
 
 
 def test_log_replay_reproduces_synthetic_logs():
+    """Synthetic logs: positions exact, no collision / off-road, headings follow the rule.
+
+    The generator's yaw is the instantaneous path tangent at 10 Hz; headings inferred from 2 Hz
+    waypoints cannot resolve curvature changes within a step (central differences: p99 ≈ 0.03
+    rad, max ≈ 0.07 rad over 64 scenarios), so against the logged yaw the bound here is 0.1 rad;
+    the 1e-2 rad bound is checked on the analytic straight and curved logs above.
+    """
     synth = pytest.importorskip("rectify.envs.sources.synthetic")
     if not hasattr(synth, "generate_scenario") or not hasattr(synth, "SyntheticConfig"):
         pytest.skip("rectify.envs.sources.synthetic has no generate_scenario yet")
     cfg = synth.SyntheticConfig()
-    scenarios = [synth.generate_scenario(cfg, i) for i in range(4)]
-    batch = Scenario.stack(scenarios)
+    batch = Scenario.stack([synth.generate_scenario(cfg, i) for i in range(6)])
+    if batch.current.max() + round(6.0 / batch.dt) >= batch.num_steps:
+        pytest.skip("synthetic logs shorter than current + T_pred")
     for h in H_STEPS:
-        if batch.current.max() + round(6.0 / batch.dt) >= batch.num_steps:
-            pytest.skip("synthetic logs shorter than current + T_pred")
-        assert_reproduces_log(batch, h)
+        assert_reproduces_log(batch, h, heading_tol=0.1)
 
 
 def test_labels_hand_computed_and_mask_lengths():
