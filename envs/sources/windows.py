@@ -452,8 +452,12 @@ def _direction(p: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------- drivable area
 def lanes_union(polygons: Sequence[np.ndarray] = (), centerlines: Sequence[np.ndarray] = (),
-                half_width: float = 1.75) -> sg.base.BaseGeometry:
-    """Union of lane polygons (``[N, 2]`` rings); centerlines without polygons are buffered."""
+                half_width: float = 1.75, close_m: float = 0.5) -> sg.base.BaseGeometry:
+    """Union of lane polygons (``[N, 2]`` rings); centerlines without polygons are buffered.
+
+    Crude lane polygons (ScenarioNet's nuScenes conversion) leave slivers between adjacent lanes;
+    a morphological closing (grow then shrink by ``close_m``) fills gaps narrower than
+    ``2 · close_m`` without moving the outer road boundary."""
     geoms = []
     for ring in polygons:
         ring = np.asarray(ring, dtype=np.float64)[:, :2]
@@ -468,7 +472,10 @@ def lanes_union(polygons: Sequence[np.ndarray] = (), centerlines: Sequence[np.nd
             geoms.append(sg.LineString(line).buffer(half_width, cap_style="flat"))
     if not geoms:
         return sg.Polygon()
-    return _polygonal(shapely.union_all(geoms))
+    union = _polygonal(shapely.union_all(geoms))
+    if close_m > 0:
+        union = _polygonal(union.buffer(close_m, join_style="mitre").buffer(-close_m, join_style="mitre"))
+    return union
 
 
 def area_from_edges(edges: Sequence[np.ndarray], lane_points: np.ndarray,
@@ -519,8 +526,12 @@ def scanline_rasterize(rings: Sequence[np.ndarray], origin: tuple[float, float],
 
 
 def drivable_from_geometry(area: sg.base.BaseGeometry, bounds: tuple[float, float, float, float],
-                           offset: np.ndarray, resolution: float = DEFAULT_RESOLUTION) -> dict[str, np.ndarray]:
+                           offset: np.ndarray, resolution: float = DEFAULT_RESOLUTION,
+                           simplify_m: float = 0.05) -> dict[str, np.ndarray]:
     """Clip ``area`` (global frame) to ``bounds`` and give the Scenario's drivable fields, local frame.
+
+    Rings are simplified to within ``simplify_m`` metres (far below the raster cell) so the
+    padded ``[G, V, 2]`` polygon tensors stay small.
 
     Returns ``drivable_polygons [G, V, 2]``, ``drivable_polygons_mask [G, V]``,
     ``drivable_polygons_hole [G]``, ``drivable_bits [H, Wb]``, ``raster_origin [2]``,
@@ -529,6 +540,8 @@ def drivable_from_geometry(area: sg.base.BaseGeometry, bounds: tuple[float, floa
     offset = np.asarray(offset, dtype=np.float64)
     clipped = _polygonal(area.intersection(sg.box(*bounds))) if not area.is_empty else sg.Polygon()
     local = shapely.affinity.translate(clipped, -offset[0], -offset[1]) if not clipped.is_empty else clipped
+    if simplify_m > 0 and not local.is_empty:
+        local = _polygonal(local.simplify(simplify_m, preserve_topology=True))
     rings, holes = [], []
     for poly in getattr(local, "geoms", [local]):
         if poly.is_empty:
