@@ -13,7 +13,7 @@ centres stay on the drivable area, |acceleration| <= 8 m/s².
 
 from __future__ import annotations
 
-import math
+import functools
 import multiprocessing as mp
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -58,12 +58,12 @@ class SyntheticConfig:
     future_s: float = 6.0
     density: float = 1.0
     speed_spread: float = 1.0
-    family_weights: tuple[float, ...] = (0.2, 0.15, 0.3, 0.2, 0.15)
-    manoeuvre_weights: tuple[float, ...] = (0.35, 0.25, 0.15, 0.25)
+    family_weights: tuple[float, ...] = (0.15, 0.12, 0.35, 0.23, 0.15)
+    manoeuvre_weights: tuple[float, ...] = (0.45, 0.25, 0.1, 0.2)
     parking_prob: float = 0.5
     parked_density: float = 1.0
     stopped_prob: float = 0.35
-    warmup_s: float = 4.0
+    warmup_s: float = 3.0
     raster_margin: float = 50.0
     raster_resolution: float = DEFAULT_RESOLUTION
     agent_radius: float = 80.0
@@ -169,8 +169,10 @@ def fill_rings(rings: list[np.ndarray], origin: tuple[float, float], resolution:
     t = (yc - y0[e]) / (y1[e] - y0[e])
     xc = p0[e, 0] + t * (p1[e, 0] - p0[e, 0])
     cols = np.clip(np.ceil((xc - ox) / resolution - 0.5), 0, w).astype(np.int64)
-    toggles = np.bincount(rows * (w + 1) + cols, minlength=h * (w + 1)).reshape(h, w + 1)
-    return (np.cumsum(toggles[:, :w], axis=1) & 1).astype(bool)
+    toggles = np.zeros((h, w + 1), dtype=np.uint8)
+    np.add.at(toggles, (rows, cols), 1)
+    # Only the parity matters, so a wrapping uint8 running sum is exact.
+    return (np.cumsum(toggles[:, :w], axis=1, dtype=np.uint8) & 1).view(bool)
 
 
 def _rings(area) -> tuple[list[np.ndarray], list[bool]]:
@@ -188,52 +190,106 @@ def _rings(area) -> tuple[list[np.ndarray], list[bool]]:
 
 
 # ---------------------------------------------------------------------------------- target
-def _choose_target(log, m, rng, cfg):
+def _target_classes(log, m, cfg):
+    """Candidate targets of a logged window and which manoeuvres each performs."""
     cur, t_n = cfg.current, cfg.num_steps
     valid = log.valid
-    full = valid.all(0) & ~log.frozen
-    cand = np.nonzero(full)[0]
+    cand = np.nonzero(valid.all(0) & ~log.frozen)[0]
     if not len(cand):
-        return None, "none"
+        return cand, {}
     fut = slice(cur + 1, t_n)
     d = np.linalg.norm(log.xy[fut][:, cand, None] - log.xy[fut][:, None], axis=-1)  # [Tf, K, C]
     d = np.where(valid[fut][:, None], d, np.inf)
     d[:, np.arange(len(cand)), cand] = np.inf
     cand = cand[(d < INTERACTION_RADIUS).any((0, 2))]
     if not len(cand):
-        return None, "none"
+        return cand, {}
     mv = log.lane[:, cand]
     movement = np.array([la.movement for la in m.lanes])
     on_turn = np.isin(movement[np.maximum(mv, 0)], (LEFT, RIGHT)) & (mv >= 0)
     dyaw = np.abs((log.yaw[-1, cand] - log.yaw[0, cand] + np.pi) % (2 * np.pi) - np.pi)
-    turn = on_turn.any(0) & (dyaw > 0.6)
-    lc = log.lane_changes[cand] > 0
     sp = log.speed[:, cand]
     acc = np.diff(sp, axis=0) / cfg.dt
-    stop = (sp.min(0) < 0.5) | (acc.min(0) < -3.0)
-    classes = {"turn": turn, "lane_change": lc, "stop": stop, "any": np.ones(len(cand), bool)}
+    return cand, {
+        "turn": on_turn.any(0) & (dyaw > 0.6),
+        "lane_change": log.lane_changes[:, cand].any(0),
+        "stop": (sp.min(0) < 0.5) | (acc.min(0) < -3.0),
+        "any": np.ones(len(cand), bool),
+    }
+
+
+def _choose_targets(log, m, cfg, indices) -> list[tuple[int, str] | None]:
+    """Distinct targets for the scenario ``indices`` sharing one logged window (in order).
+
+    Scenario ``i`` draws its requested manoeuvre and its pick with ``default_rng([seed, i, 1])``;
+    ``None`` where no unused candidate is left.
+    """
+    cand, classes = _target_classes(log, m, cfg)
+    used = np.zeros(len(cand), bool)
     w = np.array(cfg.manoeuvre_weights)
-    want = MANOEUVRES[int(rng.choice(len(MANOEUVRES), p=w / w.sum()))]
-    pool = np.nonzero(classes[want])[0]
-    if not len(pool):
-        want, pool = "any", np.arange(len(cand))
-    return int(cand[int(rng.choice(pool))]), want
+    out: list[tuple[int, str] | None] = []
+    for index in indices:
+        if not len(cand) or used.all():
+            out.append(None)
+            continue
+        rng = np.random.default_rng([cfg.seed, index, 1])
+        want = MANOEUVRES[int(rng.choice(len(MANOEUVRES), p=w / w.sum()))]
+        pool = np.nonzero(classes[want] & ~used)[0]
+        if not len(pool):
+            want, pool = "any", np.nonzero(~used)[0]
+        k = int(rng.choice(pool))
+        used[k] = True
+        out.append((int(cand[k]), want))
+    return out
 
 
 # ---------------------------------------------------------------------------------- scenario
-def _generate_arrays(cfg: SyntheticConfig, index: int) -> tuple[dict, ScenarioMeta, dict]:
-    rng = np.random.default_rng([cfg.seed, index])
+# Scenarios come in groups of GROUP_SIZE that share one simulated scene (like the several target
+# instances of one nuScenes scene): member k logs window k % NUM_WINDOWS, the windows starting
+# WINDOW_SHIFT_S apart after the warm-up; targets are distinct within a window. This amortises the map and
+# the traffic simulation. Splits must therefore be group-aligned (see prepare.py).
+GROUP_SIZE = 12
+NUM_WINDOWS = 3
+WINDOW_SHIFT_S = 3.0
+
+
+def _family(cfg, rng) -> str:
     w = np.array(cfg.family_weights)
+    return MAP_FAMILIES[int(rng.choice(len(MAP_FAMILIES), p=w / w.sum()))]
+
+
+@functools.lru_cache(maxsize=2)
+def _group(cfg: SyntheticConfig, group: int):
+    """The shared scene of a group: map, log (both windows), and the members' targets."""
+    rng = np.random.default_rng([cfg.seed, group, 0])
+    shift = steps_in(WINDOW_SHIFT_S, cfg.dt)
+    m = build_map(_family(cfg, rng), rng, cfg)
+    log = simulate(m, rng, cfg, warmup_s=cfg.warmup_s, dt=cfg.dt,
+                   num_steps=cfg.num_steps + (NUM_WINDOWS - 1) * shift)
+    windows, targets = [], {}
+    for w in range(NUM_WINDOWS):
+        wlog = log.window(w * shift, cfg.num_steps)
+        windows.append(wlog)
+        members = [group * GROUP_SIZE + k for k in range(w, GROUP_SIZE, NUM_WINDOWS)]
+        for index, choice in zip(members, _choose_targets(wlog, m, cfg, members)):
+            targets[index] = (w, choice)
+    return m, windows, targets
+
+
+def _generate_arrays(cfg: SyntheticConfig, index: int) -> tuple[dict, ScenarioMeta, dict]:
+    m, windows, targets = _group(cfg, index // GROUP_SIZE)
+    w, choice = targets[index]
+    if choice is not None:
+        return _pack(cfg, index, m, windows[w], choice[0], choice[1])
+    # Not enough distinct targets in the shared scene: a scene of this scenario's own.
+    rng = np.random.default_rng([cfg.seed, index, 2])
     for _attempt in range(10):
-        family = MAP_FAMILIES[int(rng.choice(len(MAP_FAMILIES), p=w / w.sum()))]
-        m = build_map(family, rng, cfg)
+        m = build_map(_family(cfg, rng), rng, cfg)
         log = simulate(m, rng, cfg, warmup_s=cfg.warmup_s, dt=cfg.dt, num_steps=cfg.num_steps)
-        target, wanted = _choose_target(log, m, rng, cfg)
-        if target is not None:
-            break
-    else:
-        raise RuntimeError(f"synthetic scenario {cfg.seed}-{index}: no suitable target in 10 attempts")
-    return _pack(cfg, index, m, log, target, wanted)
+        choice = _choose_targets(log, m, cfg, [index])[0]
+        if choice is not None:
+            return _pack(cfg, index, m, log, choice[0], choice[1])
+    raise RuntimeError(f"synthetic scenario {cfg.seed}-{index}: no suitable target in 10 attempts")
 
 
 def _pack(cfg, index, m, log, target, wanted):
@@ -326,41 +382,49 @@ def generate_scenario_info(config: SyntheticConfig, index: int) -> tuple[Scenari
     return Scenario.create(dt=config.dt, meta=meta, **arrays), info
 
 
-def _worker(job: tuple[SyntheticConfig, int]):
-    cfg, index = job
-    return _generate_arrays(cfg, index)
+def _worker(job: tuple[SyntheticConfig, list[int]]):
+    cfg, indices = job
+    return [_generate_arrays(cfg, i) for i in indices]
 
 
 def generate(config: SyntheticConfig, num: int, *, start: int = 0, workers: int = 1,
              progress: bool = False) -> Iterator[Scenario]:
     """Scenarios ``start … start + num - 1`` in order; ``workers > 1`` uses a process pool.
 
-    Workers are forked where the platform allows (fast start, no re-import; the work is numpy
-    only), spawned elsewhere. Results do not depend on ``workers``.
+    Work is handed out one scene group at a time (see ``GROUP_SIZE``). Workers are forked where
+    the platform allows (fast start; the work is numpy only, no torch threads involved), spawned
+    elsewhere. Results do not depend on ``workers``.
     """
     if num < 0 or workers < 1:
         raise ValueError(f"generate: num must be >= 0 and workers >= 1, got num={num}, workers={workers}")
-    indices = range(start, start + num)
+    jobs: list[tuple[SyntheticConfig, list[int]]] = []
+    for i in range(start, start + num):
+        if not jobs or i // GROUP_SIZE != jobs[-1][1][-1] // GROUP_SIZE:
+            jobs.append((config, []))
+        jobs[-1][1].append(i)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=num, desc="synthetic", unit="scn")
     try:
-        if workers == 1 or num < 4:
-            for i in indices:
-                yield generate_scenario(config, i)
-                if bar is not None:
-                    bar.update(1)
-            return
-        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-        ctx = mp.get_context(method)
-        chunk = max(1, min(16, math.ceil(num / (workers * 8))))
-        with ctx.Pool(workers) as pool:
-            for arrays, meta, _ in pool.imap(_worker, ((config, i) for i in indices), chunksize=chunk):
-                yield Scenario.create(dt=config.dt, meta=meta, **arrays)
-                if bar is not None:
-                    bar.update(1)
+        if workers == 1 or len(jobs) < 2:
+            results = map(_worker, jobs)
+            pool = None
+        else:
+            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+            pool = mp.get_context(method).Pool(workers)
+            results = pool.imap(_worker, jobs, chunksize=max(1, min(8, len(jobs) // (workers * 8))))
+        try:
+            for batch in results:
+                for arrays, meta, _ in batch:
+                    yield Scenario.create(dt=config.dt, meta=meta, **arrays)
+                    if bar is not None:
+                        bar.update(1)
+        finally:
+            if pool is not None:
+                pool.terminate()
+                pool.join()
     finally:
         if bar is not None:
             bar.close()

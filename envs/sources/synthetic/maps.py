@@ -387,7 +387,7 @@ def _finish(b: _Builder, family: str, rotation: float) -> SimMap:
         parked[:, :2] = parked[:, :2] @ rot
         parked[:, 2] += rotation
     lines = [shapely.simplify(shapely.linestrings(la.pts), 0.02) for la in lanes]
-    corridors = shapely.buffer(np.array(lines, dtype=object), width / 2 + 0.08, cap_style="flat")
+    corridors = shapely.buffer(np.array(lines, dtype=object), width / 2 + 0.08, cap_style="square")
     extra = [_rotate_geom(g, rotation) for g in b.extra_area]
     area = shapely.union_all(list(corridors) + extra)
     return SimMap(family, lanes, pts, heading, start, count, spacing, length, width, speed, curve_speed,

@@ -45,7 +45,7 @@ class Log:
         xy: [T, C, 2] metres (map frame). yaw: [T, C] rad. speed: [T, C] m/s.
         valid: [T, C] bool. lane: [T, C] int64 simulation lane (-1 when invalid).
         size: [C, 2] length, width. frozen: [C] bool broken-down vehicles.
-        lane_changes: [C] int64 lane changes started inside the logged window.
+        lane_changes: [T, C] bool a lane change started in ``(t - 1, t]`` (False at t = 0).
     """
 
     xy: np.ndarray
@@ -56,6 +56,14 @@ class Log:
     size: np.ndarray
     frozen: np.ndarray
     lane_changes: np.ndarray
+
+    def window(self, start: int, num: int) -> Log:
+        """The ``num`` logged steps from ``start``."""
+        sl = slice(start, start + num)
+        lc = self.lane_changes[sl].copy()
+        lc[0] = False
+        return Log(self.xy[sl], self.yaw[sl], self.speed[sl], self.valid[sl], self.lane[sl], self.size,
+                   self.frozen, lc)
 
 
 class Traffic:
@@ -69,6 +77,12 @@ class Traffic:
         self.exit = np.array([la.exit for la in m.lanes], dtype=bool)
         self.stop_sign = np.array([la.stop_sign for la in m.lanes], dtype=bool)
         self.movement = np.array([la.movement for la in m.lanes], dtype=np.int64)
+        self.ending = np.array([la.left is not None and la.right is None and not la.exit and not la.succ
+                                for la in m.lanes], dtype=bool)
+        self.can_change = np.array([la.left is not None or la.right is not None for la in m.lanes], dtype=bool)
+        self.lc_flag = np.zeros(capacity, dtype=bool)
+        self.entries = np.array([k for k, la in enumerate(m.lanes) if la.entry], dtype=np.int64)
+        self.has_sib = np.zeros(capacity, dtype=bool)
         c = capacity
         z = lambda dt=float: np.zeros(c, dtype=dt)  # noqa: E731
         self.n = 0
@@ -84,10 +98,8 @@ class Traffic:
         self.offs = np.full((c, n_l), np.nan)
         self.dead = np.full(c, np.inf)
         self.conn_next = np.full(c, -1, dtype=np.int64)
-        self.lc_count = z(np.int64)
         self.owner = np.concatenate([np.arange(c), np.arange(c)])
         self.step_index = 0
-        self.logging = False
 
     # ------------------------------------------------------------------ population
     def _new_vehicle(self, lane: int, s: float, v: float | None = None, frozen: bool = False) -> int:
@@ -152,9 +164,8 @@ class Traffic:
     def _spawn(self) -> None:
         m, rng = self.m, self.rng
         rate = 0.22 * self.cfg.density * SIM_DT
-        for lane, la in enumerate(m.lanes):
-            if not la.entry or rng.random() >= rate:
-                continue
+        draws = rng.random(len(self.entries))
+        for lane in self.entries[draws < rate]:
             on = self.alive[: self.n] & ((self.lane[: self.n] == lane) | (self.sec_lane[: self.n] == lane))
             v = m.speed[lane] * rng.uniform(0.75, 1.0)
             if on.any():
@@ -198,6 +209,7 @@ class Traffic:
             if off > 150.0:
                 break
         self.dead[i] = dead
+        self.has_sib[i] = bool(np.isfinite(rows).any())
 
     # ------------------------------------------------------------------ dynamics
     def _idm(self, idx, v, gap, v_lead, v0):
@@ -227,9 +239,12 @@ class Traffic:
         ok = e_ok[None] & (e_owner[None] != idx[:, None])
         ahead = self.off[idx][:, el] + e_s[None] - si
         gap = np.where(ok & (ahead > 0), ahead - half, np.inf)
-        ahead2 = self.offs[idx][:, el] + e_s[None] - si
-        gap2 = np.where(ok & (ahead2 > 0) & (e_s[None] < 12.0), ahead2 - half, np.inf)
-        gap = np.fmin(gap, gap2)
+        sib = np.nonzero(self.has_sib[idx])[0]
+        if len(sib):
+            r = idx[sib]
+            ahead2 = self.offs[r][:, el] + e_s[None] - si[sib]
+            gap2 = np.where(ok[sib] & (ahead2 > 0) & (e_s[None] < 12.0), ahead2 - half[sib], np.inf)
+            gap[sib] = np.fmin(gap[sib], gap2)
         j = np.argmin(gap, axis=1)
         g = gap[np.arange(len(idx)), j]
         return g, np.where(np.isfinite(g), e_v[j], 0.0)
@@ -344,14 +359,19 @@ class Traffic:
         v = self.v[cand]
         v0 = m.speed[self.lane[cand]] * self.vfac[cand]
         a_cur = self._idm(cand, v, g, vl, v0)
-        dead_gap = self.dead[cand] - self.s[cand]
+        a_free = self._idm(cand, v, np.full(len(cand), np.inf), vl, v0)
+        # Mandatory: the lane ends ahead (acceleration lane). Discretionary: held back by a leader.
+        mand = (self.dead[cand] - self.s[cand] < 200.0) & self.ending[self.lane[cand]]
+        queued = (vl < 0.5) & (g < 25.0)  # e.g. behind a broken-down vehicle
+        disc = (g < 60.0) & ((v >= 3.0) | queued) & (a_free - a_cur > LC_GAIN) & self.can_change[self.lane[cand]]
+        pick = mand | disc
+        if not pick.any():
+            return
+        cand, g, vl, v, v0, a_cur, mand = cand[pick], g[pick], vl[pick], v[pick], v0[pick], a_cur[pick], mand[pick]
         for k, i in enumerate(cand):
             lane = int(self.lane[i])
             la = m.lanes[lane]
-            mandatory = dead_gap[k] < 200.0 and la.left is not None and la.right is None and not la.exit
-            queued = vl[k] < 0.5 and g[k] < 25.0  # e.g. behind a broken-down vehicle
-            if not mandatory and (g[k] > 60.0 or (v[k] < 3.0 and not queued)):
-                continue
+            mandatory = bool(mand[k])
             for side in (la.left, la.right):
                 if side is None:
                     continue
@@ -415,8 +435,7 @@ class Traffic:
         self.lane[i], self.s[i] = other, sb
         self.lc[i], self.lc_d0[i], self.lc_s0[i], self.lc_len[i] = True, d0, sb, lc_len
         self.stopped_line[i] = self.committed[i] = False
-        if self.logging:
-            self.lc_count[i] += 1
+        self.lc_flag[i] = True
         self._route(i)
 
     # ------------------------------------------------------------------ geometry of states
@@ -462,17 +481,19 @@ def simulate(m: SimMap, rng: np.random.Generator, cfg, *, warmup_s: float, dt: f
     warm = int(round(warmup_s / SIM_DT))
     for _ in range(warm):
         tr.step()
-    tr.logging = True
     c = tr.cap
     xy = np.zeros((num_steps, c, 2))
     yaw, sp = np.zeros((num_steps, c)), np.zeros((num_steps, c))
     valid = np.zeros((num_steps, c), dtype=bool)
     lane = np.full((num_steps, c), -1, dtype=np.int64)
+    lc = np.zeros((num_steps, c), dtype=bool)
     for t in range(num_steps):
         if t:
             for _ in range(every):
                 tr.step()
         xy[t], yaw[t], sp[t], valid[t] = tr.state()
         lane[t] = np.where(valid[t], tr.lane, -1)
+        lc[t] = tr.lc_flag & (t > 0)
+        tr.lc_flag[:] = False
     size = np.stack([tr.length, tr.width], axis=1)
-    return Log(xy, yaw, sp, valid, lane, size, tr.frozen.copy(), tr.lc_count.copy())
+    return Log(xy, yaw, sp, valid, lane, size, tr.frozen.copy(), lc)
