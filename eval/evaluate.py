@@ -226,10 +226,54 @@ def _from_frame(xy: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> to
     return from_frame(xy, o, y)
 
 
+def _unique_rows(state, rows: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows of identical state within each scenario's group of ``rows``: ``(unique [U], inverse [N])``.
+
+    Two rollouts of one scenario whose simulated tracks are bitwise equal see the same
+    observation, so the predictor runs once for both (at ``s = 0`` all ``1 + k`` rows coincide;
+    later the k = 1 row usually coincides with the rollout of the same mode slot).
+    """
+    n = state.batch_size
+    b = n // rows
+    xy = state.target_xy.reshape(b, rows, -1)
+    yaw = state.target_yaw.reshape(b, rows, -1)
+    same = (xy[:, :, None] == xy[:, None]).all(-1) & (yaw[:, :, None] == yaw[:, None]).all(-1)  # [b, R, R]
+    rep = same.int().argmax(-1) + torch.arange(b, device=xy.device)[:, None] * rows  # first equal row
+    rep = rep.reshape(n)
+    is_rep = rep == torch.arange(n, device=xy.device)
+    position = is_rep.long().cumsum(0) - 1
+    return is_rep.nonzero().squeeze(1), position[rep]
+
+
+def _predict_unique(predictor: Callable, obs: Mapping[str, torch.Tensor], lab: Mapping | None,
+                    unique: torch.Tensor, inverse: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    if unique.numel() == inverse.numel():
+        return _call_predictor(predictor, obs, lab)
+    obs_u = {key: v[unique] for key, v in obs.items()}
+    lab_u = None if lab is None else {key: v[unique] for key, v in lab.items()}
+    traj, scores = _call_predictor(predictor, obs_u, lab_u)
+    return traj[inverse], scores[inverse]
+
+
+def _first_prediction(predictor: Callable, scenario: Scenario, config: EvalConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The open-loop prediction ``s = 0`` from the logged state (the same for every ``H_step``)."""
+    from rectify.envs.core import labels, observe, reset
+
+    sim = _sim_config(config.h_pred, config)
+    state = reset(scenario.to(config.device), sim)
+    obs, _ = observe(state, sim)
+    lab = labels(state, sim) if _needs_labels(predictor) else None
+    return _call_predictor(predictor, obs, lab)
+
+
 def _rollout(predictor: Callable, scenario: Scenario, h_step: float, config: EvalConfig, *,
-             record: bool = False) -> _RolloutResult:
-    """Roll a batch ``[B]`` of scenarios out as ``B · (1 + k)`` rows; see the module docstring."""
-    from rectify.envs.core import execute_prediction, labels, observe, reset
+             record: bool = False, first: tuple[torch.Tensor, torch.Tensor] | None = None) -> _RolloutResult:
+    """Roll a batch ``[B]`` of scenarios out as ``B · (1 + k)`` rows; see the module docstring.
+
+    ``first``: the ``s = 0`` prediction ``(trajectories [B, M, T, 2], scores [B, M])`` if already
+    made (it does not depend on ``H_step``).
+    """
+    from rectify.envs.core import execute_prediction, frame, labels, observe, reset
 
     k = config.k
     rows = 1 + k
@@ -251,16 +295,21 @@ def _rollout(predictor: Callable, scenario: Scenario, h_step: float, config: Eva
     result = _RolloutResult(*(torch.empty(0),) * 5)
     needs_labels = _needs_labels(predictor)
     for s in range(hz.num_samples):
-        obs, (origin, yaw) = observe(state, sim)
-        lab = labels(state, sim) if needs_labels else None
-        traj, scores = _call_predictor(predictor, obs, lab)
+        if s == 0 and first is not None:
+            origin, yaw = frame(state)
+            traj, scores = (t.to(device).repeat_interleave(rows, 0) for t in first)
+        else:
+            obs, (origin, yaw) = observe(state, sim)
+            lab = labels(state, sim) if needs_labels else None
+            traj, scores = _predict_unique(predictor, obs, lab, *_unique_rows(state, rows))
         num_modes = traj.shape[1]
         if k > num_modes:
             raise ValueError(f"k={k} rollouts need at least k modes, the predictor returns {num_modes}")
-        mode = scores.argmax(-1)
+        # topk, not argmax, so that the k = 1 row and rollout 0 break score ties alike
+        ranked = scores.topk(max(k, 1), dim=-1).indices  # [N, k], most likely first
+        mode = ranked[:, 0]
         if k:
             if s == 0:
-                ranked = scores.topk(k, dim=-1).indices  # [N, k], most likely first
                 slot = ranked.gather(1, (row_kind - 1).clamp(min=0).unsqueeze(1)).squeeze(1)
             elif config.mode_matching == "nearest":
                 new_xy = _from_frame(traj, origin, yaw)  # [N, M, T, 2]
@@ -277,7 +326,8 @@ def _rollout(predictor: Callable, scenario: Scenario, h_step: float, config: Eva
             result.scores.append(scores[sel].cpu())
             result.replan_xy.append(origin[sel].cpu())
         one = torch.ones(n, 1, dtype=scores.dtype, device=device)
-        state, step = execute_prediction(state, chosen.unsqueeze(1), one, sim, labels=lab)
+        # the chosen mode as a single-mode action: the core only executes it
+        state, step = execute_prediction(state, chosen.unsqueeze(1), one, sim)
         for key in chunks:
             chunks[key].append(getattr(step, key))
     for key, parts in chunks.items():
@@ -324,8 +374,9 @@ def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfi
         bar = tqdm(total=num_batches * len(config.eval_h_steps), desc="eval", unit="batch", leave=False)
     with _EvalMode(predictor):
         for batch in iter_batches(scenarios, indices, config.batch_size):
+            first = _first_prediction(predictor, batch, config)
             for h in config.eval_h_steps:
-                r = _rollout(predictor, batch, h, config)
+                r = _rollout(predictor, batch, h, config, first=first)
                 accs[h_step_key(h)].update(r.displacement[:, 0], r.collision[:, 0], r.offroad[:, 0],
                                            r.displacement[:, 1:] if config.k else None)
                 if bar is not None:
