@@ -357,6 +357,7 @@ def _cut(scene: _Scene, start: int, target: int, map_data: _MapData, config: Win
         lane_mask[i, :len(p)] = True
         succ[i, sub.successors[i]] = True
         nbr[i, sub.neighbors[i]] = True
+    nbr |= nbr.T  # adjacency is mutual even where a map names it on one side only
     lo, hi = track.min(0) - config.map_radius, track.max(0) + config.map_radius
     region = box(lo[0], lo[1], hi[0], hi[1])
     area = shapely.intersection(map_data.drivable, region) if not map_data.drivable.is_empty else Polygon()
@@ -500,6 +501,9 @@ def load_motion_forecasting(scenario_path: Path, map_path: Path, config: AV2Conf
     _require_columns(df, scenario_path, {k: v for k, v in _MF_COLUMNS.items() if v != "bool"})
     if "observed" not in df.columns:
         raise DatasetError(f"{scenario_path}: missing column 'observed'")
+    unknown = sorted(set(df["object_type"].astype(str)) - set(MF_KIND))
+    if unknown:
+        raise DatasetError(f"{scenario_path}: column 'object_type' holds unknown types {unknown}")
     try:
         sc = load_argoverse_scenario_parquet(scenario_path)
     except (KeyError, ValueError, TypeError) as e:
