@@ -13,6 +13,7 @@ one figure per size so recording an episode costs one draw per frame (the Gymnas
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -294,9 +295,11 @@ def save_png(path, scenario: Scenario, *, size: Sequence[int] = (900, 900), dpi:
     draw_scenario(ax, scenario, title=title, **draw_kwargs)
     ax.legend(handles=legend_handles(predictions=draw_kwargs.get("predictions") is not None,
                                      executed=draw_kwargs.get("executed") is not None),
-              loc="upper right", fontsize=6, framealpha=0.85)
+              loc="upper center", bbox_to_anchor=(0.5, -0.07), ncol=5, fontsize=6, frameon=False)
     ax.tick_params(labelsize=6)
     ax.set_xlabel("x (m, scenario-local)", fontsize=7)
     ax.set_ylabel("y (m)", fontsize=7)
-    fig.tight_layout()
+    with warnings.catch_warnings():  # tiny images cannot fit every label: draw them anyway
+        warnings.simplefilter("ignore", UserWarning)
+        fig.tight_layout()
     fig.savefig(path)

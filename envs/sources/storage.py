@@ -204,7 +204,7 @@ def _write_split(folder: Path, split: str, scenarios: Iterable[Scenario], *, pro
         chunks.append((count - len(buffer), count, path))
         buffer.clear()
 
-    bar = _progress(progress, split)
+    bar = _progress(progress, split, len(scenarios) if hasattr(scenarios, "__len__") else None)
     with open(folder / "meta.jsonl", "w", encoding="utf-8") as meta_file:
         for s in _singles(scenarios, split):
             if s.device.type != "cpu":
@@ -259,12 +259,12 @@ def _singles(scenarios: Iterable[Scenario], split: str) -> Iterator[Scenario]:
             yield s
 
 
-def _progress(enabled: bool, split: str):
+def _progress(enabled: bool, split: str, total: int | None):
     if not enabled:
         return None
     from tqdm.auto import tqdm
 
-    return tqdm(desc=f"writing {split}", unit="scn", leave=False)
+    return tqdm(desc=f"writing {split}", total=total, unit="scn", leave=False)
 
 
 def _pad_stack(parts: list[torch.Tensor], value: int | float) -> torch.Tensor:
