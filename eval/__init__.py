@@ -1,1 +1,35 @@
-"""rectify subpackage."""
+"""Closed-loop evaluation: metrics (:mod:`.metrics`), the rollout loop (:mod:`.evaluate`) and
+reports (:mod:`.report`). ``rectify eval`` (:mod:`rectify.cli.evaluate`) drives all three."""
+
+from rectify.eval.evaluate import (
+    BASELINES,
+    EvalConfig,
+    RolloutTrace,
+    evaluate,
+    evaluate_accumulators,
+    load_predictor_checkpoint,
+    make_baseline,
+    rollout_traces,
+)
+from rectify.eval.metrics import (
+    MISS_THRESHOLD_M,
+    MetricAccumulator,
+    metric_names,
+    open_loop_metrics,
+)
+from rectify.eval.report import (
+    aggregate_runs,
+    format_mean_std,
+    markdown_table,
+    mean_std_table,
+    plot_metric_vs_h_step,
+    plot_qualitative,
+    reduction_pct,
+    write_metrics_json,
+    write_report,
+)
+
+__all__ = ["BASELINES", "MISS_THRESHOLD_M", "EvalConfig", "MetricAccumulator", "RolloutTrace", "aggregate_runs",
+           "evaluate", "evaluate_accumulators", "format_mean_std", "load_predictor_checkpoint", "make_baseline",
+           "markdown_table", "mean_std_table", "metric_names", "open_loop_metrics", "plot_metric_vs_h_step",
+           "plot_qualitative", "reduction_pct", "rollout_traces", "write_metrics_json", "write_report"]

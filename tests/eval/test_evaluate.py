@@ -274,3 +274,36 @@ def test_checkpoint_of_an_untrained_tiny_model_loads_and_predicts_the_same(tmp_p
     save_checkpoint(tmp_path / "mismatch.pt", {"config": bad_cfg, "model": model.state_dict()})
     with pytest.raises(CheckpointError, match="does not match"):
         load_predictor_checkpoint(tmp_path / "mismatch.pt")
+
+
+class CountingLogReplay:
+    """Log replay that records how many rows each call sees."""
+
+    requires_labels = True
+
+    def __init__(self, dt):
+        self.inner = make_baseline("log-replay", dt=dt, num_modes=5)
+        self.num_modes = 5
+        self.rows = []
+
+    def __call__(self, observation, labels=None):
+        self.rows.append(observation["target_history"].shape[0])
+        return self.inner(observation, labels=labels)
+
+
+def test_identical_rollouts_share_one_predictor_call_row():
+    # log replay keeps all 1 + k rollouts of a scenario on the same track: one row per scenario
+    sc = _scenarios(3)
+    pred = CountingLogReplay(sc.dt)
+    evaluate(pred, sc, EvalConfig(eval_h_steps=(6.0, 2.0, 0.5)), progress=False)
+    # the s = 0 prediction is shared by the three H_steps: 1 + (3 − 1) + (12 − 1) calls
+    assert pred.rows == [3] * 14
+
+
+def test_distinct_rollouts_are_predicted_separately_and_batching_does_not_matter():
+    sc = _scenarios(3, num_agents=6)
+    model = FixedRandom()
+    one = evaluate(model, sc, EvalConfig(eval_h_steps=(1.0,), batch_size=1), progress=False)
+    three = evaluate(model, sc, EvalConfig(eval_h_steps=(1.0,), batch_size=3), progress=False)
+    assert one["1.0"] == pytest.approx(three["1.0"], abs=1e-5)
+    assert three["1.0"]["minADE_5"] < three["1.0"]["ADE_1"]  # the modes really were rolled out apart
