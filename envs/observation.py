@@ -131,14 +131,14 @@ def _features(xy: Tensor, yaw: Tensor, vel: Tensor, origin: Tensor, frame_yaw: T
     return torch.cat((pos, torch.cos(rel)[..., None], torch.sin(rel)[..., None], v), dim=-1)
 
 
-def _pad_to(x: Tensor, dim: int, size: int) -> Tensor:
-    """Zero-pad ``x`` along ``dim`` to ``size`` (no-op if already that size)."""
+def _pad_to(x: Tensor, dim: int, size: int, value: float = 0) -> Tensor:
+    """Pad ``x`` along ``dim`` to ``size`` with ``value`` (no-op if already that size)."""
     missing = size - x.shape[dim]
     if missing <= 0:
         return x
     shape = list(x.shape)
     shape[dim] = missing
-    return torch.cat((x, x.new_zeros(shape)), dim=dim)
+    return torch.cat((x, x.new_full(shape, value)), dim=dim)
 
 
 def point_segment_distance(points: Tensor, mask: Tensor, query: Tensor) -> Tensor:
@@ -235,14 +235,17 @@ def build_observation(scenario: Scenario, target_xy: Tensor, target_yaw: Tensor,
     dist = dist.masked_fill(~usable, math.inf)
     k = min(config.max_agents, num_agents)
     d_sel, a_idx = torch.topk(dist, k, dim=1, largest=False)  # sorted nearest first
-    a_used = torch.isfinite(d_sel)  # [B, k]
-    a_hist_steps = steps_c[:, None, :].expand(-1, k, -1)
-    sel_valid = scenario.valid.gather(1, a_idx[..., None].expand(-1, -1, num_steps))
-    a_hmask = sel_valid.gather(2, a_hist_steps) & in_log[:, None] & a_used[..., None]
-    sel = a_idx[..., None, None]
-    a_xy = scenario.xy.gather(1, sel.expand(-1, -1, num_steps, 2)).gather(2, a_hist_steps[..., None].expand(-1, -1, -1, 2))
-    a_vel = scenario.vel.gather(1, sel.expand(-1, -1, num_steps, 2)).gather(2, a_hist_steps[..., None].expand(-1, -1, -1, 2))
-    a_yaw = scenario.yaw.gather(1, a_idx[..., None].expand(-1, -1, num_steps)).gather(2, a_hist_steps)
+    # pad the *indices* to N slots (cheaper than padding every gathered tensor)
+    d_sel, a_idx = _pad_to(d_sel, 1, config.max_agents, math.inf), _pad_to(a_idx, 1, config.max_agents)
+    k = config.max_agents
+    a_used = torch.isfinite(d_sel)  # [B, N]
+    # one gather per field over the flattened (agent, time) axis: [B, N, T_h]
+    flat = (a_idx[..., None] * num_steps + steps_c[:, None, :]).reshape(bsz, -1)
+    flat2 = flat[..., None].expand(-1, -1, 2)
+    a_hmask = scenario.valid.reshape(bsz, -1).gather(1, flat).reshape(bsz, k, th) & in_log[:, None] & a_used[..., None]
+    a_xy = scenario.xy.reshape(bsz, -1, 2).gather(1, flat2).reshape(bsz, k, th, 2)
+    a_vel = scenario.vel.reshape(bsz, -1, 2).gather(1, flat2).reshape(bsz, k, th, 2)
+    a_yaw = scenario.yaw.reshape(bsz, -1).gather(1, flat).reshape(bsz, k, th)
     o3, y3 = expand_frame(origin, fyaw, 2)
     a_feat = _features(a_xy, a_yaw, a_vel, o3, y3, config) * a_hmask[..., None]
     a_size = scenario.size.gather(1, a_idx[..., None].expand(-1, -1, 2)).clamp(0.0, config.size_bound)
@@ -255,12 +258,16 @@ def build_observation(scenario: Scenario, target_xy: Tensor, target_yaw: Tensor,
     ld = ld.masked_fill(ld > config.lane_radius, math.inf)
     kl = min(config.max_lanes, num_lanes)
     ld_sel, l_idx = torch.topk(ld, kl, dim=1, largest=False)
-    l_used = torch.isfinite(ld_sel)  # [B, kl]
+    # resample only the kl real candidates, then pad the indices to L slots
     p0 = scenario.lanes.shape[2]
     l_pts = scenario.lanes.gather(1, l_idx[..., None, None].expand(-1, -1, p0, 2))
     l_msk = scenario.lanes_mask.gather(1, l_idx[..., None].expand(-1, -1, p0))
-    res = resample_polylines(l_pts, l_msk, config.points_per_lane)  # scenario frame
-    lanes = to_frame(res, o3, y3).clamp(-config.coordinate_bound, config.coordinate_bound) * l_used[..., None, None]
+    res = resample_polylines(l_pts, l_msk, config.points_per_lane)  # [B, kl, P, 2] scenario frame
+    lanes = to_frame(res, o3, y3).clamp(-config.coordinate_bound, config.coordinate_bound)
+    lanes = _pad_to(lanes * torch.isfinite(ld_sel)[..., None, None], 1, config.max_lanes)
+    ld_sel, l_idx = _pad_to(ld_sel, 1, config.max_lanes, math.inf), _pad_to(l_idx, 1, config.max_lanes)
+    kl = config.max_lanes
+    l_used = torch.isfinite(ld_sel)  # [B, L]
     l_attr = torch.stack((
         scenario.lane_in_intersection.gather(1, l_idx).to(lanes.dtype),
         scenario.lane_speed_limit.gather(1, l_idx).clamp(0.0, config.velocity_bound),
@@ -272,20 +279,19 @@ def build_observation(scenario: Scenario, target_xy: Tensor, target_yaw: Tensor,
         2, l_idx[:, None, :].expand(-1, kl, -1)) & pair
     adjacency = torch.stack((succ, succ.transpose(1, 2), neigh), dim=1)
 
-    n, lmax = config.max_agents, config.max_lanes
     obs = {
         "target_history": target_hist,
         "target_history_mask": in_log,
         "target_size": target_size,
-        "agents_history": _pad_to(a_feat, 1, n),
-        "agents_history_mask": _pad_to(a_hmask, 1, n),
-        "agents_attributes": _pad_to(a_attr, 1, n),
-        "agents_mask": _pad_to(a_used, 1, n),
-        "lanes": _pad_to(lanes, 1, lmax),
-        "lanes_mask": _pad_to(l_used[..., None].expand(-1, -1, config.points_per_lane), 1, lmax),
-        "lanes_attributes": _pad_to(l_attr, 1, lmax),
-        "lanes_adjacency": _pad_to(_pad_to(adjacency, 2, lmax), 3, lmax),
-        "lanes_valid": _pad_to(l_used, 1, lmax),
+        "agents_history": a_feat,
+        "agents_history_mask": a_hmask,
+        "agents_attributes": a_attr,
+        "agents_mask": a_used,
+        "lanes": lanes,
+        "lanes_mask": l_used[..., None].expand(-1, -1, config.points_per_lane).contiguous(),
+        "lanes_attributes": l_attr,
+        "lanes_adjacency": adjacency,
+        "lanes_valid": l_used,
     }
     return obs, (origin, fyaw)
 
