@@ -86,28 +86,33 @@ def test_bad_shapes_are_rejected():
 
 
 # ---------------------------------------------------------------- shapely oracle
-def _shapely_geom(box: np.ndarray):
-    """The box as shapely sees it: Polygon, LineString (zero width/length) or Point."""
-    corners = box_corners(torch.as_tensor(box, dtype=torch.float64)).numpy()
-    length, width = box[2], box[3]
-    if length > 0 and width > 0:
-        return shapely.Polygon(corners)
-    if length == 0 and width == 0:
-        return shapely.Point(box[:2])
-    # segment between the midpoints of the two long sides' ends
-    return shapely.LineString([corners[0], corners[2]]) if width == 0 else shapely.LineString([corners[0], corners[1]])
+def _shapely_geoms(boxes: np.ndarray) -> np.ndarray:
+    """Boxes ``[n, 5]`` as shapely sees them: Polygon, LineString (zero width/length) or Point."""
+    corners = box_corners(torch.as_tensor(boxes, dtype=torch.float64)).numpy()  # [n, 4, 2]
+    length, width = boxes[:, 2], boxes[:, 3]
+    out = np.empty(len(boxes), dtype=object)
+    full = (length > 0) & (width > 0)
+    point = (length == 0) & (width == 0)
+    seg_w = (width == 0) & ~point  # zero width: front-left .. rear-left is the segment
+    seg_l = (length == 0) & ~point  # zero length: front-left .. front-right is the segment
+    out[full] = shapely.polygons(corners[full])
+    out[point] = shapely.points(boxes[point, :2])
+    out[seg_w] = shapely.linestrings(corners[seg_w][:, [0, 1]])
+    out[seg_l] = shapely.linestrings(corners[seg_l][:, [0, 3]])
+    return out
 
 
-def _oracle(a: np.ndarray, b: np.ndarray) -> bool:
-    ga, gb = _shapely_geom(a), _shapely_geom(b)
-    return bool(ga.intersects(gb) and not ga.touches(gb))
+def _oracle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """shapely ``intersects and not touches`` (the interiors meet), pairwise, float64."""
+    ga, gb = _shapely_geoms(a), _shapely_geoms(b)
+    return shapely.intersects(ga, gb) & ~shapely.touches(ga, gb)
 
 
-def _grow(box: np.ndarray, delta: float) -> np.ndarray:
-    out = box.copy()
-    # grow/shrink the sides of a positive-area box; a degenerate side stays degenerate
-    out[2] = max(out[2] + 2 * delta, 0.0) if out[2] > 0 else 0.0
-    out[3] = max(out[3] + 2 * delta, 0.0) if out[3] > 0 else 0.0
+def _grow(boxes: np.ndarray, delta: float) -> np.ndarray:
+    """Move every side of a positive-extent box out by ``delta`` (in if negative); 0 stays 0."""
+    out = boxes.copy()
+    for j in (2, 3):
+        out[:, j] = np.where(out[:, j] > 0, np.maximum(out[:, j] + 2 * delta, 0.0), 0.0)
     return out
 
 
@@ -155,11 +160,9 @@ def test_matches_shapely_outside_a_1e_4_m_band_on_12000_pairs():
     rng = np.random.default_rng(0)
     a, b, kind, gap = _random_pairs(12_000, rng)
     sat = obb_overlap(torch.from_numpy(a), torch.from_numpy(b)).numpy()
-    oracle = np.array([_oracle(x, y) for x, y in zip(a, b)])
+    oracle = _oracle(a, b)
     # In the band iff moving a's sides by ±BAND changes shapely's answer.
-    grown = np.array([_oracle(_grow(x, BAND), y) for x, y in zip(a, b)])
-    shrunk = np.array([_oracle(_grow(x, -BAND), y) for x, y in zip(a, b)])
-    in_band = grown != shrunk
+    in_band = _oracle(_grow(a, BAND), b) != _oracle(_grow(a, -BAND), b)
     outside_mismatch = int(((sat != oracle) & ~in_band).sum())
     inside_mismatch = int(((sat != oracle) & in_band).sum())
     assert outside_mismatch == 0

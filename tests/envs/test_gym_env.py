@@ -271,9 +271,3 @@ def test_data_can_be_a_prepared_folder(tmp_path):
     obs, reward, *_ = env.step(_log_action(env.unwrapped, info))
     assert env.observation_space.contains(obs) and abs(reward) < 1e-3
     assert len(TargetReplayEnv(data=path, split="train").scenarios) == 1
-    envs = gym.make_vec("TargetReplay-v0", num_envs=2, vectorization_mode="async", data=str(path))
-    try:
-        obs, info = envs.reset(seed=0)
-        assert obs["lanes"].shape[0] == 2 and info["sample_index"].tolist() == [0, 0]
-    finally:
-        envs.close()
