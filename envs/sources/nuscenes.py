@@ -16,9 +16,10 @@ Conversion (documented choices)
       (``vehicle.bicycle``/``motorcycle`` → CYCLIST, other ``vehicle.*`` → VEHICLE, ``human.*`` and
       ``animal`` → PEDESTRIAN, ``movable_object.*``/``static_object.*`` → STATIC).
     * Ego: from ``ego_pose`` of the keyframe's ``LIDAR_TOP`` sample data (any keyframe channel if
-      absent). nuScenes' ego is a Renault ZOE: 4.084 m × 1.730 m (manufacturer data). ``ego_pose``
-      is the rear-axle midpoint, so the box centre is placed ``EGO_REAR_AXLE_TO_CENTER`` = 1.294 m
-      ahead of it (half the 2.588 m wheelbase; the overhang split is not published, error ≲ 0.2 m).
+      absent). nuScenes' ego is a Renault ZOE: 4.084 m × 1.730 m (first-generation manufacturer
+      data). ``ego_pose`` is the rear-axle midpoint, so the box centre is placed
+      ``EGO_REAR_AXLE_TO_CENTER`` = 4.084 / 2 − 0.657 = 1.385 m ahead of it (rear overhang 0.657 m;
+      front 0.839 m + wheelbase 2.588 m + rear = the length; overhangs not verified, ±0.1 m).
     * Lanes: lanes and lane connectors of the map expansion intersecting the map window, by
       ``NuScenesMap.discretize_lanes`` (1 m); successors from ``get_outgoing_lane_ids``;
       ``lane_in_intersection`` for lane connectors; no neighbour relation (the expansion has none).
@@ -56,7 +57,7 @@ SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")
 VERSIONS = ("v1.0-trainval", "v1.0-mini")
 EVAL_SPLIT = {"v1.0-trainval": "val", "v1.0-mini": "mini_val"}
 EGO_SIZE = (4.084, 1.730)  # Renault ZOE length, width (m)
-EGO_REAR_AXLE_TO_CENTER = 1.294  # m, box centre ahead of the ego_pose origin
+EGO_REAR_AXLE_TO_CENTER = 1.385  # m, box centre ahead of the ego_pose origin (rear axle)
 EGO_ID = "ego"
 SNAP_S = 0.1  # keyframe jitter tolerance (s)
 DEFAULT_WINDOW = WindowConfig()

@@ -14,18 +14,23 @@ Conversion (documented choices)
       every moving VEHICLE (path ≥ 2 m in the window) valid over the whole window. The ego (sdc)
       is an agent but not a target unless ``--ego-as-target`` (the nuScenes prediction challenge
       does not predict the ego either).
-    * Ego size: nuScenes' converter stores a placeholder (length 1.73 m, width 4.08 m — swapped).
-      For nuScenes files the ego is the Renault ZOE of the nuScenes fleet (Caesar et al., 2020):
-      length 4.084 m, width 1.730 m (manufacturer data, first-generation ZOE, mirrors folded).
-      For other datasets, any track whose length is shorter than its width gets them swapped.
+    * Ego: ScenarioNet's nuScenes converter stores the ZOE's (w, l) as (length, width) = (1.73,
+      4.08) — swapped — and the ``ego_pose`` (rear-axle) position. For nuScenes files the ego
+      gets the Renault ZOE's 4.084 m × 1.730 m and is moved 1.385 m forward along its heading to
+      the box centre (the same constants as the devkit adapter, see
+      :mod:`rectify.envs.sources.nuscenes`). For other datasets a track whose length is shorter
+      than its width has them swapped.
     * Kinds: VEHICLE, PEDESTRIAN, CYCLIST map directly; TRAFFIC_CONE, TRAFFIC_BARRIER and
       anything else become STATIC.
     * Lanes: ``LANE_*`` features' ``polyline`` (xy of ``[N, 2|3]``); connectivity from
       ``entry_lanes``/``exit_lanes``/``left_neighbor``/``right_neighbor`` when present, else
       successors inferred geometrically (end within 1 m of a start, heading within 60°).
-    * Drivable area: faces bounded by ``ROAD_EDGE_*`` polylines that contain lane points when the
-      file has road edges, else the union of the lanes' ``polygon`` (a 1.75 m buffer of the
-      centerline for lanes without one). The nuScenes conversion has no road edges.
+    * Drivable area, first that applies: (1) the closed ``boundary_<i>`` polylines that
+      ScenarioNet's nuScenes converter writes — the outline (exteriors and holes) of the union of
+      nuScenes' ``drivable_area`` layer, typed as a white road line — combined by the even-odd
+      rule; (2) faces bounded by ``ROAD_EDGE_*`` polylines that contain lane points (Waymo-style
+      files); (3) the union of the lanes' ``polygon`` (a 1.75 m buffer of the centerline for
+      lanes without one), closed over slivers narrower than 1 m.
 """
 
 from __future__ import annotations
@@ -37,7 +42,9 @@ from pathlib import Path
 
 import numpy as np
 import shapely
+import shapely.geometry as sg
 from rectify.envs.scenario import AgentKind, Scenario
+from rectify.envs.sources.nuscenes import EGO_REAR_AXLE_TO_CENTER, EGO_SIZE
 from rectify.envs.sources.windows import (
     LaneGraph,
     Tracks,
@@ -58,8 +65,7 @@ from rectify.errors import DatasetError, UnsafePickleError
 
 SOURCE = "scenarionet"
 DEFAULT_WINDOW = WindowConfig()
-# Renault ZOE (nuScenes ego vehicle): length, width in metres.
-NUSCENES_EGO_SIZE = (4.084, 1.730)
+NUSCENES_EGO_SIZE = EGO_SIZE  # Renault ZOE (nuScenes ego): length, width in metres
 
 # The only globals a pickle of numpy arrays in builtin containers needs (numpy 1.x writes
 # ``numpy.core``, numpy 2 ``numpy._core``); builtins.set/frozenset appear in protocol < 4 pickles.
@@ -166,6 +172,9 @@ def parse_tracks(data: dict, path: Path) -> tuple[Tracks, str]:
             lw.append(float(np.median(a[ok])) if ok.any() else 0.0)
         if str(tid) == sdc and dataset.lower().startswith("nuscenes"):
             lw = list(NUSCENES_EGO_SIZE)
+            pos = pos.copy()
+            pos[:, 0] += EGO_REAR_AXLE_TO_CENTER * np.cos(head)
+            pos[:, 1] += EGO_REAR_AXLE_TO_CENTER * np.sin(head)
         elif lw[0] < lw[1]:
             lw = lw[::-1]
         ids.append(str(tid))
@@ -203,10 +212,12 @@ def _id_list(v) -> list[str]:
     return [str(v)]
 
 
-def parse_map(data: dict, path: Path) -> tuple[LaneGraph, list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
-    """Lanes (global), lane polygons, centerlines of lanes without a polygon, road-edge polylines."""
+def parse_map(data: dict, path: Path) -> tuple[LaneGraph, list[np.ndarray], list[np.ndarray], list[np.ndarray],
+                                               list[np.ndarray]]:
+    """Lanes (global), lane polygons, centerlines of lanes without a polygon, road-edge polylines
+    and closed drivable-area boundary rings."""
     features = _get(data, "map_features", path, "", dict)
-    center, polys, bare, edges = {}, [], [], []
+    center, polys, bare, edges, rings = {}, [], [], [], []
     succ, neigh, speed = {}, {}, {}
     for fid, f in features.items():
         if not isinstance(f, dict):
@@ -227,13 +238,26 @@ def parse_map(data: dict, path: Path) -> tuple[LaneGraph, list[np.ndarray], list
                 speed[str(fid)] = float(f["speed_limit_mph"]) * 0.44704
             elif f.get("speed_limit_kmh"):
                 speed[str(fid)] = float(f["speed_limit_kmh"]) / 3.6
+        elif str(fid).startswith("boundary_") and "polyline" in f:
+            ring = _array(f["polyline"], path, f"map_features[{fid!r}].polyline", (2,), None)[:, :2]
+            if len(ring) >= 4 and np.linalg.norm(ring[0] - ring[-1]) < 1e-3:
+                rings.append(ring)
         elif ftype.startswith("ROAD_EDGE"):
             edges.append(_array(_get(f, "polyline", path, f"map_features[{fid!r}]."), path,
                                 f"map_features[{fid!r}].polyline", (2,), None)[:, :2])
     graph = LaneGraph.from_ids(center, succ, neigh, None, speed)
     if not succ:  # no connectivity in the file: infer it from geometry
         graph.successors = infer_successors(graph.centerlines)
-    return graph, polys, bare, edges
+    return graph, polys, bare, edges, rings
+
+
+def rings_area(rings: list[np.ndarray]):
+    """Even-odd combination of closed rings: a ring inside an odd number of others is a hole."""
+    area = sg.Polygon()
+    for ring in rings:
+        poly = sg.Polygon(ring)
+        area = area.symmetric_difference(poly if poly.is_valid else shapely.make_valid(poly))
+    return area
 
 
 def find_files(directory: str | Path) -> list[Path]:
@@ -258,7 +282,7 @@ def scenarios_from_file(path: str | Path, cfg: WindowConfig = DEFAULT_WINDOW, *,
     grid = t0 + np.arange(int(np.floor((raw.times[-1] - t0) / cfg.dt + 1e-6)) + 1) * cfg.dt
     xy, yaw, vel, valid = resample_tracks(raw.times, raw.xy, raw.yaw, raw.valid, grid, vel=raw.vel)
     tracks = Tracks(xy, yaw, vel, valid, raw.size, raw.kind, raw.ids, grid)
-    lanes, lane_polys, bare, edges = parse_map(data, path)
+    lanes, lane_polys, bare, edges, rings = parse_map(data, path)
     pieces = split_lanes(lanes, cfg.lane_piece_m, cfg.lane_spacing_m)
     index = {k: i for i, k in enumerate(tracks.ids)}
     ttp = meta.get("tracks_to_predict")
@@ -267,11 +291,12 @@ def scenarios_from_file(path: str | Path, cfg: WindowConfig = DEFAULT_WINDOW, *,
         candidates = [index[str(v.get("track_id", k)) if isinstance(v, dict) else str(k)]
                       for k, v in ttp.items() if (str(v.get("track_id", k)) if isinstance(v, dict) else str(k)) in index]
     exclude = () if ego_as_target or sdc not in index else (index[sdc],)
-    if edges:
-        area_full = None
+    if rings:
+        area_full = rings_area(rings)
+    elif edges:
+        area_full = None  # built per window from the road-edge arrangement
     else:
         area_full = lanes_union(lane_polys, bare)
-        shapely.prepare(area_full)
     scene_id = str(meta.get("scenario_id", data.get("id", path.stem)))
     map_name = str(meta.get("map", ""))
     for start in window_starts(len(grid), cfg):

@@ -13,8 +13,8 @@ import rectify
 import shapely
 import shapely.geometry as sg
 import torch
-from rectify.envs.raster import rasterize
-from rectify.envs.scenario import AgentKind
+from rectify.envs.raster import drivable_lookup, rasterize
+from rectify.envs.scenario import AgentKind, Scenario
 from rectify.envs.sources import scenarionet as sn
 from rectify.envs.sources.windows import (
     LaneGraph,
@@ -150,6 +150,8 @@ def test_synthetic_scene_windows_targets_and_ego_size(tmp_path):
     # the ego's placeholder 1.73 x 4.08 is replaced by the Renault ZOE's 4.084 x 1.730
     ego = [i for i in range(4) if abs(float(s.xy[i, 4, 1]) + 3.5) < 1e-4][0]
     torch.testing.assert_close(s.size[ego], torch.tensor(sn.NUSCENES_EGO_SIZE))
+    # ...and moved from the rear axle (ego_pose) to the box centre: x = 1000 + 10 * 3 + 1.385
+    assert float(s.xy[ego, 4, 0]) == pytest.approx(1030.0 + 1.385 - 1050.0, abs=1e-4)
     torch.testing.assert_close(s.size[0], torch.tensor([4.5, 1.9]))
     # lanes: two 200 m lanes (x 950..1150) cut into 7 pieces of 28.6 m; the map window is the target's
     # track x 1030..1090 +- 50 m, which drops the first piece (x <= 978.6) of each: 12 pieces, 10 links
@@ -160,6 +162,23 @@ def test_synthetic_scene_windows_targets_and_ego_size(tmp_path):
     share, n = drivable_share([s], target_only=True)
     assert share == 1.0 and n == 17
     assert collision_free_share(scen) == 1.0
+
+
+def test_drivable_area_from_boundary_rings_even_odd(tmp_path):
+    data = _scene()
+    # ScenarioNet's nuScenes converter: drivable-area outline as closed "boundary_<i>" lines
+    outer = np.array([[900, 490], [1200, 490], [1200, 520], [900, 520], [900, 490]], float)
+    hole = np.array([[1040, 505], [1060, 505], [1060, 515], [1040, 515], [1040, 505]], float)
+    data["map_features"]["boundary_0"] = {"type": "ROAD_LINE_SOLID_SINGLE_WHITE", "polyline": outer}
+    data["map_features"]["boundary_1"] = {"type": "ROAD_LINE_SOLID_SINGLE_WHITE", "polyline": hole}
+    s = list(sn.scenarios_from_file(_write(tmp_path, data)))[1]  # origin (1050, 500)
+    bb = Scenario.stack([s])
+    q = torch.tensor([[[0.0, 10.0], [0.0, 3.0], [0.0, 19.5], [0.0, 20.5], [-60.0, -9.0]]])
+    on = drivable_lookup(bb.drivable_bits, bb.raster_origin, bb.raster_resolution, bb.raster_shape, q)
+    # local (0, 10) = global (1050, 510), the parked car 'b', lies in the hole; (0, 3) is drivable
+    # although no lane covers it (lanes end at y 502); y 520.5 is outside the outer ring
+    assert on.tolist() == [[False, True, True, False, True]]
+    assert sorted(s.drivable_polygons_hole.tolist()) == [False, True]
 
 
 def test_tracks_to_predict_and_stride_options(tmp_path):
@@ -322,9 +341,10 @@ def test_real_nuscenes_mini_scenes(real_scenarios):
 def test_real_drivable_and_collision_shares(real_scenarios):
     target_share, n_target = drivable_share(real_scenarios, target_only=True)
     all_share, n_all = drivable_share(real_scenarios)
-    # measured 0.978 (targets, 2941 positions) and 0.643 (all vehicles incl. parked, 56514)
+    # measured 0.985 (targets, 2941 positions) and 0.777 (all vehicles incl. parked, 56510 within
+    # the map windows); the drivable area is nuScenes' drivable_area outline ("boundary_*" rings)
     assert n_target == 173 * 17
-    assert target_share >= 0.97
-    assert all_share >= 0.62
+    assert target_share >= 0.98
+    assert all_share >= 0.76
     # logged target futures never overlap a vehicle/pedestrian/cyclist box: measured 1.0
     assert collision_free_share(real_scenarios) >= 0.99
