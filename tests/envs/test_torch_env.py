@@ -200,3 +200,14 @@ def test_torch_env_is_lazy_and_import_rectify_avoids_torchrl():
             "cls = rectify.envs.TargetReplayTorchEnv\n"
             "assert 'torchrl' in sys.modules and cls.__name__ == 'TargetReplayTorchEnv'\n")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_gymenv_info_reader_carries_the_labels_for_an_oracle(scenarios):
+    genv = GymEnv("TargetReplay-v0", scenarios=scenarios, mode_selection="ground_truth")
+    genv.auto_register_info_dict()  # reads info (numpy scalars included) into the TensorDict
+    policy = as_tensordict_module(LogReplay(12, 0.5, 5), labels_key=None)
+    td = genv.rollout(5, policy)
+    assert td["sample_index"].tolist() == [0, 1, 2]
+    assert td["next", "sample_index"].tolist() == [1, 2, 3]
+    assert td["gt_mask"].sum(-1).tolist() == [12, 8, 4]
+    assert td["next", "reward"].abs().max() < 1e-3 and not td["next", "collision"].any()
