@@ -19,5 +19,6 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'rectify.envs' has no attribute {name!r}")
 
 
+# TargetReplayTorchEnv is left out on purpose: `from rectify.envs import *` must not import torchrl.
 __all__ = ["SCHEMA_VERSION", "AgentKind", "Horizons", "Scenario", "ScenarioMeta", "TargetReplayEnv",
-           "TargetReplayTorchEnv", "box_corners", "obb_overlap", "steps_in"]
+           "box_corners", "obb_overlap", "steps_in"]
