@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 
 import torch
@@ -92,7 +93,9 @@ class SimConfig:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise HorizonError(f"SimConfig.{name} must be a positive number of seconds, got {v!r}")
         ms = self.mode_selection
-        if isinstance(ms, bool) or not (ms in MODE_SELECTIONS or (isinstance(ms, int) and ms >= 0)):
+        if isinstance(ms, numbers.Integral) and not isinstance(ms, bool) and ms >= 0:
+            object.__setattr__(self, "mode_selection", int(ms))  # numpy ints from a config file
+        elif not (isinstance(ms, str) and ms in MODE_SELECTIONS):
             raise ValueError(f"SimConfig.mode_selection must be one of {MODE_SELECTIONS} or a mode index >= 0, got {ms!r}")
         if not isinstance(self.detach, bool):
             raise ValueError(f"SimConfig.detach must be a bool, got {self.detach!r}")
