@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -37,9 +39,12 @@ def _log_action(env: TargetReplayEnv, info) -> dict[str, np.ndarray]:
 
 
 # ---------------------------------------------------------------- spaces and checker
-def test_passes_the_gymnasium_env_checker(scenarios):
-    env = _env(scenarios)
-    check_env(env.unwrapped, skip_render_check=True)
+@pytest.mark.parametrize("render_mode", [None, "rgb_array"])
+def test_passes_the_gymnasium_env_checker_without_warnings(scenarios, render_mode):
+    env = gym.make("TargetReplay-v0", scenarios=scenarios, render_mode=render_mode, render_size=(64, 64))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a checker warning fails the test
+        check_env(env.unwrapped)
 
 
 def test_spaces_are_finite_float32_boxes_and_bool_boxes(scenarios):
