@@ -68,6 +68,10 @@ def test_registered_and_made_with_keyword_arguments(scenarios):
     assert env.action_space["trajectories"].shape == (3, 12, 2)
     assert env.unwrapped.horizons.num_samples == 6
     assert obs["target_history"].dtype == np.float32
+    small = gym.make("TargetReplay-v0", scenarios=scenarios, observation={"max_agents": 4, "max_lanes": 3})
+    obs, _ = small.reset(seed=0)
+    assert obs["agents_history"].shape == (4, 5, 6) and obs["lanes_adjacency"].shape == (3, 3, 3)
+    assert small.observation_space.contains(obs)
 
 
 def test_invalid_horizons_and_arguments_raise_value_errors(scenarios):
