@@ -18,6 +18,12 @@ Maps via ``av2.map.map_api.ArgoverseStaticMap``: lane centerlines are the midlin
 segment's left/right boundaries (``compute_midpoint_line``), with its successors and left/right
 neighbours (vehicle and bus lanes; bike lanes are left out); the drivable area is the union of the
 map's ``drivable_areas`` polygons. The vector map is in the city frame, the frame of the tracks.
+AV2 maps carry no speed limits (``lane_speed_limit`` = 0, unknown).
+
+The shared sample maps are cropped around their logs, so targets must keep ``min_target_on_road``
+(80 %) of their window on the drivable area: a car driving off the cropped map would otherwise
+count as off-road in every evaluation. Overlapping logged boxes remain where the annotation has
+them (e.g. ``TRUCK_CAB`` + ``VEHICULAR_TRAILER`` of one articulated truck).
 
 This module also holds the window/assembly helpers the DeepScenario adapter shares (private:
 ``_Track``, ``_build_scene``, ``_cut``); they overlap with ``envs/sources/windows.py`` where that

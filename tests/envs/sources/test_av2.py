@@ -271,6 +271,11 @@ def test_real_motion_forecasting(real):
     # heading follows the motion (the focal car drives north here)
     d = s.xy[t, -1] - s.xy[t, c]
     assert abs(math.remainder(math.atan2(d[1], d[0]) - float(s.yaw[t, c]), 2 * math.pi)) < 0.2
+    # --scored-targets adds the one scored track (a vehicle valid over the window)
+    d = SHARED / "motion_forecasting" / MF_ID
+    scored = A.load_motion_forecasting(d / f"scenario_{MF_ID}.parquet", d / f"log_map_archive_{MF_ID}.json",
+                                       A.AV2Config(scored_targets=True))
+    assert [x.meta[0].scenario_id.split("/")[1] for x in scored] == ["138951", "139344"]
 
 
 @pytest.mark.shared_data
