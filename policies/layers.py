@@ -126,10 +126,11 @@ class LaneGraphConv(nn.Module):
     def forward(self, h: Tensor, adjacency: Tensor) -> Tensor:
         """h: ``[B, L, D]``; adjacency: ``[B, R, L, L]`` float 0/1, already masked."""
         b, n, d = h.shape
+        r = self.num_relations
         deg = adjacency.sum(-1, keepdim=True).clamp_min(1.0)  # [B, R, L, 1]
-        # one batched matmul for all relations: [B, R, L, L] @ [B, 1, L, D]
-        agg = torch.matmul(adjacency / deg, h[:, None])  # [B, R, L, D]
-        agg = agg.permute(0, 2, 1, 3).reshape(b, n, self.num_relations * d)
+        # one bmm for all relations: [B, R*L, L] @ [B, L, D] (no broadcast copy of h)
+        agg = torch.bmm((adjacency / deg).reshape(b, r * n, n), h).view(b, r, n, d)
+        agg = agg.permute(0, 2, 1, 3).reshape(b, n, r * d)
         return self.norm(h + self.proj(torch.cat([h, agg], dim=-1)))
 
 

@@ -15,7 +15,8 @@ Tokens (all from the env observation, target-centric frame, see docs/ARCHITECTUR
       attributes (length, width, kind one-hot); pose embedding of the agent's current position
       and heading in the target frame.
     * lanes: each of the ``P - 1`` segments of a lane as (start, end, length, heading) in the
-      lane's own frame (origin at its first point, x along first -> last point), max-pooled;
+      lane's own frame (origin at its first point, x along first -> last point), the ordered
+      segments flattened through an MLP;
       lane attributes; pose embedding of the lane frame in the target frame; one round of
       message passing along successor / predecessor / neighbour edges.
 
@@ -83,8 +84,9 @@ class LMFormerConfig:
         num_modes: ``M`` learnable mode queries.
         pred_steps: ``T_pred`` predicted steps (12 = 6 s at 0.5 s).
         history_steps: ``T_h`` observed steps (5 = 2 s at 0.5 s); the agent encoder's input width.
-        max_agents, max_lanes, points_per_lane: the observation's sizes (documentation and the
-            example inputs of FLOP counting; the model itself accepts any ``N``, ``L``, ``P``).
+        max_agents, max_lanes: the observation's sizes (documentation and the example inputs of
+            FLOP counting; the model itself accepts any ``N`` and ``L``).
+        points_per_lane: ``P`` of the observation (the lane encoder's input width).
         ffn_mult: feed-forward hidden width = ``ffn_mult * hidden_dim``.
         dropout: dropout in attention and feed-forward blocks (training only).
         min_scale: lower bound added to the Laplace scale (metres).
@@ -204,7 +206,11 @@ class LaneEncoder(nn.Module):
     def __init__(self, cfg: LMFormerConfig) -> None:
         super().__init__()
         d = cfg.hidden_dim
-        self.segment_mlp = MLP(_SEGMENT_FEATURES, d, d, norm=True)
+        # The P - 1 segments (ordered along the lane) are flattened into one vector per lane: this
+        # keeps the largest activations at [B, L, D] — a per-segment PointNet ([B, L, P-1, D])
+        # made the forward memory-bound on a tensor 19x larger for no accuracy we could measure.
+        self.points_per_lane = cfg.points_per_lane
+        self.segment_mlp = MLP((cfg.points_per_lane - 1) * _SEGMENT_FEATURES, d, d, norm=True)
         self.lane_proj = nn.Linear(d + 3, d)
         self.pose_mlp = MLP(5, d, d, norm=True)
         self.norm = nn.LayerNorm(d)
@@ -215,6 +221,9 @@ class LaneEncoder(nn.Module):
         pts = torch.where(point_valid[..., None], lanes, torch.zeros_like(lanes))
         attributes = torch.where(lane_valid[..., None], attributes, torch.zeros_like(attributes))
         p = pts.shape[-2]
+        if p != self.points_per_lane:
+            raise ValueError(f"observation has {p} points per lane, the model was built for "
+                             f"points_per_lane={self.points_per_lane}")
         # lane frame: origin at the first valid point, x along first -> last valid point
         idx = torch.arange(p, device=lanes.device)
         first = torch.where(point_valid, p - idx, 0).argmax(-1)  # [B, L]
@@ -229,11 +238,9 @@ class LaneEncoder(nn.Module):
         vec = stop - start
         length = vec.norm(dim=-1, keepdim=True)
         direction = torch.where(length > 1e-6, vec / length.clamp_min(1e-6), torch.zeros_like(vec))
-        seg = torch.cat([start / _SEG_SCALE, stop / _SEG_SCALE, length, direction], dim=-1)
-        seg = seg * seg_valid[..., None]
-        seg_tok = self.segment_mlp(seg)  # [B, L, P-1, D]
-        pooled = torch.where(seg_valid[..., None], seg_tok, torch.full_like(seg_tok, float("-inf"))).amax(-2)
-        pooled = torch.where(seg_valid.any(-1, keepdim=True), pooled, torch.zeros_like(pooled))
+        seg = torch.cat([start / _SEG_SCALE, stop / _SEG_SCALE, length, direction], -1)
+        seg = seg * seg_valid[..., None]  # masked segments: zeros
+        pooled = self.segment_mlp(seg.flatten(-2))  # [B, L, D]
         total = (length[..., 0] * seg_valid).sum(-1, keepdim=True)  # [B, L, 1] metres
         lane_feat = torch.cat([pooled, attributes[..., :1], attributes[..., 1:2] / 10.0, total / 50.0], -1)
         pose = torch.cat([origin / _POS_SCALE, cos[..., None], sin[..., None], total / 50.0], -1)
@@ -421,11 +428,14 @@ class LMFormerD(nn.Module):
         k = min(self.config.lane_bias_points, t)
         steps = torch.linspace(t - 1, 0, k, device=trajectory.device).round().long()
         pts = trajectory[:, :, steps].reshape(b, m * k, 2)
+        lanes_flat = lane_pts.reshape(b, n_lanes * p, 2)
         with torch.no_grad():
-            d2 = (pts.square().sum(-1)[:, :, None] + lane_pts.reshape(b, n_lanes * p, 2).square().sum(-1)[:, None]
-                  - 2.0 * torch.matmul(pts, lane_pts.reshape(b, n_lanes * p, 2).transpose(1, 2)))
-            d2 = d2.view(b, m, k, n_lanes, p).amin(dim=(2, 4))
-            return d2.clamp_min(0.0).sqrt()
+            # min_p |a - b_p|^2 = |a|^2 + min_p (|b_p|^2 - 2 a.b_p): one baddbmm with a broadcast
+            # [B, 1, L*P] input, min over lane points (contiguous), then over trajectory points
+            d2 = torch.baddbmm(lanes_flat.square().sum(-1)[:, None], pts, lanes_flat.transpose(1, 2), alpha=-2.0)
+            d2 = d2.view(b, m, k, n_lanes, p).amin(-1) + pts.square().sum(-1).view(b, m, k, 1)
+            d2 = d2.amin(2)
+            return d2.clamp_min_(0.0).sqrt_()
 
 
 def count_parameters(module: nn.Module) -> int:

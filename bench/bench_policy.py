@@ -1,0 +1,109 @@
+"""Benchmark of the LMFormer-D forward pass on CPU: scenes/s and achieved GFLOP/s vs matmul peak.
+
+For each batch size (1, 32, 256) the eval-mode forward under ``torch.inference_mode`` is timed
+(median of repeats after a warm-up) on random full-size observations. Achieved GFLOP/s =
+``FLOPs per scene`` (``rectify.policies.flops``, 2 per multiply-add, matrix products only) x
+scenes/s; it is compared with this machine's fp32 matmul peak, measured in the same run with
+square ``torch.mm`` at the same thread count. Figures are printed, never asserted.
+
+    .venv/bin/python -m rectify.bench.bench_policy [--quick] [--preset default] [--threads 2] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import torch
+from rectify.policies import LMFormerD, count_parameters, preset, random_observation
+from rectify.policies.flops import lmformer_cost
+
+
+def _time(fn, repeats: int, min_time: float = 0.0) -> tuple[float, float]:
+    """Minimum seconds per call of ``fn`` after one warm-up call (the least-disturbed run on a
+    shared machine; the median is reported beside it)."""
+    fn()
+    times: list[float] = []
+    start = time.perf_counter()
+    while len(times) < repeats or (time.perf_counter() - start) < min_time:
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+        if len(times) >= 10 * repeats:
+            break
+    return min(times), statistics.median(times)
+
+
+def matmul_peak_gflops(sizes: tuple[int, ...] = (512, 1024, 2048), repeats: int = 5) -> float:
+    """fp32 ``torch.mm`` throughput (GFLOP/s): the best over square ``sizes`` and ``repeats``.
+
+    On a shared machine the best run is the closest to the hardware's peak (others only lose
+    time to neighbours), so the ratio achieved/peak is, if anything, an underestimate.
+    """
+    g = torch.Generator().manual_seed(0)
+    best = 0.0
+    for size in sizes:
+        a, b = torch.randn(size, size, generator=g), torch.randn(size, size, generator=g)
+        torch.mm(a, b)
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            torch.mm(a, b)
+            best = max(best, 2 * size**3 / (time.perf_counter() - t0) / 1e9)
+    return best
+
+
+def run(quick: bool = False, preset_name: str = "default", threads: int | None = None,
+        batch_sizes: tuple[int, ...] = (1, 32, 256)) -> dict:
+    """Measure and return ``{"preset", "params", "gflops_per_scene", "threads", "peak_gflops",
+    "batches": {B: {"ms_per_batch", "ms_per_batch_median", "scenes_per_s", "achieved_gflops",
+    "peak_ratio"}}}`` (times: the fastest repeat; scenes/s and GFLOP/s from it)."""
+    previous = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        cfg = preset(preset_name)
+        torch.manual_seed(0)
+        model = LMFormerD(cfg).eval()
+        cost = lmformer_cost(cfg)
+        peak = matmul_peak_gflops((512, 1024) if quick else (512, 1024, 2048), 3 if quick else 8)
+        result = {"preset": preset_name, "params": count_parameters(model),
+                  "gflops_per_scene": cost["gflops"], "gmacs_per_scene": cost["gmacs"],
+                  "threads": torch.get_num_threads(), "peak_gflops": peak, "batches": {}}
+        for bsz in batch_sizes:
+            obs = random_observation(bsz, cfg, generator=torch.Generator().manual_seed(bsz))
+            with torch.inference_mode():
+                sec, median = _time(lambda obs=obs: model(obs), repeats=3 if quick else 10,
+                                    min_time=0.2 if quick else 1.0)
+            achieved = cost["gflops"] * bsz / sec
+            result["batches"][bsz] = {"ms_per_batch": 1e3 * sec, "ms_per_batch_median": 1e3 * median,
+                                      "scenes_per_s": bsz / sec,
+                                      "achieved_gflops": achieved, "peak_ratio": achieved / peak}
+        return result
+    finally:
+        torch.set_num_threads(previous)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--preset", default="default")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    res = run(args.quick, args.preset, args.threads)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return
+    print(f"{res['preset']}: {res['params']:,} params, {res['gflops_per_scene']:.4f} GFLOPs/scene "
+          f"({res['gmacs_per_scene']:.4f} GMACs), {res['threads']} threads, "
+          f"matmul peak {res['peak_gflops']:.1f} GFLOP/s")
+    for bsz, r in res["batches"].items():
+        print(f"  B={bsz:4d}: {r['ms_per_batch']:8.2f} ms (median {r['ms_per_batch_median']:.2f})  "
+              f"{r['scenes_per_s']:9.1f} scenes/s  "
+              f"{r['achieved_gflops']:6.1f} GFLOP/s  ({100 * r['peak_ratio']:.0f}% of peak)")
+
+
+if __name__ == "__main__":
+    main()
