@@ -102,6 +102,7 @@ class RolloutTrace:
 
     Attributes:
         executed_xy: ``[T_pred, 2]`` executed target positions after ``current``.
+        executed_yaw: ``[T_pred]`` radians, the simulated headings there.
         logged_xy: ``[T_pred, 2]`` the log at the same steps.
         predictions: ``[S, M, T_pred, 2]`` every replan's predicted modes.
         scores: ``[S, M]`` their probabilities.
@@ -111,6 +112,7 @@ class RolloutTrace:
     """
 
     executed_xy: torch.Tensor
+    executed_yaw: torch.Tensor
     logged_xy: torch.Tensor
     predictions: torch.Tensor
     scores: torch.Tensor
@@ -126,6 +128,7 @@ class _RolloutResult:
     collision: torch.Tensor  # [B, R, T_pred]
     offroad: torch.Tensor  # [B, R, T_pred]
     executed_xy: torch.Tensor  # [B, R, T_pred, 2]
+    executed_yaw: torch.Tensor  # [B, R, T_pred]
     logged_xy: torch.Tensor  # [B, R, T_pred, 2]
     predictions: list[torch.Tensor] = field(default_factory=list)  # S × [B, M, T, 2] (k = 1 row, scenario frame)
     scores: list[torch.Tensor] = field(default_factory=list)  # S × [B, M]
@@ -200,10 +203,17 @@ def load_predictor_checkpoint(path: str | Path, *, device: str | torch.device = 
     try:
         config = LMFormerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
         model = LMFormerD(config)
-        model.load_state_dict(ckpt["model"])
-    except (TypeError, ValueError, RuntimeError) as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f"checkpoint {path} does not match LMFormerD: {first}") from e
+        missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
+    except (TypeError, ValueError, RuntimeError) as e:  # bad config values, shape mismatches
+        text = " ".join(str(e).split())
+        raise CheckpointError(f"checkpoint {path} does not match LMFormerD: {text[:300]}") from e
+    if missing or unexpected:
+        def few(keys):
+            return ", ".join(list(keys)[:3]) + (" …" if len(keys) > 3 else "")
+        raise CheckpointError(
+            f"checkpoint {path} does not match LMFormerD ({type(model).__name__} of this rectify): "
+            f"{len(missing)} missing weights ({few(missing) or '-'}), {len(unexpected)} unexpected "
+            f"({few(unexpected) or '-'}); was it written by another version?")
     name = str(ckpt.get("name") or path.stem)
     return model.to(device).eval(), name
 
@@ -291,8 +301,8 @@ def _rollout(predictor: Callable, scenario: Scenario, h_step: float, config: Eva
     slot = torch.zeros(n, dtype=torch.long, device=device)  # mode slot followed by each k-row
     prev_cont = None  # [N, T − step, 2] continuation of the executed mode, scenario frame
     chunks: dict[str, list[torch.Tensor]] = {"displacement": [], "collision": [], "offroad": [],
-                                             "executed_xy": [], "logged_xy": []}
-    result = _RolloutResult(*(torch.empty(0),) * 5)
+                                             "executed_xy": [], "executed_yaw": [], "logged_xy": []}
+    result = _RolloutResult(*(torch.empty(0),) * 6)
     needs_labels = _needs_labels(predictor)
     for s in range(hz.num_samples):
         if s == 0 and first is not None:
@@ -424,7 +434,8 @@ def rollout_traces(predictor: Callable, scenario: Scenario, h_steps: Sequence[fl
             replan = torch.stack(r.replan_xy, 1)
             for i in range(len(batch)):
                 out[i][h_step_key(h)] = RolloutTrace(
-                    executed_xy=r.executed_xy[i, 0].cpu(), logged_xy=r.logged_xy[i, 0].cpu(),
+                    executed_xy=r.executed_xy[i, 0].cpu(), executed_yaw=r.executed_yaw[i, 0].cpu(),
+                    logged_xy=r.logged_xy[i, 0].cpu(),
                     predictions=preds[i], scores=scores[i], replan_xy=replan[i],
                     collision=r.collision[i, 0].cpu(), offroad=r.offroad[i, 0].cpu(),
                     displacement=r.displacement[i, 0].cpu())

@@ -186,6 +186,28 @@ def _box(center, yaw, size) -> np.ndarray:
     return corners @ np.array([[c, s], [-s, c]]) + np.asarray(center)
 
 
+def _draw_collision(ax, scenario, executed: np.ndarray, heading: float, step: int, size) -> None:
+    """The first collision: the agents the target overlaps then (orange, dashed), the target there
+    (dark red) and a cross. ``executed [1 + T_pred, 2]`` starts at the current position."""
+    import torch
+    from matplotlib.patches import Polygon
+    from rectify.envs.geometry import obb_overlap
+
+    t = int(scenario.current) + 1 + step
+    xy, yaw, valid = scenario.xy.numpy(), scenario.yaw.numpy(), scenario.valid.numpy()
+    sizes, target = scenario.size.numpy(), int(scenario.target)
+    me = torch.tensor([*executed[step + 1], *np.asarray(size), heading], dtype=torch.float32)
+    others = torch.cat([scenario.xy[:, t], scenario.size, scenario.yaw[:, t, None]], -1)
+    hit = obb_overlap(me.expand_as(others), others).numpy()
+    for a in range(xy.shape[0]):
+        if a != target and valid[a, t] and hit[a]:
+            ax.add_patch(Polygon(_box(xy[a, t], yaw[a, t], sizes[a]), closed=True, fill=False,
+                                 edgecolor="tab:orange", lw=1.2, ls="--", zorder=8))
+    ax.add_patch(Polygon(_box(executed[step + 1], heading, size), closed=True, fill=False,
+                         edgecolor="darkred", lw=1.2, zorder=9))
+    ax.plot(*executed[step + 1], marker="x", color="k", ms=5, mew=1.2, alpha=0.8, zorder=10)
+
+
 def _draw_scene(ax, scenario, t: int, window: tuple[float, float, float]) -> None:
     """The scene at step ``t`` via :func:`rectify.envs.render.draw_scenario` (fallback: our own)."""
     try:
@@ -208,15 +230,16 @@ def plot_qualitative(scenario, traces: Mapping[str, Mapping[str, Any]], path: st
 
     Each panel: the scene at the current time (agents at ``current``), the logged future of the
     target (black dashed), every replan's predicted modes (thin, one colour per replan, most likely
-    mode solid), the executed k = 1 path (thick red), the target's final box, and a title with the
-    model, ``H_step`` and whether it collided / left the road.
+    mode thicker), the executed k = 1 path (thick red) and the target's final box; at the first
+    collision a cross, the target's box there (dark red) and every agent at that time (orange,
+    dashed); a title with the model, ``H_step`` and whether it collided / left the road.
     """
     plt = _pyplot()
     from matplotlib.patches import Polygon
 
     models = list(traces)
     hs = sorted({h for per in traces.values() for h in per}, key=lambda h: -float(h))
-    fig, axes = plt.subplots(len(models), len(hs), figsize=(3.3 * len(hs), 3.3 * len(models)), dpi=110,
+    fig, axes = plt.subplots(len(models), len(hs), figsize=(4.0 * len(hs), 4.0 * len(models)), dpi=110,
                              squeeze=False)
     t_now = int(scenario.current)
     log_xy, log_yaw = scenario.target_track()
@@ -247,12 +270,14 @@ def plot_qualitative(scenario, traces: Mapping[str, Mapping[str, Any]], path: st
                 ax.plot(ex[:, 0], ex[:, 1], color="tab:red", lw=2.2, zorder=6, label="executed (k=1)")
                 rp = tr.replan_xy.numpy()
                 ax.scatter(rp[:, 0], rp[:, 1], s=10, color="tab:red", edgecolor="k", lw=0.4, zorder=7)
-                end_yaw = float(np.arctan2(*(ex[-1] - ex[-2])[::-1])) if len(ex) > 1 else float(log_yaw[t_now])
+                end_yaw = float(tr.executed_yaw[-1])
                 ax.add_patch(Polygon(_box(ex[-1], end_yaw, size), closed=True, facecolor="tab:red",
                                      alpha=0.5, edgecolor="k", lw=0.6, zorder=6))
                 flags = []
                 if bool(tr.collision.any()):
-                    flags.append("COLLISION")
+                    t_c = int(tr.collision.nonzero()[0, 0])
+                    _draw_collision(ax, scenario, ex, float(tr.executed_yaw[t_c]), t_c, size)
+                    flags.append(f"COLLISION at {(t_c + 1) * scenario.dt:g} s")
                 if bool(tr.offroad.any()):
                     flags.append("off-road")
                 status = ", ".join(flags) if flags else "ok"
