@@ -43,7 +43,9 @@ class SyntheticConfig:
         family_weights: sampling weight of each map family, in the order of ``MAP_FAMILIES``.
         manoeuvre_weights: probability of asking for a target that turns, changes lanes,
             stops/brakes hard, or anything, in the order of ``MANOEUVRES`` (falls back to any).
-        parking_prob: probability of a parking strip along each road side (straight/curved).
+        stop_sign_prob: probability that a junction's minor approaches have stop signs (else
+            they only yield).
+        parking_prob: probability of a parking strip along each road side (straight roads).
         parked_density: fill factor of parking strips.
         stopped_prob: probability of a broken-down vehicle in a travel lane (straight/curved).
         warmup_s: simulated seconds before the logged window (lets traffic settle).
@@ -56,10 +58,11 @@ class SyntheticConfig:
     dt: float = 0.5
     history_s: float = 2.0
     future_s: float = 6.0
-    density: float = 1.0
+    density: float = 0.8
     speed_spread: float = 1.0
-    family_weights: tuple[float, ...] = (0.15, 0.12, 0.35, 0.23, 0.15)
-    manoeuvre_weights: tuple[float, ...] = (0.45, 0.25, 0.1, 0.2)
+    family_weights: tuple[float, ...] = (0.15, 0.1, 0.35, 0.25, 0.15)
+    manoeuvre_weights: tuple[float, ...] = (0.6, 0.2, 0.05, 0.15)
+    stop_sign_prob: float = 0.5
     parking_prob: float = 0.5
     parked_density: float = 1.0
     stopped_prob: float = 0.35
@@ -81,7 +84,7 @@ class SyntheticConfig:
         for name in ("density", "speed_spread", "raster_resolution", "agent_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SyntheticConfig.{name} must be positive, got {getattr(self, name)}")
-        for name in ("parking_prob", "stopped_prob"):
+        for name in ("parking_prob", "stopped_prob", "stop_sign_prob"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"SyntheticConfig.{name} must lie in [0, 1], got {getattr(self, name)}")
         if self.parked_density < 0 or self.warmup_s < 0 or self.raster_margin < 0:
@@ -169,10 +172,11 @@ def fill_rings(rings: list[np.ndarray], origin: tuple[float, float], resolution:
     t = (yc - y0[e]) / (y1[e] - y0[e])
     xc = p0[e, 0] + t * (p1[e, 0] - p0[e, 0])
     cols = np.clip(np.ceil((xc - ox) / resolution - 0.5), 0, w).astype(np.int64)
-    toggles = np.zeros((h, w + 1), dtype=np.uint8)
-    np.add.at(toggles, (rows, cols), 1)
-    # Only the parity matters, so a wrapping uint8 running sum is exact.
-    return (np.cumsum(toggles[:, :w], axis=1, dtype=np.uint8) & 1).view(bool)
+    # Column-major toggles so the running sum adds whole contiguous rows (fast); only the parity
+    # matters, so a wrapping uint8 sum is exact.
+    toggles = np.zeros((w + 1, h), dtype=np.uint8)
+    np.add.at(toggles, (cols, rows), 1)
+    return (np.cumsum(toggles[:w], axis=0, dtype=np.uint8) & 1).view(bool).T
 
 
 def _rings(area) -> tuple[list[np.ndarray], list[bool]]:
@@ -334,10 +338,8 @@ def _pack(cfg, index, m, log, target, wanted):
     # Map: lane tokens near the target, drivable polygons, raster around the target's track.
     track = xy[0]
     lo, hi = track.min(0), track.max(0)
-    near = np.zeros(len(m.lanes), bool)
-    for li in range(len(m.lanes)):
-        p = m.pts[m.start[li]: m.start[li] + m.count[li]] - origin
-        near[li] = ((p >= lo - 100.0) & (p <= hi + 100.0)).all(1).any()
+    pts_in = ((m.pts - origin >= lo - 100.0) & (m.pts - origin <= hi + 100.0)).all(1)
+    near = np.add.reduceat(pts_in.astype(np.int64), m.start) > 0
     lanes, lanes_mask, inter, lspeed, succ, neigh = lane_pieces(m, near)
     lanes = np.where(lanes_mask[..., None], lanes - origin, 0.0)
     area = shapely.transform(m.area, lambda p: p - origin)

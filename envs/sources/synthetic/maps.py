@@ -28,6 +28,7 @@ MAP_FAMILIES: tuple[str, ...] = ("straight", "curved", "intersection", "t_juncti
 PIECE_LENGTH = 30.0  # metres: longest lane token
 TOKEN_SPACING = 2.0  # metres between points of an emitted lane token
 LEFT, THROUGH, RIGHT = 0, 1, 2
+LAT_ACCEL = 3.0  # m/s²: comfortable lateral acceleration that sets the speed through curves
 
 
 @dataclass
@@ -89,6 +90,7 @@ class SimMap:
     parked: np.ndarray
     stopped: list[tuple[int, float]]
     area: object
+    tokens: tuple | None = None  # cache of lane_pieces over all lanes
 
 
 # ---------------------------------------------------------------------------------- geometry
@@ -195,7 +197,7 @@ def _straight_like(b: _Builder, family: str) -> None:
     if family == "straight":
         ref = np.stack([np.linspace(-length / 2, length / 2, int(length) + 1), np.zeros(int(length) + 1)], 1)
     else:
-        radius = float(rng.uniform(150.0, 400.0))
+        radius = float(rng.uniform(300.0, 800.0))
         sign = float(rng.choice([-1.0, 1.0]))
         start = (-length / 2, 0.0)
         if rng.random() < 0.5:
@@ -205,9 +207,11 @@ def _straight_like(b: _Builder, family: str) -> None:
             h = np.arctan2(*(first[-1] - first[-2])[::-1])
             ref = np.concatenate([first, arc(radius, length / 2, -sign, first[-1], h)[1:]])
     fwd, bwd = b.road(ref, n_fwd, n_bwd, width, speed)
-    if rng.random() < cfg.parking_prob:
+    # Parking strips on straight roads only (kerbside parking on a fast curve is rare).
+    p_park = cfg.parking_prob if family == "straight" else 0.0
+    if rng.random() < p_park:
         b.parking(ref, -(n_fwd * width + 1.25), False)
-    if n_bwd and rng.random() < cfg.parking_prob:
+    if n_bwd and rng.random() < p_park:
         b.parking(ref, n_bwd * width + 1.25, True)
     # A broken-down vehicle in a travel lane forces lane changes (or a queue on a 1-lane road).
     if rng.random() < cfg.stopped_prob:
@@ -230,6 +234,8 @@ def _junction(b: _Builder, three_way: bool) -> None:
         n_through = int(rng.choice([1, 2])) if major else 1
         turn_lane = bool(rng.random() < (0.6 if major else 0.3))
         spec[k] = (major, n_through, turn_lane)
+    # Minor approaches either stop (all-stop sign) or only yield (give way, no mandatory stop).
+    stop_control = bool(rng.random() < b.cfg.stop_sign_prob)
     half = max((n + int(t)) * width for (_, n, t) in spec.values()) + 1.0
     r0 = half + 3.0
     inbound: dict[int, list[int]] = {}
@@ -244,7 +250,7 @@ def _junction(b: _Builder, three_way: bool) -> None:
         fin, fout = b.road(ref, n_in, n_out, width, major_speed if major else minor_speed,
                            fwd_entry=True, fwd_exit=False, bwd_entry=False, bwd_exit=True, major=major)
         for lane in fin:
-            b.lanes[lane].stop_sign = not major
+            b.lanes[lane].stop_sign = (not major) and stop_control
         inbound[k], outbound[k] = fin, fout
     # Movements allowed from each inbound lane (leftmost first).
     con_ids: list[int] = []
@@ -361,7 +367,7 @@ def _finish(b: _Builder, family: str, rotation: float) -> SimMap:
         h = _headings(la.pts)
         dh = np.abs((np.diff(h) + np.pi) % (2 * np.pi) - np.pi) / spacing[i]
         kappa = float(np.convolve(dh, np.ones(3) / 3, mode="same").max()) if len(dh) else 0.0
-        curve_speed[i] = min(la.speed, np.sqrt(2.5 / max(kappa, 1e-6)))
+        curve_speed[i] = min(la.speed, np.sqrt(LAT_ACCEL / max(kappa, 1e-6)))
     in_inter = np.array([la.in_inter for la in lanes], dtype=bool)
     conflict = np.zeros((n_l, n_l), dtype=bool)
     higher = np.zeros((n_l, n_l), dtype=bool)
@@ -417,8 +423,20 @@ def lane_pieces(m: SimMap, keep: np.ndarray | None = None):
         ``(points [K, P, 2], mask [K, P], in_intersection [K], speed [K], successors [K, K],
         neighbours [K, K])`` in the map frame, tokens sampled every ``TOKEN_SPACING`` metres.
     """
+    if m.tokens is None:  # computed once per map, subset per scenario
+        m.tokens = _all_pieces(m)
+    pts, mask, inter, speed, succ, neigh, owner = m.tokens
+    if keep is None:
+        return pts, mask, inter, speed, succ, neigh
+    sel = np.nonzero(keep[owner])[0]
+    p_max = int(mask[sel].sum(1).max()) if len(sel) else 2
+    return (pts[sel, :p_max], mask[sel, :p_max], inter[sel], speed[sel], succ[np.ix_(sel, sel)],
+            neigh[np.ix_(sel, sel)])
+
+
+def _all_pieces(m: SimMap):
     n_l = len(m.lanes)
-    keep = np.ones(n_l, dtype=bool) if keep is None else keep
+    keep = np.ones(n_l, dtype=bool)
     pieces: list[np.ndarray] = []
     ranges: dict[int, list[tuple[int, float, float]]] = {}  # lane -> [(token, s0, s1)]
     for lane in np.nonzero(keep)[0]:
@@ -464,4 +482,8 @@ def lane_pieces(m: SimMap, keep: np.ndarray | None = None):
                 for tok2, u0, u1 in ranges[other]:
                     if min(a1, u1) - max(a0, u0) > 1.0:
                         neigh[tok, tok2] = neigh[tok2, tok] = True
-    return pts, mask, inter, speed, succ, neigh
+    owner = np.zeros(k_n, dtype=np.int64)
+    for lane, rs in ranges.items():
+        for tok, _, _ in rs:
+            owner[tok] = lane
+    return pts, mask, inter, speed, succ, neigh, owner

@@ -7,12 +7,12 @@ lanes, a lateral offset that decays along the new lane). Per 0.1 s step:
   the next lanes it will take, plus connectors leaving the same approach lane near their start),
   and against *virtual* stopped obstacles: stop lines (stop sign not yet served, or a conflicting
   vehicle to yield to) and dead ends (the end of an acceleration lane);
-* **curve speed** — the desired speed is capped so that lateral acceleration stays <= 2.5 m/s²,
+* **curve speed** — the desired speed is capped so that lateral acceleration stays <= 3 m/s²,
   with comfortable braking toward slower connectors ahead;
 * **yielding** — before entering a connector a vehicle that is not yet committed (it could still
   stop comfortably) waits while a conflicting connector is occupied, a higher-priority conflicting
   vehicle will arrive within ``YIELD_GAP`` s, or a lower-priority one has committed;
-* **lane changes** (twice a second, MOBIL-like) — a vehicle held back by its leader moves to a
+* **lane changes** (once a second, MOBIL-like, the 8 most held-back vehicles) — a vehicle held back by its leader moves to a
   neighbour lane when its own acceleration improves by ``LC_GAIN`` and both new gaps are safe (the
   new follower would brake at most ``LC_SAFE`` m/s²); from an ending lane (on-ramp) the change is
   mandatory with relaxed thresholds. While changing, the vehicle occupies both lanes;
@@ -29,12 +29,12 @@ import numpy as np
 from rectify.envs.sources.synthetic.maps import SimMap
 
 SIM_DT = 0.1  # seconds per simulation step (10 Hz)
-YIELD_GAP = 6.0  # s: a higher-priority vehicle closer than this blocks a yielding one
+YIELD_GAP = 4.5  # s: a higher-priority vehicle closer than this blocks a yielding one
 LC_GAIN = 0.25  # m/s²: acceleration advantage that triggers a discretionary lane change
 LC_SAFE = 3.0  # m/s²: the new follower may have to brake at most this hard
 DEAD_END_MARGIN = 8.0  # m: vehicles stop this far before the end of a lane that ends
 MAX_DECEL = 8.0
-LAT_ACCEL = 2.5
+INFLOW = 0.22  # vehicles per second per entry lane at density 1
 
 
 @dataclass
@@ -82,6 +82,9 @@ class Traffic:
         self.can_change = np.array([la.left is not None or la.right is not None for la in m.lanes], dtype=bool)
         self.lc_flag = np.zeros(capacity, dtype=bool)
         self.entries = np.array([k for k, la in enumerate(m.lanes) if la.entry], dtype=np.int64)
+        # Inflow per entry lane (veh/step); minor approaches carry half the major flow.
+        self.rates = np.array([INFLOW * cfg.density * SIM_DT * (1.0 if m.lanes[k].major else 0.5)
+                               for k in self.entries])
         self.has_sib = np.zeros(capacity, dtype=bool)
         c = capacity
         z = lambda dt=float: np.zeros(c, dtype=dt)  # noqa: E731
@@ -163,9 +166,8 @@ class Traffic:
 
     def _spawn(self) -> None:
         m, rng = self.m, self.rng
-        rate = 0.22 * self.cfg.density * SIM_DT
         draws = rng.random(len(self.entries))
-        for lane in self.entries[draws < rate]:
+        for lane in self.entries[draws < self.rates]:
             on = self.alive[: self.n] & ((self.lane[: self.n] == lane) | (self.sec_lane[: self.n] == lane))
             v = m.speed[lane] * rng.uniform(0.75, 1.0)
             if on.any():
@@ -218,6 +220,13 @@ class Traffic:
         inter = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.05)) ** 2, 0.0)
         free = 1.0 - (v / np.maximum(v0, 0.1)) ** 4
         return a * (free - inter)
+
+    def _idm1(self, i: int, v: float, gap: float, v_lead: float, v0: float) -> float:
+        """Scalar IDM (python floats: faster than numpy for one vehicle)."""
+        a, b = float(self.amax[i]), float(self.bcomf[i])
+        s_star = float(self.s0[i]) + max(0.0, v * float(self.thw[i]) + v * (v - v_lead) / (2 * (a * b) ** 0.5))
+        inter = (s_star / max(gap, 0.05)) ** 2 if gap != np.inf else 0.0
+        return a * (1.0 - (v / max(v0, 0.1)) ** 4 - inter)
 
     def _entries(self):
         n = self.n
@@ -285,7 +294,7 @@ class Traffic:
             self.committed[idx] |= can_go & (self.conn_next[idx] >= 0) & (dist_line < brake_dist)
             self._advance(idx)
             self._lane_change_progress(idx)
-            if self.step_index % 5 == 0:
+            if self.step_index % 10 == 0:
                 self._lane_changes(idx)
         self.step_index += 1
 
@@ -364,9 +373,10 @@ class Traffic:
         mand = (self.dead[cand] - self.s[cand] < 200.0) & self.ending[self.lane[cand]]
         queued = (vl < 0.5) & (g < 25.0)  # e.g. behind a broken-down vehicle
         disc = (g < 60.0) & ((v >= 3.0) | queued) & (a_free - a_cur > LC_GAIN) & self.can_change[self.lane[cand]]
-        pick = mand | disc
-        if not pick.any():
+        pick = np.nonzero(mand | disc)[0]
+        if not len(pick):
             return
+        pick = pick[np.argsort(-(a_free - a_cur)[pick] - 100.0 * mand[pick], kind="stable")[:8]]
         cand, g, vl, v, v0, a_cur, mand = cand[pick], g[pick], vl[pick], v[pick], v0[pick], a_cur[pick], mand[pick]
         for k, i in enumerate(cand):
             lane = int(self.lane[i])
@@ -398,11 +408,9 @@ class Traffic:
                 safe_b = 4.5 if mandatory else LC_SAFE
                 if gl < 2.0 + 0.3 * v[k] or gf < 2.5:
                     continue
-                one = np.array([i])
-                a_new = self._idm(one, v[k:k + 1], np.array([gl]), np.array([vlead]), v0[k:k + 1])[0]
+                a_new = self._idm1(i, float(v[k]), float(gl), float(vlead), float(v0[k]))
                 if f >= 0:
-                    fa = np.array([f])
-                    a_f = self._idm(fa, self.v[fa], np.array([gf]), v[k:k + 1], m.speed[other] * self.vfac[fa])[0]
+                    a_f = self._idm1(f, float(self.v[f]), float(gf), float(v[k]), float(m.speed[other] * self.vfac[f]))
                     if a_f < -safe_b:
                         continue
                 if not mandatory and a_new - a_cur[k] < LC_GAIN:
