@@ -245,3 +245,29 @@ def test_overfits_a_small_batch():
             if ade < 0.1:
                 break
     assert ade < 0.1, f"best-mode ADE after {step + 1} steps: {ade:.3f} m"
+
+
+def test_runs_on_the_sim_core_observation_and_trains_on_its_labels():
+    core = pytest.importorskip("rectify.envs.core")
+    factories = pytest.importorskip("factories")
+    from rectify.envs.scenario import Scenario
+
+    scenario = Scenario.stack([factories.make_scenario(num_agents=n) for n in (1, 3, 6)])
+    sim = core.SimConfig(h_step=2.0)
+    state = core.reset(scenario, sim)
+    obs, _ = core.observe(state, sim)
+    model = _model(TINY_EVAL)
+    out = model(obs)
+    assert out["trajectories"].shape == (3, TINY.num_modes, TINY.pred_steps, 2)
+    loss = ClosedLoopNLL()({**out, **core.labels(state, sim)})["loss"]
+    assert bool(torch.isfinite(loss))
+    state, result = core.execute_prediction(state, out["trajectories"], out["scores"], sim)
+    assert result.mode.shape == (3,)
+
+
+def test_accepts_a_tensordict_observation():
+    from tensordict import TensorDict
+
+    model = _model(TINY_EVAL)
+    obs = _obs(3, seed=13)
+    _assert_same(model(obs), model(TensorDict(obs, batch_size=[3])))
