@@ -102,6 +102,7 @@ class NuScenesSource:
         except AssertionError as e:
             raise DatasetError(f"{table_root}: {e}") from e
         self._maps: dict[str, object] = {}
+        self._indexes: dict[str, dict] = {}
         self._scene_cache: dict[str, tuple[list[str], np.ndarray, Tracks]] = {}
         self.skipped: dict[str, int] = {}
         # (instance, sample) -> annotation
@@ -247,26 +248,47 @@ class NuScenesSource:
         return build_scenario(tracks, target, 0, cfg, lanes=lanes, area=area, source=SOURCE, scenario_id=token,
                               map_name=location, bounds=bounds)
 
+    def _map_index(self, location: str) -> dict:
+        """Per map, built once: STRtrees over lane / connector / drivable-area polygons and a cache
+        of discretized centerlines (``get_records_in_patch`` would rescan the whole map per token)."""
+        if location not in self._indexes:
+            nmap = self._map(location)
+            lane_toks, lane_geoms, connectors = [], [], set()
+            for layer in ("lane", "lane_connector"):
+                for rec in getattr(nmap, layer):
+                    lane_toks.append(rec["token"])
+                    lane_geoms.append(nmap.extract_polygon(rec["polygon_token"]))
+                    if layer == "lane_connector":
+                        connectors.add(rec["token"])
+            da_geoms = []
+            for rec in nmap.drivable_area:
+                for ptok in rec["polygon_tokens"]:
+                    p = nmap.extract_polygon(ptok)
+                    da_geoms.append(p if p.is_valid else shapely.make_valid(p))
+            self._indexes[location] = {"lane_tokens": lane_toks, "lane_tree": shapely.STRtree(lane_geoms),
+                               "connectors": connectors, "da_geoms": da_geoms, "da_tree": shapely.STRtree(da_geoms),
+                               "centerlines": {}}
+        return self._indexes[location]
+
     def _map_window(self, location: str, bounds) -> tuple[LaneGraph, sg.base.BaseGeometry]:
         nmap = self._map(location)
-        rec = nmap.get_records_in_patch(bounds, ["lane", "lane_connector", "drivable_area"], mode="intersect")
-        lane_toks = rec["lane"] + rec["lane_connector"]
-        poses = nmap.discretize_lanes(lane_toks, self.cfg.lane_spacing_m)
-        center = {t: np.asarray(p, dtype=np.float64).reshape(-1, 3)[:, :2] for t, p in poses.items()}
+        index = self._map_index(location)
+        window = sg.box(*bounds)
+        lane_toks = [index["lane_tokens"][i] for i in sorted(index["lane_tree"].query(window, predicate="intersects"))]
+        cache = index["centerlines"]
+        missing = [t for t in lane_toks if t not in cache]
+        for t, poses in nmap.discretize_lanes(missing, self.cfg.lane_spacing_m).items():
+            cache[t] = np.asarray(poses, dtype=np.float64).reshape(-1, 3)[:, :2]
         succ = {}
         for t in lane_toks:
             try:
                 succ[t] = nmap.get_outgoing_lane_ids(t)
             except ValueError:  # lane without connectivity record
                 succ[t] = []
-        inter = {t: True for t in rec["lane_connector"]}
-        lanes = LaneGraph.from_ids(center, succ, None, inter)
-        polys = []
-        for da in rec["drivable_area"]:
-            for ptok in nmap.get("drivable_area", da)["polygon_tokens"]:
-                p = nmap.extract_polygon(ptok)
-                polys.append(p if p.is_valid else shapely.make_valid(p))
-        area = shapely.union_all(polys) if polys else sg.Polygon()
+        lanes = LaneGraph.from_ids({t: cache[t] for t in lane_toks}, succ, None,
+                                   {t: True for t in lane_toks if t in index["connectors"]})
+        hits = index["da_tree"].query(window, predicate="intersects")
+        area = shapely.union_all([index["da_geoms"][i] for i in hits]) if len(hits) else sg.Polygon()
         return lanes, area
 
     def scenarios(self, split: str) -> Iterator[Scenario]:
