@@ -16,8 +16,20 @@ Public API (kept stable for the other adapters)
     ``WindowConfig``, ``add_window_arguments(parser)``, ``window_config_from_args(args)``,
     ``Tracks``, ``resample_tracks``, ``velocity_from_positions``, ``window_starts``,
     ``choose_targets``, ``LaneGraph``, ``split_lanes``, ``crop_lanes``, ``infer_successors``,
-    ``drivable_from_geometry``, ``lanes_union``, ``build_scenario``,
-    ``drivable_share``, ``collision_free_share``, ``parse_kind``.
+    ``lanes_union``, ``area_from_edges``, ``scanline_rasterize``, ``drivable_from_geometry``,
+    ``target_bounds``, ``build_scenario``, ``drivable_share``, ``collision_free_share``,
+    ``parse_kind``.
+
+Typical use::
+
+    cfg = WindowConfig(history_s=2, future_s=6, dt=0.5, stride_s=1)
+    xy, yaw, vel, valid = resample_tracks(times, xy_src, yaw_src, valid_src, grid)
+    tracks = Tracks(xy, yaw, vel, valid, size, kind, ids, grid)
+    pieces = split_lanes(LaneGraph(centerlines, successors), cfg.lane_piece_m, cfg.lane_spacing_m)
+    for start in window_starts(len(grid), cfg):
+        for target in choose_targets(tracks, start, cfg):
+            yield build_scenario(tracks, target, start, cfg, lanes=pieces, area=area,
+                                 source="mysource", scenario_id=..., presplit=True)
 """
 
 from __future__ import annotations
