@@ -81,6 +81,10 @@ class ClosedLoopNLL(nn.Module):
         num_samples: ``S`` for ``"linear-decay"`` (ignored otherwise).
         min_scale: the Laplace scale is clamped to at least this (metres) without blocking its
             gradient.
+        layer_weight: weight of the deep-supervision term (0 = off, default): the same λ-weighted
+            WTA regression (each layer's own best mode) for every decoder layer but the last, read
+            from ``layer_loc``/``layer_scale`` ``[*lead, D, M, T, 2]`` (``LMFormerD(...,
+            return_layers=True)``); reported as ``loss_layers``.
         reduction: ``"mean"`` — mean over rollouts of ``J_rollout``; ``"sum"`` — sum over rollouts;
             ``"none"`` — ``J`` per rollout (rollout layout: ``[B]``) or per sample (flat layout:
             ``[N]``, ``lambda_s`` applied).
@@ -122,11 +126,14 @@ class ClosedLoopNLL(nn.Module):
         gt_mask: NestedKey = "gt_mask"
         sample_index: NestedKey | None = "sample_index"
         rollout_id: NestedKey | None = None
+        layer_loc: NestedKey = "layer_loc"
+        layer_scale: NestedKey = "layer_scale"
 
     def __init__(self, *, classification: Literal["cross_entropy", "mixture"] = "cross_entropy",
                  classification_weight: float = 1.0, lambdas: str | Sequence[float] = "uniform",
                  num_samples: int | None = None, min_scale: float = 1e-3,
-                 reduction: Reduction = "mean", keys: _AcceptedKeys | Mapping | None = None) -> None:
+                 reduction: Reduction = "mean", layer_weight: float = 0.0,
+                 keys: _AcceptedKeys | Mapping | None = None) -> None:
         super().__init__()
         if classification not in ("cross_entropy", "mixture"):
             raise ValueError(f"classification must be 'cross_entropy' or 'mixture', got {classification!r}")
@@ -136,6 +143,9 @@ class ClosedLoopNLL(nn.Module):
             raise ValueError(f"classification_weight must be >= 0, got {classification_weight}")
         if not min_scale > 0.0:
             raise ValueError(f"min_scale must be > 0, got {min_scale}")
+        if not layer_weight >= 0.0:
+            raise ValueError(f"layer_weight must be >= 0, got {layer_weight}")
+        self.layer_weight = float(layer_weight)
         self.classification = classification
         self.classification_weight = float(classification_weight)
         self.min_scale = float(min_scale)
@@ -217,31 +227,54 @@ class ClosedLoopNLL(nn.Module):
         loc_f, scale_f = loc.reshape(*flat, 2), _clamp_scale(scale.reshape(*flat, 2), self.min_scale)
         gt_f, mask_f, logits_f = gt.reshape(-1, t, 2), mask.reshape(-1, t), logits.reshape(-1, m)
         gt_f = torch.where(mask_f[..., None], gt_f, torch.zeros_like(gt_f))  # padding may hold anything
-        best = best_mode(loc_f.detach(), gt_f, mask_f)  # [N'] int64
-        idx = best[:, None, None, None].expand(-1, 1, t, 2)
-        reg = laplace_nll(loc_f.gather(1, idx)[:, 0], scale_f.gather(1, idx)[:, 0], gt_f, mask_f)
+        reg, best = self._wta(loc_f, scale_f, gt_f, mask_f)
         log_pi = torch.log_softmax(logits_f, dim=-1)
         if self.classification == "cross_entropy":
             cls = -log_pi.gather(1, best[:, None])[:, 0]
         else:
             ll = -laplace_nll(loc_f.detach(), scale_f.detach(), gt_f[:, None], mask_f[:, None])  # [N', M]
             cls = -torch.logsumexp(log_pi + ll, dim=-1)
-        reg, cls = reg.view(lead) * weight, cls.view(lead) * weight
+        terms = {"loss_regression": reg.view(lead) * weight, "loss_classification": cls.view(lead) * weight}
+        if self.layer_weight > 0.0:
+            terms["loss_layers"] = self._layers(data, lead, m, t, gt_f, mask_f).view(lead) * weight
 
         if rollout:
-            reg, cls = reg.sum(1), cls.sum(1)  # J per rollout [B]
+            terms = {name: v.sum(1) for name, v in terms.items()}  # J per rollout [B]
             count = lead[0]
         elif k.rollout_id is not None:
             count = int(torch.unique(self._get(data, "rollout_id")).numel())
         else:
             count = lead[0]
         if self.reduction == "mean":
-            reg, cls = reg.sum() / count, cls.sum() / count
+            terms = {name: v.sum() / count for name, v in terms.items()}
         elif self.reduction == "sum":
-            reg, cls = reg.sum(), cls.sum()
-        loss = reg + self.classification_weight * cls
-        return TensorDict({"loss_regression": reg, "loss_classification": cls, "loss": loss},
-                          batch_size=loss.shape)
+            terms = {name: v.sum() for name, v in terms.items()}
+        loss = terms["loss_regression"] + self.classification_weight * terms["loss_classification"]
+        if "loss_layers" in terms:
+            loss = loss + self.layer_weight * terms["loss_layers"]
+        return TensorDict({**terms, "loss": loss}, batch_size=loss.shape)
+
+    @staticmethod
+    def _wta(loc: Tensor, scale: Tensor, gt: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        """Best-mode Laplace NLL ``[N']`` and the best mode ``[N']`` of ``loc [N', M, T, 2]``."""
+        best = best_mode(loc.detach(), gt, mask)
+        idx = best[:, None, None, None].expand(-1, 1, loc.shape[-2], 2)
+        return laplace_nll(loc.gather(1, idx)[:, 0], scale.gather(1, idx)[:, 0], gt, mask), best
+
+    def _layers(self, data: Mapping, lead: torch.Size, m: int, t: int, gt: Tensor, mask: Tensor) -> Tensor:
+        """Deep supervision: sum over decoder layers but the last of the WTA regression ``[N']``."""
+        loc, scale = self._get(data, "layer_loc"), self._get(data, "layer_scale")
+        nd = len(lead)
+        if loc.dim() != nd + 4 or tuple(loc.shape[:nd]) != tuple(lead) or tuple(loc.shape[nd + 1:]) != (m, t, 2) \
+                or loc.shape != scale.shape:
+            raise ValueError(f"layer_loc/layer_scale must be [{', '.join(map(str, lead))}, D, {m}, {t}, 2], got "
+                             f"{list(loc.shape)} / {list(scale.shape)}; call the model with return_layers=True")
+        total = torch.zeros(gt.shape[0], dtype=loc.dtype, device=loc.device)
+        for i in range(loc.shape[nd] - 1):
+            li = loc.select(nd, i).reshape(-1, m, t, 2)
+            si = _clamp_scale(scale.select(nd, i).reshape(-1, m, t, 2), self.min_scale)
+            total = total + self._wta(li, si, gt, mask)[0]
+        return total
 
     def _has(self, data: Mapping, name: str) -> bool:
         try:

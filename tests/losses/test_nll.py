@@ -146,3 +146,19 @@ def test_sum_and_mean_reductions_are_consistent():
     torch.testing.assert_close(ClosedLoopNLL(reduction="sum")(d)["loss"], none["loss"].sum())
     torch.testing.assert_close(ClosedLoopNLL()(d)["loss"], none["loss"].mean())
     torch.testing.assert_close(none["loss"], none["loss_regression"] + none["loss_classification"])
+
+
+def test_deep_supervision_adds_the_earlier_layers():
+    d = _sample(n=3, m=2, t=3, seed=8)
+    g = torch.Generator().manual_seed(2)
+    early = torch.randn(3, 2, 3, 2, generator=g)
+    d["layer_loc"] = torch.stack([early, d["loc"]], 1)  # [N, D=2, M, T, 2]; last = final layer
+    d["layer_scale"] = torch.stack([d["scale"], d["scale"]], 1)
+    out = ClosedLoopNLL(layer_weight=0.5)(d)
+    plain = ClosedLoopNLL()(d)
+    expected_layers = ClosedLoopNLL()(dict(d, loc=early))["loss_regression"]
+    torch.testing.assert_close(out["loss_layers"], expected_layers)
+    torch.testing.assert_close(out["loss"], plain["loss"] + 0.5 * expected_layers)
+    assert "loss_layers" not in plain.keys()
+    with pytest.raises(ValueError, match="return_layers=True"):
+        ClosedLoopNLL(layer_weight=0.5)(dict(d, layer_loc=d["layer_loc"][:, :, :1]))
