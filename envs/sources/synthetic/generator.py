@@ -252,9 +252,9 @@ def _choose_targets(log, m, cfg, indices) -> list[tuple[int, str] | None]:
 # instances of one nuScenes scene): member k logs window k % NUM_WINDOWS, the windows starting
 # WINDOW_SHIFT_S apart after the warm-up; targets are distinct within a window. This amortises the map and
 # the traffic simulation. Splits must therefore be group-aligned (see prepare.py).
-GROUP_SIZE = 12
-NUM_WINDOWS = 3
-WINDOW_SHIFT_S = 3.0
+GROUP_SIZE = 8  # divides the default split sizes (512/128/128), so splits never share a scene
+NUM_WINDOWS = 2
+WINDOW_SHIFT_S = 4.0
 
 
 def _family(cfg, rng) -> str:

@@ -205,8 +205,17 @@ def test_box_overlap_hand_cases():
 
 # ---------------------------------------------------------------------------------- must hold
 def test_must_hold_properties_fast():
-    mix = _check_properties(_batch(11, 50))
-    assert mix["turn"] >= 5 and mix["lane_change"] >= 2
+    # One scenario from each of 50 scene groups: many maps, few scenarios.
+    scenarios = [generate_scenario(SyntheticConfig(seed=11), 8 * g + g % 8) for g in range(50)]
+    mix = _check_properties(scenarios)
+    assert len({s.meta[0].map_name for s in scenarios}) == len(MAP_FAMILIES)
+    assert mix["turn"] >= 4 and mix["lane_change"] >= 2, mix
+
+
+def test_scene_groups_share_the_map_but_not_the_target():
+    a, b = generate_scenario(CFG, 16), generate_scenario(CFG, 18)  # same group, same window
+    assert a.meta[0].map_name == b.meta[0].map_name
+    assert a.meta[0].global_offset != b.meta[0].global_offset, "distinct targets"
 
 
 @pytest.mark.slow
