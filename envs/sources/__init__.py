@@ -41,8 +41,9 @@ def _workers() -> int:
 def synthetic_default_prepared(splits: dict[str, int] | None = None, config=None, *, workers: int = 1):
     """The default synthetic dataset as :class:`PreparedSplits` (lazy generators).
 
-    Split ``k`` holds generator indices following those of the splits before it, so the splits
-    never share a scenario; the evaluation split is ``test``.
+    Each split is a range of generator indices starting on a scene-group boundary after the
+    previous split (as ``rectify prepare synthetic`` does), so splits never share a simulated
+    scene; the evaluation split is ``test``.
     """
     import dataclasses
 
@@ -51,11 +52,16 @@ def synthetic_default_prepared(splits: dict[str, int] | None = None, config=None
 
     splits = dict(SYNTHETIC_DEFAULT_SPLITS if splits is None else splits)
     config = SyntheticConfig() if config is None else config
-    gens, start = {}, 0
+    try:  # scenarios come in groups sharing one simulated scene: never split a group
+        from rectify.envs.sources.synthetic.generator import GROUP_SIZE
+    except ImportError:
+        GROUP_SIZE = 1
+    gens, ranges, start = {}, {}, 0
     for name, num in splits.items():
         gens[name] = generate(config, num, start=start, workers=workers)
-        start += num
-    cfg = {"generator": dataclasses.asdict(config), "splits": splits}
+        ranges[name] = [start, start + num]
+        start = -(-(start + num) // GROUP_SIZE) * GROUP_SIZE
+    cfg = {"generator": dataclasses.asdict(config), "splits": splits, "index_ranges": ranges}
     return PreparedSplits("synthetic", gens, "test" if "test" in splits else next(iter(splits)),
                           json.loads(json.dumps(cfg)))
 

@@ -113,9 +113,13 @@ _HAS_SYNTHETIC = importlib.util.find_spec("rectify.envs.sources.synthetic.prepar
 @pytest.mark.skipif(not _HAS_SYNTHETIC, reason="rectify.envs.sources.synthetic.prepare not built yet")
 def test_prepare_synthetic_tiny(tmp_path, capsys):
     out = tmp_path / "syn"
-    rc = main(["prepare", "synthetic", "--num-train", "3", "--num-val", "1", "--num-test", "2",
+    rc = main(["prepare", "synthetic", "--num", "10", "--seed", "3", "--workers", "1",
                "--out", str(out), "--no-progress"])
     assert rc == 0, capsys.readouterr().err
     ds = open_dataset(out)
-    assert ds.splits == {"train": 3, "val": 1, "test": 2} and ds.eval_split == "test"
-    assert ds.split("test")[1].meta[0].source == "synthetic"
+    assert ds.splits == {"train": 8, "val": 1, "test": 1} and ds.eval_split == "test"
+    assert ds.config["generator"]["seed"] == 3
+    s = ds.split("test")[0]
+    assert s.meta[0].source == "synthetic" and s.is_batched is False
+    png = tmp_path / "syn.png"
+    assert main(["show-scenario", str(out), "--out", str(png)]) == 0 and png.stat().st_size > 1000

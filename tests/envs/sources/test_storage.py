@@ -289,6 +289,7 @@ def test_load_scenarios_synthetic_generates_once_into_the_cache(tmp_path, monkey
     from rectify.envs import sources
     from rectify.envs.sources import storage
     from rectify.envs.sources.synthetic import SyntheticConfig, generate_scenario
+    from rectify.envs.sources.synthetic.generator import GROUP_SIZE
 
     monkeypatch.setenv("RECTIFY_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(sources, "SYNTHETIC_DEFAULT_SPLITS", {"train": 2, "val": 1, "test": 2})
@@ -296,8 +297,10 @@ def test_load_scenarios_synthetic_generates_once_into_the_cache(tmp_path, monkey
     assert len(test) == 2 and test.name == "test"
     (folder,) = (tmp_path / "cache").iterdir()
     assert folder.name.startswith(f"synthetic-v{SCHEMA_VERSION}-")
-    # test scenario 0 is generator index 3 (after 2 train and 1 val scenarios)
-    _assert_same(test[0], generate_scenario(SyntheticConfig(), 3))
+    # splits start on scene-group boundaries: train 0-1, val from GROUP_SIZE, test from 2 * GROUP_SIZE
+    assert GROUP_SIZE >= 2
+    _assert_same(test[0], generate_scenario(SyntheticConfig(), 2 * GROUP_SIZE))
+    _assert_same(load_scenarios("synthetic", "val")[0], generate_scenario(SyntheticConfig(), GROUP_SIZE))
     assert open_dataset(folder).splits == {"train": 2, "val": 1, "test": 2}
 
     def no_write(*a, **k):
