@@ -120,7 +120,8 @@ class LaneGraphConv(nn.Module):
     def __init__(self, dim: int, num_relations: int = 3) -> None:
         super().__init__()
         self.num_relations = num_relations
-        self.proj = nn.Linear((num_relations + 1) * dim, dim)
+        self.self_proj = nn.Linear(dim, dim)
+        self.neighbour_proj = nn.Linear(num_relations * dim, dim, bias=False)
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, h: Tensor, adjacency: Tensor) -> Tensor:
@@ -128,10 +129,11 @@ class LaneGraphConv(nn.Module):
         b, n, d = h.shape
         r = self.num_relations
         deg = adjacency.sum(-1, keepdim=True).clamp_min(1.0)  # [B, R, L, 1]
-        # one bmm for all relations: [B, R*L, L] @ [B, L, D] (no broadcast copy of h)
-        agg = torch.bmm((adjacency / deg).reshape(b, r * n, n), h).view(b, r, n, d)
-        agg = agg.permute(0, 2, 1, 3).reshape(b, n, r * d)
-        return self.norm(h + self.proj(torch.cat([h, agg], dim=-1)))
+        # one bmm for all relations with rows ordered (lane, relation): [B, L*R, L] @ [B, L, D]
+        # lands directly as [B, L, R*D] (permuting the adjacency is cheaper than the result)
+        weights = (adjacency / deg).transpose(1, 2).reshape(b, n * r, n)
+        agg = torch.bmm(weights, h).view(b, n, r * d)
+        return self.norm(h + self.self_proj(h) + self.neighbour_proj(agg))
 
 
 def rotation(cos: Tensor, sin: Tensor) -> Tensor:
