@@ -25,9 +25,9 @@ The shared sample maps are cropped around their logs, so targets must keep ``min
 count as off-road in every evaluation. Overlapping logged boxes remain where the annotation has
 them (e.g. ``TRUCK_CAB`` + ``VEHICULAR_TRAILER`` of one articulated truck).
 
-This module also holds the window/assembly helpers the DeepScenario adapter shares (private:
-``_Track``, ``_build_scene``, ``_cut``); they overlap with ``envs/sources/windows.py`` where that
-module exists.
+Windows, targets, map cropping and scenario assembly are :mod:`rectify.envs.sources.windows`'s;
+this module adds per-track resampling (the ego poses and the boxes come at different times), the
+on-map target rule and :class:`LogWindowConfig`, which the DeepScenario adapter shares.
 """
 
 from __future__ import annotations
@@ -41,11 +41,10 @@ from pathlib import Path
 
 import numpy as np
 import shapely
-from rectify.envs.raster import pack_bits, raster_window, rasterize
-from rectify.envs.scenario import AgentKind, Scenario, ScenarioMeta
-from rectify.envs.sources.opendrive import LaneGraph, resample_polyline, split_long_lanes
+from rectify.envs.scenario import AgentKind, Scenario
+from rectify.envs.sources import windows as W
 from rectify.errors import DatasetError, DependencyNotInstalled
-from shapely.geometry import MultiPolygon, Polygon, box
+from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
 # ---------------------------------------------------------------------------------------------
@@ -91,59 +90,32 @@ EGO_ID = "ego"
 
 
 @dataclass(frozen=True)
-class WindowConfig:
-    """How logs are cut into scenarios (shared by the Argoverse 2 and DeepScenario adapters)."""
+class LogWindowConfig(W.WindowConfig):
+    """How logs are cut into scenarios: :class:`rectify.envs.sources.windows.WindowConfig` (history,
+    future, dt, stride, target travel, lane pieces, map margin, raster) plus what the Argoverse 2
+    and DeepScenario adapters add (shared by both)."""
 
-    history_s: float = field(default=2.0, metadata={"help": "history length in seconds (before now)"})
-    future_s: float = field(default=6.0, metadata={"help": "logged future in seconds (after now)"})
-    dt: float = field(default=0.5, metadata={"help": "scenario time step in seconds"})
-    stride_s: float = field(default=1.0, metadata={"help": "seconds between window starts in a log"})
-    map_radius: float = field(default=80.0, metadata={"help": "map kept within this many metres of the target's track"})
-    lane_spacing: float = field(default=1.0, metadata={"help": "centerline point spacing (m)"})
-    max_lane_length: float = field(default=50.0, metadata={"help": "longer lanes are split (m)"})
-    min_target_displacement: float = field(
-        default=2.0, metadata={"help": "a target moves at least this far over its window (m)"})
-    max_gap_s: float = field(default=0.5, metadata={"help": "interpolate across gaps up to this long (s)"})
-    raster_resolution: float = field(default=0.25, metadata={"help": "drivable raster cell size (m)"})
-    max_targets_per_window: int = field(default=0, metadata={"help": "0 = every eligible target"})
+    max_gap_s: float = field(default=0.5, metadata={"help": "interpolate a track across gaps up to this long (s)"})
+    max_targets_per_window: int = field(default=0, metadata={
+        "help": "keep the N targets that travel furthest per window; 0 = every eligible target"})
     min_target_on_road: float = field(default=0.8, metadata={
         "help": "share of a target's window positions that must lie on the map's drivable area "
                 "(sample maps are cropped: a target driving off the map would count as off-road); 0 disables"})
 
     def __post_init__(self) -> None:
-        for name in ("history_s", "future_s", "dt", "stride_s", "map_radius", "lane_spacing",
-                     "max_lane_length", "max_gap_s", "raster_resolution"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{type(self).__name__}.{name} must be a positive number, got {v!r}")
-        for name in ("history_s", "future_s", "stride_s"):
-            v = getattr(self, name)
-            if abs(v / self.dt - round(v / self.dt)) * self.dt > 1e-6:
-                raise ValueError(f"{type(self).__name__}.{name}={v} must be a multiple of dt={self.dt}")
-        if self.min_target_displacement < 0:
-            raise ValueError(f"{type(self).__name__}.min_target_displacement must be >= 0")
-        if not 0 <= self.min_target_on_road <= 1:
-            raise ValueError(f"{type(self).__name__}.min_target_on_road must lie in [0, 1], got {self.min_target_on_road!r}")
-        if self.max_targets_per_window < 0:
-            raise ValueError(f"{type(self).__name__}.max_targets_per_window must be >= 0")
-
-    @property
-    def history_steps(self) -> int:
-        return round(self.history_s / self.dt)
-
-    @property
-    def num_steps(self) -> int:
-        """Window length T = history + current + future steps."""
-        return self.history_steps + round(self.future_s / self.dt) + 1
-
-    @property
-    def stride_steps(self) -> int:
-        return max(1, round(self.stride_s / self.dt))
+        super().__post_init__()
+        name = type(self).__name__
+        if not (isinstance(self.max_gap_s, (int, float)) and math.isfinite(self.max_gap_s) and self.max_gap_s > 0):
+            raise ValueError(f"{name}.max_gap_s must be a positive number, got {self.max_gap_s!r}")
+        if not (isinstance(self.min_target_on_road, (int, float)) and 0 <= self.min_target_on_road <= 1):
+            raise ValueError(f"{name}.min_target_on_road must lie in [0, 1], got {self.min_target_on_road!r}")
+        if not isinstance(self.max_targets_per_window, int) or self.max_targets_per_window < 0:
+            raise ValueError(f"{name}.max_targets_per_window must be an integer >= 0, got {self.max_targets_per_window!r}")
 
 
 @dataclass(frozen=True)
-class AV2Config(WindowConfig):
-    """Argoverse 2 options (plus :class:`WindowConfig`)."""
+class AV2Config(LogWindowConfig):
+    """Argoverse 2 options (plus :class:`LogWindowConfig`)."""
 
     scored_targets: bool = field(default=False, metadata={
         "help": "motion forecasting: also make a scenario for every scored track (not only the focal one)"})
@@ -168,7 +140,9 @@ class PrepareSummary:
 
 
 # ---------------------------------------------------------------------------------------------
-# Tracks, resampling, windows, assembly (shared with deepscenario.py)
+# Tracks at their own rates → one grid (shared with deepscenario.py). windows.resample_tracks
+# wants one source time base for all agents; here the ego poses (≈100 Hz) and the boxes (10 Hz)
+# come at different times, so each track is resampled on its own.
 @dataclass
 class _Track:
     """One agent at its source rate: ``t [N]`` s (increasing), ``xy [N, 2]`` m and ``yaw [N]``
@@ -181,23 +155,6 @@ class _Track:
     yaw: np.ndarray
     vel: np.ndarray | None
     size: tuple[float, float]
-
-
-@dataclass
-class _Scene:
-    """Tracks resampled on a common grid of ``dt``: arrays ``[A, T_all, ...]``, global frame."""
-
-    ids: list[str]
-    kind: np.ndarray  # [A] int64
-    size: np.ndarray  # [A, 2]
-    xy: np.ndarray  # [A, T, 2] float64
-    yaw: np.ndarray  # [A, T]
-    vel: np.ndarray  # [A, T, 2]
-    valid: np.ndarray  # [A, T] bool
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def _resample(track: _Track, grid: np.ndarray, max_gap: float):
@@ -217,190 +174,84 @@ def _resample(track: _Track, grid: np.ndarray, max_gap: float):
     w = np.where(t1 > t0, (grid - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0).clip(0.0, 1.0)
     w2 = w[:, None]
     yaw = np.unwrap(track.yaw)
-    return (track.xy[i0] * (1 - w2) + track.xy[i1] * w2,
-            _wrap(yaw[i0] * (1 - w) + yaw[i1] * w),
-            vel[i0] * (1 - w2) + vel[i1] * w2, valid)
+    yaw = (yaw[i0] * (1 - w) + yaw[i1] * w + np.pi) % (2 * np.pi) - np.pi
+    return track.xy[i0] * (1 - w2) + track.xy[i1] * w2, yaw, vel[i0] * (1 - w2) + vel[i1] * w2, valid
 
 
-def _build_scene(tracks: Sequence[_Track], grid: np.ndarray, max_gap: float) -> _Scene:
+def _build_scene(tracks: Sequence[_Track], grid: np.ndarray, max_gap: float) -> W.Tracks:
     a, t = len(tracks), len(grid)
-    scene = _Scene([tr.track_id for tr in tracks], np.array([int(tr.kind) for tr in tracks], dtype=np.int64),
-                   np.array([tr.size for tr in tracks], dtype=np.float64).reshape(a, 2),
-                   np.zeros((a, t, 2)), np.zeros((a, t)), np.zeros((a, t, 2)), np.zeros((a, t), dtype=bool))
+    scene = W.Tracks(np.zeros((a, t, 2)), np.zeros((a, t)), np.zeros((a, t, 2)), np.zeros((a, t), dtype=bool),
+                     np.array([tr.size for tr in tracks], dtype=np.float64).reshape(a, 2),
+                     np.array([int(tr.kind) for tr in tracks], dtype=np.int64), [tr.track_id for tr in tracks],
+                     np.asarray(grid, dtype=np.float64))
     for i, tr in enumerate(tracks):
-        scene.xy[i], scene.yaw[i], scene.vel[i], scene.valid[i] = _resample(tr, grid, max_gap)
+        xy, yaw, vel, valid = _resample(tr, grid, max_gap)
+        scene.xy[i], scene.yaw[i], scene.vel[i], scene.valid[i] = (np.where(valid[:, None], xy, 0.0),
+                                                                   np.where(valid, yaw, 0.0),
+                                                                   np.where(valid[:, None], vel, 0.0), valid)
     return scene
-
-
-def _on_road(map_data: _MapData, xy: np.ndarray) -> np.ndarray:
-    """Whether global points ``[..., 2]`` lie on the drivable area."""
-    if map_data.drivable.is_empty:
-        return np.zeros(xy.shape[:-1], dtype=bool)
-    return shapely.contains_xy(map_data.drivable, xy[..., 0], xy[..., 1])
-
-
-def _eligible_targets(scene: _Scene, start: int, config: WindowConfig, map_data: _MapData | None = None) -> list[int]:
-    """Vehicles valid over ``[start, start + T)`` that move at least ``min_target_displacement``
-    (and stay on the drivable area for ``min_target_on_road`` of the window)."""
-    sl = slice(start, start + config.num_steps)
-    ok = scene.valid[:, sl].all(1) & (scene.kind == int(AgentKind.VEHICLE))
-    disp = np.linalg.norm(scene.xy[:, sl][:, -1] - scene.xy[:, sl][:, 0], axis=-1)
-    ok &= disp >= config.min_target_displacement
-    if map_data is not None and config.min_target_on_road > 0:
-        idx = np.nonzero(ok)[0]
-        ok[idx] = _on_road(map_data, scene.xy[idx, sl]).mean(1) >= config.min_target_on_road
-    cand = np.nonzero(ok)[0]
-    cand = cand[np.argsort(-disp[cand], kind="stable")]
-    if config.max_targets_per_window:
-        cand = cand[:config.max_targets_per_window]
-    return sorted(int(i) for i in cand)
 
 
 @dataclass
 class _MapData:
-    """A map prepared once for many windows: the lane graph (split, resampled) in the global frame."""
+    """A map prepared once for all windows of a log: lanes cut into pieces (global frame) and the
+    drivable area (prepared for point queries)."""
 
-    lanes: LaneGraph
+    lanes: W.LaneGraph
     drivable: BaseGeometry
-    _flat: np.ndarray = field(init=False, repr=False)
-    _owner: np.ndarray = field(init=False, repr=False)
-    raster: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)  # global origin, cells
 
     def __post_init__(self) -> None:
-        pts = [p for p in self.lanes.points]
-        self._flat = np.concatenate(pts) if pts else np.zeros((0, 2))
-        self._owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(pts)]) if pts else np.zeros(0, int)
         shapely.prepare(self.drivable)
 
-
-def _prepare_map(lanes: LaneGraph, drivable: BaseGeometry, config: WindowConfig) -> _MapData:
-    resampled = LaneGraph(points=[resample_polyline(p, config.lane_spacing) for p in lanes.points],
-                          successors=lanes.successors, neighbors=lanes.neighbors,
-                          in_intersection=lanes.in_intersection, speed_limit=lanes.speed_limit, keys=lanes.keys)
-    keep = [i for i, p in enumerate(resampled.points) if len(p) >= 2]
-    if len(keep) < len(resampled):
-        resampled = _subgraph(resampled, keep)
-    return _MapData(split_long_lanes(resampled, config.max_lane_length), drivable)
+    def on_road(self, xy: np.ndarray) -> np.ndarray:
+        """Whether global points ``[..., 2]`` lie on the drivable area."""
+        if self.drivable.is_empty:
+            return np.zeros(xy.shape[:-1], dtype=bool)
+        return shapely.contains_xy(self.drivable, xy[..., 0], xy[..., 1])
 
 
-def _subgraph(g: LaneGraph, keep: Sequence[int]) -> LaneGraph:
-    remap = {old: new for new, old in enumerate(keep)}
-    return LaneGraph(points=[g.points[i] for i in keep],
-                     successors=[[remap[j] for j in g.successors[i] if j in remap] for i in keep],
-                     neighbors=[[remap[j] for j in g.neighbors[i] if j in remap] for i in keep],
-                     in_intersection=[g.in_intersection[i] for i in keep],
-                     speed_limit=[g.speed_limit[i] for i in keep], keys=[g.keys[i] for i in keep])
+def _prepare_map(lanes: W.LaneGraph, drivable: BaseGeometry, config: LogWindowConfig) -> _MapData:
+    return _MapData(W.split_lanes(lanes, config.lane_piece_m, config.lane_spacing_m), drivable)
 
 
-def _ensure_raster(map_data: _MapData, points: np.ndarray, config: WindowConfig) -> None:
-    """Rasterize the drivable area once for a log: every valid position ± ``map_radius``, on a grid
-    aligned to multiples of the resolution in the global frame (so windows crop it exactly)."""
-    res = config.raster_resolution
-    lo = np.floor((points.min(0) - config.map_radius - res) / res) * res
-    hi = points.max(0) + config.map_radius + res
-    (ox, oy), shape = raster_window((lo[0], lo[1], hi[0], hi[1]), res)
-    map_data.raster = (np.array([ox, oy]), rasterize(map_data.drivable, (ox, oy), res, shape))
+def _on_road_ok(map_data: _MapData, xy: np.ndarray, config: LogWindowConfig) -> bool:
+    return config.min_target_on_road <= 0 or float(map_data.on_road(xy).mean()) >= config.min_target_on_road
 
 
-def _crop_raster(map_data: _MapData, lo: np.ndarray, hi: np.ndarray, offset: np.ndarray, res: float):
-    """The cells of the log raster covering ``[lo, hi]`` (global): local origin, packed bits, (H, W)."""
-    origin, cells = map_data.raster
-    c0 = np.floor((lo - origin) / res + 1e-9).astype(int)
-    c1 = np.ceil((hi - origin) / res - 1e-9).astype(int)
-    w, h = max(int(c1[0] - c0[0]), 1), max(int(c1[1] - c0[1]), 1)
-    out = np.zeros((h, w), dtype=bool)
-    rows = slice(max(c0[1], 0), min(c0[1] + h, cells.shape[0]))
-    cols = slice(max(c0[0], 0), min(c0[0] + w, cells.shape[1]))
-    if rows.stop > rows.start and cols.stop > cols.start:
-        out[rows.start - c0[1]:rows.stop - c0[1], cols.start - c0[0]:cols.stop - c0[0]] = cells[rows, cols]
-    local = origin + c0 * res - offset
-    return (float(local[0]), float(local[1])), pack_bits(out), (h, w)
+def _eligible_targets(scene: W.Tracks, start: int, config: LogWindowConfig, map_data: _MapData) -> list[int]:
+    """Moving vehicles valid over the window (:func:`windows.choose_targets`) that keep
+    ``min_target_on_road`` of it on the drivable area; at most ``max_targets_per_window``.
+
+    "Moving" also asks the net displacement to reach ``min_target_travel_m``: the boxes of parked
+    cars jitter by ~10 cm per frame, which adds up to metres of path over a window."""
+    sl = slice(start, start + config.num_steps)
+    cand = [i for i in W.choose_targets(scene, start, config)
+            if np.linalg.norm(scene.xy[i, sl][-1] - scene.xy[i, sl][0]) >= config.min_target_travel_m
+            and _on_road_ok(map_data, scene.xy[i, sl], config)]
+    if config.max_targets_per_window and len(cand) > config.max_targets_per_window:
+        travel = {i: np.linalg.norm(np.diff(scene.xy[i, sl], axis=0), axis=-1).sum() for i in cand}
+        cand = sorted(sorted(cand, key=lambda i: -travel[i])[:config.max_targets_per_window])
+    return cand
 
 
-def _rings(area: BaseGeometry) -> list[tuple[np.ndarray, bool]]:
-    polys = [area] if isinstance(area, Polygon) else [g for g in getattr(area, "geoms", []) if isinstance(g, (Polygon, MultiPolygon))]
-    out = []
-    for p in polys:
-        if isinstance(p, MultiPolygon):
-            out.extend(_rings(p))
-            continue
-        if p.is_empty:
-            continue
-        out.append((np.asarray(p.exterior.coords)[:-1, :2], False))
-        out.extend((np.asarray(r.coords)[:-1, :2], True) for r in p.interiors)
-    return [(r, h) for r, h in out if len(r) >= 3]
-
-
-def _cut(scene: _Scene, start: int, target: int, map_data: _MapData, config: WindowConfig, *,
+def _cut(scene: W.Tracks, start: int, target: int, map_data: _MapData, config: LogWindowConfig, *,
          source: str, scenario_id: str, map_name: str) -> Scenario:
-    """One scenario: the window ``[start, start + T)`` around ``target``, re-centred on the target's
-    position at ``current``, with the map cropped to ``map_radius`` around the target's track."""
-    t_len, cur = config.num_steps, config.history_steps
-    sl = slice(start, start + t_len)
-    valid = scene.valid[:, sl]
-    keep = np.nonzero(valid.any(1))[0]
-    tgt = int(np.searchsorted(keep, target))
-    offset = scene.xy[target, start + cur].copy()
-    xy = np.where(valid[keep][..., None], scene.xy[keep, sl] - offset, 0.0)
-    yaw = np.where(valid[keep], scene.yaw[keep, sl], 0.0)
-    vel = np.where(valid[keep][..., None], scene.vel[keep, sl], 0.0)
-
-    # map crop: lanes with a point near the target's track; drivable area in the track's box
-    track = scene.xy[target, sl]
-    lanes: list[int] = []
-    if len(map_data._flat):
-        d2 = ((map_data._flat[:, None, :] - track[None, :, :]) ** 2).sum(-1).min(1)
-        lanes = np.unique(map_data._owner[d2 <= config.map_radius ** 2]).tolist()
-    sub = _subgraph(map_data.lanes, lanes)
-    n_l = len(sub)
-    p_max = max([len(p) for p in sub.points], default=2)
-    lane_xy = np.zeros((n_l, p_max, 2))
-    lane_mask = np.zeros((n_l, p_max), dtype=bool)
-    succ = np.zeros((n_l, n_l), dtype=bool)
-    nbr = np.zeros((n_l, n_l), dtype=bool)
-    for i, p in enumerate(sub.points):
-        lane_xy[i, :len(p)] = p - offset
-        lane_mask[i, :len(p)] = True
-        succ[i, sub.successors[i]] = True
-        nbr[i, sub.neighbors[i]] = True
-    nbr |= nbr.T  # adjacency is mutual even where a map names it on one side only
-    lo, hi = track.min(0) - config.map_radius, track.max(0) + config.map_radius
-    region = box(lo[0], lo[1], hi[0], hi[1])
-    area = shapely.intersection(map_data.drivable, region) if not map_data.drivable.is_empty else Polygon()
-    area = shapely.transform(area, lambda c: c - offset)
-    rings = _rings(area)
-    v_max = max([len(r) for r, _ in rings], default=3)
-    polys = np.zeros((len(rings), v_max, 2))
-    poly_mask = np.zeros((len(rings), v_max), dtype=bool)
-    for i, (r, _) in enumerate(rings):
-        polys[i, :len(r)] = r
-        poly_mask[i, :len(r)] = True
-    origin, bits, shape = _crop_raster(map_data, lo, hi, offset, config.raster_resolution)
-    return Scenario.create(
-        dt=config.dt,
-        meta=ScenarioMeta(source, scenario_id, map_name, (float(offset[0]), float(offset[1]))),
-        xy=xy, yaw=yaw, vel=vel, size=scene.size[keep], valid=valid[keep], kind=scene.kind[keep],
-        target=tgt, current=cur, lanes=lane_xy, lanes_mask=lane_mask,
-        lane_in_intersection=np.array(sub.in_intersection, dtype=bool).reshape(n_l),
-        lane_speed_limit=np.array(sub.speed_limit, dtype=np.float32).reshape(n_l),
-        lane_successors=succ, lane_neighbors=nbr,
-        drivable_polygons=polys, drivable_polygons_mask=poly_mask,
-        drivable_polygons_hole=np.array([h for _, h in rings], dtype=bool),
-        drivable_bits=bits, raster_origin=origin, raster_resolution=config.raster_resolution,
-        raster_shape=shape)
+    """One scenario (:func:`windows.build_scenario`): the target is agent 0, the origin its position
+    at ``current``, the map the target's track box plus ``map_margin_m``."""
+    return W.build_scenario(scene, target, start, config, lanes=map_data.lanes, area=map_data.drivable,
+                            source=source, scenario_id=scenario_id, map_name=map_name, presplit=True)
 
 
-def _log_windows(scene: _Scene, map_data: _MapData, config: WindowConfig, summary: PrepareSummary, *,
+def _log_windows(scene: W.Tracks, map_data: _MapData, config: LogWindowConfig, summary: PrepareSummary, *,
                  source: str, log_id: str, map_name: str) -> list[Scenario]:
     """Every ``stride_s`` window of a log × every eligible target in it."""
-    total = scene.valid.shape[1]
     summary.logs += 1
-    if total < config.num_steps:
+    starts = W.window_starts(scene.valid.shape[1], config)
+    if not starts:
         summary.too_short.append(log_id)
         return []
-    _ensure_raster(map_data, scene.xy[scene.valid], config)
     out = []
-    for start in range(0, total - config.num_steps + 1, config.stride_steps):
+    for start in starts:
         for tgt in _eligible_targets(scene, start, config, map_data):
             out.append(_cut(scene, start, tgt, map_data, config, source=source,
                             scenario_id=f"{log_id}/{start * config.dt:.1f}s/{scene.ids[tgt]}", map_name=map_name))
@@ -408,7 +259,6 @@ def _log_windows(scene: _Scene, map_data: _MapData, config: WindowConfig, summar
         summary.no_target.append(log_id)
     summary.scenarios += len(out)
     return out
-
 
 # ---------------------------------------------------------------------------------------------
 # file checks
@@ -454,7 +304,7 @@ def _import_av2():
     return ArgoverseStaticMap, compute_midpoint_line
 
 
-def load_av2_map(path: Path, config: WindowConfig) -> _MapData:
+def load_av2_map(path: Path, config: LogWindowConfig) -> _MapData:
     """A log map archive JSON → lane graph + drivable area (city frame)."""
     ArgoverseStaticMap, compute_midpoint_line = _import_av2()
     if not path.is_file():
@@ -463,22 +313,20 @@ def load_av2_map(path: Path, config: WindowConfig) -> _MapData:
         avm = ArgoverseStaticMap.from_json(path)
     except (KeyError, ValueError, TypeError) as e:
         raise DatasetError(f"{path}: not an Argoverse 2 log map archive (field {e})") from e
-    ids = [i for i, ls in avm.vector_lane_segments.items() if str(ls.lane_type.value).upper() != "BIKE"]
-    index = {lid: k for k, lid in enumerate(ids)}
-    graph = LaneGraph()
-    for lid in ids:
-        ls = avm.vector_lane_segments[lid]
+    segments = {str(i): ls for i, ls in avm.vector_lane_segments.items()
+                if str(ls.lane_type.value).upper() != "BIKE"}
+    centre = {}
+    for lid, ls in segments.items():
         left, right = ls.left_lane_boundary.xyz, ls.right_lane_boundary.xyz
         length = max(np.linalg.norm(np.diff(left[:, :2], axis=0), axis=1).sum(),
                      np.linalg.norm(np.diff(right[:, :2], axis=0), axis=1).sum())
-        n = max(2, int(math.ceil(length / config.lane_spacing)) + 1)
-        centre, _ = compute_midpoint_line(left, right, num_interp_pts=n)
-        graph.add(centre[:, :2], in_intersection=ls.is_intersection, key=str(lid))
-    for lid in ids:
-        ls = avm.vector_lane_segments[lid]
-        i = index[lid]
-        graph.successors[i] = [index[s] for s in ls.successors if s in index]
-        graph.neighbors[i] = [index[n] for n in (ls.left_neighbor_id, ls.right_neighbor_id) if n in index]
+        n = max(2, int(math.ceil(length / config.lane_spacing_m)) + 1)
+        centre[lid] = compute_midpoint_line(left, right, num_interp_pts=n)[0][:, :2]
+    graph = W.LaneGraph.from_ids(
+        centre, successors={lid: [str(s) for s in ls.successors] for lid, ls in segments.items()},
+        neighbors={lid: [str(n) for n in (ls.left_neighbor_id, ls.right_neighbor_id) if n is not None]
+                   for lid, ls in segments.items()},
+        in_intersection={lid: bool(ls.is_intersection) for lid, ls in segments.items()})
     polys = []
     for da in avm.vector_drivable_areas.values():
         p = Polygon(np.asarray(da.xyz)[:, :2])
@@ -539,13 +387,12 @@ def load_motion_forecasting(scenario_path: Path, map_path: Path, config: AV2Conf
     scene = _build_scene(tracks, grid, config.max_gap_s)
     ids = [str(sc.focal_track_id)] + (scored if config.scored_targets else [])
     summary.logs += 1
-    _ensure_raster(map_data, scene.xy[scene.valid], config)
     out = []
     for tid in ids:
         i = scene.ids.index(tid)
         if not scene.valid[i].all() or scene.kind[i] != int(AgentKind.VEHICLE):
             continue  # a scored pedestrian/cyclist, or a track ending before the window does
-        if config.min_target_on_road > 0 and _on_road(map_data, scene.xy[i]).mean() < config.min_target_on_road:
+        if not _on_road_ok(map_data, scene.xy[i], config):
             continue  # drives off the (cropped) map
         out.append(_cut(scene, 0, i, map_data, config, source="av2", scenario_id=f"{sc.scenario_id}/{tid}",
                         map_name=str(sc.city_name)))
@@ -623,7 +470,7 @@ def sensor_log_tracks(log_dir: Path) -> list[_Track]:
     return tracks
 
 
-def load_sensor_log(log_dir: Path, config: WindowConfig, summary: PrepareSummary | None = None) -> list[Scenario]:
+def load_sensor_log(log_dir: Path, config: LogWindowConfig, summary: PrepareSummary | None = None) -> list[Scenario]:
     """A sensor-dataset log → windows every ``stride_s`` × moving vehicle targets."""
     summary = summary if summary is not None else PrepareSummary()
     maps = sorted((log_dir / "map").glob("log_map_archive_*.json"))
@@ -708,7 +555,7 @@ def prepare_splits(args: argparse.Namespace):
 
 
 __all__: Iterable[str] = [
-    "AV2Config", "WindowConfig", "PrepareSummary", "MF_DEFAULT_SIZE", "MF_KIND", "SENSOR_KIND", "EGO_SIZE",
+    "AV2Config", "LogWindowConfig", "PrepareSummary", "MF_DEFAULT_SIZE", "MF_KIND", "SENSOR_KIND", "EGO_SIZE",
     "EGO_CENTER_OFFSET", "find_av2", "load_av2", "load_av2_map", "load_motion_forecasting", "load_sensor_log",
     "sensor_log_tracks", "add_prepare_arguments", "prepare_splits",
 ]

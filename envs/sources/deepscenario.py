@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 from rectify.envs.scenario import AgentKind, Scenario
 from rectify.envs.sources.av2 import (
+    LogWindowConfig,
     PrepareSummary,
-    WindowConfig,
     _build_scene,
     _log_windows,
     _prepare_map,
@@ -56,8 +56,8 @@ _COLUMNS = {"frame_id": "int", "track_id": "int", "category": "str", "translatio
 
 
 @dataclass(frozen=True)
-class DeepScenarioConfig(WindowConfig):
-    """DeepScenario options: the shared :class:`~rectify.envs.sources.av2.WindowConfig`."""
+class DeepScenarioConfig(LogWindowConfig):
+    """DeepScenario options: the shared :class:`~rectify.envs.sources.av2.LogWindowConfig`."""
 
 
 def _meta(root: Path) -> dict:
@@ -144,7 +144,7 @@ def load_deepscenario(root: str | Path, config: DeepScenarioConfig = DeepScenari
         tracks = recording_tracks(rec, float(meta["frame_rate"]))
         mp = _map_path(root, rec.name, meta)
         if mp not in maps:
-            od = parse_opendrive(mp, spacing=config.lane_spacing)
+            od = parse_opendrive(mp, spacing=config.lane_spacing_m)
             maps[mp] = _prepare_map(od.lanes, od.drivable, config)
         t_end = max(tr.t[-1] for tr in tracks)
         grid = np.arange(0.0, t_end + 1e-6, config.dt)

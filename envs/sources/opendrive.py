@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import shapely
+from rectify.envs.sources.windows import LaneGraph
 from rectify.errors import DatasetError
 from scipy.special import fresnel
 from shapely.geometry import Polygon
@@ -38,20 +39,9 @@ _SPEED_UNITS = {"m/s": 1.0, "km/h": 1 / 3.6, "kmh": 1 / 3.6, "mph": 0.44704}
 
 
 # ---------------------------------------------------------------------------------------------
-# Lane graph: the map representation every adapter of this family fills
+# Lanes as the parser collects them (per-lane lists); handed out as a windows.LaneGraph
 @dataclass
-class LaneGraph:
-    """Lane centerlines with their connectivity, in a map's global frame.
-
-    Attributes:
-        points: one ``[N_i, 2]`` float64 array per lane (metres, driving order, ``N_i >= 2``).
-        successors: per lane, indices of the lanes that continue it.
-        neighbors: per lane, indices of its left/right neighbours (same driving direction).
-        in_intersection: per lane, whether it lies inside a junction.
-        speed_limit: per lane, m/s (0 unknown).
-        keys: per lane, a readable id (e.g. ``"road 3 / section 0 / lane -1"``).
-    """
-
+class _Lanes:
     points: list[np.ndarray] = field(default_factory=list)
     successors: list[list[int]] = field(default_factory=list)
     neighbors: list[list[int]] = field(default_factory=list)
@@ -59,11 +49,7 @@ class LaneGraph:
     speed_limit: list[float] = field(default_factory=list)
     keys: list[str] = field(default_factory=list)
 
-    def __len__(self) -> int:
-        return len(self.points)
-
-    def add(self, points: np.ndarray, *, in_intersection: bool = False, speed_limit: float = 0.0,
-            key: str = "") -> int:
+    def add(self, points: np.ndarray, *, in_intersection: bool, speed_limit: float, key: str) -> int:
         self.points.append(np.asarray(points, dtype=np.float64))
         self.successors.append([])
         self.neighbors.append([])
@@ -72,55 +58,10 @@ class LaneGraph:
         self.keys.append(key)
         return len(self.points) - 1
 
-
-def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
-    """Resample a polyline ``[N, 2]`` to equal steps of at most ``spacing`` metres (ends kept)."""
-    pts = np.asarray(points, dtype=np.float64)
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-9])
-    pts, cum = pts[keep], np.concatenate([[0.0], np.cumsum(seg[seg > 1e-9])])
-    if len(pts) < 2:
-        return pts
-    n = max(2, int(math.ceil(cum[-1] / spacing)) + 1)
-    s = np.linspace(0.0, cum[-1], n)
-    return np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], axis=1)
-
-
-def split_long_lanes(graph: LaneGraph, max_length: float) -> LaneGraph:
-    """Cut lanes longer than ``max_length`` metres into chained pieces of about equal length.
-
-    Successors of a lane attach to its last piece and predecessors to its first; pieces of two
-    neighbouring lanes are neighbours where their relative arc-length ranges overlap.
-    """
-    out = LaneGraph()
-    pieces: list[list[tuple[int, float, float]]] = []  # per old lane: (new index, f0, f1)
-    for i, pts in enumerate(graph.points):
-        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-        cum = np.concatenate([[0.0], np.cumsum(seg)])
-        n = max(1, int(math.ceil(cum[-1] / max_length - 1e-9)))
-        # cut at points: piece k spans vertices [cuts[k], cuts[k+1]]
-        cuts = np.unique(np.searchsorted(cum, np.linspace(0, cum[-1], n + 1)).clip(0, len(pts) - 1))
-        cuts[0], cuts[-1] = 0, len(pts) - 1
-        cuts = np.unique(cuts)
-        own = []
-        for a, b in zip(cuts[:-1], cuts[1:]):
-            j = out.add(pts[a:b + 1], in_intersection=graph.in_intersection[i],
-                        speed_limit=graph.speed_limit[i], key=f"{graph.keys[i]}#{len(own)}")
-            total = max(cum[-1], 1e-9)
-            own.append((j, cum[a] / total, cum[b] / total))
-        for (j0, _, _), (j1, _, _) in zip(own[:-1], own[1:]):
-            out.successors[j0].append(j1)
-        pieces.append(own)
-    for i in range(len(graph)):
-        last = pieces[i][-1][0]
-        for s in graph.successors[i]:
-            out.successors[last].append(pieces[s][0][0])
-        for nb in graph.neighbors[i]:
-            for j, a0, a1 in pieces[i]:
-                for k, b0, b1 in pieces[nb]:
-                    if min(a1, b1) - max(a0, b0) > 1e-6:
-                        out.neighbors[j].append(k)
-    return out
+    def graph(self) -> LaneGraph:
+        return LaneGraph(self.points, [(i, j) for i, js in enumerate(self.successors) for j in js],
+                         [(i, j) for i, js in enumerate(self.neighbors) for j in js],
+                         self.in_intersection, self.speed_limit, self.keys)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -313,7 +254,9 @@ class _Road:
 
 @dataclass
 class OpenDriveMap:
-    """A parsed road network: lane centerlines (graph) and the drivable area (shapely)."""
+    """A parsed road network: lane centerlines sampled every ~``spacing`` m with successors (driving
+    direction) and neighbours (:class:`rectify.envs.sources.windows.LaneGraph`, ids
+    ``"road R / section k / lane i"``), and the drivable area (shapely, union of the lane strips)."""
 
     lanes: LaneGraph
     drivable: BaseGeometry
@@ -464,7 +407,7 @@ def parse_opendrive(path: str | Path, *, spacing: float = 1.0) -> OpenDriveMap:
             connections.setdefault(c.get("incomingRoad", ""), []).append(
                 (c.get("connectingRoad", ""), c.get("contactPoint", "start"), links))
 
-    graph = LaneGraph()
+    graph = _Lanes()
     strips = []
     index: dict[tuple[str, int, int], int] = {}
     for road in roads.values():
@@ -493,7 +436,7 @@ def parse_opendrive(path: str | Path, *, spacing: float = 1.0) -> OpenDriveMap:
                     key=f"road {road.road_id} / section {si} / lane {lid}")
     _connect(graph, roads, connections, index)
     drivable = shapely.union_all(strips) if strips else Polygon()
-    return OpenDriveMap(graph, drivable, p)
+    return OpenDriveMap(graph.graph(), drivable, p)
 
 
 def _section_at(road: _Road, contact: str) -> int:
@@ -520,7 +463,7 @@ def _follow(roads: dict[str, _Road], connections, road: _Road, si: int, lane_id:
     return out
 
 
-def _connect(graph: LaneGraph, roads, connections, index) -> None:
+def _connect(graph: _Lanes, roads, connections, index) -> None:
     for (rid, si, lid), i in index.items():
         road = roads[rid]
         sec = road.sections[si]

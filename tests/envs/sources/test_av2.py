@@ -121,15 +121,21 @@ def test_sensor_log_windows(tmp_path):
     assert car_sc.size[tc].tolist() == pytest.approx([4.6, 1.9])
     ped = int((car_sc.kind == AgentKind.PEDESTRIAN).nonzero()[0])
     assert car_sc.xy[ped, 4].tolist() == pytest.approx([10.0, 8.25], abs=1e-4)
-    # lanes: 1 (split in two 50 m pieces) → 2 (two pieces), 3 beside 1; no bike lane
-    assert car_sc.lanes.shape[0] == 6
+    # lanes cut into 25 m pieces (≤ lane_piece_m = 30): lane 1 → 4, lane 2 → 4, lane 3 → 4; no
+    # bike lane; the car's box (x 20…120 ± 50 m margin) drops the last piece of lane 2
+    assert car_sc.lanes.shape[0] == 11
     succ, nbr = car_sc.lane_successors, car_sc.lane_neighbors
-    assert int(succ.sum()) == 4  # the chains of 1, 2, 3 and 1 → 2
-    assert int(nbr.sum()) == 4 and (nbr == nbr.T).all()  # pieces of 1 ↔ pieces of 3, symmetric
+    assert int(succ.sum()) == 9  # chains 3 + 2 + 3, and 1 → 2
+    assert int(nbr.sum()) == 8 and (nbr == nbr.T).all()  # pieces of 1 ↔ pieces of 3, symmetric
     ys = sorted({round(float(y), 2) for y in car_sc.lanes[..., 1][car_sc.lanes_mask]})
     assert ys == [-3.5, 0.0]  # centres at y = −1.75 and 1.75 around the car at 1.75
     from rectify.envs.sources.windows import collision_free_share, drivable_share
     assert drivable_share(scs)[0] == 1.0 and collision_free_share(scs) == 1.0
+
+
+def test_max_targets_per_window(tmp_path):
+    scs = A.load_sensor_log(_sensor_log(tmp_path), A.AV2Config(max_targets_per_window=1))
+    assert [s.meta[0].scenario_id.split("/")[1] for s in scs] == ["0.0s", "1.0s", "2.0s"]
 
 
 def test_sensor_log_target_off_the_map_is_skipped(tmp_path):
@@ -265,7 +271,7 @@ def test_real_motion_forecasting(real):
     assert s.meta[0].scenario_id == f"{MF_ID}/138951" and s.meta[0].map_name == "austin"
     assert s.num_agents == 49 and s.num_steps == 17 and c == 4
     assert s.valid[t].all() and s.size[t].tolist() == [4.5, 2.0]
-    assert s.xy[t, c].abs().max() < 1e-3
+    assert s.xy[t, c].abs().max() < 0.01  # origin: the target's position rounded to the centimetre
     assert s.lanes.shape[0] >= 20 and s.lane_successors.any() and s.lane_neighbors.any()
     assert s.drivable_polygons.shape[0] >= 1
     # heading follows the motion (the focal car drives north here)
@@ -295,7 +301,7 @@ def test_real_sensor_logs(real):
         assert s.num_agents > 50
     assert sum(s.meta[0].scenario_id.endswith("/ego") for s in scs) == 16  # 8 windows per log
     share, n = drivable_share(scs)
-    assert n > 100_000 and share >= 0.75  # measured 0.912
+    assert n > 100_000 and share >= 0.75  # measured 0.913
     assert drivable_share(scs, target_only=True)[0] >= 0.95
     # articulated trucks (TRUCK_CAB + VEHICULAR_TRAILER boxes overlap) make the floor < 1
     assert collision_free_share(scs) >= 0.93  # measured 0.945

@@ -9,15 +9,12 @@ import numpy as np
 import pytest
 import rectify
 from rectify.envs.sources.opendrive import (
-    LaneGraph,
     eval_arc,
     eval_line,
     eval_param_poly3,
     eval_poly3,
     eval_spiral,
     parse_opendrive,
-    resample_polyline,
-    split_long_lanes,
 )
 from rectify.errors import DatasetError
 from scipy.integrate import quad
@@ -93,28 +90,6 @@ def test_poly3_straight_slope_uses_arc_length():
     assert h[0] == pytest.approx(math.atan(0.1))
 
 
-# ----------------------------------------------------------------------------------- lane graph helpers
-def test_resample_polyline_spacing_and_ends():
-    p = resample_polyline(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 5.5]]), 1.0)
-    step = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    assert p[0] == pytest.approx([0, 0]) and p[-1] == pytest.approx([10, 5.5])
-    assert step.max() <= 1.0 + 1e-9 and len(p) == 17  # 15.5 m in 16 steps
-
-
-def test_split_long_lanes_keeps_links():
-    g = LaneGraph()
-    a = g.add(np.stack([np.arange(0, 101.0), np.zeros(101)], 1), key="a")
-    b = g.add(np.stack([np.arange(100, 111.0), np.zeros(11)], 1), key="b")
-    c = g.add(np.stack([np.arange(0, 101.0), np.full(101, 3.5)], 1), key="c")
-    g.successors[a].append(b)
-    g.neighbors[a].append(c)
-    out = split_long_lanes(g, 40.0)
-    assert [k.split("#")[0] for k in out.keys] == ["a"] * 3 + ["b"] + ["c"] * 3
-    assert all(np.linalg.norm(np.diff(p, axis=0), axis=1).sum() <= 40 for p in out.points)
-    assert out.successors[:4] == [[1], [2], [3], []]  # chained pieces, then the old successor
-    assert out.neighbors[0] == [4] and out.neighbors[1] == [5] and out.neighbors[2] == [6]
-
-
 # ----------------------------------------------------------------------------------- synthetic file
 def _road(rid, x0, y0, length, lanes_xml, link="", junction="-1", geometry=None, offset="0.5"):
     geometry = geometry or f'<geometry s="0" x="{x0}" y="{y0}" hdg="0" length="{length}"><line/></geometry>'
@@ -151,15 +126,23 @@ def _xodr(tmp_path: Path) -> Path:
 
 
 def _lane(m, key):
-    return m.lanes.keys.index(key)
+    return m.lanes.ids.index(key)
+
+
+def _succ(m, i):
+    return sorted(j for a, j in m.lanes.successors if a == i)
+
+
+def _nbr(m, i):
+    return sorted(j for a, j in m.lanes.neighbors if a == i)
 
 
 def test_synthetic_map_lanes_offsets_directions(tmp_path):
     m = parse_opendrive(_xodr(tmp_path), spacing=1.0)
     assert len(m.lanes) == 9  # 3 driving lanes × 3 roads, no sidewalk
-    r1 = m.lanes.points[_lane(m, "road A / section 0 / lane -1")]
-    r2 = m.lanes.points[_lane(m, "road A / section 0 / lane -2")]
-    l1 = m.lanes.points[_lane(m, "road A / section 0 / lane 1")]
+    r1 = m.lanes.centerlines[_lane(m, "road A / section 0 / lane -1")]
+    r2 = m.lanes.centerlines[_lane(m, "road A / section 0 / lane -2")]
+    l1 = m.lanes.centerlines[_lane(m, "road A / section 0 / lane 1")]
     assert len(r1) == 101 and r1[0] == pytest.approx([0, 0.5 - 1.75]) and r1[-1] == pytest.approx([100, -1.25])
     s = r2[:, 0]
     assert r2[:, 1] == pytest.approx(0.5 - 3.5 - (3.0 + 0.01 * s) / 2)  # width polynomial in ds
@@ -174,12 +157,12 @@ def test_synthetic_map_lanes_offsets_directions(tmp_path):
 def test_synthetic_map_links(tmp_path):
     m = parse_opendrive(_xodr(tmp_path))
     k = lambda key: _lane(m, key)  # noqa: E731
-    assert m.lanes.successors[k("road A / section 0 / lane -1")] == [k("road B / section 0 / lane -1")]
-    assert m.lanes.successors[k("road B / section 0 / lane 1")] == [k("road A / section 0 / lane 1")]
-    assert m.lanes.successors[k("road B / section 0 / lane -1")] == [k("road C / section 0 / lane -1")]
-    assert m.lanes.successors[k("road A / section 0 / lane -2")] == []
-    assert sorted(m.lanes.neighbors[k("road A / section 0 / lane -1")]) == [k("road A / section 0 / lane -2")]
-    assert m.lanes.neighbors[k("road A / section 0 / lane 1")] == []  # opposite side is no neighbour
+    assert _succ(m, k("road A / section 0 / lane -1")) == [k("road B / section 0 / lane -1")]
+    assert _succ(m, k("road B / section 0 / lane 1")) == [k("road A / section 0 / lane 1")]
+    assert _succ(m, k("road B / section 0 / lane -1")) == [k("road C / section 0 / lane -1")]
+    assert _succ(m, k("road A / section 0 / lane -2")) == []
+    assert _nbr(m, k("road A / section 0 / lane -1")) == [k("road A / section 0 / lane -2")]
+    assert _nbr(m, k("road A / section 0 / lane 1")) == []  # opposite side is no neighbour
 
 
 def test_two_sections_are_linked(tmp_path):
@@ -189,8 +172,8 @@ def test_two_sections_are_linked(tmp_path):
     p.write_text(f"<OpenDRIVE>{_road('R', 0, 0, 100, lanes)}</OpenDRIVE>")
     m = parse_opendrive(p)
     a, b = _lane(m, "road R / section 0 / lane -1"), _lane(m, "road R / section 1 / lane -1")
-    assert m.lanes.successors[a] == [b]
-    assert m.lanes.points[a][-1] == pytest.approx(m.lanes.points[b][0])
+    assert _succ(m, a) == [b]
+    assert m.lanes.centerlines[a][-1] == pytest.approx(m.lanes.centerlines[b][0])
 
 
 def test_arc_road_lane_is_concentric(tmp_path):
@@ -199,7 +182,7 @@ def test_arc_road_lane_is_concentric(tmp_path):
     p = tmp_path / "arc.xodr"
     p.write_text(f"<OpenDRIVE>{_road('R', 0, 0, 31.4159265, lanes, geometry=geom, offset='0')}</OpenDRIVE>")
     m = parse_opendrive(p)
-    pts = m.lanes.points[_lane(m, "road R / section 0 / lane -1")]
+    pts = m.lanes.centerlines[_lane(m, "road R / section 0 / lane -1")]
     # centre of curvature (0, 20); the right lane's centre line is 1.75 m further out
     assert np.linalg.norm(pts - [0, 20], axis=1) == pytest.approx(21.75, abs=1e-6)
 
@@ -239,12 +222,13 @@ def test_real_deepscenario_map():
         pytest.skip(f"shared data not found at {SHARED_MAP}")
     m = parse_opendrive(SHARED_MAP)
     assert len(m.lanes) == 4  # a dual carriageway, two lanes each way
-    lengths = [np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in m.lanes.points]
+    lengths = [np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in m.lanes.centerlines]
     assert all(740 < x < 770 for x in lengths)
     # ~3.5 m lanes: the area is about the lane lengths times 3.5 m
     assert m.drivable.area / sum(lengths) == pytest.approx(3.55, abs=0.1)
-    for i, nb in enumerate(m.lanes.neighbors):
-        assert len(nb) == 1 and m.lanes.neighbors[nb[0]] == [i]
+    for i in range(4):
+        (nb,) = _nbr(m, i)
+        assert _nbr(m, nb) == [i]
     # the two carriageways are driven in opposite directions (right-hand traffic)
-    d = [p[-1] - p[0] for p in m.lanes.points]
+    d = [p[-1] - p[0] for p in m.lanes.centerlines]
     assert np.dot(d[0], d[2]) < 0 and np.dot(d[0], d[1]) > 0
