@@ -264,7 +264,8 @@ def _progress(enabled: bool, split: str, total: int | None):
         return None
     from tqdm.auto import tqdm
 
-    return tqdm(desc=f"writing {split}", total=total, unit="scn", leave=False)
+    # disable=None: no bar when stderr is not a terminal (CI logs)
+    return tqdm(desc=f"writing {split}", total=total, unit="scn", leave=False, disable=None)
 
 
 def _pad_stack(parts: list[torch.Tensor], value: int | float) -> torch.Tensor:
