@@ -1,0 +1,121 @@
+"""Training throughput per mode (``ol``, ``cl``, ``cl-diff``) and the closed-loop cost against S × OL.
+
+One ``Trainer.train_step()`` (sample building + ClosedLoopNLL + backward + AdamW) of the tiny
+LMFormer-D at the same batch size (rollouts per step) for every mode, on in-memory synthetic
+scenarios (no dataset on disk). ``cl`` is measured with both engines: ``collector`` (torchrl
+Collector + replay buffer + a second forward pass with grad) and ``unroll`` (in-graph detached
+rollout). Samples per step: ``B`` for ``ol``, ``B · S`` for the closed-loop modes, with
+``S = H_pred / H_step`` (3 at the default ``H_step`` = 2 s).
+
+Ratio ``cl_vs_S_ol_<engine>`` = median CL step time / (S · median OL step time): 1.0 means a
+closed-loop sample costs what an open-loop one does (aim ≤ 1.2). Figures are median and min–max
+over repeated steps after one warm-up step; printed, never asserted.
+
+    .venv/bin/python bench/bench_training.py [--quick | --smoke] [--threads N] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import (  # noqa: E402
+    FULL,
+    QUICK,
+    SMOKE,
+    MemorySet,
+    figure,
+    num_threads,
+    pick,
+    ratio,
+    synthetic_scenarios,
+    thread_counts,
+    time_calls,
+)
+
+VARIANTS = (("ol", "collector"), ("cl", "collector"), ("cl", "unroll"), ("cl-diff", "unroll"))
+
+
+def _name(mode: str, engine: str) -> str:
+    return mode if mode != "cl" else f"cl_{engine}"
+
+
+def measure_variant(scenarios: MemorySet, mode: str, engine: str, *, batch_size: int, repeats: int,
+                    h_step: float = 2.0, model: str = "tiny", threads: int | None = None) -> dict:
+    """Seconds per ``train_step`` (list over repeats), samples per step and S for one mode/engine."""
+    from rectify.collectors.trainer import TrainConfig, Trainer
+
+    with tempfile.TemporaryDirectory(prefix="rectify-bench-train-") as tmp, num_threads(threads) as got:
+        torch.manual_seed(0)  # the same initial weights for every mode
+        trainer = Trainer(TrainConfig(mode=mode, cl_engine=engine, batch_size=batch_size, train_h_step=h_step,
+                                      model=model, steps=repeats + 1, warmup_steps=1, progress=False,
+                                      tensorboard=False, val_scenarios=0, out=tmp), train_scenarios=scenarios)
+        trainer.model.train()
+        samples = []
+        try:
+            times = time_calls(lambda: samples.append(trainer.train_step()["samples"]), repeats=repeats,
+                               max_repeats=repeats)
+        finally:
+            if trainer._collector is not None:  # no public close(); fit() shuts it down the same way
+                trainer._collector.shutdown()
+        return {"seconds": times, "samples_per_step": samples[-1], "S": trainer.horizons.num_samples, "threads": got}
+
+
+def run(quick: bool = False, *, level: str | None = None, threads: tuple[int, ...] | None = None) -> dict:
+    """Returns ``{"figures": {"step_s_<variant>_t<N>", "samples_per_s_<variant>_t<N>"}, "ratios":
+    {"cl_vs_S_ol_<engine>_t<N>", "cl_diff_vs_S_ol_t<N>"}, "config"}``."""
+    level = level or (QUICK if quick else FULL)
+    batch_size = pick(level, 2, 16, 32)
+    repeats = pick(level, 2, 4, 10)
+    threads = threads or pick(level, (1,), (1,), thread_counts())  # 2 threads: ~10x slower when the cores are contended
+    scenarios = MemorySet(synthetic_scenarios(pick(level, 4, 32, 128)))
+    figures: dict[str, dict] = {}
+    ratios: dict[str, dict] = {}
+    s_value = None
+    for nt in threads:
+        for mode, engine in VARIANTS:
+            m = measure_variant(scenarios, mode, engine, batch_size=batch_size, repeats=repeats, threads=nt)
+            s_value = m["S"]
+            name = _name(mode, engine)
+            figures[f"step_s_{name}_t{m['threads']}"] = figure(m["seconds"], "s/step", m["threads"],
+                                                               batch_size=batch_size, samples_per_step=m["samples_per_step"])
+            figures[f"samples_per_s_{name}_t{m['threads']}"] = figure(
+                [m["samples_per_step"] / s for s in m["seconds"]], "samples/s", m["threads"], batch_size=batch_size)
+        nt_got = m["threads"]
+        for engine in ("collector", "unroll"):
+            ratios[f"cl_vs_S_ol_{engine}_t{nt_got}"] = ratio(
+                figures, f"step_s_cl_{engine}_t{nt_got}", f"step_s_ol_t{nt_got}", scale=1.0 / s_value, aim="<= 1.2",
+                note=f"CL step / (S={s_value} x OL step), cl_engine={engine}")
+        ratios[f"cl_diff_vs_S_ol_t{nt_got}"] = ratio(figures, f"step_s_cl-diff_t{nt_got}", f"step_s_ol_t{nt_got}",
+                                                     scale=1.0 / s_value, note=f"CL+Diff step / (S={s_value} x OL step)")
+    return {"figures": figures, "ratios": ratios,
+            "config": {"batch_size": batch_size, "repeats": repeats, "h_step": 2.0, "S": s_value, "model": "tiny",
+                       "scenarios": len(scenarios), "threads": list(threads)}}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--smoke", action="store_true")
+    parser.add_argument("--threads", type=int, nargs="*", default=None, help="thread counts (default 1 and all)")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    res = run(level=SMOKE if args.smoke else QUICK if args.quick else FULL,
+              threads=tuple(args.threads) if args.threads else None)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return
+    for name, f in res["figures"].items():
+        print(f"{name:<32} {f['median']:10.3f} {f['unit']} (min {f['min']:.3f}, max {f['max']:.3f}, {f['threads']} threads)")
+    for name, r in res["ratios"].items():
+        print(f"{name:<32} {r['value']:10.3f}  {r.get('note', '')}")
+
+
+if __name__ == "__main__":
+    main()
