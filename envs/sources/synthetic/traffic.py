@@ -18,7 +18,7 @@ lanes, a lateral offset that decays along the new lane). Per 0.1 s step:
   mandatory with relaxed thresholds. While changing, the vehicle occupies both lanes;
 * **inflow** at the map's entry lanes, **outflow** at its exits, broken-down (frozen) vehicles.
 
-Accelerations are clipped to [-8, a_max] m/s², so logged kinematics stay plausible.
+Accelerations are clipped to [-7.5, a_max] m/s², so logged kinematics stay plausible (<= 8).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ YIELD_GAP = 4.5  # s: a higher-priority vehicle closer than this blocks a yieldi
 LC_GAIN = 0.25  # m/s²: acceleration advantage that triggers a discretionary lane change
 LC_SAFE = 3.0  # m/s²: the new follower may have to brake at most this hard
 DEAD_END_MARGIN = 8.0  # m: vehicles stop this far before the end of a lane that ends
-MAX_DECEL = 8.0
+MAX_DECEL = 7.5  # m/s²: below the 8 m/s² plausibility bound, leaving room for lane-change geometry
 INFLOW = 0.22  # vehicles per second per entry lane at density 1
 
 
@@ -122,7 +122,7 @@ class Traffic:
         self.length[i], self.width[i] = length, width
         self.vfac[i] = fac * float(np.clip(rng.normal(1.0, 0.12 * cfg.speed_spread), 0.65, 1.4))
         self.amax[i], self.bcomf[i] = amax, rng.uniform(1.8, 3.0)
-        self.thw[i], self.s0[i] = rng.uniform(0.9, 1.8), rng.uniform(1.8, 3.0)
+        self.thw[i], self.s0[i] = rng.uniform(1.2, 2.0), rng.uniform(2.0, 3.0)
         self.u[i] = rng.random()
         vd = self.m.speed[lane] * self.vfac[i]
         self.v[i] = 0.0 if frozen else (vd * rng.uniform(0.75, 1.0) if v is None else v)
@@ -173,9 +173,11 @@ class Traffic:
             if on.any():
                 k = np.nonzero(on)[0]
                 first = k[np.argmin(self.s[k])]
-                if self.s[first] - self.length[first] / 2 < 10.0 + 1.4 * v:
+                gap = self.s[first] - self.length[first] / 2
+                if gap < 10.0 + 1.4 * v:
                     continue
-                v = min(v, self.v[first] + 2.0)
+                # Never spawn into an emergency stop (e.g. a queue or a broken-down car ahead).
+                v = min(v, self.v[first] + 2.0, np.sqrt(self.v[first] ** 2 + 2 * 2.0 * max(gap - 8.0, 0.0)))
             self._new_vehicle(lane, 0.0, v)
 
     # ------------------------------------------------------------------ routes
