@@ -153,9 +153,17 @@ def preset(name: str) -> LMFormerConfig:
     return PRESETS[name]
 
 
+def _safe_norm(x: Tensor, dim: int = -1, keepdim: bool = False) -> Tensor:
+    """Euclidean norm with a finite gradient at 0 (padded slots are zeros; with the CL+Diff
+    baseline gradients flow into the observation, and ``d sqrt(0)`` would turn them into NaN)."""
+    sq = x.square().sum(dim, keepdim=keepdim)
+    ok = sq > 1e-12
+    return torch.where(ok, torch.where(ok, sq, torch.ones_like(sq)).sqrt(), torch.zeros_like(sq))
+
+
 def _unit_heading(cos: Tensor, sin: Tensor) -> tuple[Tensor, Tensor]:
-    """Normalise (cos, sin); degenerate (zero) headings become (1, 0)."""
-    norm = torch.sqrt(cos * cos + sin * sin)
+    """Normalise (cos, sin); degenerate (zero) headings become (1, 0). Finite gradients."""
+    norm = _safe_norm(torch.stack([cos, sin], -1))
     ok = norm > 1e-6
     safe = torch.where(ok, norm, torch.ones_like(norm))
     return torch.where(ok, cos / safe, torch.ones_like(cos)), torch.where(ok, sin / safe, torch.zeros_like(sin))
@@ -194,7 +202,7 @@ class AgentEncoder(nn.Module):
         steps = torch.cat([motion, rel / _POS_SCALE, torch.stack([rel_cos, rel_sin], -1) * v[..., None],
                            vel_local / 10.0, v[..., None]], dim=-1)  # [B, A, T, 9]
         features = torch.cat([steps.flatten(-2), attributes], dim=-1)
-        dist = origin.norm(dim=-1, keepdim=True)
+        dist = _safe_norm(origin, keepdim=True)
         pose = torch.cat([origin / _POS_SCALE, cos0[..., None], sin0[..., None], dist / _POS_SCALE], -1)
         pose = pose * slot_mask[..., None]
         return self.norm(self.feature_mlp(features) + self.pose_mlp(pose))
@@ -236,7 +244,7 @@ class LaneEncoder(nn.Module):
         seg_valid = point_valid[..., 1:] & point_valid[..., :-1]
         start, stop = local[..., :-1, :], local[..., 1:, :]
         vec = stop - start
-        length = vec.norm(dim=-1, keepdim=True)
+        length = _safe_norm(vec, keepdim=True)
         direction = torch.where(length > 1e-6, vec / length.clamp_min(1e-6), torch.zeros_like(vec))
         seg = torch.cat([start / _SEG_SCALE, stop / _SEG_SCALE, length, direction], -1)
         seg = seg * seg_valid[..., None]  # masked segments: zeros
@@ -353,6 +361,8 @@ class LMFormerD(nn.Module):
         self.decoder = nn.ModuleList(DecoderLayer(config) for _ in range(config.decoder_layers))
         self.logit_norm = nn.LayerNorm(d)
         self.logit_head = MLP(d, d, 1)
+        # a bias shared by all modes cancels in the softmax and would never get a gradient
+        self.logit_head.fc2 = nn.Linear(d, 1, bias=False)
 
     def forward(self, observation: Mapping[str, Tensor], *, return_layers: bool = False) -> dict[str, Tensor]:
         missing = [k for k in OBSERVATION_KEYS if k not in observation]

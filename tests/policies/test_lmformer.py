@@ -271,3 +271,17 @@ def test_accepts_a_tensordict_observation():
     model = _model(TINY_EVAL)
     obs = _obs(3, seed=13)
     _assert_same(model(obs), model(TensorDict(obs, batch_size=[3])))
+
+
+def test_gradients_into_the_observation_are_finite(cfg):
+    """CL+Diff keeps the observation in the graph: padded zeros must not produce NaN gradients."""
+    model = _model(cfg)
+    obs = _obs(4, seed=14, cfg=cfg)
+    obs["agents_mask"][0] = False
+    obs["lanes_valid"][1] = False
+    leaves = {k: v.clone().requires_grad_(True) for k, v in obs.items() if v.dtype.is_floating_point}
+    out = model({**obs, **leaves})
+    (out["loc"].square().sum() + out["logits"].sum() + out["scale"].sum()).backward()
+    for key, leaf in leaves.items():
+        assert leaf.grad is not None and bool(torch.isfinite(leaf.grad).all()), key
+    assert float(leaves["target_history"].grad.abs().sum()) > 0
