@@ -147,7 +147,7 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
         if segs:
             ax.add_collection(LineCollection(
                 segs, colors=[("#c8b27a" if st else LANE_COLOR) for st in styles], linewidths=0.7,
-                linestyles="--", zorder=1))
+                linestyles="--", zorder=1), autolim=False)
             # a small mark at each lane's end shows the driving direction
             ends = np.array([seg[-1] for seg in segs])
             ax.scatter(ends[:, 0], ends[:, 1], s=4, c=LANE_COLOR, marker="o", linewidths=0, zorder=1)
@@ -165,17 +165,17 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
         trails = [xy[a, : t + 1][valid[a, : t + 1]] for a in range(len(xy)) if a != tgt]
         trails = [tr for tr in trails if len(tr) >= 2]
         if trails:
-            ax.add_collection(LineCollection(trails, colors="#9db4d6", linewidths=0.8, alpha=0.7, zorder=2))
+            ax.add_collection(LineCollection(trails, colors="#9db4d6", linewidths=0.8, alpha=0.7, zorder=2), autolim=False)
     shown = np.nonzero(valid[:, t])[0]
     if len(shown):
         corners = box_corners(xy[shown, t], yaw[shown, t], size[shown])
         faces = [TARGET_COLOR if a == tgt else KIND_COLORS.get(int(kind[a]), "#333333") for a in shown]
         ax.add_collection(PolyCollection(corners, facecolors=faces, edgecolors="#222222", linewidths=0.6,
-                                         zorder=4))
+                                         zorder=4), autolim=False)
         # heading tick: a line from the centre to the front
         front = (corners[:, 0] + corners[:, 3]) / 2
         ax.add_collection(LineCollection(np.stack([xy[shown, t], front], 1), colors="#222222",
-                                         linewidths=0.6, zorder=4.1))
+                                         linewidths=0.6, zorder=4.1), autolim=False)
 
     # target history and logged future
     if show_history:
@@ -195,7 +195,7 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
         start = xy[tgt, t]
         segs = [np.concatenate([start[None], p]) for p in pred]
         colors = [(0.58, 0.40, 0.74, float(a)) for a in alpha]
-        ax.add_collection(LineCollection(segs, colors=colors, linewidths=1.2, zorder=5))
+        ax.add_collection(LineCollection(segs, colors=colors, linewidths=1.2, zorder=5), autolim=False)
         ends = pred[:, -1]
         ax.scatter(ends[:, 0], ends[:, 1], s=8, c=colors, marker="x", linewidths=0.8, zorder=5)
     if executed is not None:
@@ -252,7 +252,9 @@ def render_frame(scenario: Scenario, *, size: Sequence[int] = (480, 480), dpi: i
         raise ValueError(f"size must be at least 16×16 pixels, got {width}×{height}")
     fig, canvas = _canvas(width, height, int(dpi))
     ax = fig.axes[0]
-    ax.clear()
+    # removing the previous frame's artists is ~3x cheaper than ax.clear() (which rebuilds ticks)
+    for artist in [*ax.collections, *ax.patches, *ax.lines, *ax.images, *ax.texts]:
+        artist.remove()
     ax.set_axis_off()
     window = draw_kwargs.pop("window", None)
     if window is None:
