@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 import torch
-
 from rectify.errors import CheckpointError
 
 FORMAT_VERSION = 1

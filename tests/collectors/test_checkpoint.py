@@ -7,7 +7,6 @@ import random
 import numpy as np
 import pytest
 import torch
-
 from rectify.collectors.checkpoint import (
     capture_rng_state,
     load_checkpoint,

@@ -1,0 +1,54 @@
+"""``rectify audit``: the gradient leak of detached vs differentiable closed-loop rollouts."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("audit", help="measure the gradient leak ∂L_s/∂Ŷ_s' (s' < s) in both simulators",
+                              description=__doc__)
+    p.add_argument("--checkpoint", help="a trained model (default: a freshly initialised one)")
+    p.add_argument("--model", default="tiny", help="LMFormer preset when no checkpoint is given (default: tiny)")
+    p.add_argument("--data", default="synthetic", help="'synthetic' or a prepared dataset folder")
+    p.add_argument("--split", default=None, help="dataset split (default: the dataset's eval split)")
+    p.add_argument("--num-scenarios", type=int, default=8, help="rollouts in the audited batch (default: 8)")
+    p.add_argument("--h-step", type=float, default=2.0, help="H_step in seconds (default: 2.0)")
+    p.add_argument("--seed", type=int, default=0, help="initialisation seed without a checkpoint")
+    p.add_argument("--json", action="store_true", help="print a JSON object on stdout instead of a table")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import torch
+    from rectify.collectors.audit import audit, format_table
+    from rectify.envs.horizons import Horizons
+    from rectify.envs.sources import load_scenarios
+    from rectify.errors import RectifyError
+
+    if args.num_scenarios < 1:
+        raise RectifyError("--num-scenarios must be >= 1")
+    scenarios = load_scenarios(args.data, args.split)
+    n = min(args.num_scenarios, len(scenarios))
+    batch = scenarios.batch(list(range(n)))
+    pred_steps = Horizons.create(args.h_step, batch.dt).pred_steps
+    if args.checkpoint:
+        from rectify.eval.evaluate import load_predictor_checkpoint
+
+        model, _ = load_predictor_checkpoint(args.checkpoint)
+    else:
+        from rectify.policies.lmformer import LMFormerD, preset
+
+        torch.manual_seed(args.seed)
+        model = LMFormerD(dataclasses.replace(preset(args.model), pred_steps=pred_steps))
+    report = audit(model, batch, h_step=args.h_step)
+    if args.json:
+        json.dump(report, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    else:
+        print(format_table(report))
+    return 0

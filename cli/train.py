@@ -1,0 +1,45 @@
+"""``rectify train``: open-loop (ol), closed-loop detached (cl) or differentiable (cl-diff) training.
+
+Examples::
+
+    rectify train --mode ol --steps 300 --out runs/ol
+    rectify train --mode cl --train-h-step 2 --init runs/ol/best.pt --out runs/cl-finetune
+    rectify train --mode cl-diff --train-h-step 1.5 --model default --device cuda --out runs/cl-diff
+    rectify train --mode cl --predictor mypkg.models:MyPredictor --out runs/mine
+    rectify train --mode cl --out runs/cl --resume      # continue an interrupted run
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from rectify.cli.args import add_dataclass_options, dataclass_from_args
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    from rectify.collectors.trainer import TrainConfig
+
+    p = subparsers.add_parser("train", help="train a predictor (ol | cl | cl-diff)", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_dataclass_options(p, TrainConfig)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from rectify.collectors.trainer import TrainConfig, Trainer
+
+    try:
+        config = dataclass_from_args(TrainConfig, args)
+    except ValueError as e:
+        from rectify.errors import RectifyError
+
+        raise RectifyError(str(e)) from e
+    trainer = Trainer(config)
+    history = trainer.fit()
+    last = history[-1] if history else {}
+    summary = {"run": config.run_name, "out": config.out, "step": trainer.step,
+               "loss": last.get("loss"), "best_val_loss": trainer.best_val if trainer.best_val != float("inf") else None}
+    print(json.dumps(summary))
+    return 0

@@ -1,0 +1,203 @@
+"""The closed-loop sample collector: torchrl's ``Collector`` over ``TargetReplayTorchEnv``.
+
+Each iteration runs the *current* policy on ``B`` fresh scenarios for their ``S = H_pred / H_step``
+predictions (``mode_selection="ground_truth"``: the best-matching mode is executed, as in the
+paper) and writes every frame — observation, the contract's labels, scenario id, rollout id —
+**detached** into a ``TensorDictReplayBuffer`` built from parts (``LazyTensorStorage`` in memory or
+``LazyMemmapStorage`` on disk, a ``SamplerWithoutReplacement``). Frames are stored one per sample,
+not per trajectory.
+
+Regimes: on-policy (default, the paper's): the buffer holds exactly one iteration
+(``B · S`` frames) and is consumed once before the next collection. Off-policy reuse: a buffer of
+several iterations (``buffer_iterations > 1``) sampled for several passes — documented as such,
+since samples then come from older weights.
+
+torchrl is imported here (it switches multiprocessing to ``spawn``); env factories are picklable
+``functools.partial`` objects so ``MultiSyncCollector`` / ``MultiAsyncCollector`` workers can build
+them. Weights are pushed to workers with ``update_policy_weights_()`` every iteration.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from rectify.envs.observation import ObservationConfig
+from rectify.envs.torch_env import TargetReplayTorchEnv
+from rectify.policies.adapters import as_tensordict_module
+from rectify.policies.lmformer import OBSERVATION_KEYS
+from tensordict import TensorDict, TensorDictBase
+
+LABEL_KEYS = (("labels", "gt_future"), ("labels", "gt_mask"), ("labels", "sample_index"))
+STORED_KEYS = (*OBSERVATION_KEYS, *LABEL_KEYS, "scenario_index", "rollout_id", "iteration")
+
+
+@dataclass(frozen=True)
+class CollectorConfig:
+    """How closed-loop samples are collected.
+
+    Attributes:
+        rollouts_per_iteration: ``B``, scenarios rolled out per iteration (frames = ``B · S``).
+        h_step: training ``H_step`` (s).
+        h_pred: prediction horizon (s).
+        num_modes: modes of the policy's action.
+        workers: 0 = in-process ``Collector``; ≥ 2 = ``MultiSyncCollector`` (or async) workers,
+            each running ``rollouts_per_iteration / workers`` rollouts.
+        sync: multi-process flavour: synchronous (``MultiSyncCollector``) or asynchronous.
+        storage: ``"memory"`` (``LazyTensorStorage``) or ``"memmap"`` (``LazyMemmapStorage``).
+        buffer_iterations: iterations the buffer holds (1 = on-policy).
+        scratch_dir: where a memmap storage lives (a temporary folder when None).
+        device: where the env and policy run.
+        observation: observation sizes (must match the policy's).
+    """
+
+    rollouts_per_iteration: int = 32
+    h_step: float = 2.0
+    h_pred: float = 6.0
+    num_modes: int = 5
+    workers: int = 0
+    sync: bool = True
+    storage: Literal["memory", "memmap"] = "memory"
+    buffer_iterations: int = 1
+    scratch_dir: str | None = None
+    device: str = "cpu"
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+
+    def __post_init__(self) -> None:
+        if self.rollouts_per_iteration < 1:
+            raise ValueError(f"CollectorConfig.rollouts_per_iteration must be >= 1, got {self.rollouts_per_iteration}")
+        if self.workers == 1 or self.workers < 0:
+            raise ValueError(f"CollectorConfig.workers must be 0 (in-process) or >= 2, got {self.workers}")
+        if self.workers and self.rollouts_per_iteration % self.workers:
+            raise ValueError(f"CollectorConfig.rollouts_per_iteration ({self.rollouts_per_iteration}) must be a "
+                             f"multiple of workers ({self.workers})")
+        if self.storage not in ("memory", "memmap"):
+            raise ValueError(f"CollectorConfig.storage must be 'memory' or 'memmap', got {self.storage!r}")
+        if self.buffer_iterations < 1:
+            raise ValueError(f"CollectorConfig.buffer_iterations must be >= 1, got {self.buffer_iterations}")
+
+
+def make_env(scenarios: Any, batch_size: int, config: CollectorConfig, seed: int) -> TargetReplayTorchEnv:
+    """A training env: best-mode execution, detached (the paper's non-differentiable simulator)."""
+    return TargetReplayTorchEnv(batch_size=[batch_size], scenarios=scenarios, h_step=config.h_step,
+                                h_pred=config.h_pred, num_modes=config.num_modes,
+                                mode_selection="ground_truth", detach=True,
+                                observation=config.observation, device=config.device, seed=seed)
+
+
+def make_replay_buffer(capacity: int, storage: str = "memory", scratch_dir: str | Path | None = None):
+    """A ``TensorDictReplayBuffer`` assembled from parts (storage, sampler, writer)."""
+    from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.data.replay_buffers import RoundRobinWriter, SamplerWithoutReplacement
+
+    if storage == "memmap":
+        backing = LazyMemmapStorage(capacity, scratch_dir=str(scratch_dir) if scratch_dir else None)
+    else:
+        backing = LazyTensorStorage(capacity)
+    return TensorDictReplayBuffer(storage=backing, sampler=SamplerWithoutReplacement(drop_last=False),
+                                  writer=RoundRobinWriter())
+
+
+class ClosedLoopCollector:
+    """Collects detached closed-loop samples of the current policy into a replay buffer.
+
+    Args:
+        predictor: the trainable predictor (an ``nn.Module`` following the Predictor protocol);
+            the collector runs it under ``torch.no_grad()`` through a ``TensorDictModule``.
+        scenarios: the training ``ScenarioSet`` (picklable, for workers).
+        config: :class:`CollectorConfig`.
+        seed: base seed; iteration ``i`` draws its scenarios from ``seed_for(i)`` so collection is
+            reproducible and resumable from any iteration (in-process and ``MultiSyncCollector``;
+            asynchronous workers run ahead of the learner and are seeded once, so their samples
+            are reproducible only as a stream and may come from older weights — off-policy).
+    """
+
+    def __init__(self, predictor: torch.nn.Module, scenarios: Any, config: CollectorConfig, *, seed: int = 0) -> None:
+        from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
+
+        self.config = config
+        self.seed = seed
+        self.predictor = predictor
+        self.num_samples = _num_samples(scenarios, config)
+        self.policy = as_tensordict_module(predictor)
+        frames = config.rollouts_per_iteration * self.num_samples
+        if config.workers:
+            per_worker = config.rollouts_per_iteration // config.workers
+            factory = functools.partial(make_env, scenarios, per_worker, config, seed)
+            cls = MultiSyncCollector if config.sync else MultiAsyncCollector
+            self._collector = cls([factory] * config.workers, self.policy, frames_per_batch=frames,
+                                  total_frames=-1, reset_at_each_iter=True, device=config.device,
+                                  auto_register_policy_transforms=False)
+        else:
+            self.env = make_env(scenarios, config.rollouts_per_iteration, config, seed)
+            self._collector = Collector(self.env, self.policy, frames_per_batch=frames, total_frames=-1,
+                                        reset_at_each_iter=True, device=config.device,
+                                        auto_register_policy_transforms=False)
+        self._asynchronous = bool(config.workers) and not config.sync
+        if self._asynchronous:
+            self._collector.set_seed(self.seed_for(0))
+        self._iterator = None
+        self.buffer = make_replay_buffer(frames * config.buffer_iterations, config.storage, config.scratch_dir)
+
+    def seed_for(self, iteration: int) -> int:
+        return (self.seed * 1_000_003 + iteration * 7_919) % (2**31 - 1)
+
+    def collect(self, iteration: int) -> TensorDictBase:
+        """Run one iteration with the current weights; store and return its ``B · S`` frames (flat)."""
+        if self._asynchronous:
+            pass  # async workers run ahead continuously: seeded once at construction, not per iteration
+        else:
+            self._collector.set_seed(self.seed_for(iteration))
+        if self.config.workers:
+            self._collector.update_policy_weights_()
+        if self._iterator is None:
+            self._iterator = iter(self._collector)
+        was_training = self.predictor.training
+        self.predictor.eval()  # collection is deterministic (no dropout): the samples the paper's detached rollout sees
+        try:
+            batch = next(self._iterator)
+        finally:
+            self.predictor.train(was_training)  # [B, S] (or [workers, B/workers, S] flattened by torchrl)
+        frames = self._frames(batch, iteration)
+        self.buffer.extend(frames)
+        return frames
+
+    def _frames(self, batch: TensorDictBase, iteration: int) -> TensorDict:
+        s = self.num_samples
+        batch = batch.reshape(-1, s)  # rollouts × samples
+        rollouts = batch.shape[0]
+        rollout_id = torch.arange(rollouts).add(iteration * rollouts)[:, None].expand(rollouts, s)
+        flat = batch.reshape(-1)
+        out = TensorDict({}, batch_size=[rollouts * s])
+        for key in STORED_KEYS[:-2]:
+            out.set(key, flat.get(key).detach())
+        out.set("rollout_id", rollout_id.reshape(-1).clone())
+        out.set("iteration", torch.full((rollouts * s,), iteration, dtype=torch.int64))
+        return out
+
+    def shutdown(self) -> None:
+        self._collector.shutdown()
+
+
+def _num_samples(scenarios: Any, config: CollectorConfig) -> int:
+    from rectify.envs.horizons import Horizons
+
+    dt = scenarios.dt if hasattr(scenarios, "dt") else scenarios[0].dt
+    return Horizons.create(config.h_step, dt, config.h_pred).num_samples
+
+
+def frames_as_loss_input(frames: TensorDictBase, predictor: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """Re-run ``predictor`` (with grad) on stored frames → the loss's flat layout."""
+    obs = {k: frames.get(k) for k in OBSERVATION_KEYS}
+    out = predictor(obs)
+    return {"loc": out["loc"], "scale": out["scale"], "logits": out["logits"],
+            "gt_future": frames.get(("labels", "gt_future")), "gt_mask": frames.get(("labels", "gt_mask")),
+            "sample_index": frames.get(("labels", "sample_index")), "rollout_id": frames.get("rollout_id")}
+
+
+__all__: Sequence[str] = ("ClosedLoopCollector", "CollectorConfig", "frames_as_loss_input", "make_env",
+                          "make_replay_buffer")
