@@ -5,11 +5,10 @@ from __future__ import annotations
 import dataclasses
 
 import torch
-from torch import nn
-
 from rectify.policies import TINY
 from rectify.policies.flops import count_flops, lmformer_cost
 from rectify.policies.layers import MultiHeadAttention
+from torch import nn
 
 
 def test_linear_counts_two_flops_per_multiply_add():
