@@ -266,7 +266,7 @@ def _family(cfg, rng) -> str:
 def _group(cfg: SyntheticConfig, group: int):
     """The shared scene of a group: map, log (both windows), and the members' targets."""
     rng = np.random.default_rng([cfg.seed, group, 0])
-    shift = steps_in(WINDOW_SHIFT_S, cfg.dt)
+    shift = max(1, round(WINDOW_SHIFT_S / cfg.dt))  # about WINDOW_SHIFT_S, whatever dt
     m = build_map(_family(cfg, rng), rng, cfg)
     log = simulate(m, rng, cfg, warmup_s=cfg.warmup_s, dt=cfg.dt,
                    num_steps=cfg.num_steps + (NUM_WINDOWS - 1) * shift)

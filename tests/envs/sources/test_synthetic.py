@@ -229,3 +229,39 @@ def test_must_hold_properties_on_500_scenarios():
     rate = _cv_collision_rate(scenarios)
     assert 0.05 <= rate <= 0.40, rate
     print(f"manoeuvre mix over {n}: {dict(mix)}; CV collision pre-check {rate:.3f}")
+
+
+# ---------------------------------------------------------------------------------- prepare
+def test_split_ranges_are_disjoint_group_aligned_and_80_10_10():
+    from rectify.envs.sources.synthetic.generator import GROUP_SIZE
+    from rectify.envs.sources.synthetic.prepare import split_ranges
+
+    r = split_ranges(1000)
+    assert [len(r[k]) for k in ("train", "val", "test")] == [800, 100, 100]
+    assert r["train"].stop <= r["val"].start and r["val"].stop <= r["test"].start
+    for k in ("val", "test"):
+        assert r[k].start % GROUP_SIZE == 0, "no scene group straddles two splits"
+    odd = split_ranges(37)
+    assert [len(odd[k]) for k in ("train", "val", "test")] == [29, 4, 4]
+    groups = [{i // GROUP_SIZE for i in odd[k]} for k in ("train", "val", "test")]
+    assert not (groups[0] & groups[1]) and not (groups[1] & groups[2]) and not (groups[0] & groups[2])
+    with pytest.raises(ValueError, match="--num"):
+        split_ranges(2)
+
+
+def test_prepare_splits_builds_lazy_splits_from_cli_options():
+    import argparse
+
+    from rectify.envs.sources.synthetic.prepare import add_prepare_arguments, prepare_splits
+
+    parser = argparse.ArgumentParser()
+    add_prepare_arguments(parser)
+    args = parser.parse_args(["--num", "10", "--seed", "4", "--workers", "1", "--density", "0.5",
+                              "--family-weights", "1,0,0", "0", "0"])
+    prepared = prepare_splits(args)
+    get = (lambda k: prepared[k]) if isinstance(prepared, dict) else (lambda k: getattr(prepared, k))
+    assert get("source") == "synthetic" and get("eval_split") == "test"
+    assert get("config")["generator"]["density"] == 0.5
+    test = list(get("splits")["test"])
+    assert len(test) == 1 and test[0].meta[0].map_name == "straight"
+    assert test[0].meta[0].scenario_id == f"synthetic-4-{get('config')['index_ranges']['test'][0]}"
