@@ -17,6 +17,7 @@ import statistics
 import time
 
 import torch
+from rectify.losses import ClosedLoopNLL
 from rectify.policies import LMFormerD, count_parameters, preset, random_observation
 from rectify.policies.flops import lmformer_cost
 
@@ -58,7 +59,8 @@ def run(quick: bool = False, preset_name: str = "default", threads: int | None =
         batch_sizes: tuple[int, ...] = (1, 32, 256)) -> dict:
     """Measure and return ``{"preset", "params", "gflops_per_scene", "threads", "peak_gflops",
     "batches": {B: {"ms_per_batch", "ms_per_batch_median", "scenes_per_s", "achieved_gflops",
-    "peak_ratio"}}}`` (times: the fastest repeat; scenes/s and GFLOP/s from it)."""
+    "peak_ratio"}}, "train_step_b32": {"ms", "ms_median", "samples_per_s"}}`` (times: the fastest
+    repeat; scenes/s and GFLOP/s from it)."""
     previous = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
@@ -80,6 +82,21 @@ def run(quick: bool = False, preset_name: str = "default", threads: int | None =
             result["batches"][bsz] = {"ms_per_batch": 1e3 * sec, "ms_per_batch_median": 1e3 * median,
                                       "scenes_per_s": bsz / sec,
                                       "achieved_gflops": achieved, "peak_ratio": achieved / peak}
+        # one training step (forward + ClosedLoopNLL + backward) at B = 32, train mode
+        bsz = 32
+        obs = random_observation(bsz, cfg, generator=torch.Generator().manual_seed(1))
+        labels = {"gt_future": torch.randn(bsz, cfg.pred_steps, 2, generator=torch.Generator().manual_seed(2)),
+                  "gt_mask": torch.ones(bsz, cfg.pred_steps, dtype=torch.bool),
+                  "sample_index": torch.zeros(bsz, dtype=torch.long)}
+        loss_fn = ClosedLoopNLL()
+        model.train()
+
+        def step() -> None:
+            model.zero_grad(set_to_none=True)
+            loss_fn({**model(obs), **labels})["loss"].backward()
+
+        sec, median = _time(step, repeats=3 if quick else 10, min_time=0.2 if quick else 1.0)
+        result["train_step_b32"] = {"ms": 1e3 * sec, "ms_median": 1e3 * median, "samples_per_s": bsz / sec}
         return result
     finally:
         torch.set_num_threads(previous)
@@ -103,6 +120,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  B={bsz:4d}: {r['ms_per_batch']:8.2f} ms (median {r['ms_per_batch_median']:.2f})  "
               f"{r['scenes_per_s']:9.1f} scenes/s  "
               f"{r['achieved_gflops']:6.1f} GFLOP/s  ({100 * r['peak_ratio']:.0f}% of peak)")
+    t = res["train_step_b32"]
+    print(f"  train step (fwd+loss+bwd) B=32: {t['ms']:.2f} ms (median {t['ms_median']:.2f}), "
+          f"{t['samples_per_s']:.1f} samples/s")
 
 
 if __name__ == "__main__":
