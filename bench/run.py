@@ -1,0 +1,391 @@
+"""``make bench``: every benchmark in one run → a markdown table and ``bench/results.json``.
+
+Sections (issue 8's items): ``machine`` (1: matmul peak, memory bandwidth), ``core`` (2: sim step
+and observe), ``geometry`` (3: obb_overlap vs shapely), ``policy`` (4: LMFormer-D forward vs the
+peak of ``machine``), ``training`` (5: samples/s per mode, CL vs S × OL), ``collector`` (6:
+collector vs raw inference; 9: memmap replay-buffer memory), ``env`` (gym / torchrl env steps),
+``eval`` (7: rollouts/s at H_step 0.5 s), ``synthetic`` (8: generation rate).
+
+Each section's script exposes ``run(quick) -> dict``; this driver calls it ``repeats`` times (1 in
+``--smoke``, 2 in ``--quick``, 3 by default) under explicit torch thread counts and turns every
+measured quantity into a *figure*: median and min–max over the repeats, with its unit and thread
+count (``bench/common.py``). Sections that measure their own repeats (``machine``, ``training``,
+``collector``) run once. Every ratio is computed here from figures of this run. A failing
+section is recorded with its error and the run goes on (exit status 1 at the end).
+
+    .venv/bin/python bench/run.py [--quick | --smoke] [--out bench/results.json] [--only NAME ...]
+                                  [--profile NAME]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import cProfile
+import io
+import json
+import math
+import pstats
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from unittest import mock
+
+BENCH = Path(__file__).resolve().parent
+sys.path.insert(0, str(BENCH))
+import torch  # noqa: E402
+from common import FULL, QUICK, SMOKE, figure, machine_info, num_threads, pick, ratio, thread_counts  # noqa: E402
+
+SECTIONS = ("machine", "core", "geometry", "policy", "training", "collector", "env", "eval", "synthetic")
+SCHEMA_VERSION = 1
+
+
+# ----------------------------------------------------------------------------- helpers
+def _collect(values: dict[str, list[float]], name: str, value: float | None) -> None:
+    if value is not None and isinstance(value, (int, float)) and math.isfinite(value):
+        values.setdefault(name, []).append(float(value))
+
+
+def _repeat(fn: Callable[[], dict], repeats: int, extract: Callable[[dict, dict], None]) -> tuple[dict, dict]:
+    """Call ``fn`` ``repeats`` times; ``extract(raw, values)`` appends each repeat's figures."""
+    values: dict[str, list[float]] = {}
+    raw = {}
+    for _ in range(repeats):
+        raw = fn()
+        extract(raw, values)
+    return values, raw
+
+
+def _figures(values: dict[str, list[float]], units: dict[str, tuple[str, int | None]]) -> dict[str, dict]:
+    return {name: figure(vals, *units[name]) for name, vals in values.items()}
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, (str, int, float, bool)) or obj is None:
+        return obj
+    if hasattr(obj, "item"):
+        return obj.item()
+    return str(obj)
+
+
+@contextlib.contextmanager
+def _smaller(module, name: str, wrap: Callable):
+    """Patch ``module.name`` with ``wrap(original)`` if it exists (smoke sizes for others'
+    scripts without touching them); a no-op when the helper was renamed."""
+    original = getattr(module, name, None)
+    if original is None:
+        yield
+        return
+    with mock.patch.object(module, name, wrap(original)):
+        yield
+
+
+def _one_call_timer(fn, *args, **kwargs) -> float:
+    fn()
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+# ----------------------------------------------------------------------------- sections
+def section_machine(level: str) -> dict:
+    import bench_machine
+
+    return bench_machine.run(level=level)
+
+
+def section_training(level: str) -> dict:
+    import bench_training
+
+    return bench_training.run(level=level)
+
+
+def section_collector(level: str) -> dict:
+    import bench_collector
+
+    return bench_collector.run(level=level)
+
+
+def section_core(level: str) -> dict:
+    import bench_core
+
+    units: dict[str, tuple[str, int | None]] = {}
+
+    def extract(raw: dict, values: dict) -> None:
+        for key, unit in (("step", "scenario-steps/s"), ("step_ground_truth", "scenario-steps/s"),
+                          ("observe", "scenarios/s")):
+            for nt, row in raw.get(key, {}).items():
+                for bsz, v in row.items():
+                    name = f"{key}_B{bsz}_t{nt}"
+                    units[name] = (unit, int(nt))
+                    _collect(values, name, v)
+
+    ctx = _smaller(bench_core, "_time", lambda orig: _one_call_timer) if level == SMOKE else contextlib.nullcontext()
+    with ctx:
+        values, raw = _repeat(lambda: bench_core.run(level != FULL), pick(level, 1, 2, 3), extract)
+    figures = _figures(values, units)
+    # Waymax's jitted step on this CPU (issue 8): an external reference, so not a ratio of this run.
+    return {"figures": figures, "ratios": {},
+            "config": {"num_agents": raw.get("num_agents"), "repeats": pick(level, 1, 2, 3), "h_step": 0.5,
+                       "aim": ">= 7,000 scenario-steps/s at B >= 64",
+                       "reference_waymax_scenario_steps_per_s": {"no_metrics": 7100, "overlap_offroad_metrics": [10, 200]}}}
+
+
+def section_geometry(level: str) -> dict:
+    import bench_geometry
+
+    units: dict[str, tuple[str, int | None]] = {}
+    extra: dict = {}
+    values: dict[str, list[float]] = {}
+    repeats = pick(level, 1, 2, 3)
+    for nt in thread_counts():
+        with num_threads(nt) as got:
+            def extract(raw: dict, vals: dict, got=got) -> None:
+                for key in ("obb_overlap_f32_pairs_per_s", "obb_overlap_f64_pairs_per_s", "shapely_intersects_pairs_per_s"):
+                    name = f"{key.removesuffix('_pairs_per_s')}_t{got}"
+                    units[name] = ("pairs/s", got)
+                    _collect(vals, name, raw.get(key))
+                extra.update({k: raw.get(k) for k in ("pairs", "agree", "disagree", "overlap_fraction")})
+
+            vals, _ = _repeat(lambda: bench_geometry.run(level != FULL), repeats, extract)
+            values.update(vals)
+    figures = _figures(values, units)
+    ratios = {}
+    for nt in thread_counts():
+        for prec in ("f32", "f64"):
+            a, b = f"obb_overlap_{prec}_t{nt}", f"shapely_intersects_t{nt}"
+            if a in figures and b in figures:
+                ratios[f"obb_{prec}_vs_shapely_t{nt}"] = ratio(figures, a, b, aim=">= 50")
+    return {"figures": figures, "ratios": ratios, "config": {**extra, "repeats": repeats}}
+
+
+def section_policy(level: str) -> dict:
+    import bench_policy
+
+    units: dict[str, tuple[str, int | None]] = {}
+    values: dict[str, list[float]] = {}
+    kwargs = {"preset_name": "tiny", "batch_sizes": (1, 4)} if level == SMOKE else {}
+    config: dict = {}
+    repeats = pick(level, 1, 1, 3)
+    for nt in thread_counts():
+        def extract(raw: dict, vals: dict) -> None:
+            t = raw["threads"]
+            config.update(preset=raw["preset"], params=raw["params"], gflops_per_scene=raw["gflops_per_scene"])
+            units[f"own_matmul_peak_gflops_t{t}"] = ("GFLOP/s", t)
+            _collect(vals, f"own_matmul_peak_gflops_t{t}", raw["peak_gflops"])
+            for bsz, r in raw["batches"].items():
+                for key, unit in (("scenes_per_s", "scenes/s"), ("achieved_gflops", "GFLOP/s")):
+                    units[f"{key}_B{bsz}_t{t}"] = (unit, t)
+                    _collect(vals, f"{key}_B{bsz}_t{t}", r[key])
+
+        vals, _ = _repeat(lambda nt=nt: bench_policy.run(level != FULL, threads=nt, **kwargs), repeats, extract)
+        values.update(vals)
+    config["repeats"] = repeats
+    return {"figures": _figures(values, units), "ratios": {}, "config": config}
+
+
+def section_env(level: str) -> dict:
+    import bench_env
+
+    units: dict[str, tuple[str, int | None]] = {}
+    values: dict[str, list[float]] = {}
+    repeats = pick(level, 1, 2, 3)
+    threads = pick(level, (1,), (1,), thread_counts())
+    patches = contextlib.ExitStack()
+    if level == SMOKE:  # a dozen steps instead of 60: (env, steps, policy) and (scenarios, bsz, steps)
+        patches.enter_context(_smaller(bench_env, "_gym_steps_per_s", lambda orig: (
+            lambda env, steps, policy=None: orig(env, min(steps, 12), policy))))
+        patches.enter_context(_smaller(bench_env, "_torch_steps_per_s", lambda orig: (
+            lambda scenarios, bsz, steps: orig(scenarios, bsz, min(steps, 12)))))
+    with patches:
+        for nt in threads:
+            with num_threads(nt) as got:
+                def extract(raw: dict, vals: dict, got=got) -> None:
+                    for key, v in raw.items():
+                        if key.endswith("_per_s"):
+                            name = f"{key}_t{got}"
+                            units[name] = ("scenario-steps/s" if key.startswith("torch") else "steps/s", got)
+                            _collect(vals, name, v)
+
+                vals, raw = _repeat(lambda: bench_env.run(level != FULL), repeats, extract)
+                values.update(vals)
+    return {"figures": _figures(values, units), "ratios": {},
+            "config": {"num_agents_max": raw.get("num_agents_max"), "repeats": repeats, "h_step": 0.5}}
+
+
+def section_eval(level: str) -> dict:
+    import bench_eval
+
+    units: dict[str, tuple[str, int | None]] = {}
+    values: dict[str, list[float]] = {}
+    repeats = pick(level, 1, 1, 2)
+    threads = pick(level, (1,), (1,), thread_counts())
+    config: dict = {}
+    for nt in threads:
+        def extract(raw: dict, vals: dict) -> None:
+            t = raw["threads"]
+            config.update({k: raw.get(k) for k in ("num_scenarios", "batch_size", "model", "k")})
+            for key, unit in (("h0.5_rollouts_per_s", "scenario rollouts/s"), ("all_h_rollouts_per_s", "scenario rollouts/s"),
+                              ("est_1000_scenarios_all_h_s", "s")):
+                if key in raw:
+                    units[f"{key}_t{t}"] = (unit, t)
+                    _collect(vals, f"{key}_t{t}", raw[key])
+
+        kwargs = {"batch_size": 16} if level == SMOKE else {}
+        vals, _ = _repeat(lambda nt=nt, kwargs=kwargs: bench_eval.run(level != FULL, threads=nt, **kwargs),
+                          repeats, extract)
+        values.update(vals)
+    config["repeats"] = repeats
+    return {"figures": _figures(values, units), "ratios": {}, "config": config}
+
+
+def section_synthetic(level: str) -> dict:
+    import bench_synthetic
+
+    units: dict[str, tuple[str, int | None]] = {}
+    num = pick(level, 12, 96, 1000)
+    repeats = pick(level, 1, 1, 2)
+    workers = pick(level, (1,), (1, 2), (1, 2))
+    config: dict = {"num": num, "repeats": repeats}
+
+    def extract(raw: dict, vals: dict) -> None:
+        config["load_average_1min"] = raw.get("load_average_1min")
+        for key, r in raw.items():
+            if key.startswith("workers_") and isinstance(r, dict):
+                w = r["workers"]
+                for name, unit, v in ((f"scenarios_per_s_w{w}", "scenarios/s", r["scenarios_per_s"]),
+                                      (f"scenarios_per_cpu_s_w{w}", "scenarios/CPU-s", r["scenarios_per_cpu_s"]),
+                                      (f"eta_10k_s_w{w}", "s", r["eta_10k_s"])):
+                    units[name] = (unit, None)  # numpy work in worker processes, no torch threads
+                    _collect(vals, name, v)
+
+    values, _ = _repeat(lambda: bench_synthetic.run(level != FULL, num=num, workers=workers), repeats, extract)
+    return {"figures": _figures(values, units), "ratios": {}, "config": {**config, "workers": list(workers)}}
+
+
+RUNNERS: dict[str, Callable[[str], dict]] = {name: globals()[f"section_{name}"] for name in SECTIONS}
+
+
+# ----------------------------------------------------------------------------- cross-section ratios
+def cross_ratios(sections: dict[str, dict]) -> dict[str, dict]:
+    """Ratios between sections (all from this run): the policy against the machine's matmul peak."""
+    flat = {f"{s}/{n}": f for s, sec in sections.items() for n, f in sec.get("figures", {}).items()}
+    out = {}
+    for name in flat:
+        if name.startswith("policy/achieved_gflops_"):
+            t = name.rsplit("_t", 1)[1]
+            peak = f"machine/matmul_gflops_t{t}"
+            if peak in flat:
+                bsz = name.split("_B", 1)[1].split("_t", 1)[0]
+                out[f"policy_B{bsz}_vs_matmul_peak_t{t}"] = ratio(flat, name, peak, aim=">= 0.40 at B >= 32")
+    return out
+
+
+# ----------------------------------------------------------------------------- output
+def _fmt(v: float) -> str:
+    if v == 0:
+        return "0"
+    if abs(v) >= 100:
+        return f"{v:,.0f}"
+    if abs(v) >= 1:
+        return f"{v:.2f}"
+    return f"{v:.3g}"
+
+
+def markdown(results: dict) -> str:
+    """The figures and ratios as two markdown tables."""
+    lines = ["| section | figure | median | min – max | unit | threads |", "|---|---|---:|---:|---|---:|"]
+    for sec, body in results["sections"].items():
+        if body.get("status") != "ok":
+            lines.append(f"| {sec} | **{body.get('status')}**: {body.get('error', '')[:80]} | | | | |")
+            continue
+        for name, f in body["figures"].items():
+            lines.append(f"| {sec} | {name} | {_fmt(f['median'])} | {_fmt(f['min'])} – {_fmt(f['max'])} | "
+                         f"{f['unit']} | {f['threads'] if f['threads'] is not None else '–'} |")
+    lines += ["", "| ratio | value | aim | from |", "|---|---:|---|---|"]
+    for name, r in all_ratios(results).items():
+        lines.append(f"| {name} | {_fmt(r['value'])} | {r.get('aim', '')} | "
+                     f"{r.get('note') or (r['numerator'] + ' / ' + r['denominator'])} |")
+    return "\n".join(lines)
+
+
+def all_ratios(results: dict) -> dict[str, dict]:
+    out = {}
+    for sec, body in results["sections"].items():
+        for name, r in body.get("ratios", {}).items():
+            out[f"{sec}/{name}"] = r
+    out.update(results.get("ratios", {}))
+    return out
+
+
+def run_sections(level: str, only: list[str] | None = None, profile: str | None = None) -> dict:
+    """Run the sections (all, or ``only``) at ``level``; returns the results dict."""
+    started = time.time()
+    results: dict = {"schema_version": SCHEMA_VERSION, "level": level, "command": " ".join(sys.argv),
+                     "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(started)),
+                     "machine": machine_info(), "torch_threads": torch.get_num_threads(), "sections": {}}
+    for name in only or SECTIONS:
+        print(f"[bench] {name} ...", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
+        prof = cProfile.Profile() if profile == name else None
+        try:
+            if prof is not None:
+                prof.enable()
+            body = RUNNERS[name](level)
+            body = {"status": "ok", **body}
+        except ModuleNotFoundError as e:
+            body = {"status": "missing", "error": str(e)}
+        except Exception as e:  # noqa: BLE001 - a broken section must not lose the others' figures
+            body = {"status": "error", "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
+        finally:
+            if prof is not None:
+                prof.disable()
+        body["seconds"] = time.perf_counter() - t0
+        if prof is not None:
+            stream = io.StringIO()
+            pstats.Stats(prof, stream=stream).sort_stats("tottime").print_stats(25)
+            body["profile_tottime_top25"] = stream.getvalue()
+            print(stream.getvalue(), file=sys.stderr)
+        print(f"[bench] {name}: {body['status']} in {body['seconds']:.1f} s", file=sys.stderr, flush=True)
+        results["sections"][name] = body
+    results["ratios"] = cross_ratios(results["sections"])
+    results["machine"]["loadavg_end"] = machine_info()["loadavg"]
+    results["total_seconds"] = time.time() - started
+    return _jsonable(results)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--quick", action="store_true", help="short run (under ~3 minutes)")
+    group.add_argument("--smoke", action="store_true", help="tiny sizes, seconds; for the test suite")
+    parser.add_argument("--out", default=str(BENCH / "results.json"), help="results JSON (default bench/results.json)")
+    parser.add_argument("--only", nargs="+", choices=SECTIONS, default=None, metavar="NAME",
+                        help=f"run only these sections ({', '.join(SECTIONS)})")
+    parser.add_argument("--profile", choices=SECTIONS, default=None, metavar="NAME",
+                        help="cProfile this section; top functions by own time go to stderr and the JSON")
+    args = parser.parse_args(argv)
+    level = SMOKE if args.smoke else QUICK if args.quick else FULL
+    results = run_sections(level, args.only, args.profile)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    tmp.write_text(json.dumps(results, indent=2) + "\n")
+    tmp.replace(out)
+    print(markdown(results))
+    print(f"\n{level} run, {results['total_seconds']:.0f} s; torch {results['machine']['torch']}, "
+          f"{results['machine']['cpu_model']} ({results['machine']['cpu_count']} cores), load "
+          f"{results['machine']['loadavg']} -> {results['machine']['loadavg_end']}; wrote {out}")
+    return 0 if all(s["status"] == "ok" for s in results["sections"].values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
