@@ -24,7 +24,7 @@ from rectify.envs.horizons import steps_in
 from rectify.envs.raster import DEFAULT_RESOLUTION, pack_bits, raster_window
 from rectify.envs.scenario import AgentKind, Scenario, ScenarioMeta
 from rectify.envs.sources.synthetic.maps import LEFT, MAP_FAMILIES, RIGHT, build_map, lane_pieces
-from rectify.envs.sources.synthetic.traffic import SIM_DT, simulate
+from rectify.envs.sources.synthetic.traffic import SIM_DT, pedestrians, simulate
 
 INTERACTION_RADIUS = 15.0  # m: some agent must come this close to the target in the future
 MANOEUVRES: tuple[str, ...] = ("turn", "lane_change", "stop", "any")
@@ -48,6 +48,7 @@ class SyntheticConfig:
         parking_prob: probability of a parking strip along each road side (straight roads).
         parked_density: fill factor of parking strips.
         stopped_prob: probability of a broken-down vehicle in a travel lane (straight/curved).
+        pedestrian_density: pedestrians per 100 m of sidewalk (straight/curved roads; 0 = none).
         warmup_s: simulated seconds before the logged window (lets traffic settle).
         raster_margin: metres of raster around the target's track bounding box.
         raster_resolution: metres per raster cell.
@@ -66,6 +67,7 @@ class SyntheticConfig:
     parking_prob: float = 0.5
     parked_density: float = 1.0
     stopped_prob: float = 0.35
+    pedestrian_density: float = 2.0
     warmup_s: float = 3.0
     raster_margin: float = 50.0
     raster_resolution: float = DEFAULT_RESOLUTION
@@ -87,8 +89,9 @@ class SyntheticConfig:
         for name in ("parking_prob", "stopped_prob", "stop_sign_prob"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"SyntheticConfig.{name} must lie in [0, 1], got {getattr(self, name)}")
-        if self.parked_density < 0 or self.warmup_s < 0 or self.raster_margin < 0:
-            raise ValueError("SyntheticConfig.parked_density, warmup_s and raster_margin must be >= 0")
+        for name in ("parked_density", "pedestrian_density", "warmup_s", "raster_margin"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"SyntheticConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name, n in (("family_weights", len(MAP_FAMILIES)), ("manoeuvre_weights", len(MANOEUVRES))):
             w = tuple(getattr(self, name))
             if len(w) != n or any(x < 0 for x in w) or sum(w) <= 0:
@@ -198,7 +201,8 @@ def _target_classes(log, m, cfg):
     """Candidate targets of a logged window and which manoeuvres each performs."""
     cur, t_n = cfg.current, cfg.num_steps
     valid = log.valid
-    cand = np.nonzero(valid.all(0) & ~log.frozen)[0]
+    is_vehicle = np.ones(valid.shape[1], bool) if log.kind is None else log.kind == int(AgentKind.VEHICLE)
+    cand = np.nonzero(valid.all(0) & ~log.frozen & is_vehicle)[0]
     if not len(cand):
         return cand, {}
     fut = slice(cur + 1, t_n)
@@ -268,8 +272,9 @@ def _group(cfg: SyntheticConfig, group: int):
     rng = np.random.default_rng([cfg.seed, group, 0])
     shift = max(1, round(WINDOW_SHIFT_S / cfg.dt))  # about WINDOW_SHIFT_S, whatever dt
     m = build_map(_family(cfg, rng), rng, cfg)
-    log = simulate(m, rng, cfg, warmup_s=cfg.warmup_s, dt=cfg.dt,
-                   num_steps=cfg.num_steps + (NUM_WINDOWS - 1) * shift)
+    num = cfg.num_steps + (NUM_WINDOWS - 1) * shift
+    log = _with_pedestrians(simulate(m, rng, cfg, warmup_s=cfg.warmup_s, dt=cfg.dt, num_steps=num),
+                            m, cfg, [cfg.seed, group, 3], num)
     windows, targets = [], {}
     for w in range(NUM_WINDOWS):
         wlog = log.window(w * shift, cfg.num_steps)
@@ -278,6 +283,15 @@ def _group(cfg: SyntheticConfig, group: int):
         for index, choice in zip(members, _choose_targets(wlog, m, cfg, members)):
             targets[index] = (w, choice)
     return m, windows, targets
+
+
+def _with_pedestrians(log, m, cfg, seed, num_steps):
+    """Add sidewalk pedestrians (their own RNG stream, so traffic does not depend on them)."""
+    if cfg.pedestrian_density <= 0 or not m.sidewalks:
+        return log
+    peds = pedestrians(m, np.random.default_rng(seed), cfg.pedestrian_density, start_s=cfg.warmup_s,
+                       dt=cfg.dt, num_steps=num_steps)
+    return log.with_agents(*peds, kind=int(AgentKind.PEDESTRIAN))
 
 
 def _generate_arrays(cfg: SyntheticConfig, index: int) -> tuple[dict, ScenarioMeta, dict]:
@@ -289,7 +303,8 @@ def _generate_arrays(cfg: SyntheticConfig, index: int) -> tuple[dict, ScenarioMe
     rng = np.random.default_rng([cfg.seed, index, 2])
     for _attempt in range(10):
         m = build_map(_family(cfg, rng), rng, cfg)
-        log = simulate(m, rng, cfg, warmup_s=cfg.warmup_s, dt=cfg.dt, num_steps=cfg.num_steps)
+        log = _with_pedestrians(simulate(m, rng, cfg, warmup_s=cfg.warmup_s, dt=cfg.dt, num_steps=cfg.num_steps),
+                                m, cfg, [cfg.seed, index, 3], cfg.num_steps)
         choice = _choose_targets(log, m, cfg, [index])[0]
         if choice is not None:
             return _pack(cfg, index, m, log, choice[0], choice[1])
@@ -298,7 +313,7 @@ def _generate_arrays(cfg: SyntheticConfig, index: int) -> tuple[dict, ScenarioMe
 
 def _pack(cfg, index, m, log, target, wanted):
     t_n, cur = cfg.num_steps, cfg.current
-    # Agents [A, T]: simulated vehicles that were ever valid, then parked cars (static, always valid).
+    # Agents [A, T]: simulated vehicles and pedestrians ever valid, then parked cars (static VEHICLEs).
     used = np.nonzero(log.valid.any(0))[0]
     used = np.concatenate([[target], used[used != target]])
     xy = log.xy[:, used].transpose(1, 0, 2)
@@ -306,6 +321,7 @@ def _pack(cfg, index, m, log, target, wanted):
     speed = log.speed[:, used].T
     valid = log.valid[:, used].T
     size = log.size[used]
+    kind = (np.zeros(len(used), np.int64) if log.kind is None else log.kind[used]).astype(np.int64)
     if len(m.parked):
         k = len(m.parked)
         xy = np.concatenate([xy, np.repeat(m.parked[:, None, :2], t_n, 1)])
@@ -313,11 +329,12 @@ def _pack(cfg, index, m, log, target, wanted):
         speed = np.concatenate([speed, np.zeros((k, t_n))])
         valid = np.concatenate([valid, np.ones((k, t_n), bool)])
         size = np.concatenate([size, m.parked[:, 3:5]])
+        kind = np.concatenate([kind, np.full(k, int(AgentKind.VEHICLE), np.int64)])
     # Keep agents that come near the target.
     dist = np.linalg.norm(xy - xy[:1], axis=-1)
     keep = (np.where(valid, dist, np.inf) < cfg.agent_radius).any(1)
     keep[0] = True
-    xy, yaw, speed, valid, size = xy[keep], yaw[keep], speed[keep], valid[keep], size[keep]
+    xy, yaw, speed, valid, size, kind = xy[keep], yaw[keep], speed[keep], valid[keep], size[keep], kind[keep]
     # Drop agents the driver model let collide (never the target): the log stays collision-free.
     dropped = 0
     for _ in range(8):
@@ -328,7 +345,7 @@ def _pack(cfg, index, m, log, target, wanted):
         ok = np.ones(len(xy), bool)
         ok[bad] = False
         dropped += int((~ok).sum())
-        xy, yaw, speed, valid, size = xy[ok], yaw[ok], speed[ok], valid[ok], size[ok]
+        xy, yaw, speed, valid, size, kind = xy[ok], yaw[ok], speed[ok], valid[ok], size[ok], kind[ok]
     origin = xy[0, cur].copy()
     xy = xy - origin
     vel = speed[..., None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)
@@ -357,7 +374,7 @@ def _pack(cfg, index, m, log, target, wanted):
     cells = fill_rings(rings, r_origin, cfg.raster_resolution, r_shape)
     arrays = dict(
         xy=xy.astype(np.float32), yaw=yaw.astype(np.float32), vel=vel.astype(np.float32),
-        size=size.astype(np.float32), valid=valid, kind=np.full(len(xy), int(AgentKind.VEHICLE)),
+        size=size.astype(np.float32), valid=valid, kind=kind,
         target=0, current=cur, lanes=lanes.astype(np.float32), lanes_mask=lanes_mask,
         lane_in_intersection=inter, lane_speed_limit=lspeed.astype(np.float32), lane_successors=succ,
         lane_neighbors=neigh, drivable_polygons=polys.astype(np.float32), drivable_polygons_mask=pmask,

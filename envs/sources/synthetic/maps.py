@@ -69,6 +69,7 @@ class SimMap:
         sibling: [L, L] bool connectors leaving the same approach lane.
         parked: [K, 5] x, y, yaw, length, width of parked cars.
         stopped: list of (lane, s) where a broken-down vehicle stands in a travel lane.
+        sidewalks: polylines (1 m spacing) beside straight and curved roads, for pedestrians.
         area: shapely geometry, the drivable area (union of lane corridors and junction boxes).
     """
 
@@ -90,6 +91,7 @@ class SimMap:
     parked: np.ndarray
     stopped: list[tuple[int, float]]
     area: object
+    sidewalks: list = field(default_factory=list)  # [n, 2] polylines pedestrians walk along
     tokens: tuple | None = None  # cache of lane_pieces over all lanes
 
 
@@ -142,6 +144,7 @@ class _Builder:
         self.extra_area: list = []
         self.parked: list[tuple[float, float, float, float, float]] = []
         self.stopped: list[tuple[int, float]] = []
+        self.sidewalks: list[np.ndarray] = []
 
     def add(self, lane: _Lane) -> int:
         lane.pts = resample(lane.pts, 1.0)
@@ -213,6 +216,8 @@ def _straight_like(b: _Builder, family: str) -> None:
         b.parking(ref, -(n_fwd * width + 1.25), False)
     if n_bwd and rng.random() < p_park:
         b.parking(ref, n_bwd * width + 1.25, True)
+    # Sidewalks beyond the kerb (and beyond any parking strip) for pedestrians.
+    b.sidewalks += [resample(offset(ref, -(n_fwd * width + 3.8)), 1.0), resample(offset(ref, n_bwd * width + 3.8), 1.0)]
     # A broken-down vehicle in a travel lane forces lane changes (or a queue on a 1-lane road).
     if rng.random() < cfg.stopped_prob:
         group = fwd if (len(fwd) > 1 or not bwd) else bwd
@@ -397,7 +402,8 @@ def _finish(b: _Builder, family: str, rotation: float) -> SimMap:
     extra = [_rotate_geom(g, rotation) for g in b.extra_area]
     area = shapely.union_all(list(corridors) + extra)
     return SimMap(family, lanes, pts, heading, start, count, spacing, length, width, speed, curve_speed,
-                  in_inter, conflict, higher, sibling, parked, b.stopped, area)
+                  in_inter, conflict, higher, sibling, parked, b.stopped, area,
+                  sidewalks=[w @ rot for w in b.sidewalks])
 
 
 def _headings(p: np.ndarray) -> np.ndarray:

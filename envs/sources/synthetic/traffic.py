@@ -56,6 +56,7 @@ class Log:
     size: np.ndarray
     frozen: np.ndarray
     lane_changes: np.ndarray
+    kind: np.ndarray | None = None  # [C] AgentKind values (None: all vehicles)
 
     def window(self, start: int, num: int) -> Log:
         """The ``num`` logged steps from ``start``."""
@@ -63,7 +64,52 @@ class Log:
         lc = self.lane_changes[sl].copy()
         lc[0] = False
         return Log(self.xy[sl], self.yaw[sl], self.speed[sl], self.valid[sl], self.lane[sl], self.size,
-                   self.frozen, lc)
+                   self.frozen, lc, self.kind)
+
+    def with_agents(self, xy, yaw, speed, valid, size, kind: int) -> Log:
+        """This log plus extra agents (``xy [T, K, 2]`` …) of one ``kind``, not on any lane."""
+        k = xy.shape[1]
+        if not k:
+            return self
+        t = self.xy.shape[0]
+        own = np.zeros(self.xy.shape[1], np.int64) if self.kind is None else self.kind
+        return Log(np.concatenate([self.xy, xy], 1), np.concatenate([self.yaw, yaw], 1),
+                   np.concatenate([self.speed, speed], 1), np.concatenate([self.valid, valid], 1),
+                   np.concatenate([self.lane, np.full((t, k), -1, np.int64)], 1),
+                   np.concatenate([self.size, size]), np.concatenate([self.frozen, np.zeros(k, bool)]),
+                   np.concatenate([self.lane_changes, np.zeros((t, k), bool)], 1),
+                   np.concatenate([own, np.full(k, kind, np.int64)]))
+
+
+def pedestrians(m: SimMap, rng: np.random.Generator, density: float, *, start_s: float, dt: float,
+                num_steps: int):
+    """Pedestrians walking along the map's sidewalks at constant speed (they never enter the road).
+
+    ``density`` pedestrians per 100 m of sidewalk. Returns ``xy [T, K, 2]``, ``yaw [T, K]``,
+    ``speed [T, K]``, ``valid [T, K]``, ``size [K, 2]`` for ``T = num_steps`` logged steps, the
+    first at ``start_s`` seconds.
+    """
+    xs, yaws, sps, vals = [], [], [], []
+    time = start_s + np.arange(num_steps) * dt
+    for walk in m.sidewalks:
+        seg = np.linalg.norm(np.diff(walk, axis=0), axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        head = np.arctan2(np.gradient(walk[:, 1]), np.gradient(walk[:, 0]))
+        for _ in range(int(rng.poisson(density * cum[-1] / 100.0))):
+            s0, v, sign = rng.uniform(0, cum[-1]), rng.uniform(0.9, 1.6), rng.choice([-1.0, 1.0])
+            s = s0 + sign * v * time
+            ok = (s >= 0) & (s <= cum[-1])
+            sc = np.clip(s, 0, cum[-1])
+            xs.append(np.stack([np.interp(sc, cum, walk[:, 0]), np.interp(sc, cum, walk[:, 1])], -1))
+            yaws.append(np.interp(sc, cum, np.unwrap(head)) + (0.0 if sign > 0 else np.pi))
+            sps.append(np.full(num_steps, v))
+            vals.append(ok)
+    k = len(xs)
+    if not k:
+        return np.zeros((num_steps, 0, 2)), np.zeros((num_steps, 0)), np.zeros((num_steps, 0)), \
+            np.zeros((num_steps, 0), bool), np.zeros((0, 2))
+    size = np.stack([rng.uniform(0.5, 0.7, k), rng.uniform(0.5, 0.7, k)], 1)
+    return np.stack(xs, 1), np.stack(yaws, 1), np.stack(sps, 1), np.stack(vals, 1), size
 
 
 class Traffic:

@@ -265,3 +265,19 @@ def test_prepare_splits_builds_lazy_splits_from_cli_options():
     test = list(get("splits")["test"])
     assert len(test) == 1 and test[0].meta[0].map_name == "straight"
     assert test[0].meta[0].scenario_id == f"synthetic-4-{get('config')['index_ranges']['test'][0]}"
+
+
+def test_pedestrians_walk_on_sidewalks_off_the_road():
+    cfg = SyntheticConfig(seed=6, family_weights=(1, 0, 0, 0, 0), pedestrian_density=6.0)
+    sc = generate_scenario(cfg, 0)
+    ped = (sc.kind == AgentKind.PEDESTRIAN).numpy()
+    assert ped.any()
+    xy = sc.xy.double().numpy()[ped][sc.valid.numpy()[ped]]
+    assert not shapely.contains_xy(_area(sc), xy[:, 0], xy[:, 1]).any(), "pedestrians stay off the road"
+    sp = np.linalg.norm(sc.vel.numpy()[ped][sc.valid.numpy()[ped]], axis=-1)
+    assert ((sp > 0.8) & (sp < 1.7)).all()
+    assert not _collisions(sc)
+    off = generate_scenario(SyntheticConfig(seed=6, family_weights=(1, 0, 0, 0, 0), pedestrian_density=0.0), 0)
+    assert not (off.kind == AgentKind.PEDESTRIAN).any()
+    # Traffic does not depend on pedestrians (own RNG stream): the target's track is the same.
+    assert torch.equal(off.xy[int(off.target)], sc.xy[int(sc.target)])
