@@ -404,14 +404,14 @@ class LMFormerD(nn.Module):
         # lane points for the distance bias; invalid points pushed far away
         lane_pts = torch.where(point_valid[..., None], observation["lanes"], torch.full_like(observation["lanes"], 1e4))
         lane_t = lane_pts.permute(0, 3, 2, 1).reshape(b, 2, -1)  # [B, 2, P*L], point-major
-        lane_sq = lane_t.square().sum(1, keepdim=True)  # [B, 1, P*L]
+        lane_t = torch.cat([lane_t, lane_t.square().sum(1, keepdim=True)], dim=1)  # [B, 3, P*L]: x, y, |p|^2
         trajectory = self._anchor(th, th_mask)  # [B, M, T, 2]
         q = self.mode_queries[None] + agents[:, :1]  # [B, M, D]
         layer_loc, layer_scale = [], []
         for i, layer in enumerate(self.decoder):
             if i > 0:
                 q = q + self.trajectory_embed(trajectory.detach().flatten(-2) / _POS_SCALE)
-            distance = self._lane_distance(trajectory.detach(), lane_t, lane_sq)
+            distance = self._lane_distance(trajectory.detach(), lane_t)
             q, trajectory, scale = layer(q, agents, agent_bias, lanes, lane_valid, distance, trajectory)
             layer_loc.append(trajectory)
             layer_scale.append(scale)
@@ -433,22 +433,23 @@ class LMFormerD(nn.Module):
         t = torch.arange(1, cfg.pred_steps + 1, device=history.device, dtype=history.dtype)
         return (t[:, None] * step[:, None, :])[:, None].expand(-1, cfg.num_modes, -1, -1)
 
-    def _lane_distance(self, trajectory: Tensor, lane_t: Tensor, lane_sq: Tensor) -> Tensor:
+    def _lane_distance(self, trajectory: Tensor, lane_t: Tensor) -> Tensor:
         """Closest approach ``[B, M, L]`` (m) of a subset of trajectory points to each lane.
 
-        ``lane_t`` ``[B, 2, P*L]`` are the lane points point-major (index ``p * L + l``) and
-        ``lane_sq`` ``[B, 1, P*L]`` their squared norms (both computed once per forward).
+        ``lane_t`` ``[B, 3, P*L]``: the lane points point-major (column ``p * L + l``) as rows
+        ``x``, ``y``, ``x^2 + y^2`` (computed once per forward).
         """
         b, m, t, _ = trajectory.shape
         p = self.config.points_per_lane
-        n_lanes = lane_sq.shape[-1] // p
+        n_lanes = lane_t.shape[-1] // p
         k = min(self.config.lane_bias_points, t)
         steps = torch.linspace(t - 1, 0, k, device=trajectory.device).round().long()
         pts = trajectory[:, :, steps].reshape(b, m * k, 2)
         with torch.no_grad():
-            # min_p |a - b_p|^2 = |a|^2 + min_p (|b_p|^2 - 2 a.b_p): one baddbmm; the point-major
-            # layout makes both minima reductions over outer dims (vectorised element-wise mins)
-            d2 = torch.baddbmm(lane_sq, pts, lane_t, alpha=-2.0).view(b, m, k, p, n_lanes)
+            # min_p |a - b_p|^2 = |a|^2 + min_p (|b_p|^2 - 2 a.b_p); [-2a, 1] @ [b; |b|^2] is one
+            # bmm, and the point-major layout makes both minima outer-dim (vectorised) reductions
+            lhs = torch.cat([-2.0 * pts, torch.ones_like(pts[..., :1])], dim=-1)  # [B, M*k, 3]
+            d2 = torch.bmm(lhs, lane_t).view(b, m, k, p, n_lanes)
             d2 = d2.amin(3) + pts.square().sum(-1).view(b, m, k, 1)
             d2 = d2.amin(2)
             return d2.clamp_min_(0.0).sqrt_()
