@@ -20,9 +20,6 @@ from pathlib import Path
 from rectify.cli.args import add_list_option, flatten, float_list, str_list
 from rectify.errors import RectifyError
 
-QUALITATIVE_H_STEPS = (6.0, 2.0, 0.5)  # the paper's Fig. 3 columns
-PANEL_CANDIDATES = 32  # scenarios scanned to pick the qualitative panels
-
 
 class EvalUsageError(RectifyError, ValueError):
     """Inconsistent ``rectify eval`` options (kept local: a usage error of this command only)."""
@@ -87,34 +84,12 @@ def _models(args: argparse.Namespace, dt: float, k: int) -> list[tuple[str, obje
     return unique
 
 
-def _pick_panels(models, scenarios, config, count: int) -> list[int]:
-    """Indices of the scenarios where the models disagree most at the qualitative H_steps:
-    collision outcomes first, then the spread of their ADE_1."""
-    import torch
-    from rectify.eval.evaluate import iter_batches, rollout_traces
-
-    n = min(len(scenarios), PANEL_CANDIDATES, config.num_scenarios or len(scenarios))
-    batch = next(iter_batches(scenarios, list(range(n)), n))
-    collided = []
-    ade = []
-    for _, model in models:
-        per = rollout_traces(model, batch, QUALITATIVE_H_STEPS, config)
-        collided.append(torch.tensor([[float(tr.collision.any()) for tr in p.values()] for p in per]))
-        ade.append(torch.tensor([[float(tr.displacement.mean()) for tr in p.values()] for p in per]))
-    col, a = torch.stack(collided), torch.stack(ade)  # [models, n, H]
-    spread_col = (col.amax(0) - col.amin(0)).sum(-1) + col.sum((0, 2)) * 1e-3
-    spread_ade = (a.amax(0) - a.amin(0)).mean(-1)
-    score = spread_col * 1e3 + spread_ade
-    return score.argsort(descending=True)[:count].tolist()
-
-
 def run(args: argparse.Namespace) -> int:
-    import dataclasses
 
     from rectify.envs.horizons import EVAL_H_STEPS, Horizons
     from rectify.envs.sources import load_scenarios
     from rectify.eval import report
-    from rectify.eval.evaluate import EvalConfig, evaluate, rollout_traces
+    from rectify.eval.evaluate import EvalConfig, evaluate
 
     h_steps = tuple(flatten(args.eval_h_steps) or EVAL_H_STEPS)
     try:
@@ -140,25 +115,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     paths = report.write_report(results, out, title=f"Closed-loop evaluation on {args.data}")
 
-    qual_h = tuple(h for h in QUALITATIVE_H_STEPS if _valid(h, dt, config.h_pred))
-    if args.panels and qual_h:
-        cfg = dataclasses.replace(config, k=0)
-        for i, idx in enumerate(_pick_panels(models, scenarios, cfg, args.panels)):
-            sc = scenarios[idx]
-            traces = {name: rollout_traces(model, sc, qual_h, cfg)[0] for name, model in models}
-            paths[f"qualitative_{i}"] = report.plot_qualitative(sc, traces, out / f"qualitative_{i}.png")
+    if args.panels:
+        paths.update(report.write_qualitative_panels(models, scenarios, config, out, args.panels))
     sys.stdout.write(report.markdown_table(results))
     for key, path in paths.items():
         print(f"  {key}: {path}", file=sys.stderr)
     return 0
-
-
-def _valid(h: float, dt: float, h_pred: float) -> bool:
-    from rectify.envs.horizons import Horizons
-    from rectify.errors import HorizonError
-
-    try:
-        Horizons.create(h, dt, h_pred)
-        return True
-    except HorizonError:
-        return False

@@ -378,3 +378,56 @@ def mean_std_table(aggregated: Mapping[str, Mapping[str, Any]]) -> dict[str, dic
                     format_mean_std(v, agg["std"][h][m], METRIC_DIGITS.get(m, 3)))
                 for m, v in metrics.items()}
     return out
+
+
+QUALITATIVE_H_STEPS = (6.0, 2.0, 0.5)  # the paper's Fig. 3 columns
+PANEL_CANDIDATES = 32  # scenarios scanned to pick the qualitative panels
+
+
+def pick_disagreeing_scenarios(models: Sequence[tuple[str, Any]], scenarios: Any, config: Any, count: int,
+                               h_steps: Sequence[float] = QUALITATIVE_H_STEPS) -> list[int]:
+    """Indices of the scenarios where the models disagree most at ``h_steps``: collision
+    outcomes first, then the spread of their ADE_1 (among the first ``PANEL_CANDIDATES``)."""
+    import torch
+    from rectify.eval.evaluate import iter_batches, rollout_traces
+
+    n = min(len(scenarios), PANEL_CANDIDATES, config.num_scenarios or len(scenarios))
+    batch = next(iter_batches(scenarios, list(range(n)), n))
+    collided, ade = [], []
+    for _, model in models:
+        per = rollout_traces(model, batch, h_steps, config)
+        collided.append(torch.tensor([[float(tr.collision.any()) for tr in p.values()] for p in per]))
+        ade.append(torch.tensor([[float(tr.displacement.mean()) for tr in p.values()] for p in per]))
+    col, a = torch.stack(collided), torch.stack(ade)  # [models, n, H]
+    spread_col = (col.amax(0) - col.amin(0)).sum(-1) + col.sum((0, 2)) * 1e-3
+    spread_ade = (a.amax(0) - a.amin(0)).mean(-1)
+    return (spread_col * 1e3 + spread_ade).argsort(descending=True)[:count].tolist()
+
+
+def write_qualitative_panels(models: Sequence[tuple[str, Any]], scenarios: Any, config: Any, out_dir: str | Path,
+                             count: int, h_steps: Sequence[float] = QUALITATIVE_H_STEPS) -> dict[str, Path]:
+    """Fig.-3-like panels (``qualitative_<i>.png``) of the ``count`` most disagreeing scenarios,
+    at the ``h_steps`` valid for the data's ``dt``."""
+    import dataclasses
+
+    from rectify.envs.horizons import Horizons
+    from rectify.errors import HorizonError
+    from rectify.eval.evaluate import rollout_traces
+
+    dt = getattr(scenarios, "dt", None) or scenarios[0].dt
+    valid = []
+    for h in h_steps:
+        try:
+            Horizons.create(h, dt, config.h_pred)
+            valid.append(h)
+        except HorizonError:
+            pass
+    if not valid or count <= 0:
+        return {}
+    cfg = dataclasses.replace(config, k=0)
+    paths = {}
+    for i, idx in enumerate(pick_disagreeing_scenarios(models, scenarios, cfg, count, valid)):
+        sc = scenarios[idx]
+        traces = {name: rollout_traces(model, sc, valid, cfg)[0] for name, model in models}
+        paths[f"qualitative_{i}"] = plot_qualitative(sc, traces, Path(out_dir) / f"qualitative_{i}.png")
+    return paths
