@@ -186,7 +186,10 @@ def section_policy(level: str) -> dict:
                     units[f"{key}_B{bsz}_t{t}"] = (unit, t)
                     _collect(vals, f"{key}_B{bsz}_t{t}", r[key])
 
-        vals, _ = _repeat(lambda nt=nt: bench_policy.run(level != FULL, threads=nt, **kwargs), repeats, extract)
+        ctx = (_smaller(bench_policy, "matmul_peak_gflops", lambda orig: (lambda *a, **k: orig((256,), 2)))
+               if level == SMOKE else contextlib.nullcontext())
+        with ctx:
+            vals, _ = _repeat(lambda nt=nt: bench_policy.run(level != FULL, threads=nt, **kwargs), repeats, extract)
         values.update(vals)
     config["repeats"] = repeats
     return {"figures": _figures(values, units), "ratios": {}, "config": config}
@@ -340,7 +343,8 @@ def run_sections(level: str, only: list[str] | None = None, profile: str | None 
             if prof is not None:
                 prof.enable()
             body = RUNNERS[name](level)
-            body = {"status": "ok", **body}
+            body = {"status": "ok", "figures": body["figures"], "ratios": body.get("ratios", {}),
+                    "config": body.get("config", {})}
         except ModuleNotFoundError as e:
             body = {"status": "missing", "error": str(e)}
         except Exception as e:  # noqa: BLE001 - a broken section must not lose the others' figures
