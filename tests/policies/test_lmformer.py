@@ -216,8 +216,8 @@ def _smooth_targets(obs: dict, steps: int, seed: int) -> torch.Tensor:
     return torch.stack([torch.cumsum(speed * torch.cos(yaw), 1), torch.cumsum(speed * torch.sin(yaw), 1)], -1)
 
 
-@pytest.mark.slow
 def test_overfits_a_small_batch():
+    """~325 Adam steps (~10 s on one quiet core) to reach 0.089 m."""
     torch.set_num_threads(1)
     cfg = TINY_EVAL
     torch.manual_seed(0)
