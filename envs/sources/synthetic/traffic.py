@@ -34,6 +34,7 @@ LC_GAIN = 0.25  # m/s²: acceleration advantage that triggers a discretionary la
 LC_SAFE = 3.0  # m/s²: the new follower may have to brake at most this hard
 DEAD_END_MARGIN = 8.0  # m: vehicles stop this far before the end of a lane that ends
 MAX_DECEL = 7.5  # m/s²: below the 8 m/s² plausibility bound, leaving room for lane-change geometry
+TURN_WEIGHT = 2.0  # relative odds of turning vs going straight at a junction
 INFLOW = 0.22  # vehicles per second per entry lane at density 1
 
 
@@ -119,6 +120,11 @@ class Traffic:
         self.m, self.rng, self.cfg, self.cap = m, rng, cfg, capacity
         n_l = len(m.lanes)
         self.succ = [la.succ for la in m.lanes]
+        # Route choice at junctions: turns weigh TURN_WEIGHT against 1 for going straight on.
+        self.succ_cdf = []
+        for la in m.lanes:
+            w = np.array([1.0 if m.lanes[c].movement == 1 else TURN_WEIGHT for c in la.succ])
+            self.succ_cdf.append(np.cumsum(w)[:-1] / w.sum() if len(w) else w)
         self.sib = [np.nonzero(m.sibling[i])[0] for i in range(n_l)]
         self.exit = np.array([la.exit for la in m.lanes], dtype=bool)
         self.stop_sign = np.array([la.stop_sign for la in m.lanes], dtype=bool)
@@ -228,10 +234,13 @@ class Traffic:
 
     # ------------------------------------------------------------------ routes
     def _next(self, i: int, lane: int) -> int:
+        """The successor vehicle ``i`` takes after ``lane`` (fixed by its route draw ``u``)."""
         succ = self.succ[lane]
         if not succ:
             return -1
-        return succ[int(self.u[i] * len(succ))]
+        if len(succ) == 1:
+            return succ[0]
+        return succ[int(np.searchsorted(self.succ_cdf[lane], self.u[i], side="right"))]
 
     def _route(self, i: int) -> None:
         """Refresh the look-ahead rows of vehicle ``i`` (lanes ahead on its route and their offsets)."""
