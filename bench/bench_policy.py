@@ -82,8 +82,9 @@ def run(quick: bool = False, preset_name: str = "default", threads: int | None =
             result["batches"][bsz] = {"ms_per_batch": 1e3 * sec, "ms_per_batch_median": 1e3 * median,
                                       "scenes_per_s": bsz / sec,
                                       "achieved_gflops": achieved, "peak_ratio": achieved / peak}
-        # one training step (forward + ClosedLoopNLL + backward) at B = 32, train mode
-        bsz = 32
+        # one training step (forward + ClosedLoopNLL + backward) at B = 32 (or the largest
+        # benchmarked batch if smaller), train mode
+        bsz = min(32, max(batch_sizes))
         obs = random_observation(bsz, cfg, generator=torch.Generator().manual_seed(1))
         labels = {"gt_future": torch.randn(bsz, cfg.pred_steps, 2, generator=torch.Generator().manual_seed(2)),
                   "gt_mask": torch.ones(bsz, cfg.pred_steps, dtype=torch.bool),
@@ -96,7 +97,8 @@ def run(quick: bool = False, preset_name: str = "default", threads: int | None =
             loss_fn({**model(obs), **labels})["loss"].backward()
 
         sec, median = _time(step, repeats=3 if quick else 10, min_time=0.2 if quick else 1.0)
-        result["train_step_b32"] = {"ms": 1e3 * sec, "ms_median": 1e3 * median, "samples_per_s": bsz / sec}
+        result["train_step_b32"] = {"batch_size": bsz, "ms": 1e3 * sec, "ms_median": 1e3 * median,
+                                    "samples_per_s": bsz / sec}
         return result
     finally:
         torch.set_num_threads(previous)
@@ -121,7 +123,7 @@ def main(argv: list[str] | None = None) -> None:
               f"{r['scenes_per_s']:9.1f} scenes/s  "
               f"{r['achieved_gflops']:6.1f} GFLOP/s  ({100 * r['peak_ratio']:.0f}% of peak)")
     t = res["train_step_b32"]
-    print(f"  train step (fwd+loss+bwd) B=32: {t['ms']:.2f} ms (median {t['ms_median']:.2f}), "
+    print(f"  train step (fwd+loss+bwd) B={t['batch_size']}: {t['ms']:.2f} ms (median {t['ms_median']:.2f}), "
           f"{t['samples_per_s']:.1f} samples/s")
 
 
