@@ -1,0 +1,62 @@
+"""``rectify reproduce``: train OL, CL+Diff and CL, evaluate all at six H_steps, write the paper's tables.
+
+Examples::
+
+    rectify reproduce --preset quick --out results/quick            # ≤ 30 min on a 2-core CPU
+    rectify reproduce --preset paper --device cuda --out results/paper
+    rectify reproduce --preset quick --data DIR --seeds 0,1,2 --out results/mine
+
+A run that is interrupted resumes where it stopped when started again with the same --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from rectify.cli.args import add_list_option, flatten, float_list, int_list
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("reproduce", help="the paper's experiment in one command", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=("quick", "paper"), default="quick", help="sizes and budgets (default: quick)")
+    p.add_argument("--data", default=None, help="'synthetic' (default) or a prepared dataset folder")
+    add_list_option(p, "--seeds", int_list, help="training seeds, e.g. 0,1,2 (default: the preset's)")
+    add_list_option(p, "--train-h-steps", float_list, help="training H_steps in s (default: the preset's)")
+    add_list_option(p, "--eval-h-steps", float_list, help="evaluation H_steps in s (default: 6,3,2,1.5,1,0.5)")
+    p.add_argument("--model", default=None, help="LMFormer-D preset (quick: tiny, paper: default)")
+    p.add_argument("--pretrain-steps", type=int, default=None)
+    p.add_argument("--finetune-steps", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--eval-scenarios", type=int, default=None, help="evaluation scenarios (default: the whole split)")
+    p.add_argument("--device", default=None, help="cpu or cuda (default: the preset's)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--no-table1", action="store_true", help="skip training the full LMFormer for Table I")
+    p.add_argument("--out", default="results/reproduce", help="results folder (default: results/reproduce)")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from rectify.errors import RectifyError
+    from rectify.eval.reproduce import PRESETS, Reproduction
+
+    overrides = {k: v for k, v in {
+        "data": args.data, "model": args.model, "pretrain_steps": args.pretrain_steps,
+        "finetune_steps": args.finetune_steps, "batch_size": args.batch_size, "device": args.device,
+        "eval_scenarios": args.eval_scenarios, "threads": args.threads,
+        "seeds": tuple(flatten(args.seeds)) if args.seeds else None,
+        "train_h_steps": tuple(flatten(args.train_h_steps)) if args.train_h_steps else None,
+        "eval_h_steps": tuple(flatten(args.eval_h_steps)) if args.eval_h_steps else None,
+    }.items() if v is not None}
+    if args.no_table1:
+        overrides["table1"] = False
+    try:
+        config = dataclasses.replace(PRESETS[args.preset], **overrides)
+    except ValueError as e:
+        raise RectifyError(str(e)) from e
+    summary = Reproduction(config, args.out).run()
+    print(open(summary["tables"]).read())
+    print(open(summary["claims"]).read())
+    return 0
