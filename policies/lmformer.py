@@ -135,6 +135,19 @@ class LMFormerConfig:
     def from_dict(cls, values: Mapping) -> LMFormerConfig:
         return cls(**dict(values))
 
+    def matching(self, observation: Mapping[str, Tensor], pred_steps: int | None = None) -> LMFormerConfig:
+        """This config with the sizes of a (batched or single) observation and ``pred_steps``.
+
+        Use it when ``dt`` differs from 0.5 s (``T_h = round(2 s / dt) + 1``, ``T_pred = 6 s / dt``)
+        or the observation config changes ``N``, ``L`` or ``P``.
+        """
+        lanes = observation["lanes"]
+        return dataclasses.replace(
+            self, history_steps=int(observation["target_history"].shape[-2]),
+            max_agents=max(int(observation["agents_mask"].shape[-1]), 1),
+            max_lanes=max(int(lanes.shape[-3]), 1), points_per_lane=int(lanes.shape[-2]),
+            pred_steps=self.pred_steps if pred_steps is None else int(pred_steps))
+
 
 #: LMFormer-D as trained in the paper (about 1.2M parameters; the paper: 1.207M).
 DEFAULT = LMFormerConfig()

@@ -285,3 +285,14 @@ def test_gradients_into_the_observation_are_finite(cfg):
     for key, leaf in leaves.items():
         assert leaf.grad is not None and bool(torch.isfinite(leaf.grad).all()), key
     assert float(leaves["target_history"].grad.abs().sum()) > 0
+
+
+def test_config_matching_adopts_the_observation_sizes():
+    obs = random_observation(2, dataclasses.replace(TINY, history_steps=21, points_per_lane=7),
+                             num_agents=3, num_lanes=4)
+    cfg = TINY_EVAL.matching(obs, pred_steps=60)
+    assert (cfg.history_steps, cfg.max_agents, cfg.max_lanes, cfg.points_per_lane, cfg.pred_steps) == (21, 3, 4, 7, 60)
+    out = LMFormerD(cfg).eval()(obs)
+    assert out["loc"].shape == (2, cfg.num_modes, 60, 2)
+    with pytest.raises(ValueError, match="points_per_lane"):
+        LMFormerD(dataclasses.replace(cfg, points_per_lane=8))(obs)
