@@ -24,6 +24,7 @@ import contextlib
 import cProfile
 import io
 import json
+import logging
 import math
 import pstats
 import sys
@@ -174,7 +175,7 @@ def section_policy(level: str) -> dict:
     values: dict[str, list[float]] = {}
     kwargs = {"preset_name": "tiny", "batch_sizes": (1, 4)} if level == SMOKE else {}
     config: dict = {}
-    repeats = pick(level, 1, 1, 3)
+    repeats = pick(level, 1, 2, 3)
     for nt in thread_counts():
         def extract(raw: dict, vals: dict) -> None:
             t = raw["threads"]
@@ -229,7 +230,7 @@ def section_eval(level: str) -> dict:
 
     units: dict[str, tuple[str, int | None]] = {}
     values: dict[str, list[float]] = {}
-    repeats = pick(level, 1, 1, 2)
+    repeats = pick(level, 1, 2, 2)
     threads = pick(level, (1,), (1,), thread_counts())
     config: dict = {}
     for nt in threads:
@@ -337,6 +338,11 @@ def run_sections(level: str, only: list[str] | None = None, profile: str | None 
                      "machine": machine_info(), "torch_threads": torch.get_num_threads(), "sections": {}}
     for name in only or SECTIONS:
         print(f"[bench] {name} ...", file=sys.stderr, flush=True)
+        if name in ("training", "collector"):  # keep torchrl's INFO lines out of the printed table
+            with contextlib.suppress(ImportError):
+                import torchrl  # noqa: F401
+
+                logging.getLogger("torchrl").setLevel(logging.WARNING)
         t0 = time.perf_counter()
         prof = cProfile.Profile() if profile == name else None
         try:
