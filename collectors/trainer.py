@@ -164,8 +164,12 @@ def load_predictor_class(spec: str) -> type:
         raise RectifyError(f"module {module_name!r} has no attribute {attr!r}") from None
 
 
-def build_predictor(config: TrainConfig, *, pred_steps: int, dt: float, num_modes: int = 5) -> tuple[torch.nn.Module, dict]:
-    """The model to train and the plain-dict config that rebuilds it from a checkpoint."""
+def build_predictor(config: TrainConfig, *, pred_steps: int, dt: float, num_modes: int = 5,
+                    observation: dict | None = None) -> tuple[torch.nn.Module, dict]:
+    """The model to train and the plain-dict config that rebuilds it from a checkpoint.
+
+    ``observation`` (one batched observation of the data) sizes an LMFormer preset to the data's
+    history length and observation slots (``LMFormerConfig.matching``)."""
     if config.predictor:
         cls = load_predictor_class(config.predictor)
         accepted = inspect.signature(cls).parameters
@@ -177,7 +181,11 @@ def build_predictor(config: TrainConfig, *, pred_steps: int, dt: float, num_mode
         return model, {"predictor": config.predictor, **kwargs}
     from rectify.policies.lmformer import LMFormerD, preset
 
-    model_config = dataclasses.replace(preset(config.model), pred_steps=pred_steps)
+    model_config = preset(config.model)
+    if observation is not None:
+        model_config = model_config.matching(observation, pred_steps)
+    else:
+        model_config = dataclasses.replace(model_config, pred_steps=pred_steps)
     return LMFormerD(model_config), model_config.to_dict()
 
 
@@ -218,7 +226,11 @@ class Trainer:
         dt = _dt(self.train_set)
         self.horizons = Horizons.create(config.train_h_step, dt, config.h_pred)
         if predictor is None:
-            predictor, self.model_config = build_predictor(config, pred_steps=self.horizons.pred_steps, dt=dt)
+            probe = self.train_set.batch([0])
+            obs, _ = core.observe(core.reset(probe, core.SimConfig(h_step=config.train_h_step, h_pred=config.h_pred)),
+                                  core.SimConfig(h_step=config.train_h_step, h_pred=config.h_pred))
+            predictor, self.model_config = build_predictor(config, pred_steps=self.horizons.pred_steps, dt=dt,
+                                                           observation=obs)
         else:
             self.model_config = predictor.config.to_dict() if hasattr(getattr(predictor, "config", None), "to_dict") else {}
         self.model = predictor.to(self.device)

@@ -156,7 +156,10 @@ TINY = LMFormerConfig(hidden_dim=64, num_heads=4, decoder_layers=2, ffn_mult=2)
 #: The full LMFormer: the same decoder behind encoder layers (the paper: 2.234M parameters).
 LMFORMER = LMFormerConfig(encoder_layers=4)
 
-PRESETS: dict[str, LMFormerConfig] = {"default": DEFAULT, "tiny": TINY, "lmformer": LMFORMER}
+# The tiny decoder with LMFormer's encoder layers: Table I's comparison at CPU-demo size.
+TINY_LMFORMER = dataclasses.replace(TINY, encoder_layers=2)
+PRESETS: dict[str, LMFormerConfig] = {"default": DEFAULT, "tiny": TINY, "lmformer": LMFORMER,
+                                      "tiny-lmformer": TINY_LMFORMER}
 
 
 def preset(name: str) -> LMFormerConfig:
