@@ -61,7 +61,7 @@ class SyntheticConfig:
     future_s: float = 6.0
     density: float = 0.8
     speed_spread: float = 1.0
-    family_weights: tuple[float, ...] = (0.15, 0.1, 0.35, 0.25, 0.15)
+    family_weights: tuple[float, ...] = (0.2, 0.1, 0.3, 0.22, 0.18)
     manoeuvre_weights: tuple[float, ...] = (0.6, 0.28, 0.05, 0.07)
     stop_sign_prob: float = 0.5
     parking_prob: float = 0.5

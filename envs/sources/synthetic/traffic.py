@@ -34,7 +34,7 @@ LC_GAIN = 0.25  # m/s²: acceleration advantage that triggers a discretionary la
 LC_SAFE = 3.0  # m/s²: the new follower may have to brake at most this hard
 DEAD_END_MARGIN = 8.0  # m: vehicles stop this far before the end of a lane that ends
 MAX_DECEL = 7.5  # m/s²: below the 8 m/s² plausibility bound, leaving room for lane-change geometry
-TURN_WEIGHT = 2.0  # relative odds of turning vs going straight at a junction
+TURN_WEIGHT = 3.0  # relative odds of turning vs going straight at a junction
 INFLOW = 0.22  # vehicles per second per entry lane at density 1
 
 
