@@ -86,8 +86,10 @@ class ReproduceConfig:
 
 
 PRESETS: dict[str, ReproduceConfig] = {
-    # ≤ 30 min on a 2-core CPU: training H_step 2 s, the tiny model, two seeds.
-    "quick": ReproduceConfig(),
+    # ≤ 30 min on a 2-core CPU: training H_step 2 s, the tiny model, two seeds. One torch thread:
+    # the tiny model's small ops gain little from a second thread and lose 10–40× when the two
+    # cores are shared with anything else.
+    "quick": ReproduceConfig(threads=1),
     # The paper's setting, for a GPU (--device cuda): ~1.2M LMFormer-D, three training H_steps, three seeds.
     "paper": ReproduceConfig(synthetic_sizes=(20000, 2000, 2000), seeds=(0, 1, 2), train_h_steps=(3.0, 2.0, 1.5),
                              model="default", pretrain_steps=20000, finetune_steps=20000, batch_size=64, lr=1e-3,
