@@ -28,7 +28,7 @@ MAP_FAMILIES: tuple[str, ...] = ("straight", "curved", "intersection", "t_juncti
 PIECE_LENGTH = 30.0  # metres: longest lane token
 TOKEN_SPACING = 2.0  # metres between points of an emitted lane token
 LEFT, THROUGH, RIGHT = 0, 1, 2
-LAT_ACCEL = 3.5  # m/s²: comfortable lateral acceleration that sets the speed through curves
+LAT_ACCEL = 3.0  # m/s²: comfortable lateral acceleration that sets the speed through curves
 
 
 @dataclass

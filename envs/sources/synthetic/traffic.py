@@ -101,8 +101,16 @@ def pedestrians(m: SimMap, rng: np.random.Generator, density: float, *, start_s:
             s = s0 + sign * v * time
             ok = (s >= 0) & (s <= cum[-1])
             sc = np.clip(s, 0, cum[-1])
-            xs.append(np.stack([np.interp(sc, cum, walk[:, 0]), np.interp(sc, cum, walk[:, 1])], -1))
-            yaws.append(np.interp(sc, cum, np.unwrap(head)) + (0.0 if sign > 0 else np.pi))
+            h = np.interp(sc, cum, np.unwrap(head))
+            # Keep to the right of the sidewalk (0.6 m off its centre) in the walking direction.
+            side = -0.6 * sign
+            xy = np.stack([np.interp(sc, cum, walk[:, 0]) - side * np.sin(h),
+                           np.interp(sc, cum, walk[:, 1]) + side * np.cos(h)], -1)
+            # Pedestrians do not walk through each other: skip one that would come within 1 m.
+            if any((np.linalg.norm(xy - x2, axis=-1)[ok & v2] < 1.0).any() for x2, v2 in zip(xs, vals)):
+                continue
+            xs.append(xy)
+            yaws.append(h + (0.0 if sign > 0 else np.pi))
             sps.append(np.full(num_steps, v))
             vals.append(ok)
     k = len(xs)
@@ -286,20 +294,19 @@ class Traffic:
         return a * (1.0 - (v / max(v0, 0.1)) ** 4 - inter)
 
     def _entries(self):
-        n = self.n
-        lane = np.concatenate([self.lane[:n], self.sec_lane[:n]])
-        s_sec = self.s[:n] * self.sec_r[:n] + self.sec_sh[:n]
-        s = np.concatenate([self.s[:n], s_sec])
-        ok = np.concatenate([self.alive[:n], self.alive[:n] & (self.sec_lane[:n] >= 0)])
-        owner = np.concatenate([np.arange(n), np.arange(n)])
-        return lane, s, ok, owner
+        """Lane occupancies of the live vehicles: primary, then the old lane of lane changers."""
+        a = np.nonzero(self.alive[: self.n])[0]
+        sec = a[self.sec_lane[a] >= 0]
+        lane = np.concatenate([self.lane[a], self.sec_lane[sec]])
+        s = np.concatenate([self.s[a], self.s[sec] * self.sec_r[sec] + self.sec_sh[sec]])
+        owner = np.concatenate([a, sec])
+        return lane, s, np.ones(len(owner), bool), owner
 
     def _leaders(self, idx, e_lane, e_s, e_ok, e_owner):
         """Gap (m, bumper to bumper) and speed of the nearest occupant ahead on each route."""
-        n = self.n
         el = np.maximum(e_lane, 0)
-        e_len = np.concatenate([self.length[:n], self.length[:n]])
-        e_v = np.concatenate([self.v[:n], self.v[:n]])
+        e_len = self.length[e_owner]
+        e_v = self.v[e_owner]
         si = self.s[idx][:, None]
         half = (self.length[idx][:, None] + e_len[None]) / 2
         ok = e_ok[None] & (e_owner[None] != idx[:, None])
@@ -418,9 +425,8 @@ class Traffic:
         if not len(cand):
             return
         e_lane, e_s, e_ok, e_owner = self._entries()
-        n = self.n
-        e_len = np.concatenate([self.length[:n], self.length[:n]])
-        e_v = np.concatenate([self.v[:n], self.v[:n]])
+        e_len = self.length[e_owner]
+        e_v = self.v[e_owner]
         g, vl = self._leaders(cand, e_lane, e_s, e_ok, e_owner)
         v = self.v[cand]
         v0 = m.speed[self.lane[cand]] * self.vfac[cand]
