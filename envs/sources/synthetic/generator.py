@@ -6,9 +6,14 @@ and picks a target vehicle that is valid over the whole window, interacts with s
 agent within ``INTERACTION_RADIUS`` m during the future) and — with the probabilities of
 ``config.manoeuvre_weights`` — performs a turn, a lane change or a stop/strong braking.
 
-Guarantees (tested on >= 500 scenarios): no two valid boxes overlap at any logged step (any rare
-colliding agent left by the driver model is dropped from the log, never the target), vehicle
-centres stay on the drivable area, |acceleration| <= 8 m/s².
+Scenarios come in groups of ``GROUP_SIZE`` consecutive indices that share one simulated scene
+(two logged windows ``WINDOW_SHIFT_S`` apart, distinct targets within a window), which amortises
+the map and the simulation; split index ranges must start on group boundaries.
+
+Guarantees (tested on >= 500 scenarios): no two valid boxes overlap at any logged step (the rare
+colliding agent the driver model leaves — about 1 in 20 scenarios, at junction merges — is dropped
+from the log, never the target), vehicle centres stay on the drivable area (polygons and raster),
+|acceleration| <= 8 m/s², vehicle yaw rate <= 1.5 rad/s.
 """
 
 from __future__ import annotations
