@@ -11,7 +11,7 @@ Scenarios come in groups of ``GROUP_SIZE`` consecutive indices that share one si
 the map and the simulation; split index ranges must start on group boundaries.
 
 Guarantees (tested on >= 500 scenarios): no two valid boxes overlap at any logged step (the rare
-colliding agent the driver model leaves — about 1 in 20 scenarios, at junction merges — is dropped
+colliding agent the driver model leaves — about 1 in 100 scenarios, at junctions — is dropped
 from the log, never the target), vehicle centres stay on the drivable area (polygons and raster),
 |acceleration| <= 8 m/s², vehicle yaw rate <= 1.5 rad/s.
 """

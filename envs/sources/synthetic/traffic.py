@@ -16,6 +16,8 @@ lanes, a lateral offset that decays along the new lane). Per 0.1 s step:
   neighbour lane when its own acceleration improves by ``LC_GAIN`` and both new gaps are safe (the
   new follower would brake at most ``LC_SAFE`` m/s²); from an ending lane (on-ramp) the change is
   mandatory with relaxed thresholds. While changing, the vehicle occupies both lanes;
+* **safety net** — a vehicle whose centre lies just ahead (lateral overlap) counts as a leader even
+  where the lane graph does not connect them (merges at junction exits);
 * **inflow** at the map's entry lanes, **outflow** at its exits, broken-down (frozen) vehicles.
 
 Accelerations are clipped to [-7.5, a_max] m/s², so logged kinematics stay plausible (<= 8).
@@ -35,6 +37,7 @@ LC_SAFE = 3.0  # m/s²: the new follower may have to brake at most this hard
 DEAD_END_MARGIN = 8.0  # m: vehicles stop this far before the end of a lane that ends
 MAX_DECEL = 7.5  # m/s²: below the 8 m/s² plausibility bound, leaving room for lane-change geometry
 TURN_WEIGHT = 3.0  # relative odds of turning vs going straight at a junction
+NEAR_AHEAD = 10.0  # m: reach of the geometric safety-net leader check
 INFLOW = 0.22  # vehicles per second per entry lane at density 1
 
 
@@ -331,6 +334,11 @@ class Traffic:
         if len(idx):
             e_lane, e_s, e_ok, e_owner = self._entries()
             g, vl = self._leaders(idx, e_lane, e_s, e_ok, e_owner)
+            # Safety net for merges and crossings the lane graph does not see: any vehicle whose
+            # centre lies just ahead in this vehicle's heading frame counts as a leader too.
+            g2, vl2 = self._near_ahead(idx)
+            closer = g2 < g
+            g, vl = np.where(closer, g2, g), np.where(closer, vl2, vl)
             lane, s, v, ln = self.lane[idx], self.s[idx], self.v[idx], self.length[idx]
             # Virtual stopped obstacles: dead end of the route, stop lines.
             g_obs = self.dead[idx] - s - ln / 2 - DEAD_END_MARGIN
@@ -361,6 +369,25 @@ class Traffic:
             if self.step_index % 10 == 0:
                 self._lane_changes(idx)
         self.step_index += 1
+
+    def _near_ahead(self, idx):
+        """Gap and speed of the nearest live vehicle within ``NEAR_AHEAD`` m ahead, lateral
+        overlap (plus 0.3 m), in the heading frame of each vehicle in ``idx``."""
+        xy, yaw, sp, valid = self.state()
+        a = np.nonzero(valid)[0]
+        c, s = np.cos(yaw[idx]), np.sin(yaw[idx])
+        d = xy[a][None] - xy[idx][:, None]  # [M, K, 2]
+        lon = d[..., 0] * c[:, None] + d[..., 1] * s[:, None]
+        lat = -d[..., 0] * s[:, None] + d[..., 1] * c[:, None]
+        half_w = (self.width[idx][:, None] + self.width[a][None]) / 2 + 0.3
+        gap = lon - (self.length[idx][:, None] + self.length[a][None]) / 2
+        ok = (lon > 0) & (np.abs(lat) < half_w) & (gap < NEAR_AHEAD) & (a[None] != idx[:, None])
+        gap = np.where(ok, gap, np.inf)
+        j = np.argmin(gap, axis=1)
+        g = gap[np.arange(len(idx)), j]
+        # The other's speed along this vehicle's heading (a crossing vehicle counts as stopped).
+        dyaw = yaw[a][j] - yaw[idx]
+        return g, np.where(np.isfinite(g), np.maximum(sp[a][j] * np.cos(dyaw), 0.0), 0.0)
 
     def _blocked(self, idx) -> np.ndarray:
         """Whether each vehicle must hold at its stop line this step."""
