@@ -207,8 +207,9 @@ def run(quick: bool = False, *, level: str | None = None, threads: tuple[int, ..
             figures, f"collector_s_per_iteration_t{t}", f"unroll_s_per_iteration_t{t}", minus_one=True,
             note="collector time / bare in-graph closed loop (no torchrl, no buffer) - 1")
     capacity = pick(level, 2_000, 100_000, 100_000)
-    mem = buffer_memory_subprocess(capacity, sample_batch=pick(level, 64, 256, 256),
-                                   sample_iters=pick(level, 5, 50, 200))
+    sizes = {"sample_batch": pick(level, 64, 256, 256), "sample_iters": pick(level, 5, 50, 200)}
+    # A fresh process, so the peak is the buffer's, not earlier benchmarks' (smoke: in-process, faster).
+    mem = buffer_memory(capacity, **sizes) if level == SMOKE else buffer_memory_subprocess(capacity, **sizes)
     figures["buffer_peak_rss_mb"] = figure([mem["peak_rss_bytes"] / 2**20], "MiB", 1, capacity=capacity)
     figures["buffer_rss_growth_mb"] = figure([(mem["peak_rss_bytes"] - mem["baseline_rss_bytes"]) / 2**20], "MiB", 1,
                                              capacity=capacity, baseline_mb=mem["baseline_rss_bytes"] / 2**20)

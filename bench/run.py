@@ -176,7 +176,7 @@ def section_policy(level: str) -> dict:
     kwargs = {"preset_name": "tiny", "batch_sizes": (1, 4)} if level == SMOKE else {}
     config: dict = {}
     repeats = pick(level, 1, 2, 3)
-    for nt in thread_counts():
+    for nt in pick(level, (1,), thread_counts(), thread_counts()):
         def extract(raw: dict, vals: dict) -> None:
             t = raw["threads"]
             config.update(preset=raw["preset"], params=raw["params"], gflops_per_scene=raw["gflops_per_scene"])
@@ -243,7 +243,7 @@ def section_eval(level: str) -> dict:
                     units[f"{key}_t{t}"] = (unit, t)
                     _collect(vals, f"{key}_t{t}", raw[key])
 
-        kwargs = {"batch_size": 16} if level == SMOKE else {}
+        kwargs = {"batch_size": 64} if level == SMOKE else {}
         vals, _ = _repeat(lambda nt=nt, kwargs=kwargs: bench_eval.run(level != FULL, threads=nt, **kwargs),
                           repeats, extract)
         values.update(vals)

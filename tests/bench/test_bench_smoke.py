@@ -27,7 +27,7 @@ EXPECTED = {  # section -> figures every run must contain (the issue's items)
     "machine": ("matmul_gflops_t1", "copy_gbps_t1"),
     "core": ("step_B1_t1", "step_B64_t1", "step_B1024_t1", "step_B64_t2", "observe_B64_t1"),
     "geometry": ("obb_overlap_f32_t1", "shapely_intersects_t1"),
-    "policy": ("scenes_per_s_B1_t1", "achieved_gflops_B1_t1", "scenes_per_s_B1_t2"),
+    "policy": ("scenes_per_s_B1_t1", "achieved_gflops_B1_t1"),
     "training": ("samples_per_s_ol_t1", "samples_per_s_cl_collector_t1", "samples_per_s_cl_unroll_t1",
                  "samples_per_s_cl-diff_t1", "step_s_ol_t1"),
     "collector": ("collector_frames_per_s_t1", "inference_frames_per_s_t1", "buffer_peak_rss_mb",
