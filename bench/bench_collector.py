@@ -95,9 +95,49 @@ def measure_collector(scenarios: MemorySet, *, batch_size: int, repeats: int, th
                     t0 = time.perf_counter()
                     unroll(model, scenario, sim)
                     out["unroll"].append(time.perf_counter() - t0)
+            out["breakdown"] = _breakdown(collector, model, scenarios, range(repeats + 1, 2 * repeats + 1))
         finally:
             collector.shutdown()
         out.update(frames_per_iteration=batch_size * collector.num_samples, S=collector.num_samples, threads=got)
+    return out
+
+
+def _breakdown(collector, model, scenarios, iterations) -> dict:
+    """Where a collection iteration's time goes: extra iterations with timers around the policy,
+    ``core.observe``, ``core.execute_prediction`` and the scenario batching (the timed iterations
+    above run without them). Returns per-iteration seconds of each part, ``other`` (torchrl,
+    tensordict, buffer writes) and ``observe_calls`` per iteration."""
+    from unittest import mock
+
+    from rectify.envs import core
+
+    acc = {"policy": 0.0, "observe": 0.0, "execute": 0.0, "scenario_batch": 0.0}
+    calls = {"observe": 0}
+
+    def timed(key, fn):
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                acc[key] += time.perf_counter() - t0
+                calls[key] = calls.get(key, 0) + 1
+        return wrapper
+
+    iterations = list(iterations)
+    with mock.patch.object(core, "observe", timed("observe", core.observe)), \
+            mock.patch.object(core, "execute_prediction", timed("execute", core.execute_prediction)), \
+            mock.patch.object(model, "forward", timed("policy", model.forward)), \
+            mock.patch.object(scenarios, "batch", timed("scenario_batch", scenarios.batch)):
+        t0 = time.perf_counter()
+        for it in iterations:
+            collector.collect(it)
+        total = time.perf_counter() - t0
+    n = len(iterations)
+    out = {k: v / n for k, v in acc.items()}
+    out["other"] = max(total - sum(acc.values()), 0.0) / n
+    out["total"] = total / n
+    out["observe_calls"] = calls["observe"] / n
     return out
 
 
@@ -200,6 +240,13 @@ def run(quick: bool = False, *, level: str | None = None, threads: tuple[int, ..
             figures[f"{label}_frames_per_s_t{t}"] = figure([frames / s for s in m[key]], "frames/s", t,
                                                            batch_size=batch_size, frames_per_iteration=frames)
             figures[f"{label}_s_per_iteration_t{t}"] = figure(m[key], "s/iteration", t, batch_size=batch_size)
+        bd = m["breakdown"]
+        for part in ("policy", "observe", "execute", "scenario_batch", "other"):
+            figures[f"collector_share_{part}_t{t}"] = figure([bd[part] / bd["total"]], "fraction of collect", t,
+                                                             batch_size=batch_size)
+        figures[f"collector_observe_calls_per_iteration_t{t}"] = figure(
+            [bd["observe_calls"]], "calls/iteration", t, steps_per_iteration=m["S"],
+            note="S steps + resets; more than S + 1 means a reset whose observation is thrown away")
         ratios[f"overhead_vs_inference_t{t}"] = ratio(
             figures, f"collector_s_per_iteration_t{t}", f"inference_s_per_iteration_t{t}", minus_one=True,
             aim="<= 0.10", note="collector time / policy-inference time on the same batches - 1")
