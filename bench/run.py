@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import cProfile
+import functools
 import io
 import json
 import logging
@@ -321,6 +322,75 @@ def markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+def _get(results: dict, key: str) -> dict | None:
+    sec, name = key.split("/", 1)
+    return results["sections"].get(sec, {}).get("figures", {}).get(name)
+
+
+def _val(results: dict, key: str, fmt: str = "{:,.0f}", spread: bool = False) -> str:
+    f = _get(results, key)
+    if f is None:
+        return "n/a"
+    text = fmt.format(f["median"])
+    return f"{text} ({fmt.format(f['min'])}–{fmt.format(f['max'])})" if spread and f["repeats"] > 1 else text
+
+
+def _rat(results: dict, key: str, fmt: str = "{:.2f}") -> str:
+    r = all_ratios(results).get(key)
+    return "n/a" if r is None else fmt.format(r["value"])
+
+
+def summary(results: dict) -> str:
+    """One row per item of issue 8 (1 thread; medians, min–max where repeated)."""
+    v, r = functools.partial(_val, results), functools.partial(_rat, results)
+    policy_b = sorted(int(k.split("_B")[1].split("_t")[0]) for k in results["sections"].get("policy", {}).get("figures", {})
+                      if k.startswith("scenes_per_s_B") and k.endswith("_t1"))
+    big = [b for b in policy_b if b >= 32] or policy_b[-1:]
+    rows = [
+        ("1. fp32 matmul peak", f"{v('machine/matmul_gflops_t1', spread=True)} GFLOP/s; 2 threads "
+                                f"{v('machine/matmul_gflops_t2', spread=True)}", "–"),
+        ("1. memory bandwidth (copy, read + write)", f"{v('machine/copy_gbps_t1', '{:.1f}', True)} GB/s", "–"),
+        ("2. sim step, 32 agents, collision + off-road, B = 1 / 64 / 1024",
+         " / ".join(v(f"core/step_B{b}_t1") for b in (1, 64, 1024)) + " scenario-steps/s; 2 threads B = 64: "
+         + v("core/step_B64_t2"), ">= 7,000 at B >= 64"),
+        ("2. observation build, B = 64 / 1024", f"{v('core/observe_B64_t1')} / {v('core/observe_B1024_t1')} scenarios/s", "–"),
+        ("3. obb_overlap vs shapely intersects (f32 / f64)",
+         f"{v('geometry/obb_overlap_f32_t1')} vs {v('geometry/shapely_intersects_t1')} pairs/s: "
+         f"{r('geometry/obb_f32_vs_shapely_t1', '{:.0f}')}x / {r('geometry/obb_f64_vs_shapely_t1', '{:.0f}')}x", ">= 50x"),
+        (f"4. LMFormer-D forward, B = {' / '.join(map(str, policy_b))}",
+         " / ".join(v(f"policy/scenes_per_s_B{b}_t1") for b in policy_b) + " scenes/s = "
+         + " / ".join(v(f"policy/achieved_gflops_B{b}_t1", "{:.1f}") for b in policy_b) + " GFLOP/s; "
+         + " / ".join(r(f"policy_B{b}_vs_matmul_peak_t1", "{:.0%}") for b in big) + f" of peak at B = {'/'.join(map(str, big))}",
+         ">= 40% at B >= 32"),
+        ("5. training samples/s: ol / cl (collector) / cl (unroll) / cl-diff",
+         " / ".join(v(f"training/samples_per_s_{m}_t1") for m in ("ol", "cl_collector", "cl_unroll", "cl-diff")), "–"),
+        ("5. CL step / (S x OL step)",
+         f"{r('training/cl_vs_S_ol_collector_t1')} (collector), {r('training/cl_vs_S_ol_unroll_t1')} (unroll); "
+         f"CL+Diff {r('training/cl_diff_vs_S_ol_t1')}", "<= 1.2"),
+        ("6. collector vs raw policy inference (same batches)",
+         f"{v('collector/collector_frames_per_s_t1')} vs {v('collector/inference_frames_per_s_t1')} frames/s: overhead "
+         f"{r('collector/overhead_vs_inference_t1', '{:.0%}')}; bare loop {v('collector/unroll_frames_per_s_t1')} frames/s "
+         f"(torchrl + buffer: {r('collector/overhead_vs_unroll_t1', '{:.0%}')}); time shares policy "
+         f"{v('collector/collector_share_policy_t1', '{:.0%}')}, observe {v('collector/collector_share_observe_t1', '{:.0%}')}, "
+         f"execute {v('collector/collector_share_execute_t1', '{:.0%}')}, other {v('collector/collector_share_other_t1', '{:.0%}')}",
+         "<= 10%"),
+        ("7. evaluation at H_step 0.5 s (k = 1 + K = 5)",
+         f"{v('eval/h0.5_rollouts_per_s_t1', '{:.1f}')} scenario rollouts/s (1,000 scenarios x 6 H_step: "
+         f"{v('eval/est_1000_scenarios_all_h_s_t1')} s)", "–"),
+        ("8. synthetic generation, 1 / 2 workers",
+         f"{v('synthetic/scenarios_per_s_w1')} / {v('synthetic/scenarios_per_s_w2')} scenarios/s (10,000 in "
+         f"{v('synthetic/eta_10k_s_w1')} s)", "10,000 in < 120 s"),
+        ("9. memmap replay buffer while sampling",
+         f"{v('collector/buffer_bytes_per_sample')} bytes/sample, {v('collector/buffer_disk_mb')} MiB on disk; peak RSS "
+         f"{v('collector/buffer_peak_rss_mb')} MiB (growth {v('collector/buffer_rss_growth_mb')} MiB, file-backed; anonymous "
+         f"{v('collector/buffer_anon_rss_growth_mb', '{:.1f}')} MiB)", "–"),
+    ]
+    cap = results["sections"].get("collector", {}).get("config", {}).get("buffer", {}).get("capacity")
+    lines = ["| item | figure (median, min–max over repeats; 1 thread) | aim |", "|---|---|---|"]
+    lines += [f"| {a}{f' ({cap:,} samples)' if a.startswith('9.') and cap else ''} | {b} | {c} |" for a, b, c in rows]
+    return "\n".join(lines)
+
+
 def all_ratios(results: dict) -> dict[str, dict]:
     out = {}
     for sec, body in results["sections"].items():
@@ -391,6 +461,8 @@ def main(argv: list[str] | None = None) -> int:
     tmp.write_text(json.dumps(results, indent=2) + "\n")
     tmp.replace(out)
     print(markdown(results))
+    print()
+    print(summary(results))
     print(f"\n{level} run, {results['total_seconds']:.0f} s; torch {results['machine']['torch']}, "
           f"{results['machine']['cpu_model']} ({results['machine']['cpu_count']} cores), load "
           f"{results['machine']['loadavg']} -> {results['machine']['loadavg_end']}; wrote {out}")
