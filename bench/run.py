@@ -232,7 +232,7 @@ def section_eval(level: str) -> dict:
     units: dict[str, tuple[str, int | None]] = {}
     values: dict[str, list[float]] = {}
     repeats = pick(level, 1, 2, 2)
-    threads = pick(level, (1,), (1,), thread_counts())
+    threads = (1,)  # batched rollouts, not a small per-step op; 2 contended threads only add minutes
     config: dict = {}
     for nt in threads:
         def extract(raw: dict, vals: dict) -> None:
