@@ -63,8 +63,8 @@ class ReproduceConfig:
     train_h_steps: tuple[float, ...] = (2.0,)
     eval_h_steps: tuple[float, ...] = EVAL_H_STEPS
     model: str = "tiny"
-    pretrain_steps: int = 400
-    finetune_steps: int = 300
+    pretrain_steps: int = 800
+    finetune_steps: int = 400
     batch_size: int = 32
     lr: float = 2e-3
     table1: bool = True
