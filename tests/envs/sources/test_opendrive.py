@@ -7,8 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rectify
-from rectify.envs.sources.opendrive import (
+
+pytest.importorskip("scipy", reason="the OpenDRIVE parser needs scipy (extra: rectify[deepscenario])")
+
+import rectify  # noqa: E402
+from rectify.envs.sources.opendrive import (  # noqa: E402
     eval_arc,
     eval_line,
     eval_param_poly3,
@@ -16,8 +19,8 @@ from rectify.envs.sources.opendrive import (
     eval_spiral,
     parse_opendrive,
 )
-from rectify.errors import DatasetError
-from scipy.integrate import quad
+from rectify.errors import DatasetError  # noqa: E402
+from scipy.integrate import quad  # noqa: E402
 
 SHARED_MAP = Path(rectify.__file__).resolve().parent.parent / "shared" / "data" / "deepscenario" / "map" / "map.xodr"
 
