@@ -21,7 +21,7 @@ from rectify.envs.sources import av2 as A  # noqa: E402
 
 pytestmark = pytest.mark.needs_extra
 
-SHARED = Path(rectify.__file__).resolve().parent.parent / "shared" / "data" / "av2"
+SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "av2"
 MF_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 LOGS = ("3b3570b4-7b0b-3268-a571-b0889dbf40b6", "7fab2350-7eaf-3b7e-a39d-6937a4c1bede")
 

@@ -21,7 +21,7 @@ pytest.importorskip("pyarrow")
 ds = pytest.importorskip("rectify.envs.sources.deepscenario")
 pytestmark = pytest.mark.needs_extra
 
-SHARED = Path(rectify.__file__).resolve().parent.parent / "shared" / "data" / "deepscenario"
+SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "deepscenario"
 REC = "2000-12-31T23-59-59"
 
 _XODR = """<?xml version="1.0"?><OpenDRIVE><header revMajor="1" revMinor="7"/>

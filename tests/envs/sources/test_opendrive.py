@@ -22,7 +22,7 @@ from rectify.envs.sources.opendrive import (  # noqa: E402
 from rectify.errors import DatasetError  # noqa: E402
 from scipy.integrate import quad  # noqa: E402
 
-SHARED_MAP = Path(rectify.__file__).resolve().parent.parent / "shared" / "data" / "deepscenario" / "map" / "map.xodr"
+SHARED_MAP = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "deepscenario" / "map" / "map.xodr"
 
 
 # ----------------------------------------------------------------------------------- primitives

@@ -30,7 +30,7 @@ from rectify.envs.sources.windows import (
 )
 from rectify.errors import DatasetError, UnsafePickleError
 
-SHARED = Path(rectify.__file__).resolve().parent.parent / "shared" / "data" / "scenarionet_nuscenes"
+SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "scenarionet_nuscenes"
 
 
 # ----------------------------------------------------------------------------------- fixtures
@@ -105,9 +105,12 @@ def test_os_system_global_is_refused(tmp_path):
 def test_numpy_arrays_load_under_both_module_names(tmp_path, module):
     data = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": [np.float64(2.5), {"c": (1, "x")}],
             "s": {1, 2}}
-    # protocol 4 names globals with SHORT_BINUNICODE: a 1-byte length, then the text
-    old = b"numpy.core.multiarray"
-    raw = pickle.dumps(data, protocol=4).replace(bytes([0x8C, len(old)]) + old, bytes([0x8C, len(module)]) + module)
+    # protocol 3 names globals as text lines (``c<module>\n<name>\n``) and has no length-prefixed
+    # frames, so the module can be renamed in place. numpy 1 writes numpy.core, numpy 2
+    # numpy._core: rewrite whichever this numpy wrote.
+    raw = pickle.dumps(data, protocol=3)
+    for old in (b"numpy.core.multiarray\n", b"numpy._core.multiarray\n"):
+        raw = raw.replace(b"c" + old, b"c" + module + b"\n")
     assert module in raw
     path = tmp_path / "ok.pkl"
     path.write_bytes(raw)
