@@ -83,6 +83,18 @@ def load_source(data: str | Path, split: str | None, scenarios: Any) -> _Scenari
     return _Scenarios(scenarios)
 
 
+def check_env_arguments(num_modes: int, mode_selection: str | int, collision_penalty: float,
+                        offroad_penalty: float) -> None:
+    """Validate the keyword arguments both env shells share (``ValueError`` naming the argument)."""
+    if not isinstance(num_modes, int) or isinstance(num_modes, bool) or num_modes < 1:
+        raise ValueError(f"num_modes must be an int >= 1, got {num_modes!r}")
+    if isinstance(mode_selection, int) and not isinstance(mode_selection, bool) and mode_selection >= num_modes:
+        raise ValueError(f"mode_selection={mode_selection} is not a slot of num_modes={num_modes}")
+    for name, v in (("collision_penalty", collision_penalty), ("offroad_penalty", offroad_penalty)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v)):
+            raise ValueError(f"{name} must be a finite number, got {v!r}")
+
+
 def make_sim_config(h_step: float, h_pred: float, mode_selection: str | int, detach: bool,
                     observation: ObservationConfig | Mapping | None, **extra) -> core.SimConfig:
     """The core config from the envs' keyword arguments (``observation`` may be a dict)."""
@@ -208,13 +220,7 @@ class TargetReplayEnv(gym.Env):
                  collision_penalty: float = 10.0, offroad_penalty: float = 0.0,
                  render_mode: str | None = None, render_size: Sequence[int] = (480, 480),
                  scenarios: Any = None, device: str | torch.device = "cpu") -> None:
-        if not isinstance(num_modes, int) or isinstance(num_modes, bool) or num_modes < 1:
-            raise ValueError(f"num_modes must be an int >= 1, got {num_modes!r}")
-        if isinstance(mode_selection, int) and not isinstance(mode_selection, bool) and mode_selection >= num_modes:
-            raise ValueError(f"mode_selection={mode_selection} is not a slot of num_modes={num_modes}")
-        for name, v in (("collision_penalty", collision_penalty), ("offroad_penalty", offroad_penalty)):
-            if not (isinstance(v, (int, float)) and math.isfinite(v)):
-                raise ValueError(f"{name} must be a finite number, got {v!r}")
+        check_env_arguments(num_modes, mode_selection, collision_penalty, offroad_penalty)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.config = make_sim_config(h_step, h_pred, mode_selection, detach, observation)

@@ -7,14 +7,13 @@ loads it.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 from rectify.envs import core
-from rectify.envs.gym_env import ACTION_BOUND, load_source, make_sim_config
+from rectify.envs.gym_env import ACTION_BOUND, check_env_arguments, load_source, make_sim_config
 from rectify.envs.observation import ObservationConfig, observation_bounds
 from rectify.errors import ActionError, EpisodeFinishedError
 from tensordict import TensorDict, TensorDictBase
@@ -70,13 +69,7 @@ class TargetReplayTorchEnv(EnvBase):
         bs = [batch_size] if isinstance(batch_size, int) else list(batch_size)
         if len(bs) != 1 or not isinstance(bs[0], int) or bs[0] < 1:
             raise ValueError(f"batch_size must be [B] with B >= 1, got {batch_size!r}")
-        if not isinstance(num_modes, int) or isinstance(num_modes, bool) or num_modes < 1:
-            raise ValueError(f"num_modes must be an int >= 1, got {num_modes!r}")
-        if isinstance(mode_selection, int) and not isinstance(mode_selection, bool) and mode_selection >= num_modes:
-            raise ValueError(f"mode_selection={mode_selection} is not a slot of num_modes={num_modes}")
-        for name, v in (("collision_penalty", collision_penalty), ("offroad_penalty", offroad_penalty)):
-            if not (isinstance(v, (int, float)) and math.isfinite(v)):
-                raise ValueError(f"{name} must be a finite number, got {v!r}")
+        check_env_arguments(num_modes, mode_selection, collision_penalty, offroad_penalty)
         super().__init__(device=torch.device(device), batch_size=torch.Size(bs))
         self.config = make_sim_config(h_step, h_pred, mode_selection, detach, observation)
         self.scenarios = load_source(data, split, scenarios)

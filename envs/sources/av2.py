@@ -540,18 +540,24 @@ def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
     add_window_arguments(parser, AV2Config)
 
 
-def prepare_splits(args: argparse.Namespace):
-    """``rectify prepare av2 --dir D …`` → one split ``all`` (evaluated as ``all``)."""
+def prepare_all_split(source: str, load, config_cls: type, args: argparse.Namespace):
+    """``rectify prepare <source> --dir D …`` → one split ``all`` (evaluated as ``all``), with a
+    summary line of what was made of the input (shared by the av2 and deepscenario adapters)."""
     from rectify.envs.sources.storage import PreparedSplits
 
-    config = config_from_args(AV2Config, args)
+    config = config_from_args(config_cls, args)
     summary = PrepareSummary()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the summary line below says the same
-        scenarios = load_av2(args.dir, config, summary)
-    print(summary.report("av2"))
-    return PreparedSplits(source="av2", splits={"all": scenarios}, eval_split="all",
+        scenarios = load(args.dir, config, summary)
+    print(summary.report(source))
+    return PreparedSplits(source=source, splits={"all": scenarios}, eval_split="all",
                           config={**asdict(config), "dir": str(args.dir)})
+
+
+def prepare_splits(args: argparse.Namespace):
+    """``rectify prepare av2 --dir D …`` → one split ``all`` (evaluated as ``all``)."""
+    return prepare_all_split("av2", load_av2, AV2Config, args)
 
 
 __all__: Iterable[str] = [

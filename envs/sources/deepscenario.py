@@ -24,7 +24,7 @@ import argparse
 import json
 import math
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +39,7 @@ from rectify.envs.sources.av2 import (
     _require_columns,
     _Track,
     add_window_arguments,
-    config_from_args,
+    prepare_all_split,
 )
 from rectify.envs.sources.opendrive import parse_opendrive
 from rectify.errors import DatasetError
@@ -162,13 +162,4 @@ def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
 
 def prepare_splits(args: argparse.Namespace):
     """``rectify prepare deepscenario --dir D …`` → one split ``all`` (evaluated as ``all``)."""
-    from rectify.envs.sources.storage import PreparedSplits
-
-    config = config_from_args(DeepScenarioConfig, args)
-    summary = PrepareSummary()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the summary line below says the same
-        scenarios = load_deepscenario(args.dir, config, summary)
-    print(summary.report("deepscenario"))
-    return PreparedSplits(source="deepscenario", splits={"all": scenarios}, eval_split="all",
-                          config={**asdict(config), "dir": str(args.dir)})
+    return prepare_all_split("deepscenario", load_deepscenario, DeepScenarioConfig, args)
