@@ -58,7 +58,7 @@ class ReproduceConfig:
     """
 
     data: str = "synthetic"
-    synthetic_sizes: tuple[int, int, int] = (2000, 200, 400)
+    synthetic_sizes: tuple[int, int, int] = (8000, 400, 400)
     seeds: tuple[int, ...] = (0, 1)
     train_h_steps: tuple[float, ...] = (2.0,)
     eval_h_steps: tuple[float, ...] = EVAL_H_STEPS
