@@ -77,6 +77,10 @@ class SimConfig:
         observation: observation sizes and bounds.
         speed_threshold: m/s; below it the heading is held instead of following the motion.
         collision_kinds: agent kinds whose boxes count as collisions.
+        target_velocity: the target's velocity over its logged part: ``"finite_difference"``
+            (default; ``(p_t − p_{t−1}) / dt``, the convention ``execute_prediction`` uses for
+            simulated steps, so logged and simulated history steps look alike) or ``"log"`` (the
+            dataset's velocity).
     """
 
     h_step: float = 2.0
@@ -86,6 +90,7 @@ class SimConfig:
     observation: ObservationConfig = field(default_factory=ObservationConfig)
     speed_threshold: float = 0.5
     collision_kinds: tuple[AgentKind, ...] = (AgentKind.VEHICLE, AgentKind.PEDESTRIAN, AgentKind.CYCLIST)
+    target_velocity: str = "finite_difference"
 
     def __post_init__(self) -> None:
         for name in ("h_step", "h_pred"):
@@ -101,6 +106,8 @@ class SimConfig:
             raise ValueError(f"SimConfig.detach must be a bool, got {self.detach!r}")
         if not isinstance(self.observation, ObservationConfig):
             raise ValueError(f"SimConfig.observation must be an ObservationConfig, got {type(self.observation).__name__}")
+        if self.target_velocity not in ("finite_difference", "log"):
+            raise ValueError(f"SimConfig.target_velocity must be 'finite_difference' or 'log', got {self.target_velocity!r}")
         if not (math.isfinite(self.speed_threshold) and self.speed_threshold >= 0):
             raise ValueError(f"SimConfig.speed_threshold must be >= 0 m/s, got {self.speed_threshold!r}")
         try:
@@ -200,6 +207,11 @@ def reset(scenario: Scenario, config: SimConfig) -> SimState:
     bsz = len(scenario)
     idx = scenario.target.reshape(bsz, 1, 1, 1).expand(bsz, 1, scenario.num_steps, 2)
     vel = scenario.vel.gather(1, idx).squeeze(1)
+    if config.target_velocity == "finite_difference":
+        # The simulator writes Δ/dt (a backward difference) for executed steps; giving the logged
+        # part of the target's track the same convention keeps a policy from telling logged from
+        # simulated history steps by the velocity feature alone.
+        vel = torch.cat((vel[:, :1], (xy[:, 1:] - xy[:, :-1]) / scenario.dt), dim=1)
     return SimState(scenario, xy.clone(), yaw.clone(), vel.clone(), scenario.current.clone(), 0, log_xy=xy)
 
 
