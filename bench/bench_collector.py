@@ -47,6 +47,7 @@ from common import (  # noqa: E402
     num_threads,
     peak_rss_bytes,
     pick,
+    print_result,
     ratio,
     reset_peak_rss,
     synthetic_scenarios,
@@ -293,13 +294,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     res = run(level=SMOKE if args.smoke else QUICK if args.quick else FULL,
               threads=tuple(args.threads) if args.threads else None)
-    if args.json:
-        print(json.dumps(res, indent=2))
-        return
-    for name, f in res["figures"].items():
-        print(f"{name:<34} {f['median']:12.3f} {f['unit']} (min {f['min']:.3f}, max {f['max']:.3f}, {f['threads']} threads)")
-    for name, r in res["ratios"].items():
-        print(f"{name:<34} {r['value']:12.3f}  {r.get('note', '')}")
+    print_result(res, as_json=args.json)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ over repeated steps after one warm-up step; printed, never asserted.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 from pathlib import Path
@@ -33,6 +32,7 @@ from common import (  # noqa: E402
     figure,
     num_threads,
     pick,
+    print_result,
     ratio,
     synthetic_scenarios,
     thread_counts,
@@ -108,13 +108,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     res = run(level=SMOKE if args.smoke else QUICK if args.quick else FULL,
               threads=tuple(args.threads) if args.threads else None)
-    if args.json:
-        print(json.dumps(res, indent=2))
-        return
-    for name, f in res["figures"].items():
-        print(f"{name:<32} {f['median']:10.3f} {f['unit']} (min {f['min']:.3f}, max {f['max']:.3f}, {f['threads']} threads)")
-    for name, r in res["ratios"].items():
-        print(f"{name:<32} {r['value']:10.3f}  {r.get('note', '')}")
+    print_result(res, as_json=args.json)
 
 
 if __name__ == "__main__":

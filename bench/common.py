@@ -223,3 +223,16 @@ def synthetic_scenarios(num: int, seed: int = 123):
     from rectify.envs.sources.synthetic import SyntheticConfig, generate
 
     return Scenario.stack(list(generate(SyntheticConfig(seed=seed), num)))
+
+
+def print_result(res: dict, *, as_json: bool = False) -> None:
+    """A section's figures and ratios as the scripts print them (or the whole result as JSON)."""
+    import json
+
+    if as_json:
+        print(json.dumps(res, indent=2))
+        return
+    for name, f in res["figures"].items():
+        print(f"{name:<34} {f['median']:12.3f} {f['unit']} (min {f['min']:.3f}, max {f['max']:.3f}, {f['threads']} threads)")
+    for name, r in res["ratios"].items():
+        print(f"{name:<34} {r['value']:12.3f}  {r.get('note', '')}")
