@@ -225,18 +225,18 @@ class Trainer:
                 self.val_set = None
         dt = _dt(self.train_set)
         self.horizons = Horizons.create(config.train_h_step, dt, config.h_pred)
+        self.sim_config = core.SimConfig(h_step=config.train_h_step, h_pred=config.h_pred,
+                                         mode_selection="ground_truth", detach=config.mode != "cl-diff")
         if predictor is None:
-            probe = self.train_set.batch([0])
-            obs, _ = core.observe(core.reset(probe, core.SimConfig(h_step=config.train_h_step, h_pred=config.h_pred)),
-                                  core.SimConfig(h_step=config.train_h_step, h_pred=config.h_pred))
+            # one observation of the data sizes the model (history length, agent/lane slots)
+            probe = core.reset(self.train_set.batch([0]), self.sim_config)
+            obs, _ = core.observe(probe, self.sim_config)
             predictor, self.model_config = build_predictor(config, pred_steps=self.horizons.pred_steps, dt=dt,
                                                            observation=obs)
         else:
             self.model_config = predictor.config.to_dict() if hasattr(getattr(predictor, "config", None), "to_dict") else {}
         self.model = predictor.to(self.device)
         self.num_modes = int(getattr(self.model, "num_modes", 5))
-        self.sim_config = core.SimConfig(h_step=config.train_h_step, h_pred=config.h_pred,
-                                         mode_selection="ground_truth", detach=config.mode != "cl-diff")
         self.loss_fn = ClosedLoopNLL(lambdas=config.lambdas, num_samples=self.horizons.num_samples,
                                      classification=config.classification)
         # fused: one kernel per step instead of a loop over parameters (~5x faster on CPU here)
