@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-
 from rectify.errors import ScenarioValidationError
 
 SCHEMA_VERSION = 1

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-
 from rectify.envs.horizons import EVAL_H_STEPS, Horizons, h_step_key, steps_in
 from rectify.errors import HorizonError
 

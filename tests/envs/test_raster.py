@@ -7,8 +7,7 @@ import shapely
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from rectify.envs.raster import drivable_lookup, pack_bits, rasterize, raster_window, unpack_bits
+from rectify.envs.raster import drivable_lookup, pack_bits, raster_window, rasterize, unpack_bits
 
 
 @given(st.integers(1, 20), st.integers(1, 40), st.integers(0, 2**31 - 1))

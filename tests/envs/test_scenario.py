@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from rectify.envs.scenario import TENSOR_FIELDS, AgentKind, Scenario, ScenarioMeta
 from rectify.errors import ScenarioValidationError
 

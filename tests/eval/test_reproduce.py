@@ -5,8 +5,13 @@ from __future__ import annotations
 import json
 
 import pytest
-
-from rectify.eval.reproduce import PRESETS, ReproduceConfig, Reproduction, assess_claims, build_tables
+from rectify.eval.reproduce import (
+    PRESETS,
+    ReproduceConfig,
+    Reproduction,
+    assess_claims,
+    build_tables,
+)
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rectify
 from rectify.envs.scenario import AgentKind
 from rectify.errors import DatasetError
 

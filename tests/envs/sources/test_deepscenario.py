@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rectify
 import torch
 from rectify.envs.scenario import AgentKind
 from rectify.envs.sources.av2 import PrepareSummary

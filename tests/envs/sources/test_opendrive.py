@@ -10,7 +10,6 @@ import pytest
 
 pytest.importorskip("scipy", reason="the OpenDRIVE parser needs scipy (extra: rectify[deepscenario])")
 
-import rectify  # noqa: E402
 from rectify.envs.sources.opendrive import (  # noqa: E402
     eval_arc,
     eval_line,

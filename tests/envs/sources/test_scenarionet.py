@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rectify
 import shapely
 import shapely.geometry as sg
 import torch
