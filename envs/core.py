@@ -15,6 +15,8 @@ logged curved path is reproduced: the central displacement ``p_{t+j+1} − p_{t+
 next planned waypoint) inside the rollout window, the one-sided ``3 p_j − 4 p_{j−1} + p_{j−2}``
 at the window's end (``current + T_pred``, where the prediction carries no supervised waypoint
 beyond). Where that displacement is slower than ``speed_threshold`` the previous heading is held.
+This rule lives in :mod:`rectify.envs.kinematics`; the synthetic generator logs its headings by it,
+so replaying a synthetic log reproduces its headings too (real logs keep their annotated yaw).
 Executed positions are clamped to ±1e7 m (waypoints to ±1e6 m) so that even absurd actions
 leave a finite state.
 
@@ -47,6 +49,7 @@ from dataclasses import dataclass, field
 import torch
 from rectify.envs.frames import expand_frame, rotate, to_frame
 from rectify.envs.horizons import Horizons
+from rectify.envs.kinematics import DEFAULT_SPEED_THRESHOLD, hold_heading, motion_direction
 from rectify.envs.observation import ObservationConfig, build_observation
 from rectify.envs.raster import drivable_lookup
 from rectify.envs.scenario import AgentKind, Scenario
@@ -88,7 +91,7 @@ class SimConfig:
     mode_selection: str | int = "ground_truth"
     detach: bool = True
     observation: ObservationConfig = field(default_factory=ObservationConfig)
-    speed_threshold: float = 0.5
+    speed_threshold: float = DEFAULT_SPEED_THRESHOLD
     collision_kinds: tuple[AgentKind, ...] = (AgentKind.VEHICLE, AgentKind.PEDESTRIAN, AgentKind.CYCLIST)
     target_velocity: str = "finite_difference"
 
@@ -290,26 +293,14 @@ def _check_action(trajectories: Tensor, scores: Tensor, bsz: int, pred_steps: in
         raise ActionError("action holds NaN or inf (trajectories or scores); the state was not changed")
 
 
-def _headings(pos: Tensor, prev_yaw: Tensor, interior: Tensor, speed_threshold: float, dt: float) -> Tensor:
-    """Headings at ``pos[:, 2 : 2 + k]`` from ``pos [B, k + 3, 2]`` = (p_{t−1}, p_t, p_{t+1…t+k}, planned p_{t+k+1}).
-
-    ``interior [B, k]``: use the central difference (else the one-sided second-order one).
-    """
-    k = pos.shape[1] - 3
-    central = pos[:, 3:] - pos[:, 1:-2]  # p_{j+1} - p_{j-1}, spans 2 dt
-    p_j, p_j1, p_j2 = pos[:, 2:-1], pos[:, 1:-2], pos[:, :-3]
-    one_sided = 3 * p_j - 4 * p_j1 + p_j2  # ~ 2 dt · velocity
-    disp = torch.where(interior[..., None], central, one_sided)
-    moving = torch.linalg.vector_norm(disp.detach(), dim=-1) > 2 * dt * speed_threshold  # [B, k]
-    # safe atan2 inputs: atan2's gradient at (0, 0) is NaN even where the value is not selected
-    dx = torch.where(moving, disp[..., 0], torch.ones_like(disp[..., 0]))
-    dy = torch.where(moving, disp[..., 1], torch.zeros_like(disp[..., 1]))
-    cand = torch.atan2(dy, dx)
-    # hold: take the candidate of the last moving step <= j, else the previous heading
-    ar = torch.arange(1, k + 1, device=pos.device)
-    last = torch.cummax(torch.where(moving, ar, torch.zeros_like(ar)), dim=1).values
-    ext = torch.cat((prev_yaw[:, None], cand), dim=1)
-    return ext.gather(1, last)
+def _headings(pos: Tensor, prev_yaw: Tensor, planned_ok: Tensor, speed_threshold: float, dt: float) -> Tensor:
+    """Headings at ``pos[:, 2 : 2 + k]`` from ``pos [B, k + 3, 2]`` = (p_{t−1}, p_t, p_{t+1…t+k}, planned p_{t+k+1})
+    by the shared rule of :mod:`rectify.envs.kinematics`; ``planned_ok [B]``: the planned waypoint
+    lies inside the prediction window (else the last step takes the one-sided form)."""
+    valid = torch.ones(pos.shape[:2], dtype=torch.bool, device=pos.device)
+    valid[:, -1] = planned_ok
+    direction, moving = motion_direction(pos, valid, dt, speed_threshold)
+    return hold_heading(direction[:, 2:-1], moving[:, 2:-1], prev_yaw[:, None])
 
 
 def execute_prediction(state: SimState, trajectories: Tensor, scores: Tensor, config: SimConfig, *,
@@ -366,9 +357,8 @@ def execute_prediction(state: SimState, trajectories: Tensor, scores: Tensor, co
     p_prev = state.target_xy[ar, t_prev]
     pos = torch.cat((p_prev[:, None], origin[:, None], path), dim=1)  # [B, k + 3, 2]
     steps = state.time_index[:, None] + torch.arange(1, k + 1, device=dev)  # [B, k]
-    horizon_end = scenario.current[:, None] + hz.pred_steps
-    interior = steps < horizon_end
-    new_yaw = _headings(pos, yaw, interior, config.speed_threshold, dt)
+    planned_ok = steps[:, -1] < scenario.current + hz.pred_steps
+    new_yaw = _headings(pos, yaw, planned_ok, config.speed_threshold, dt)
     new_vel = (executed - pos[:, 1:k + 1]) / dt
 
     # ---- metrics (no grad)

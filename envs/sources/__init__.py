@@ -70,7 +70,7 @@ def synthetic_default_dataset(*, progress: bool | None = None) -> Path:
     """Path of the default synthetic dataset, generating and caching it on first use.
 
     The cache folder is named after the schema version and a hash of the generator config, the
-    split sizes and the generator's source code, so a change of any of them makes a fresh
+    split sizes and the generator's source code (and the heading rule it logs by), so a change of any of them makes a fresh
     dataset instead of reusing a stale one. ``progress=None`` shows a bar when stderr is a
     terminal.
     """
@@ -85,7 +85,9 @@ def synthetic_default_dataset(*, progress: bool | None = None) -> Path:
     key = json.dumps({"generator": dataclasses.asdict(SyntheticConfig()), "splits": SYNTHETIC_DEFAULT_SPLITS},
                      sort_keys=True, default=str)
     h = hashlib.sha256(key.encode())
-    for src in sorted(Path(synthetic.__file__).parent.glob("*.py")):
+    from rectify.envs import kinematics  # the generator logs headings by its rule
+
+    for src in [*sorted(Path(synthetic.__file__).parent.glob("*.py")), Path(kinematics.__file__)]:
         h.update(src.read_bytes())
     digest = h.hexdigest()[:12]
     path = cache_dir() / f"synthetic-v{SCHEMA_VERSION}-{digest}"

@@ -14,6 +14,10 @@ Guarantees (tested on >= 500 scenarios): no two valid boxes overlap at any logge
 colliding agent the driver model leaves — about 1 in 100 scenarios, at junctions — is dropped
 from the log, never the target), vehicle centres stay on the drivable area (polygons and raster),
 |acceleration| <= 8 m/s², vehicle yaw rate <= 1.5 rad/s.
+
+Logged headings are the motion direction of the logged ``dt``-spaced positions, by the simulator's
+rule (:mod:`rectify.envs.kinematics`), not the driver model's instantaneous 10 Hz tangent (they
+differ by up to ~0.12 rad in lane changes and turn entries): log replay then reproduces them.
 """
 
 from __future__ import annotations
@@ -25,7 +29,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
+import torch
 from rectify.envs.horizons import steps_in
+from rectify.envs.kinematics import track_headings
 from rectify.envs.raster import DEFAULT_RESOLUTION, pack_bits, raster_window
 from rectify.envs.scenario import AgentKind, Scenario, ScenarioMeta
 from rectify.envs.sources.synthetic.maps import LEFT, MAP_FAMILIES, RIGHT, build_map, lane_pieces
@@ -340,6 +346,10 @@ def _pack(cfg, index, m, log, target, wanted):
     keep = (np.where(valid, dist, np.inf) < cfg.agent_radius).any(1)
     keep[0] = True
     xy, yaw, speed, valid, size, kind = xy[keep], yaw[keep], speed[keep], valid[keep], size[keep], kind[keep]
+    # Log the headings the simulator infers from these dt-spaced positions (float32, target-local as
+    # stored), not the driver model's 10 Hz tangent, so that log replay reproduces them.
+    local = (xy - xy[0, cur]).astype(np.float32).astype(np.float64)
+    yaw = track_headings(torch.from_numpy(local), torch.from_numpy(valid), torch.from_numpy(yaw), cfg.dt).numpy()
     # Drop agents the driver model let collide (never the target): the log stays collision-free.
     dropped = 0
     for _ in range(8):
