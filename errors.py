@@ -37,6 +37,10 @@ class CheckpointError(RectifyError, ValueError):
     """A checkpoint file is missing, corrupt, or does not match the model it is loaded into."""
 
 
+class RunMismatchError(RectifyError, ValueError):
+    """A results folder holds a run of another setup, which a resume would reuse as if current."""
+
+
 class UnsafePickleError(DatasetError):
     """A pickle asked to construct something other than numpy arrays and builtin containers."""
 

@@ -6,7 +6,8 @@ Examples::
     rectify reproduce --preset paper --device cuda --out results/paper
     rectify reproduce --preset quick --data DIR --seeds 0,1,2 --out results/mine
 
-A run that is interrupted resumes where it stopped when started again with the same --out.
+A run that is interrupted resumes where it stopped when started again with the same --out; a
+different setup (config, rectify version, generator code or dataset) in that --out is refused.
 """
 
 from __future__ import annotations

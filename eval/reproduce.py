@@ -1,6 +1,8 @@
 """``rectify reproduce``: the paper's experiment in one command.
 
-Pipeline (every stage is skipped when its output already exists, so an interrupted run resumes):
+Pipeline (every stage is skipped when its output already exists, so an interrupted run resumes;
+``OUT/run.json`` records the config, rectify version and data it depends on, and a run whose
+setup differs is refused rather than resumed onto stale stages):
 
 1. **Data** — the synthetic default (prepared once into ``OUT/data``) or a prepared folder.
 2. **Training**, per seed — an open-loop model is pre-trained for ``pretrain_steps``; from that
@@ -34,6 +36,7 @@ import torch
 from rectify.envs.horizons import EVAL_H_STEPS, h_step_key
 
 OL, CL, DIFF = "OL", "CL", "CL+Diff"
+RUN_FILE = "run.json"  # the fingerprint of the run in OUT (see Reproduction.check_fingerprint)
 
 
 @dataclass(frozen=True)
@@ -115,6 +118,7 @@ class Reproduction:
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         self.out.mkdir(parents=True, exist_ok=True)
+        self.check_fingerprint()
         t0 = time.perf_counter()
         data = self.prepare_data()
         checkpoints = self.train_all(data)
@@ -123,6 +127,57 @@ class Reproduction:
         summary["wall_s"] = time.perf_counter() - t0
         self.log(f"reproduce: done in {summary['wall_s'] / 60:.1f} min → {self.out}")
         return summary
+
+    def fingerprint(self) -> dict[str, Any]:
+        """What the cached stages depend on: the config (less device, threads and panels), the
+        rectify version and the data (the synthetic generator's code, or the dataset manifest)."""
+        import hashlib
+
+        from rectify import __version__
+
+        cfg = self.config
+        fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("device", "threads", "panels")}
+        fp: dict[str, Any] = {"config": json.loads(json.dumps(fields)), "rectify_version": __version__}
+        if cfg.data == "synthetic":
+            from rectify.envs.sources import synthetic_code_digest
+
+            fp["synthetic_code"] = synthetic_code_digest()
+        else:
+            from rectify.envs.sources.storage import MANIFEST
+
+            manifest = Path(cfg.data) / MANIFEST
+            fp["data_manifest"] = hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None
+        return fp
+
+    def check_fingerprint(self) -> None:
+        """Refuse to resume into a folder whose cached stages came from another config, rectify
+        version or data (they would be reused as if current); record the fingerprint otherwise.
+
+        Raises:
+            RunMismatchError: ``out`` holds such a run, or stages without a ``run.json``.
+        """
+        from rectify.errors import RunMismatchError
+
+        file = self.out / RUN_FILE
+        now = self.fingerprint()
+        if file.is_file():
+            try:
+                before = json.loads(file.read_text())
+            except (OSError, ValueError) as e:
+                raise RunMismatchError(f"{file} is unreadable ({e}); remove {self.out} or pass another --out") from e
+            changed = _differing_keys(before, now)
+            if changed:
+                raise RunMismatchError(
+                    f"{self.out} holds a run of a different setup (changed: {', '.join(changed)}); its cached "
+                    f"data, checkpoints and evaluations would be reused as if current. Pass another --out, "
+                    f"or remove {self.out} to start over")
+            return
+        stale = [name for name in ("data", "runs", "eval") if (self.out / name).exists()]
+        if stale:
+            raise RunMismatchError(
+                f"{self.out} holds stages ({', '.join(stale)}) but no {RUN_FILE}: written by an older rectify "
+                f"whose setup cannot be checked. Pass another --out, or remove {self.out} to start over")
+        _write_json(file, now)
 
     def prepare_data(self) -> str:
         cfg = self.config
@@ -394,6 +449,17 @@ def assess_claims(cfg: ReproduceConfig, agg: Mapping[str, Mapping], runs: Mappin
                      f"{'yes' if beat else 'NO (training is broken)'} (CV {cv:.3f}; "
                      + ", ".join(f"{g} {v:.3f}" for g, v in trained.items()) + ").")
     return "\n".join(lines)
+
+
+def _differing_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two JSON-like dicts."""
+    if not (isinstance(a, dict) and isinstance(b, dict)):
+        return [prefix or "<root>"] if a != b else []
+    out: list[str] = []
+    for key in sorted(set(a) | set(b)):
+        name = f"{prefix}.{key}" if prefix else str(key)
+        out += _differing_keys(a.get(key), b.get(key), name) if key in a and key in b else [name]
+    return out
 
 
 def _write_json(path: Path, obj: Any) -> None:

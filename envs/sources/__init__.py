@@ -66,30 +66,36 @@ def synthetic_default_prepared(splits: dict[str, int] | None = None, config=None
                           json.loads(json.dumps(cfg)))
 
 
+def synthetic_code_digest() -> str:
+    """SHA-256 of the synthetic generator's source and of the heading rule it logs by: a change of
+    either changes the data, so caches and resumable runs key on it."""
+    from rectify.envs import kinematics
+    from rectify.envs.sources import synthetic
+
+    h = hashlib.sha256()
+    for src in [*sorted(Path(synthetic.__file__).parent.glob("*.py")), Path(kinematics.__file__)]:
+        h.update(src.read_bytes())
+    return h.hexdigest()
+
+
 def synthetic_default_dataset(*, progress: bool | None = None) -> Path:
     """Path of the default synthetic dataset, generating and caching it on first use.
 
     The cache folder is named after the schema version and a hash of the generator config, the
-    split sizes and the generator's source code (and the heading rule it logs by), so a change of any of them makes a fresh
+    split sizes and :func:`synthetic_code_digest`, so a change of any of them makes a fresh
     dataset instead of reusing a stale one. ``progress=None`` shows a bar when stderr is a
     terminal.
     """
     import dataclasses
 
     from rectify.envs.scenario import SCHEMA_VERSION
-    from rectify.envs.sources import synthetic
     from rectify.envs.sources.storage import MANIFEST, write_dataset
     from rectify.envs.sources.synthetic import SyntheticConfig
     from rectify.errors import DatasetError
 
     key = json.dumps({"generator": dataclasses.asdict(SyntheticConfig()), "splits": SYNTHETIC_DEFAULT_SPLITS},
                      sort_keys=True, default=str)
-    h = hashlib.sha256(key.encode())
-    from rectify.envs import kinematics  # the generator logs headings by its rule
-
-    for src in [*sorted(Path(synthetic.__file__).parent.glob("*.py")), Path(kinematics.__file__)]:
-        h.update(src.read_bytes())
-    digest = h.hexdigest()[:12]
+    digest = hashlib.sha256((key + synthetic_code_digest()).encode()).hexdigest()[:12]
     path = cache_dir() / f"synthetic-v{SCHEMA_VERSION}-{digest}"
     if not (path / MANIFEST).is_file():
         try:
@@ -126,5 +132,5 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["SYNTHETIC", "SYNTHETIC_DEFAULT_SPLITS", "cache_dir", "load_scenarios", "synthetic_default_dataset",
+__all__ = ["SYNTHETIC", "SYNTHETIC_DEFAULT_SPLITS", "cache_dir", "load_scenarios", "synthetic_code_digest", "synthetic_default_dataset",
            "synthetic_default_prepared", *_STORAGE_NAMES]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 from rectify.eval.reproduce import (
@@ -73,3 +74,37 @@ def test_presets_are_valid_and_the_quick_one_is_cpu_sized():
     assert PRESETS["paper"].train_h_steps == (3.0, 2.0, 1.5) and len(PRESETS["paper"].seeds) == 3
     with pytest.raises(ValueError, match="seeds"):
         ReproduceConfig(seeds=())
+
+
+def test_a_changed_setup_is_refused_not_resumed(toy_run, tmp_path):
+    import dataclasses
+    import shutil
+
+    from rectify.errors import RunMismatchError
+
+    cfg, out, _, _ = toy_run
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    before = {p.relative_to(copy): p.read_bytes() for p in copy.rglob("*") if p.is_file()}
+    with pytest.raises(RunMismatchError, match=r"changed: config\.finetune_steps"):
+        Reproduction(dataclasses.replace(cfg, finetune_steps=3), copy, log=lambda m: None).run()
+    # the generator's code is part of the fingerprint: simulate a run made by other code
+    run = json.loads((copy / "run.json").read_text())
+    run["synthetic_code"] = "0" * 64
+    (copy / "run.json").write_text(json.dumps(run))
+    with pytest.raises(RunMismatchError, match="synthetic_code"):
+        Reproduction(cfg, copy, log=lambda m: None).run()
+    # device, threads and panels do not change what is cached
+    (copy / "run.json").write_bytes(before[Path("run.json")])
+    assert Reproduction(dataclasses.replace(cfg, threads=1, panels=2), copy, log=lambda m: None).fingerprint() \
+        == json.loads((copy / "run.json").read_text())
+    after = {p.relative_to(copy): p.read_bytes() for p in copy.rglob("*") if p.is_file()}
+    assert after == before  # nothing written or removed
+
+
+def test_stages_without_a_fingerprint_are_refused(tmp_path):
+    from rectify.errors import RunMismatchError
+
+    (tmp_path / "runs").mkdir()
+    with pytest.raises(RunMismatchError, match=r"holds stages \(runs\) but no run\.json"):
+        Reproduction(ReproduceConfig(), tmp_path, log=lambda m: None).run()
