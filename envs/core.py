@@ -48,17 +48,13 @@ from dataclasses import dataclass, field
 
 import torch
 from rectify.envs.frames import expand_frame, rotate, to_frame
+from rectify.envs.geometry import obb_overlap
 from rectify.envs.horizons import Horizons
 from rectify.envs.kinematics import DEFAULT_SPEED_THRESHOLD, hold_heading, motion_direction
 from rectify.envs.observation import ObservationConfig, build_observation
 from rectify.envs.raster import drivable_lookup
 from rectify.envs.scenario import AgentKind, Scenario
 from rectify.errors import ActionError, EpisodeFinishedError, HorizonError
-
-try:  # written in parallel (envs/geometry.py); the core needs it only for collision flags
-    from rectify.envs.geometry import obb_overlap
-except ImportError:  # pragma: no cover - transitional
-    obb_overlap = None
 
 Tensor = torch.Tensor
 MODE_SELECTIONS = ("ground_truth", "most_likely")
@@ -385,8 +381,6 @@ def execute_prediction(state: SimState, trajectories: Tensor, scores: Tensor, co
 
 def _collisions(scenario: Scenario, xy: Tensor, yaw: Tensor, steps: Tensor, config: SimConfig) -> Tensor:
     """[B, k] bool: target box at the executed poses vs every valid agent of a counted kind."""
-    if obb_overlap is None:  # pragma: no cover - transitional, geometry not yet available
-        raise ImportError("rectify.envs.geometry.obb_overlap is required for collision checks")
     bsz, k = steps.shape
     ar = torch.arange(bsz, device=xy.device)
     size = scenario.size[ar, scenario.target]  # [B, 2]

@@ -265,7 +265,14 @@ def test_record_video_writes_an_episode(scenarios, tmp_path):
     while not terminated:
         _, _, terminated, _, info = env.step(_log_action(env.unwrapped, info))
     env.close()
-    assert list(tmp_path.glob("*.mp4"))
+    (video,) = tmp_path.glob("*.mp4")
+    from moviepy import VideoFileClip
+
+    with VideoFileClip(str(video)) as clip:
+        frames = list(clip.iter_frames())
+    num_steps = env.unwrapped.horizons.num_samples
+    assert len(frames) == num_steps + 1  # the reset frame and one per step
+    assert frames[0].shape == (64, 64, 3) and not np.array_equal(frames[0], frames[-1])
 
 
 def test_data_can_be_a_prepared_folder(tmp_path):
