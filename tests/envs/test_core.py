@@ -134,6 +134,52 @@ def test_log_replay_reproduces_synthetic_logs():
         assert_reproduces_log(batch, h)
 
 
+def _lane_permutation(lanes_a: torch.Tensor, lanes_b: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """For each used lane slot of ``a`` the slot of ``b`` holding the same polyline (lanes tied in
+    distance may come in either order); -1 where none lies within 1e-3 m."""
+    dist = (lanes_a.flatten(1)[:, None] - lanes_b.flatten(1)[None]).abs().amax(-1)  # [L, L]
+    best = dist.min(1)
+    return torch.where(valid & (best.values < 1e-3), best.indices, torch.full_like(best.indices, -1))
+
+
+@pytest.mark.parametrize("h_step", [2.0, 0.5])
+def test_perfect_closed_loop_samples_are_open_loop_samples_of_a_later_now(h_step):
+    """The premise of closed-loop training: had the predictor been perfect, sample ``s`` would be
+    exactly the open-loop sample of the same log with "now" moved ``s · H_step`` later —
+    observation (target, agents, lanes up to the order of tied lanes) and labels."""
+    from rectify.envs.sources.synthetic import SyntheticConfig, generate_scenario
+
+    batch = Scenario.stack([generate_scenario(SyntheticConfig(), i) for i in range(24)])
+    cfg = core.SimConfig(h_step=h_step, mode_selection="ground_truth")
+    hz = cfg.horizons(batch.dt)
+    state = core.reset(batch, cfg)
+    for s in range(hz.num_samples):
+        obs, _ = core.observe(state, cfg)
+        lab = core.labels(state, cfg)
+        remaining = hz.h_pred - s * h_step
+        ref_cfg = core.SimConfig(h_step=remaining, h_pred=remaining)  # the log ends at the original horizon
+        ref = core.reset(batch.replace(current=state.time_index.clone()), ref_cfg)
+        ref_obs, _ = core.observe(ref, ref_cfg)
+        ref_lab = core.labels(ref, ref_cfg)
+        for key in obs:
+            if not key.startswith("lanes"):
+                torch.testing.assert_close(obs[key], ref_obs[key], atol=1e-3, rtol=0, msg=f"s={s} {key}")
+        for b in range(len(batch)):
+            valid = obs["lanes_valid"][b]
+            assert torch.equal(valid, ref_obs["lanes_valid"][b])
+            perm = _lane_permutation(obs["lanes"][b], ref_obs["lanes"][b], valid)
+            assert (perm[valid] >= 0).all(), (s, b)
+            p = perm[valid]
+            torch.testing.assert_close(obs["lanes_attributes"][b][valid], ref_obs["lanes_attributes"][b][p])
+            adj = obs["lanes_adjacency"][b][:, valid][:, :, valid]
+            assert torch.equal(adj, ref_obs["lanes_adjacency"][b][:, p][:, :, p]), (s, b)
+        n = ref_lab["gt_mask"].shape[1]
+        assert torch.equal(lab["gt_mask"][:, :n], ref_lab["gt_mask"]) and not lab["gt_mask"][:, n:].any()
+        torch.testing.assert_close(lab["gt_future"][:, :n], ref_lab["gt_future"], atol=1e-3, rtol=0)
+        act = lab["gt_future"][:, None].expand(-1, 3, -1, -1).contiguous()
+        state, _ = core.execute_prediction(state, act, torch.full((len(batch), 3), 1 / 3), cfg, labels=lab)
+
+
 def test_labels_hand_computed_and_mask_lengths():
     sc = make_scenario(speed=10.0)
     cfg = core.SimConfig(h_step=2.0)

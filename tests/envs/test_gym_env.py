@@ -259,13 +259,14 @@ def test_rgb_array_frames_change_as_the_episode_runs(scenarios):
 def test_record_video_writes_an_episode(scenarios, tmp_path):
     pytest.importorskip("moviepy")
     env = gym.wrappers.RecordVideo(gym.make("TargetReplay-v0", scenarios=scenarios, render_mode="rgb_array",
-                                            render_size=(64, 64)), str(tmp_path), episode_trigger=lambda e: True)
+                                            render_size=(64, 64)), str(tmp_path / "videos"),
+                                   episode_trigger=lambda e: True)
     _, info = env.reset(seed=0)
     terminated = False
     while not terminated:
         _, _, terminated, _, info = env.step(_log_action(env.unwrapped, info))
     env.close()
-    (video,) = tmp_path.glob("*.mp4")
+    (video,) = (tmp_path / "videos").glob("*.mp4")
     from moviepy import VideoFileClip
 
     with VideoFileClip(str(video)) as clip:
