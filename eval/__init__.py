@@ -1,6 +1,8 @@
-"""Closed-loop evaluation: metrics (:mod:`.metrics`), the rollout loop (:mod:`.evaluate`) and
-reports (:mod:`.report`). ``rectify eval`` (:mod:`rectify.cli.evaluate`) drives all three."""
+"""Closed-loop evaluation: metrics (:mod:`.metrics`), the rollout loop (:mod:`.evaluate`),
+reports (:mod:`.report`) and the closed-loop drift diagnostic (:mod:`.drift`). ``rectify eval``
+(:mod:`rectify.cli.evaluate`) drives the first three."""
 
+from rectify.eval.drift import DriftStats, closed_loop_drift, drift_table
 from rectify.eval.evaluate import (
     BASELINES,
     EvalConfig,
@@ -29,7 +31,7 @@ from rectify.eval.report import (
     write_report,
 )
 
-__all__ = ["BASELINES", "MISS_THRESHOLD_M", "EvalConfig", "MetricAccumulator", "RolloutTrace", "aggregate_runs",
-           "evaluate", "evaluate_accumulators", "format_mean_std", "load_predictor_checkpoint", "make_baseline",
+__all__ = ["BASELINES", "MISS_THRESHOLD_M", "DriftStats", "EvalConfig", "MetricAccumulator", "RolloutTrace",
+           "aggregate_runs", "closed_loop_drift", "drift_table", "evaluate", "evaluate_accumulators", "format_mean_std", "load_predictor_checkpoint", "make_baseline",
            "markdown_table", "mean_std_table", "metric_names", "open_loop_metrics", "plot_metric_vs_h_step",
            "plot_qualitative", "reduction_pct", "rollout_traces", "write_metrics_json", "write_report"]

@@ -155,7 +155,7 @@ def _call_predictor(predictor: Callable, obs: Mapping[str, torch.Tensor], lab: M
     return traj, scores
 
 
-class _EvalMode:
+class EvalMode:
     """``torch.no_grad()`` and ``eval()`` for the duration of an evaluation; restores training mode."""
 
     def __init__(self, predictor: Any):
@@ -382,7 +382,7 @@ def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfi
         from tqdm.auto import tqdm
 
         bar = tqdm(total=num_batches * len(config.eval_h_steps), desc="eval", unit="batch", leave=False)
-    with _EvalMode(predictor):
+    with EvalMode(predictor):
         for batch in iter_batches(scenarios, indices, config.batch_size):
             first = _first_prediction(predictor, batch, config)
             for h in config.eval_h_steps:
@@ -426,7 +426,7 @@ def rollout_traces(predictor: Callable, scenario: Scenario, h_steps: Sequence[fl
     out: list[dict[str, RolloutTrace]] = [{} for _ in range(len(batch))]
     if isinstance(predictor, torch.nn.Module):
         predictor.to(cfg.device)
-    with _EvalMode(predictor):
+    with EvalMode(predictor):
         for h in h_steps:
             r = _rollout(predictor, batch, float(h), cfg, record=True)
             preds = torch.stack(r.predictions, 1)  # [B, S, M, T, 2]
