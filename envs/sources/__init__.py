@@ -132,5 +132,5 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["SYNTHETIC", "SYNTHETIC_DEFAULT_SPLITS", "cache_dir", "load_scenarios", "synthetic_code_digest", "synthetic_default_dataset",
-           "synthetic_default_prepared", *_STORAGE_NAMES]
+__all__ = ["SYNTHETIC", "SYNTHETIC_DEFAULT_SPLITS", "cache_dir", "load_scenarios", "synthetic_code_digest",
+           "synthetic_default_dataset", "synthetic_default_prepared", *_STORAGE_NAMES]

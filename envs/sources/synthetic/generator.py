@@ -17,7 +17,9 @@ from the log, never the target), vehicle centres stay on the drivable area (poly
 
 Logged headings are the motion direction of the logged ``dt``-spaced positions, by the simulator's
 rule (:mod:`rectify.envs.kinematics`), not the driver model's instantaneous 10 Hz tangent (they
-differ by up to ~0.12 rad in lane changes and turn entries): log replay then reproduces them.
+differ by up to ~0.12 rad in lane changes and turn entries): log replay then reproduces them —
+exactly where ``future_s`` equals the simulated ``h_pred`` (the default 6 s), because at the
+horizon's last step the simulator takes the one-sided form, as the rule does at the log's end.
 """
 
 from __future__ import annotations
