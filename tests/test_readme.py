@@ -16,9 +16,14 @@ def test_readme_has_python_snippets():
 
 
 @pytest.mark.parametrize("index", range(len(SNIPPETS)))
-def test_readme_snippet_runs(index, capsys):
+def test_readme_snippet_runs(index, capsys, monkeypatch):
+    snippet = SNIPPETS[index]
+    if "results/quick/" in snippet:  # reads `make demo`'s outputs (the drift analysis of its models)
+        if not (README.parent / "results" / "quick" / "runs").is_dir():
+            pytest.skip("needs the outputs of `make demo` (results/quick)")
+        monkeypatch.chdir(README.parent)
     namespace: dict = {"__name__": "readme"}
-    exec(compile(SNIPPETS[index], f"README.md snippet {index}", "exec"), namespace)
+    exec(compile(snippet, f"README.md snippet {index}", "exec"), namespace)
     if "metrics" in namespace:  # the own-predictor snippet: real metrics for every requested H_step
         m = namespace["metrics"]
         assert set(m) == {"6.0", "2.0", "0.5"} and m["0.5"]["num_scenarios"] == 32
