@@ -3,12 +3,15 @@
     rectify eval (--checkpoint C [C ...] | --predictor constant-velocity|lane-following|log-replay [...])
                  [--data synthetic|DIR] [--split S] [--eval-h-steps 6,3,2,1.5,1,0.5] [--k 5]
                  --out DIR [--name N ...] [--num-scenarios N] [--device cpu] [--batch-size 64]
-                 [--mode-matching slot|nearest] [--panels 2] [--no-progress]
+                 [--mode-matching slot|nearest] [--panels 2] [--drift H] [--no-progress]
 
 Checkpoints and built-in predictors may be mixed; all models are evaluated on the same scenarios
 and reported side by side. ``DIR`` receives ``metrics.json`` (contract schema), ``metrics.md``,
 ``metrics.csv``, ``collisions.png`` and ``qualitative_<i>.png`` panels (rows: models, columns:
-``H_step`` 6 / 2 / 0.5 s) of the scenarios on which the models disagree most.
+``H_step`` 6 / 2 / 0.5 s) of the scenarios on which the models disagree most. ``--drift H`` also
+writes ``drift.md``: per model and closed-loop sample of training ``H_step = H``, the drift from
+the log and how far the sample's first label lies from the current motion
+(:func:`rectify.eval.closed_loop_drift`).
 """
 
 from __future__ import annotations
@@ -51,6 +54,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--mode-matching", choices=("slot", "nearest"), default="slot",
                    help="how the k per-mode rollouts pick a mode at each replan (default: slot)")
     p.add_argument("--panels", type=int, default=2, help="qualitative panel figures to draw (default: 2; 0: none)")
+    p.add_argument("--drift", type=float, default=None, metavar="H",
+                   help="also measure the closed-loop training drift at training H_step H s (writes drift.md)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     return p
 
@@ -103,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     if len(scenarios) == 0:
         raise EvalUsageError(f"{args.data} split {scenarios.name!r} has no scenarios")
     dt = getattr(scenarios, "dt", None) or scenarios[0].dt
-    for h in h_steps:
+    for h in (*h_steps, *(() if args.drift is None else (args.drift,))):
         Horizons.create(h, dt, config.h_pred)  # HorizonError (one line) before any work
     models = _models(args, dt, config.k)
     n = min(len(scenarios), config.num_scenarios or len(scenarios))
@@ -118,6 +123,16 @@ def run(args: argparse.Namespace) -> int:
     if args.panels:
         paths.update(report.write_qualitative_panels(models, scenarios, config, out, args.panels))
     sys.stdout.write(report.markdown_table(results))
+    if args.drift is not None:
+        from rectify.eval.drift import closed_loop_drift, drift_table
+
+        table = drift_table({name: closed_loop_drift(model, scenarios, args.drift, h_pred=config.h_pred,
+                                                     num_scenarios=config.num_scenarios,
+                                                     batch_size=config.batch_size, device=config.device)
+                             for name, model in models})
+        paths["drift"] = out / "drift.md"
+        paths["drift"].write_text(f"Closed-loop drift at training H_step {args.drift:g} s\n\n{table}\n")
+        sys.stdout.write("\n" + table + "\n")
     for key, path in paths.items():
         print(f"  {key}: {path}", file=sys.stderr)
     return 0

@@ -61,8 +61,23 @@ def test_eval_names_models_with_name_and_rejects_bad_options(dataset, tmp_path, 
         (["--predictor", "log-replay", "--eval-h-steps", "0.7"], "H_step=0.7"),
         (["--checkpoint", str(tmp_path / "nope.pt")], "does not exist"),
         (["--predictor", "log-replay", "--k", "-1"], "EvalConfig.k"),
+        (["--predictor", "log-replay", "--eval-h-steps", "2", "--drift", "0.7"], "H_step=0.7"),
     ]
     for extra, message in cases:
         assert main(base + extra) == 1, extra
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0] and "Traceback" not in err[0], (extra, err)
+
+
+def test_eval_drift_writes_a_table_per_model_and_sample(dataset, tmp_path, capsys):
+    out = tmp_path / "d"
+    rc = main(["eval", "--data", str(dataset), "--out", str(out), "--no-progress", "--panels", "0",
+               "--predictor", "log-replay", "lane-following", "--eval-h-steps", "6", "--drift", "2"])
+    assert rc == 0
+    text = (out / "drift.md").read_text()
+    assert text.startswith("Closed-loop drift at training H_step 2 s")
+    rows = [line for line in text.splitlines() if line.startswith("| log-replay |") or line.startswith("| lane-following |")]
+    assert len(rows) == 6  # S = 6 / 2 samples per model
+    for line in rows[:3]:  # log replay never leaves the log
+        assert line.split("|")[3].strip() == "0.000"
+    assert "| lane-following | 2 |" in capsys.readouterr().out
