@@ -28,18 +28,6 @@ Tensor = torch.Tensor
 DEFAULT_SPEED_THRESHOLD = 0.5
 
 
-def _shift(x: Tensor, by: int, dim: int) -> Tensor:
-    """``x`` shifted along ``dim``: ``out[t] = x[t − by]``, zero (False) where that is outside."""
-    n = min(abs(by), x.shape[dim])
-    pad_shape = list(x.shape)
-    pad_shape[dim] = n
-    pad = x.new_zeros(pad_shape)
-    kept = x.shape[dim] - n
-    if by > 0:
-        return torch.cat((pad, x.narrow(dim, 0, kept)), dim=dim)
-    return torch.cat((x.narrow(dim, n, kept), pad), dim=dim)
-
-
 def motion_direction(xy: Tensor, valid: Tensor, dt: float, speed_threshold: float = DEFAULT_SPEED_THRESHOLD,
                      ) -> tuple[Tensor, Tensor]:
     """Direction of motion at every step of tracks and whether the step is moving.
@@ -55,8 +43,12 @@ def motion_direction(xy: Tensor, valid: Tensor, dt: float, speed_threshold: floa
     """
     if xy.shape[-1] != 2 or valid.shape != xy.shape[:-1]:
         raise ValueError(f"xy must be [..., T, 2] and valid [..., T]; got {list(xy.shape)} and {list(valid.shape)}")
-    p_m1, p_m2, p_p1, p_p2 = (_shift(xy, s, -2) for s in (1, 2, -1, -2))
-    v_m1, v_m2, v_p1, v_p2 = (_shift(valid, s, -1) for s in (1, 2, -1, -2))
+    t = xy.shape[-2]
+    # pad two steps each side once; the neighbours are then views (t−2, t−1, t+1, t+2)
+    p = torch.cat((xy.new_zeros(*xy.shape[:-2], 2, 2), xy, xy.new_zeros(*xy.shape[:-2], 2, 2)), dim=-2)
+    v = torch.cat((valid.new_zeros(*valid.shape[:-1], 2), valid, valid.new_zeros(*valid.shape[:-1], 2)), dim=-1)
+    p_m2, p_m1, p_p1, p_p2 = (p[..., i:i + t, :] for i in (0, 1, 3, 4))
+    v_m2, v_m1, v_p1, v_p2 = (v[..., i:i + t] for i in (0, 1, 3, 4))
     central_ok = valid & v_m1 & v_p1
     back_ok = valid & v_m1 & v_m2
     fwd_ok = valid & v_p1 & v_p2
