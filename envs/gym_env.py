@@ -113,8 +113,8 @@ class TargetReplayEnv(gym.Env):
     Every step, the agent (a trajectory predictor) sees the scene around the target vehicle in the
     target's own frame and predicts ``M`` future trajectories with probabilities. The simulator
     picks one mode (``mode_selection``), executes its first ``H_step`` seconds (the target moves
-    along the waypoints' deltas, heading = direction of motion; every other agent follows its
-    log) and returns the observation at the new time. After ``S = H_pred / H_step`` predictions
+    along the waypoints' deltas, heading = direction of motion by :mod:`rectify.envs.kinematics`,
+    the rule the synthetic default logs its headings by; every other agent follows its log) and returns the observation at the new time. After ``S = H_pred / H_step`` predictions
     the 6 s of the log are executed and the episode ends. This is the paper's closed-loop
     training/evaluation loop ("Rectify, Don't Regret"); ``info`` carries the labels.
 
@@ -209,7 +209,8 @@ class TargetReplayEnv(gym.Env):
     ```
 
     ## Version History
-    - v0: initial version.
+    - v0: initial version (before the first release the synthetic default changed once: its
+      logged headings now follow the simulator's heading rule, so log replay reproduces them).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
