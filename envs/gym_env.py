@@ -114,8 +114,9 @@ class TargetReplayEnv(gym.Env):
     target's own frame and predicts ``M`` future trajectories with probabilities. The simulator
     picks one mode (``mode_selection``), executes its first ``H_step`` seconds (the target moves
     along the waypoints' deltas, heading = direction of motion by :mod:`rectify.envs.kinematics`,
-    the rule the synthetic default logs its headings by; every other agent follows its log) and returns the observation at the new time. After ``S = H_pred / H_step`` predictions
-    the 6 s of the log are executed and the episode ends. This is the paper's closed-loop
+    the rule the synthetic default logs its headings by; every other agent follows its log) and
+    returns the observation at the new time. After ``S = H_pred / H_step`` predictions the 6 s of
+    the log are executed and the episode ends. This is the paper's closed-loop
     training/evaluation loop ("Rectify, Don't Regret"); ``info`` carries the labels.
 
     ## Action Space
