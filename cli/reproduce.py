@@ -29,6 +29,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--pretrain-steps", type=int, default=None)
     p.add_argument("--finetune-steps", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--lambdas", choices=("uniform", "linear-decay"), default=None,
+                   help="λ_s schedule of the closed-loop models (default: uniform, as the paper)")
     p.add_argument("--eval-scenarios", type=int, default=None, help="evaluation scenarios (default: the whole split)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: the preset's)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -45,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
 
     overrides = {k: v for k, v in {
         "data": args.data, "model": args.model, "pretrain_steps": args.pretrain_steps,
-        "finetune_steps": args.finetune_steps, "batch_size": args.batch_size, "device": args.device,
+        "finetune_steps": args.finetune_steps, "batch_size": args.batch_size, "lambdas": args.lambdas,
+        "device": args.device,
         "eval_scenarios": args.eval_scenarios, "threads": args.threads,
         "seeds": tuple(flatten(args.seeds)) if args.seeds else None,
         "train_h_steps": tuple(flatten(args.train_h_steps)) if args.train_h_steps else None,

@@ -52,6 +52,7 @@ class ReproduceConfig:
         model: LMFormer-D preset (``tiny`` on a CPU, ``default`` ~1.2M as the paper).
         pretrain_steps / finetune_steps: open-loop pre-training, then fine-tuning per mode.
         batch_size / lr: rollouts per step and peak learning rate.
+        lambdas: the closed-loop models' λ_s schedule (``uniform`` as the paper, or ``linear-decay``).
         table1: also train the full LMFormer (encoder layers) open-loop for Table I.
         table1_seeds: how many of ``seeds`` Table I trains for each model.
         eval_scenarios: evaluation scenarios (None: the whole evaluation split).
@@ -70,6 +71,7 @@ class ReproduceConfig:
     finetune_steps: int = 400
     batch_size: int = 32
     lr: float = 2e-3
+    lambdas: str = "uniform"
     table1: bool = True
     table1_seeds: int = 1
     eval_scenarios: int | None = None
@@ -84,6 +86,8 @@ class ReproduceConfig:
             raise ValueError("ReproduceConfig.train_h_steps and eval_h_steps must not be empty")
         if self.pretrain_steps < 1 or self.finetune_steps < 1 or self.batch_size < 1:
             raise ValueError("ReproduceConfig.pretrain_steps, finetune_steps and batch_size must be >= 1")
+        if self.lambdas not in ("uniform", "linear-decay"):
+            raise ValueError(f"ReproduceConfig.lambdas must be 'uniform' or 'linear-decay', got {self.lambdas!r}")
         if len(self.synthetic_sizes) != 3 or min(self.synthetic_sizes) < 1:
             raise ValueError(f"ReproduceConfig.synthetic_sizes must be (train, val, test) >= 1, got {self.synthetic_sizes}")
 
@@ -229,9 +233,11 @@ class Reproduction:
             ckpts[model_name(OL, seed)] = self._train(data, model_name(OL, seed), runs / f"ol-s{seed}", mode="ol", **ft)
             for h in cfg.train_h_steps:
                 ckpts[model_name(CL, seed, h)] = self._train(
-                    data, model_name(CL, seed, h), runs / f"cl-h{h:g}-s{seed}", mode="cl", train_h_step=h, **ft)
+                    data, model_name(CL, seed, h), runs / f"cl-h{h:g}-s{seed}", mode="cl", train_h_step=h,
+                    lambdas=cfg.lambdas, **ft)
                 ckpts[model_name(DIFF, seed, h)] = self._train(
-                    data, model_name(DIFF, seed, h), runs / f"cldiff-h{h:g}-s{seed}", mode="cl-diff", train_h_step=h, **ft)
+                    data, model_name(DIFF, seed, h), runs / f"cldiff-h{h:g}-s{seed}", mode="cl-diff", train_h_step=h,
+                    lambdas=cfg.lambdas, **ft)
             if cfg.table1 and i < cfg.table1_seeds:
                 ckpts[model_name("LMFormer", seed)] = self._train(
                     data, model_name("LMFormer", seed), runs / f"lmformer-s{seed}", mode="ol",

@@ -74,6 +74,18 @@ def test_presets_are_valid_and_the_quick_one_is_cpu_sized():
     assert PRESETS["paper"].train_h_steps == (3.0, 2.0, 1.5) and len(PRESETS["paper"].seeds) == 3
     with pytest.raises(ValueError, match="seeds"):
         ReproduceConfig(seeds=())
+    with pytest.raises(ValueError, match="lambdas"):
+        ReproduceConfig(lambdas="exponential")
+
+
+def test_the_lambda_schedule_reaches_the_closed_loop_trainings(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(Reproduction, "_train",
+                        lambda self, data, name, run_dir, **kw: calls.append((name, kw)) or run_dir / "last.pt")
+    Reproduction(ReproduceConfig(seeds=(0,), lambdas="linear-decay", table1=False), tmp_path).train_all("data")
+    by_mode = {kw["mode"]: kw for _, kw in calls if "init" in kw}
+    assert by_mode["cl"]["lambdas"] == "linear-decay" and by_mode["cl-diff"]["lambdas"] == "linear-decay"
+    assert "lambdas" not in by_mode["ol"]  # one sample per rollout: λ has no effect
 
 
 def test_a_changed_setup_is_refused_not_resumed(toy_run, tmp_path):
