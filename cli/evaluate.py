@@ -8,10 +8,10 @@
 Checkpoints and built-in predictors may be mixed; all models are evaluated on the same scenarios
 and reported side by side. ``DIR`` receives ``metrics.json`` (contract schema), ``metrics.md``,
 ``metrics.csv``, ``collisions.png`` and ``qualitative_<i>.png`` panels (rows: models, columns:
-``H_step`` 6 / 2 / 0.5 s) of the scenarios on which the models disagree most. ``--drift H`` also
-writes ``drift.md``: per model and closed-loop sample of training ``H_step = H``, the drift from
-the log and how far the sample's first label lies from the current motion
-(:func:`rectify.eval.closed_loop_drift`).
+``H_step`` 6 / 2 / 0.5 s) of the scenarios on which the models disagree most. ``--drift H``
+also writes ``drift.md`` and ``drift.png``: per model and closed-loop sample of training
+``H_step = H``, the drift from the log and how far the sample's first label lies from the
+current motion (:func:`rectify.eval.closed_loop_drift`).
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="how the k per-mode rollouts pick a mode at each replan (default: slot)")
     p.add_argument("--panels", type=int, default=2, help="qualitative panel figures to draw (default: 2; 0: none)")
     p.add_argument("--drift", type=float, default=None, metavar="H",
-                   help="also measure the closed-loop training drift at training H_step H s (writes drift.md)")
+                   help="also measure the closed-loop training drift at training H_step H s (drift.md, drift.png)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     return p
 
@@ -126,10 +126,12 @@ def run(args: argparse.Namespace) -> int:
     if args.drift is not None:
         from rectify.eval.drift import closed_loop_drift, drift_table
 
-        table = drift_table({name: closed_loop_drift(model, scenarios, args.drift, h_pred=config.h_pred,
-                                                     num_scenarios=config.num_scenarios,
-                                                     batch_size=config.batch_size, device=config.device)
-                             for name, model in models})
+        drift = {name: closed_loop_drift(model, scenarios, args.drift, h_pred=config.h_pred,
+                                         num_scenarios=config.num_scenarios, batch_size=config.batch_size,
+                                         device=config.device)
+                 for name, model in models}
+        table = drift_table(drift)
+        paths["drift_plot"] = report.plot_drift(drift, out / "drift.png")
         paths["drift"] = out / "drift.md"
         paths["drift"].write_text(f"Closed-loop drift at training H_step {args.drift:g} s\n\n{table}\n")
         sys.stdout.write("\n" + table + "\n")

@@ -152,6 +152,33 @@ def plot_metric_vs_h_step(results: Mapping[str, Mapping[str, Mapping[str, Any]]]
     return path
 
 
+def plot_drift(stats: Mapping[str, Sequence[Any]], path: str | Path) -> Path:
+    """Two panels over the closed-loop sample index ``s`` (:func:`rectify.eval.closed_loop_drift`
+    stats per model): the label jump next to the drift, and the best mode's first-waypoint error.
+    Where the error follows the label jump the model has not learned to close the gap."""
+    plt = _pyplot()
+    fig, (ax_jump, ax_err) = plt.subplots(1, 2, figsize=(9.0, 3.4), dpi=120, sharey=True)
+    for i, (model, rows) in enumerate(stats.items()):
+        colour = f"C{i}"
+        s = [r.sample_index for r in rows]
+        ax_jump.plot(s, [r.label_jump_m for r in rows], marker="o", color=colour, label=f"{model} label jump")
+        ax_jump.plot(s, [r.drift_m for r in rows], ls="--", color=colour, label=f"{model} drift")
+        ax_err.plot(s, [r.first_waypoint_error_m for r in rows], marker="o", color=colour, label=model)
+    ax_jump.set_title("first label vs current motion (—), drift from the log (--)", fontsize=9)
+    ax_err.set_title("best mode's first-waypoint error", fontsize=9)
+    for ax in (ax_jump, ax_err):
+        ax.set_xlabel("closed-loop sample s")
+        ax.grid(alpha=0.3)
+        ax.xaxis.get_major_locator().set_params(integer=True)
+    ax_jump.set_ylabel("metres")
+    ax_err.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def _draw_scene_fallback(ax, scenario, t: int) -> None:
     """Road polygons, lane centerlines and agent boxes at step ``t`` (used without envs.render)."""
     from matplotlib.patches import Polygon

@@ -81,3 +81,5 @@ def test_eval_drift_writes_a_table_per_model_and_sample(dataset, tmp_path, capsy
     for line in rows[:3]:  # log replay never leaves the log
         assert line.split("|")[3].strip() == "0.000"
     assert "| lane-following | 2 |" in capsys.readouterr().out
+    png = (out / "drift.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
