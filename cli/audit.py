@@ -24,7 +24,6 @@ def register(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    import torch
     from rectify.collectors.audit import audit, format_table
     from rectify.envs.horizons import Horizons
     from rectify.envs.sources import load_scenarios
@@ -42,9 +41,10 @@ def run(args: argparse.Namespace) -> int:
         model, _ = load_predictor_checkpoint(args.checkpoint)
     else:
         from rectify.policies.lmformer import LMFormerD, preset
+        from rectify.seeding import derive_seed, rng_scope
 
-        torch.manual_seed(args.seed)
-        model = LMFormerD(dataclasses.replace(preset(args.model), pred_steps=pred_steps))
+        with rng_scope(derive_seed(args.seed, "init")):
+            model = LMFormerD(dataclasses.replace(preset(args.model), pred_steps=pred_steps))
     report = audit(model, batch, h_step=args.h_step)
     if args.json:
         json.dump(report, sys.stdout, indent=2)

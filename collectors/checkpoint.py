@@ -1,4 +1,4 @@
-"""Checkpoints: atomic writes, ``torch.load(weights_only=True)`` reads, every RNG state.
+"""Checkpoints: atomic writes, ``torch.load(weights_only=True)`` reads.
 
 A checkpoint is a dict of tensors and plain Python values only (config as a dict), so the safe
 loader reads it and no pickled code ever runs. Writes go to a temporary file in the same folder
@@ -8,12 +8,10 @@ and are renamed into place: an interruption leaves the previous checkpoint intac
 from __future__ import annotations
 
 import os
-import random
 import tempfile
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from rectify.errors import CheckpointError
 
@@ -53,39 +51,3 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if payload.get("format_version", 0) > FORMAT_VERSION:
         raise CheckpointError(f"checkpoint {path} has format v{payload['format_version']}; this rectify reads ≤ v{FORMAT_VERSION}")
     return payload
-
-
-def capture_rng_state(generator: torch.Generator | None = None) -> dict[str, Any]:
-    """Every RNG the training loop draws from, as tensors and plain values."""
-    np_state = np.random.get_state()
-    state = {
-        "torch": torch.get_rng_state(),
-        "numpy": {"key": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
-                  "has_gauss": int(np_state[3]), "gauss": float(np_state[4])},
-        "python": _python_state_to_plain(random.getstate()),
-    }
-    if generator is not None:
-        state["generator"] = generator.get_state()
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def restore_rng_state(state: dict[str, Any], generator: torch.Generator | None = None) -> None:
-    torch.set_rng_state(state["torch"])
-    n = state["numpy"]
-    np.random.set_state(("MT19937", n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
-    random.setstate(_python_state_from_plain(state["python"]))
-    if generator is not None and "generator" in state:
-        generator.set_state(state["generator"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _python_state_to_plain(s):
-    version, internal, gauss = s
-    return {"version": version, "internal": list(internal), "gauss": gauss}
-
-
-def _python_state_from_plain(d):
-    return (d["version"], tuple(d["internal"]), d["gauss"])

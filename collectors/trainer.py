@@ -42,17 +42,13 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
-from rectify.collectors.checkpoint import (
-    capture_rng_state,
-    load_checkpoint,
-    restore_rng_state,
-    save_checkpoint,
-)
+from rectify.collectors.checkpoint import load_checkpoint, save_checkpoint
 from rectify.collectors.rollout import unroll
 from rectify.envs import core
 from rectify.envs.horizons import Horizons
 from rectify.errors import CheckpointError, RectifyError
 from rectify.losses import ClosedLoopNLL
+from rectify.seeding import derive_seed, rng_scope
 
 MODES = ("ol", "cl", "cl-diff")
 CSV_FIELDS = ("step", "loss", "loss_regression", "loss_classification", "lr", "grad_norm", "samples",
@@ -231,8 +227,10 @@ class Trainer:
             # one observation of the data sizes the model (history length, agent/lane slots)
             probe = core.reset(self.train_set.batch([0]), self.sim_config)
             obs, _ = core.observe(probe, self.sim_config)
-            predictor, self.model_config = build_predictor(config, pred_steps=self.horizons.pred_steps, dt=dt,
-                                                           observation=obs)
+            # the initial weights are a function of the seed alone, never of the caller's global RNG
+            with rng_scope(derive_seed(config.seed, "init")):
+                predictor, self.model_config = build_predictor(config, pred_steps=self.horizons.pred_steps, dt=dt,
+                                                               observation=obs)
         else:
             self.model_config = predictor.config.to_dict() if hasattr(getattr(predictor, "config", None), "to_dict") else {}
         self.model = predictor.to(self.device)
@@ -274,10 +272,15 @@ class Trainer:
         try:
             while self.step < cfg.steps:
                 t0 = time.perf_counter()
-                row = self.train_step()
+                # every step's random draws (dropout, anything torchrl draws while collecting) come
+                # from a stream of (seed, step): the same seed gives the same run, and a resumed run
+                # continues exactly as the uninterrupted one would have
+                with rng_scope(derive_seed(cfg.seed, "step", self.step), self.device):
+                    row = self.train_step()
                 row["samples_per_s"] = row["samples"] / max(time.perf_counter() - t0, 1e-9)
                 if self.step % cfg.val_every == 0 or self.step == cfg.steps:
-                    row.update(self.validate())
+                    with rng_scope(derive_seed(cfg.seed, "validate", self.step), self.device):
+                        row.update(self.validate())
                     if row.get("val_loss", math.inf) < self.best_val and self.rank == 0:
                         self.best_val = row["val_loss"]
                         self.save(self.out / "best.pt")
@@ -344,8 +347,8 @@ class Trainer:
         if self._collector is None:
             per_rank = max(1, self.config.batch_size // self.world)
             # Building the collector draws from the global RNG (torchrl probes the env and policy);
-            # fork it so a resumed run's dropout stream matches an uninterrupted one.
-            with torch.random.fork_rng(devices=[]):
+            # its own scope keeps the step's stream the same whether or not the collector is new.
+            with rng_scope(derive_seed(self.config.seed, "collector")):
                 self._collector = self._make_collector(per_rank)
         frames = self._collector.collect(step)
         return frames_as_loss_input(frames.to(self.device), self.ddp or self.model)
@@ -396,8 +399,7 @@ class Trainer:
     def state_dict(self) -> dict:
         return {"model": self.model.state_dict(), "config": self.model_config, "name": self.config.run_name,
                 "train_config": dataclasses.asdict(self.config), "optimizer": self.optimizer.state_dict(),
-                "scheduler": self.scheduler.state_dict(), "step": self.step, "best_val": self.best_val,
-                "rng": capture_rng_state()}
+                "scheduler": self.scheduler.state_dict(), "step": self.step, "best_val": self.best_val}
 
     def save(self, path: Path) -> Path:
         return save_checkpoint(path, self.state_dict())
@@ -419,7 +421,7 @@ class Trainer:
             raise CheckpointError(f"cannot resume from {path}: {str(e).splitlines()[0]}") from e
         self.step = int(ckpt["step"])
         self.best_val = float(ckpt.get("best_val", math.inf))
-        restore_rng_state(ckpt["rng"])
+        # no RNG state to restore: every step's draws derive from (seed, step) (rectify.seeding)
         self._truncate_csv(self.step)
 
     # ------------------------------------------------------------------ logging

@@ -1,18 +1,10 @@
-"""Checkpoints are atomic, safe to load, and carry every RNG state."""
+"""Checkpoints are atomic and safe to load."""
 
 from __future__ import annotations
 
-import random
-
-import numpy as np
 import pytest
 import torch
-from rectify.collectors.checkpoint import (
-    capture_rng_state,
-    load_checkpoint,
-    restore_rng_state,
-    save_checkpoint,
-)
+from rectify.collectors.checkpoint import load_checkpoint, save_checkpoint
 from rectify.errors import CheckpointError
 
 
@@ -66,16 +58,3 @@ def test_failed_write_keeps_the_previous_checkpoint(tmp_path):
         save_checkpoint(path, {"model": Unsaveable(), "config": {}})
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["ckpt.pt"]  # no temporary left behind
-
-
-def test_rng_states_restore_every_stream(tmp_path):
-    gen = torch.Generator().manual_seed(3)
-    state = capture_rng_state(gen)
-    path = save_checkpoint(tmp_path / "rng.pt", {"model": {}, "config": {}, "rng": state})
-    first = (torch.rand(3), np.random.rand(3), random.random(), torch.rand(3, generator=gen))
-    restore_rng_state(load_checkpoint(path)["rng"], gen)
-    second = (torch.rand(3), np.random.rand(3), random.random(), torch.rand(3, generator=gen))
-    torch.testing.assert_close(first[0], second[0])
-    np.testing.assert_array_equal(first[1], second[1])
-    assert first[2] == second[2]
-    torch.testing.assert_close(first[3], second[3])
