@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 from rectify.envs import core
-from rectify.envs.scenario import Scenario
+from rectify.scenarios.schema import Scenario
 
 
 def _scenario_batch(bsz: int, num_agents: int = 32) -> Scenario:

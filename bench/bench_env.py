@@ -24,7 +24,7 @@ from rectify.policies.baselines import ConstantVelocity
 
 
 def _scenarios(num: int):
-    from rectify.envs.sources.synthetic import SyntheticConfig, generate
+    from rectify.scenarios.sources.synthetic import SyntheticConfig, generate
 
     return list(generate(SyntheticConfig(), num))
 

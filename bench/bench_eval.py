@@ -17,13 +17,13 @@ import json
 import time
 
 import torch
-from rectify.envs.horizons import EVAL_H_STEPS
-from rectify.envs.scenario import Scenario
 from rectify.eval.evaluate import EvalConfig, evaluate
+from rectify.horizons import EVAL_H_STEPS
+from rectify.scenarios.schema import Scenario
 
 
 def _scenarios(num: int) -> Scenario:
-    from rectify.envs.sources.synthetic import SyntheticConfig, generate_scenario
+    from rectify.scenarios.sources.synthetic import SyntheticConfig, generate_scenario
 
     cfg = SyntheticConfig(seed=123)
     return Scenario.stack([generate_scenario(cfg, i) for i in range(num)])

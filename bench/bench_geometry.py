@@ -17,7 +17,7 @@ import time
 import numpy as np
 import shapely
 import torch
-from rectify.envs.geometry import box_corners, obb_overlap
+from rectify.geometry.boxes import box_corners, obb_overlap
 
 
 def _pairs(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,7 @@ import os
 import resource
 import time
 
-from rectify.envs.sources.synthetic import SyntheticConfig, generate
+from rectify.scenarios.sources.synthetic import SyntheticConfig, generate
 
 
 def _cpu() -> float:

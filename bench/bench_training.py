@@ -49,7 +49,7 @@ def _name(mode: str, engine: str) -> str:
 def measure_variant(scenarios: MemorySet, mode: str, engine: str, *, batch_size: int, repeats: int,
                     h_step: float = 2.0, model: str = "tiny", threads: int | None = None) -> dict:
     """Seconds per ``train_step`` (list over repeats), samples per step and S for one mode/engine."""
-    from rectify.collectors.trainer import TrainConfig, Trainer
+    from rectify.training.trainer import TrainConfig, Trainer
 
     with tempfile.TemporaryDirectory(prefix="rectify-bench-train-") as tmp, num_threads(threads) as got:
         torch.manual_seed(0)  # the same initial weights for every mode

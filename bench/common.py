@@ -219,8 +219,8 @@ class MemorySet:
 
 def synthetic_scenarios(num: int, seed: int = 123):
     """``num`` synthetic scenarios (default generator config) stacked into one ``Scenario [num]``."""
-    from rectify.envs.scenario import Scenario
-    from rectify.envs.sources.synthetic import SyntheticConfig, generate
+    from rectify.scenarios.schema import Scenario
+    from rectify.scenarios.sources.synthetic import SyntheticConfig, generate
 
     return Scenario.stack(list(generate(SyntheticConfig(seed=seed), num)))
 

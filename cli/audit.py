@@ -24,10 +24,10 @@ def register(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from rectify.collectors.audit import audit, format_table
-    from rectify.envs.horizons import Horizons
-    from rectify.envs.sources import load_scenarios
     from rectify.errors import RectifyError
+    from rectify.horizons import Horizons
+    from rectify.scenarios import load_scenarios
+    from rectify.training.audit import audit, format_table
 
     if args.num_scenarios < 1:
         raise RectifyError("--num-scenarios must be >= 1")

@@ -29,8 +29,8 @@ class EvalUsageError(RectifyError, ValueError):
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    from rectify.envs.horizons import EVAL_H_STEPS
     from rectify.eval.evaluate import BASELINES
+    from rectify.horizons import EVAL_H_STEPS
 
     p = subparsers.add_parser(
         "eval", help="closed-loop evaluation across replanning horizons",
@@ -91,10 +91,10 @@ def _models(args: argparse.Namespace, dt: float, k: int) -> list[tuple[str, obje
 
 def run(args: argparse.Namespace) -> int:
 
-    from rectify.envs.horizons import EVAL_H_STEPS, Horizons
-    from rectify.envs.sources import load_scenarios
     from rectify.eval import report
     from rectify.eval.evaluate import EvalConfig, evaluate
+    from rectify.horizons import EVAL_H_STEPS, Horizons
+    from rectify.scenarios import load_scenarios
 
     h_steps = tuple(flatten(args.eval_h_steps) or EVAL_H_STEPS)
     try:

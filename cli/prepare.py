@@ -2,7 +2,7 @@
 
 Each source module exposes ``add_prepare_arguments(parser)`` (its own options) and
 ``prepare_splits(args) -> PreparedSplits``; this command adds ``--out``, ``--overwrite`` and
-``--no-progress``, writes the dataset atomically (:func:`rectify.envs.sources.storage.write_dataset`)
+``--no-progress``, writes the dataset atomically (:func:`rectify.scenarios.storage.write_dataset`)
 and prints a summary. Sources whose module does not exist yet are left out; a source whose
 optional dependencies are missing still appears and says which extra to install.
 """
@@ -18,11 +18,11 @@ from rectify.errors import DependencyNotInstalled, RectifyError
 
 # source name -> module exposing add_prepare_arguments(parser) and prepare_splits(args)
 SOURCES: dict[str, str] = {
-    "synthetic": "rectify.envs.sources.synthetic.prepare",
-    "nuscenes": "rectify.envs.sources.nuscenes",
-    "scenarionet": "rectify.envs.sources.scenarionet",
-    "av2": "rectify.envs.sources.av2",
-    "deepscenario": "rectify.envs.sources.deepscenario",
+    "synthetic": "rectify.scenarios.sources.synthetic.prepare",
+    "nuscenes": "rectify.scenarios.sources.nuscenes",
+    "scenarionet": "rectify.scenarios.sources.scenarionet",
+    "av2": "rectify.scenarios.sources.av2",
+    "deepscenario": "rectify.scenarios.sources.deepscenario",
 }
 EXTRAS = {"nuscenes": "nuscenes", "av2": "av2", "deepscenario": "deepscenario"}
 
@@ -75,7 +75,7 @@ def _human(nbytes: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rectify.envs.sources.storage import PreparedSplits, open_dataset, write_dataset
+    from rectify.scenarios.storage import PreparedSplits, open_dataset, write_dataset
 
     err = getattr(args, "_prepare_error", None)
     if err is not None:

@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from rectify.errors import RectifyError
-    from rectify.eval.reproduce import PRESETS, Reproduction
+    from rectify.experiments.reproduce import PRESETS, Reproduction
 
     overrides = {k: v for k, v in {
         "data": args.data, "model": args.model, "pretrain_steps": args.pretrain_steps,

@@ -30,7 +30,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from rectify.envs.render import save_png
-    from rectify.envs.sources import load_scenarios
+    from rectify.scenarios import load_scenarios
 
     scenarios = load_scenarios(args.data, args.split)
     n = len(scenarios)

@@ -17,7 +17,7 @@ from rectify.cli.args import add_dataclass_options, dataclass_from_args
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    from rectify.collectors.trainer import TrainConfig
+    from rectify.training.trainer import TrainConfig
 
     p = subparsers.add_parser("train", help="train a predictor (ol | cl | cl-diff)", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -28,7 +28,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from rectify.collectors.trainer import TrainConfig, Trainer
+    from rectify.training.trainer import TrainConfig, Trainer
 
     try:
         config = dataclass_from_args(TrainConfig, args)

@@ -184,7 +184,7 @@ class ClosedLoopCollector:
 
 
 def _num_samples(scenarios: Any, config: CollectorConfig) -> int:
-    from rectify.envs.horizons import Horizons
+    from rectify.horizons import Horizons
 
     dt = scenarios.dt if hasattr(scenarios, "dt") else scenarios[0].dt
     return Horizons.create(config.h_step, dt, config.h_pred).num_samples

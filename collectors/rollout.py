@@ -19,7 +19,7 @@ from collections.abc import Callable, Mapping
 
 import torch
 from rectify.envs import core
-from rectify.envs.scenario import Scenario
+from rectify.scenarios.schema import Scenario
 
 Tensor = torch.Tensor
 PREDICTION_KEYS = ("loc", "scale", "logits", "trajectories", "scores")
@@ -38,7 +38,7 @@ def unroll(predictor: Callable[[Mapping[str, Tensor]], Mapping[str, Tensor]], sc
         config: the simulation config (``h_step``, ``detach``, ``mode_selection``).
         max_samples: stop after this many samples (1 = open loop); default all ``S``.
         keep_observations: also return the observations (``obs/<key>``, ``[B, S, …]``) and the
-            predictions' autograd leaves are left as they are (for :mod:`rectify.collectors.audit`).
+            predictions' autograd leaves are left as they are (for :mod:`rectify.training.audit`).
 
     Returns:
         ``loc``/``scale`` ``[B, S, M, T_pred, 2]``, ``logits``/``scores`` ``[B, S, M]``,

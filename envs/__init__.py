@@ -1,10 +1,7 @@
-"""Scenario schema, data sources and the closed-loop simulator (core + Gymnasium/TorchRL shells)."""
+"""The closed-loop simulator: the batched core (:mod:`.core`) and its Gymnasium / TorchRL shells."""
 
 from rectify.envs import core
 from rectify.envs.core import SimConfig, SimState, StepResult, best_mode, execute_prediction
-from rectify.envs.geometry import box_corners, obb_overlap
-from rectify.envs.horizons import Horizons, steps_in
-from rectify.envs.scenario import SCHEMA_VERSION, AgentKind, Scenario, ScenarioMeta
 
 
 def __getattr__(name: str):
@@ -22,6 +19,4 @@ def __getattr__(name: str):
 
 
 # TargetReplayTorchEnv is left out on purpose: `from rectify.envs import *` must not import torchrl.
-__all__ = ["SCHEMA_VERSION", "AgentKind", "Horizons", "Scenario", "ScenarioMeta", "SimConfig", "SimState",
-           "StepResult", "TargetReplayEnv", "best_mode", "box_corners", "core", "execute_prediction",
-           "obb_overlap", "steps_in"]
+__all__ = ["SimConfig", "SimState", "StepResult", "TargetReplayEnv", "best_mode", "core", "execute_prediction"]

@@ -15,7 +15,7 @@ logged curved path is reproduced: the central displacement ``p_{t+j+1} − p_{t+
 next planned waypoint) inside the rollout window, the one-sided ``3 p_j − 4 p_{j−1} + p_{j−2}``
 at the window's end (``current + T_pred``, where the prediction carries no supervised waypoint
 beyond). Where that displacement is slower than ``speed_threshold`` the previous heading is held.
-This rule lives in :mod:`rectify.envs.kinematics`; the synthetic generator logs its headings by it,
+This rule lives in :mod:`rectify.geometry.kinematics`; the synthetic generator logs its headings by it,
 so replaying a synthetic log reproduces its headings too (real logs keep their annotated yaw).
 Executed positions are clamped to ±1e7 m (waypoints to ±1e6 m) so that even absurd actions
 leave a finite state.
@@ -47,14 +47,14 @@ import numbers
 from dataclasses import dataclass, field
 
 import torch
-from rectify.envs.frames import expand_frame, rotate, to_frame
-from rectify.envs.geometry import obb_overlap
-from rectify.envs.horizons import Horizons
-from rectify.envs.kinematics import DEFAULT_SPEED_THRESHOLD, hold_heading, motion_direction
 from rectify.envs.observation import ObservationConfig, build_observation
-from rectify.envs.raster import drivable_lookup
-from rectify.envs.scenario import AgentKind, Scenario
 from rectify.errors import ActionError, EpisodeFinishedError, HorizonError
+from rectify.geometry.boxes import obb_overlap
+from rectify.geometry.frames import expand_frame, rotate, to_frame
+from rectify.geometry.kinematics import DEFAULT_SPEED_THRESHOLD, hold_heading, motion_direction
+from rectify.geometry.raster import drivable_lookup
+from rectify.horizons import Horizons
+from rectify.scenarios.schema import AgentKind, Scenario
 
 Tensor = torch.Tensor
 MODE_SELECTIONS = ("ground_truth", "most_likely")
@@ -291,7 +291,7 @@ def _check_action(trajectories: Tensor, scores: Tensor, bsz: int, pred_steps: in
 
 def _headings(pos: Tensor, prev_yaw: Tensor, planned_ok: Tensor, speed_threshold: float, dt: float) -> Tensor:
     """Headings at ``pos[:, 2 : 2 + k]`` from ``pos [B, k + 3, 2]`` = (p_{t−1}, p_t, p_{t+1…t+k}, planned p_{t+k+1})
-    by the shared rule of :mod:`rectify.envs.kinematics`; ``planned_ok [B]``: the planned waypoint
+    by the shared rule of :mod:`rectify.geometry.kinematics`; ``planned_ok [B]``: the planned waypoint
     lies inside the prediction window (else the last step takes the one-sided form)."""
     valid = torch.ones(pos.shape[:2], dtype=torch.bool, device=pos.device)
     valid[:, -1] = planned_ok

@@ -13,8 +13,8 @@ import torch
 from gymnasium import spaces
 from rectify.envs import core
 from rectify.envs.observation import ObservationConfig, observation_bounds
-from rectify.envs.scenario import Scenario
 from rectify.errors import ActionError, EpisodeFinishedError
+from rectify.scenarios.schema import Scenario
 
 ACTION_BOUND = 1000.0  # metres: the action space's waypoint bound (6 s at 60 m/s is 360 m)
 ACTION_KEYS = ("trajectories", "scores")
@@ -77,7 +77,7 @@ class _Scenarios:
 def load_source(data: str | Path, split: str | None, scenarios: Any) -> _Scenarios:
     """The env's scenarios: ``scenarios`` if given, else ``load_scenarios(data, split)``."""
     if scenarios is None:
-        from rectify.envs.sources import load_scenarios
+        from rectify.scenarios import load_scenarios
 
         scenarios = load_scenarios(data, split)
     return _Scenarios(scenarios)
@@ -113,7 +113,7 @@ class TargetReplayEnv(gym.Env):
     Every step, the agent (a trajectory predictor) sees the scene around the target vehicle in the
     target's own frame and predicts ``M`` future trajectories with probabilities. The simulator
     picks one mode (``mode_selection``), executes its first ``H_step`` seconds (the target moves
-    along the waypoints' deltas, heading = direction of motion by :mod:`rectify.envs.kinematics`,
+    along the waypoints' deltas, heading = direction of motion by :mod:`rectify.geometry.kinematics`,
     the rule the synthetic default logs its headings by; every other agent follows its log) and
     returns the observation at the new time. After ``S = H_pred / H_step`` predictions the 6 s of
     the log are executed and the episode ends. This is the paper's closed-loop

@@ -2,7 +2,7 @@
 
 Frame
     Target-centric frame of the *current simulation time*: origin at the target's (simulated)
-    position, x-axis along its (simulated) heading (:mod:`rectify.envs.frames`). ``T_h =
+    position, x-axis along its (simulated) heading (:mod:`rectify.geometry.frames`). ``T_h =
     round(history_s / dt) + 1`` steps ending at now (5 at dt = 0.5 s, history 2 s).
 
 Layout (per scenario; batched ``[B, …]`` on the torch path)
@@ -46,8 +46,8 @@ import math
 from dataclasses import dataclass
 
 import torch
-from rectify.envs.frames import expand_frame, heading_to_frame, to_frame, vector_to_frame
-from rectify.envs.scenario import AgentKind, Scenario
+from rectify.geometry.frames import expand_frame, heading_to_frame, to_frame, vector_to_frame
+from rectify.scenarios.schema import AgentKind, Scenario
 
 Tensor = torch.Tensor
 NUM_KINDS = len(AgentKind)

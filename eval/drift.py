@@ -25,8 +25,8 @@ from typing import Any
 
 import torch
 from rectify.envs import core
-from rectify.envs.frames import vector_to_frame
 from rectify.eval.evaluate import EvalMode, iter_batches
+from rectify.geometry.frames import vector_to_frame
 from rectify.policies.protocol import predict
 
 

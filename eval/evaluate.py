@@ -36,10 +36,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
-from rectify.envs.horizons import EVAL_H_STEPS, H_PRED_DEFAULT, Horizons, h_step_key
-from rectify.envs.scenario import AgentKind, Scenario
 from rectify.errors import CheckpointError
 from rectify.eval.metrics import MISS_THRESHOLD_M, MetricAccumulator, displacement_errors
+from rectify.horizons import EVAL_H_STEPS, H_PRED_DEFAULT, Horizons, h_step_key
+from rectify.scenarios.schema import AgentKind, Scenario
 
 BASELINES = ("constant-velocity", "lane-following", "log-replay")
 DEFAULT_COLLISION_KINDS = (int(AgentKind.VEHICLE), int(AgentKind.PEDESTRIAN), int(AgentKind.CYCLIST))
@@ -188,7 +188,7 @@ def load_predictor_checkpoint(path: str | Path, *, device: str | torch.device = 
     Returns ``(model in eval mode on device, name)``; the name is the checkpoint's ``name`` entry or
     the file stem. Raises :class:`CheckpointError` on a missing, corrupt or mismatching file.
     """
-    from rectify.collectors.checkpoint import load_checkpoint
+    from rectify.policies.checkpoint import load_checkpoint
     from rectify.policies.lmformer import LMFormerConfig, LMFormerD
 
     path = Path(path)
@@ -228,7 +228,7 @@ def _sim_config(h_step: float, config: EvalConfig):
 
 def _from_frame(xy: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
     """Target-centric ``xy [N, ..., 2]`` → scenario frame, for a frame ``origin [N, 2]``, ``yaw [N]``."""
-    from rectify.envs.frames import from_frame
+    from rectify.geometry.frames import from_frame
 
     extra = xy.dim() - 2
     o = origin.reshape(origin.shape[0], *([1] * extra), 2)
@@ -406,7 +406,7 @@ def evaluate(predictor: Callable, scenarios: Any, config: EvalConfig = EvalConfi
             ``trajectories [B, M, T_pred, 2]``, ``scores [B, M]``, target-centric); one exposing
             ``requires_labels = True`` (log replay) also gets ``labels=`` (never used otherwise).
             ``nn.Module`` predictors run under ``eval()`` and ``torch.no_grad()``.
-        scenarios: a :class:`~rectify.envs.sources.storage.ScenarioSet` (``len``, ``.batch(idx)``)
+        scenarios: a :class:`~rectify.scenarios.storage.ScenarioSet` (``len``, ``.batch(idx)``)
             or a batched :class:`Scenario`.
         config: :class:`EvalConfig`.
         progress: show a tqdm bar.

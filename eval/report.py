@@ -4,7 +4,7 @@ Everything takes the contract's results layout (``../shared/CONTRACTS.md``)::
 
     results = {"<model>": {"<h_step>": {"collision_pct": ..., ..., "num_scenarios": n}}}
 
-with ``h_step`` keys from :func:`rectify.envs.horizons.h_step_key` (``"6.0"``, ``"1.5"``). The
+with ``h_step`` keys from :func:`rectify.horizons.h_step_key` (``"6.0"``, ``"1.5"``). The
 table is laid out like the paper's Tables III–VII: one row per (model, metric), one column per
 evaluation ``H_step`` (longest first). Seed aggregation (:func:`aggregate_runs`) uses the sample
 standard deviation (ddof = 1); reductions are ``100 · (baseline − ours) / baseline``.
@@ -218,7 +218,7 @@ def _draw_collision(ax, scenario, executed: np.ndarray, heading: float, step: in
     (dark red) and a cross. ``executed [1 + T_pred, 2]`` starts at the current position."""
     import torch
     from matplotlib.patches import Polygon
-    from rectify.envs.geometry import obb_overlap
+    from rectify.geometry.boxes import obb_overlap
 
     t = int(scenario.current) + 1 + step
     xy, yaw, valid = scenario.xy.numpy(), scenario.yaw.numpy(), scenario.valid.numpy()
@@ -250,7 +250,7 @@ def plot_qualitative(scenario, traces: Mapping[str, Mapping[str, Any]], path: st
     """Panels like the paper's Fig. 3: one row per model, one column per eval ``H_step``.
 
     Args:
-        scenario: the single (unbatched) :class:`~rectify.envs.scenario.Scenario` shown.
+        scenario: the single (unbatched) :class:`~rectify.scenarios.schema.Scenario` shown.
         traces: ``{model: {h_step_key: RolloutTrace}}`` (from
             :func:`rectify.eval.evaluate.rollout_traces`), all of the same scenario.
         extent_m: half-width of the view around the target's path; default fits the paths.
@@ -437,9 +437,9 @@ def write_qualitative_panels(models: Sequence[tuple[str, Any]], scenarios: Any, 
     at the ``h_steps`` valid for the data's ``dt``."""
     import dataclasses
 
-    from rectify.envs.horizons import Horizons
     from rectify.errors import HorizonError
     from rectify.eval.evaluate import rollout_traces
+    from rectify.horizons import Horizons
 
     dt = getattr(scenarios, "dt", None) or scenarios[0].dt
     valid = []

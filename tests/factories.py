@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 import shapely.geometry as sg
-from rectify.envs.raster import pack_bits, raster_window, rasterize
-from rectify.envs.scenario import AgentKind, Scenario, ScenarioMeta
+from rectify.geometry.raster import pack_bits, raster_window, rasterize
+from rectify.scenarios.schema import AgentKind, Scenario, ScenarioMeta
 
 
 def make_scenario(num_agents: int = 5, T: int = 17, dt: float = 0.5, *, current: int | None = None,

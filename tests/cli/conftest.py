@@ -7,8 +7,8 @@ import pytest
 
 @pytest.fixture(scope="session")
 def tiny_dataset_path(tmp_path_factory):
-    from rectify.envs.sources.storage import PreparedSplits, write_dataset
-    from rectify.envs.sources.synthetic import SyntheticConfig, generate_scenario
+    from rectify.scenarios.sources.synthetic import SyntheticConfig, generate_scenario
+    from rectify.scenarios.storage import PreparedSplits, write_dataset
 
     cfg = SyntheticConfig(seed=5)
     splits = {"train": range(0, 8), "val": range(8, 12), "test": range(12, 16)}

@@ -8,7 +8,7 @@ import pytest
 import torch
 from factories import make_scenario
 from rectify.cli.main import main
-from rectify.envs.sources.storage import PreparedSplits, write_dataset
+from rectify.scenarios.storage import PreparedSplits, write_dataset
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +21,7 @@ def dataset(tmp_path_factory):
 
 def test_eval_compares_predictors_and_checkpoints_side_by_side(dataset, tmp_path, capsys):
     lm = pytest.importorskip("rectify.policies.lmformer")
-    from rectify.collectors.checkpoint import save_checkpoint
+    from rectify.policies.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
     ckpt = save_checkpoint(tmp_path / "tiny.pt", {"config": lm.TINY.to_dict(),

@@ -12,7 +12,7 @@ from factories import make_scenario
 from PIL import Image
 from rectify.cli import prepare as prepare_cmd
 from rectify.cli.main import main
-from rectify.envs.sources.storage import PreparedSplits, open_dataset
+from rectify.scenarios.storage import PreparedSplits, open_dataset
 
 
 def _fake_source() -> types.ModuleType:
@@ -107,10 +107,10 @@ def test_show_scenario_on_a_folder_that_is_not_a_dataset(tmp_path, capsys):
     assert "not a prepared dataset" in _one_error_line(capsys)
 
 
-_HAS_SYNTHETIC = importlib.util.find_spec("rectify.envs.sources.synthetic.prepare") is not None
+_HAS_SYNTHETIC = importlib.util.find_spec("rectify.scenarios.sources.synthetic.prepare") is not None
 
 
-@pytest.mark.skipif(not _HAS_SYNTHETIC, reason="rectify.envs.sources.synthetic.prepare not built yet")
+@pytest.mark.skipif(not _HAS_SYNTHETIC, reason="rectify.scenarios.sources.synthetic.prepare not built yet")
 def test_prepare_synthetic_tiny(tmp_path, capsys):
     out = tmp_path / "syn"
     rc = main(["prepare", "synthetic", "--num", "10", "--seed", "3", "--workers", "1",

@@ -78,7 +78,7 @@ def test_same_seed_same_run_in_separate_processes(tmp_path, tiny_dataset_path):
 
 def test_initial_weights_ignore_the_callers_global_rng(tiny_dataset_path):
     """In-process: the Trainer's weights depend on its seed, not on what the caller drew before."""
-    from rectify.collectors.trainer import TrainConfig, Trainer
+    from rectify.training.trainer import TrainConfig, Trainer
 
     cfg = TrainConfig(mode="ol", data=str(tiny_dataset_path), steps=1, progress=False, tensorboard=False,
                       val_scenarios=0, seed=1)

@@ -13,10 +13,10 @@ from factories import make_scenario
 from hypothesis import given, settings
 from rectify.envs import core
 from rectify.envs.observation import observation_bounds
-from rectify.envs.raster import pack_bits, raster_window, rasterize
-from rectify.envs.scenario import AgentKind, Scenario, ScenarioMeta
 from rectify.errors import ActionError, EpisodeFinishedError, HorizonError
+from rectify.geometry.raster import pack_bits, raster_window, rasterize
 from rectify.policies.baselines import LogReplay
+from rectify.scenarios.schema import AgentKind, Scenario, ScenarioMeta
 
 H_STEPS = (6.0, 3.0, 2.0, 1.5, 1.0, 0.5)
 
@@ -127,7 +127,7 @@ def test_log_replay_reproduces_synthetic_logs():
     """Synthetic logs: positions within 1e-3 m and headings within 1e-2 rad at every executed step
     and every H_step, no collision / off-road (the generator logs headings by the simulator's rule;
     measured over 500 scenarios: max heading error 6e-6 rad, max displacement 1.1e-5 m)."""
-    from rectify.envs.sources.synthetic import SyntheticConfig, generate_scenario
+    from rectify.scenarios.sources.synthetic import SyntheticConfig, generate_scenario
 
     batch = Scenario.stack([generate_scenario(SyntheticConfig(), i) for i in range(48)])
     for h in H_STEPS:
@@ -147,7 +147,7 @@ def test_perfect_closed_loop_samples_are_open_loop_samples_of_a_later_now(h_step
     """The premise of closed-loop training: had the predictor been perfect, sample ``s`` would be
     exactly the open-loop sample of the same log with "now" moved ``s · H_step`` later —
     observation (target, agents, lanes up to the order of tied lanes) and labels."""
-    from rectify.envs.sources.synthetic import SyntheticConfig, generate_scenario
+    from rectify.scenarios.sources.synthetic import SyntheticConfig, generate_scenario
 
     batch = Scenario.stack([generate_scenario(SyntheticConfig(), i) for i in range(24)])
     cfg = core.SimConfig(h_step=h_step, mode_selection="ground_truth")

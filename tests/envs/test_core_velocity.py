@@ -6,8 +6,8 @@ import pytest
 import torch
 from factories import make_scenario
 from rectify.envs import core
-from rectify.envs.scenario import Scenario
 from rectify.policies.baselines import LogReplay
+from rectify.scenarios.schema import Scenario
 
 
 def _batch():

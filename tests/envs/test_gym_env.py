@@ -277,7 +277,7 @@ def test_record_video_writes_an_episode(scenarios, tmp_path):
 
 
 def test_data_can_be_a_prepared_folder(tmp_path):
-    from rectify.envs.sources.storage import PreparedSplits, write_dataset
+    from rectify.scenarios.storage import PreparedSplits, write_dataset
 
     scen = _scenarios(2)
     path = write_dataset(tmp_path / "ds", PreparedSplits("factory", {"train": scen[:1], "test": scen}, "test"),

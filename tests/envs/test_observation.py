@@ -6,7 +6,6 @@ import math
 
 import torch
 from factories import make_scenario
-from rectify.envs.frames import rotate
 from rectify.envs.observation import (
     ObservationConfig,
     build_observation,
@@ -14,7 +13,8 @@ from rectify.envs.observation import (
     point_segment_distance,
     resample_polylines,
 )
-from rectify.envs.scenario import AgentKind, Scenario
+from rectify.geometry.frames import rotate
+from rectify.scenarios.schema import AgentKind, Scenario
 
 
 def _observe(scenario: Scenario, config: ObservationConfig | None = None, time_index=None):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import shapely
 import torch
-from rectify.envs.raster import drivable_lookup, pack_bits, raster_window, rasterize
+from rectify.geometry.raster import drivable_lookup, pack_bits, raster_window, rasterize
 
 
 def _random_area(rng: np.random.Generator) -> shapely.Polygon:

@@ -11,7 +11,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from rectify.envs import render
 from rectify.envs.render import KIND_COLORS, TARGET_COLOR, draw_scenario, render_frame, view_window
-from rectify.envs.scenario import AgentKind
+from rectify.scenarios.schema import AgentKind
 
 SIZE = 200
 WINDOW = (10.0, 0.0, 25.0)  # x in [-15, 35], y in [-25, 25]
@@ -94,7 +94,7 @@ def test_view_window_covers_the_target_track_and_batched_input_works():
     fig = Figure()
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
-    from rectify.envs.scenario import Scenario
+    from rectify.scenarios.schema import Scenario
 
     draw_scenario(ax, Scenario.stack([make_scenario(num_agents=2), s]), batch_index=1)
     assert ax.get_xlim() == pytest.approx((cx - half, cx + half))

@@ -3,9 +3,9 @@
 import pytest
 import torch
 from factories import make_scenario
-from rectify.envs.scenario import Scenario
 from rectify.eval.drift import closed_loop_drift, drift_table
 from rectify.policies.baselines import LogReplay
+from rectify.scenarios.schema import Scenario
 
 DT, SPEED = 0.5, 7.0
 

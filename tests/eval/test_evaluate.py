@@ -7,8 +7,6 @@ import pytest
 import torch
 from factories import make_scenario
 from rectify.envs import core
-from rectify.envs.horizons import EVAL_H_STEPS, h_step_key
-from rectify.envs.scenario import AgentKind, Scenario
 from rectify.errors import CheckpointError
 from rectify.eval.evaluate import (
     EvalConfig,
@@ -18,6 +16,8 @@ from rectify.eval.evaluate import (
     make_baseline,
     rollout_traces,
 )
+from rectify.horizons import EVAL_H_STEPS, h_step_key
+from rectify.scenarios.schema import AgentKind, Scenario
 
 H_KEYS = [h_step_key(h) for h in EVAL_H_STEPS]
 
@@ -82,7 +82,7 @@ def test_log_replay_scores_zero_everywhere_on_factory_logs():
 
 
 def test_log_replay_scores_zero_collisions_and_errors_on_synthetic_logs():
-    synthetic = pytest.importorskip("rectify.envs.sources.synthetic")
+    synthetic = pytest.importorskip("rectify.scenarios.sources.synthetic")
     if not hasattr(synthetic, "generate_scenario"):
         pytest.skip("synthetic generator not available yet")
     cfg = synthetic.SyntheticConfig()
@@ -254,7 +254,7 @@ def test_eval_config_rejects_bad_values_naming_the_field():
 
 def test_checkpoint_of_an_untrained_tiny_model_loads_and_predicts_the_same(tmp_path):
     lm = pytest.importorskip("rectify.policies.lmformer")
-    from rectify.collectors.checkpoint import save_checkpoint
+    from rectify.policies.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
     model = lm.LMFormerD(lm.TINY).eval()

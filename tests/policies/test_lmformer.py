@@ -250,7 +250,7 @@ def test_overfits_a_small_batch():
 def test_runs_on_the_sim_core_observation_and_trains_on_its_labels():
     core = pytest.importorskip("rectify.envs.core")
     factories = pytest.importorskip("factories")
-    from rectify.envs.scenario import Scenario
+    from rectify.scenarios.schema import Scenario
 
     scenario = Scenario.stack([factories.make_scenario(num_agents=n) for n in (1, 3, 6)])
     sim = core.SimConfig(h_step=2.0)

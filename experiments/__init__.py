@@ -1,0 +1,2 @@
+"""The paper's experiment: :mod:`.reproduce` trains OL / CL / CL+Diff models per seed, evaluates
+them across eval H_steps and writes the tables, figures and claims (``rectify reproduce``)."""

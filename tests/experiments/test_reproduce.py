@@ -1,0 +1,122 @@
+"""``rectify reproduce`` end to end at toy sizes: every table, the claims, resumption."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from rectify.experiments.reproduce import (
+    PRESETS,
+    ReproduceConfig,
+    Reproduction,
+    assess_claims,
+    build_tables,
+)
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("repro")
+    cfg = ReproduceConfig(synthetic_sizes=(16, 8, 8), seeds=(0, 1), pretrain_steps=2, finetune_steps=1,
+                          batch_size=2, table1=False, panels=1, eval_h_steps=(6.0, 2.0, 0.5))
+    logs: list[str] = []
+    summary = Reproduction(cfg, out, log=logs.append).run()
+    return cfg, out, summary, logs
+
+
+def test_writes_tables_claims_metrics_and_plots(toy_run):
+    cfg, out, summary, logs = toy_run
+    for name in ("tables.md", "claims.md", "metrics.json", "results.json", "collisions.png", "qualitative_0.png"):
+        assert (out / name).is_file(), name
+    tables = (out / "tables.md").read_text()
+    assert "CL+Diff vs CL" in tables and "OL vs CL" in tables and "Multi-modal" in tables
+    assert tables.count("| 2 s | CL+Diff |") == 1 and "Col. reduction" in tables
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) == {"OL/s0", "OL/s1", "CL@2/s0", "CL@2/s1", "CL+Diff@2/s0", "CL+Diff@2/s1", "constant-velocity"}
+    assert set(metrics["OL/s0"]) == {"6.0", "2.0", "0.5"} and metrics["OL/s0"]["6.0"]["num_scenarios"] == 8
+    agg = json.loads((out / "results.json").read_text())["aggregated"]
+    assert set(agg["OL"]) == {"mean", "std"}
+    claims = (out / "claims.md").read_text()
+    assert claims.count("supported") >= 5  # each claim is marked supported / not supported
+
+
+def test_a_second_run_reuses_every_stage(toy_run):
+    cfg, out, _, _ = toy_run
+    logs: list[str] = []
+    Reproduction(cfg, out, log=logs.append).run()
+    assert not any("training" in line or "evaluating" in line or "generating" in line for line in logs), logs
+
+
+def test_claims_follow_the_numbers():
+    cfg = ReproduceConfig(seeds=(0,), eval_h_steps=(6.0, 2.0, 0.5), train_h_steps=(2.0,))
+
+    def res(col, ade):
+        return {"mean": {k: {"collision_pct": c, "minADE_5": a, "minFDE_5": 2 * a, "MR_5": a / 10,
+                             "offroad_rate": 0.01} for k, c, a in zip(("6.0", "2.0", "0.5"), col, ade)},
+                "std": {k: {} for k in ("6.0", "2.0", "0.5")}}
+
+    agg = {"OL": res((3.0, 3.0, 4.0), (1.2, 1.2, 1.5)), "CL@2": res((3.0, 2.5, 2.6), (1.2, 1.1, 1.2)),
+           "CL+Diff@2": res((3.0, 2.4, 3.9), (1.2, 1.1, 1.4))}
+    text = assess_claims(cfg, agg, {})
+    assert "1. *CL collides less than OL at eval H_step ≤ train H_step (2 s)*: supported" in text
+    assert "2. *CL's advantage grows with the replanning frequency*: supported" in text
+    assert "degrades below its training H_step while CL stays stable*: supported" in text
+    agg["CL@2"] = res((3.0, 3.5, 4.5), (1.3, 1.3, 1.6))
+    text = assess_claims(cfg, agg, {})
+    assert "1. *CL collides less than OL at eval H_step ≤ train H_step (2 s)*: not supported" in text
+    table = build_tables(cfg, agg, {}, None)
+    assert "| Col. reduction | 0.00% | -16.67% | -12.50% |" in table  # 100·(3−3.5)/3, 100·(4−4.5)/4
+
+
+def test_presets_are_valid_and_the_quick_one_is_cpu_sized():
+    assert PRESETS["quick"].device == "cpu" and PRESETS["quick"].model == "tiny"
+    assert PRESETS["paper"].train_h_steps == (3.0, 2.0, 1.5) and len(PRESETS["paper"].seeds) == 3
+    with pytest.raises(ValueError, match="seeds"):
+        ReproduceConfig(seeds=())
+    with pytest.raises(ValueError, match="lambdas"):
+        ReproduceConfig(lambdas="exponential")
+
+
+def test_the_lambda_schedule_reaches_the_closed_loop_trainings(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(Reproduction, "_train",
+                        lambda self, data, name, run_dir, **kw: calls.append((name, kw)) or run_dir / "last.pt")
+    Reproduction(ReproduceConfig(seeds=(0,), lambdas="linear-decay", table1=False), tmp_path).train_all("data")
+    by_mode = {kw["mode"]: kw for _, kw in calls if "init" in kw}
+    assert by_mode["cl"]["lambdas"] == "linear-decay" and by_mode["cl-diff"]["lambdas"] == "linear-decay"
+    assert "lambdas" not in by_mode["ol"]  # one sample per rollout: λ has no effect
+
+
+def test_a_changed_setup_is_refused_not_resumed(toy_run, tmp_path):
+    import dataclasses
+    import shutil
+
+    from rectify.errors import RunMismatchError
+
+    cfg, out, _, _ = toy_run
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    before = {p.relative_to(copy): p.read_bytes() for p in copy.rglob("*") if p.is_file()}
+    with pytest.raises(RunMismatchError, match=r"changed: config\.finetune_steps"):
+        Reproduction(dataclasses.replace(cfg, finetune_steps=3), copy, log=lambda m: None).run()
+    # the generator's code is part of the fingerprint: simulate a run made by other code
+    run = json.loads((copy / "run.json").read_text())
+    run["synthetic_code"] = "0" * 64
+    (copy / "run.json").write_text(json.dumps(run))
+    with pytest.raises(RunMismatchError, match="synthetic_code"):
+        Reproduction(cfg, copy, log=lambda m: None).run()
+    # device, threads and panels do not change what is cached
+    (copy / "run.json").write_bytes(before[Path("run.json")])
+    assert Reproduction(dataclasses.replace(cfg, threads=1, panels=2), copy, log=lambda m: None).fingerprint() \
+        == json.loads((copy / "run.json").read_text())
+    after = {p.relative_to(copy): p.read_bytes() for p in copy.rglob("*") if p.is_file()}
+    assert after == before  # nothing written or removed
+
+
+def test_stages_without_a_fingerprint_are_refused(tmp_path):
+    from rectify.errors import RunMismatchError
+
+    (tmp_path / "runs").mkdir()
+    with pytest.raises(RunMismatchError, match=r"holds stages \(runs\) but no run\.json"):
+        Reproduction(ReproduceConfig(), tmp_path, log=lambda m: None).run()

@@ -1,0 +1,352 @@
+"""ScenarioNet adapter and the shared window helpers (rectify.scenarios.windows)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+import shapely.geometry as sg
+import torch
+from rectify.errors import DatasetError, UnsafePickleError
+from rectify.geometry.raster import drivable_lookup, rasterize
+from rectify.scenarios.schema import AgentKind, Scenario
+from rectify.scenarios.sources import scenarionet as sn
+from rectify.scenarios.windows import (
+    LaneGraph,
+    WindowConfig,
+    area_from_edges,
+    collision_free_share,
+    drivable_share,
+    infer_successors,
+    resample_tracks,
+    scanline_rasterize,
+    split_lanes,
+    window_starts,
+)
+
+SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "scenarionet_nuscenes"
+
+
+# ----------------------------------------------------------------------------------- fixtures
+def _track(xy, yaw, valid, kind="VEHICLE", length=4.5, width=1.9):
+    t = len(xy)
+    xy = np.asarray(xy, dtype=np.float64)
+    vel = np.gradient(xy, 0.1, axis=0)
+    return {"type": kind, "metadata": {},
+            "state": {"position": np.concatenate([xy, np.zeros((t, 1))], 1), "heading": np.asarray(yaw, float),
+                      "velocity": vel, "valid": np.asarray(valid, float),
+                      "length": np.full((t, 1), length), "width": np.full((t, 1), width),
+                      "height": np.full((t, 1), 1.5)}}
+
+
+def _scene(num=101, tracks_to_predict=None):
+    """10 s at 10 Hz: ego and car 'a' drive along +x at 10 m/s; car 'b' parked; a cone.
+    One straight 200 m lane along y=0 with a 4 m wide polygon."""
+    t = np.arange(num) * 0.1
+    ego = _track(np.stack([1000 + 10 * t, np.full(num, 500 - 3.5)], 1), np.zeros(num), np.ones(num), length=1.73, width=4.08)
+    a = _track(np.stack([1000 + 10 * t + 20, np.full(num, 500.0)], 1), np.zeros(num), np.ones(num))
+    b = _track(np.stack([np.full(num, 1050.0), np.full(num, 510.0)], 1), np.zeros(num), np.ones(num))
+    cone = _track(np.full((num, 2), [1060.0, 503.0]), np.zeros(num), np.r_[np.zeros(10), np.ones(num - 10)],
+                  kind="TRAFFIC_CONE", length=0.3, width=0.3)
+    meta = {"dataset": "nuscenes", "scenario_id": "scene-x", "map": "boston-seaport", "ts": t, "sdc_id": "ego"}
+    if tracks_to_predict is not None:
+        meta["tracks_to_predict"] = tracks_to_predict
+    lane = {"type": "LANE_SURFACE_STREET", "polyline": [(x, 500.0, 0.0) for x in np.arange(950, 1151, 1.0)],
+            "polygon": [[950, 498], [1150, 498], [1150, 502], [950, 502]]}
+    lane2 = {"type": "LANE_SURFACE_STREET", "polyline": np.stack([np.arange(950, 1151, 1.0), np.full(201, 496.5)], 1),
+             "polygon": [[950, 494.5], [1150, 494.5], [1150, 498], [950, 498]]}
+    return {"id": "scene-x", "version": "test", "length": num, "metadata": meta,
+            "tracks": {"ego": ego, "a": a, "b": b, "cone": cone}, "dynamic_map_states": {},
+            "map_features": {"lane1": lane, "lane2": lane2, "line": {"type": "ROAD_LINE_SOLID_SINGLE_WHITE",
+                                                                    "polyline": np.zeros((2, 2))}}}
+
+
+def _write(tmp_path: Path, data, name="sd_test.pkl", protocol=4) -> Path:
+    p = tmp_path / name
+    p.write_bytes(pickle.dumps(data, protocol=protocol))
+    return p
+
+
+# ----------------------------------------------------------------------------------- unpickler
+class _Evil:
+    def __init__(self, target):
+        self.target = target
+
+    def __reduce__(self):
+        return (open, (self.target, "w"))
+
+
+def test_malicious_pickle_is_refused_without_running_code(tmp_path):
+    victim = tmp_path / "pwned.txt"
+    path = _write(tmp_path, {"tracks": _Evil(str(victim))})
+    with pytest.raises(UnsafePickleError) as e:
+        sn.load_pickle(path)
+    assert str(path) in str(e.value) and "io.open" in str(e.value)
+    assert not victim.exists()
+
+
+def test_os_system_global_is_refused(tmp_path):
+    victim = tmp_path / "pwned2.txt"
+    payload = b"cos\nsystem\n(S'touch " + str(victim).encode() + b"'\ntR."
+    path = tmp_path / "evil.pkl"
+    path.write_bytes(payload)
+    with pytest.raises(UnsafePickleError, match=r"os\.system"):
+        sn.load_pickle(path)
+    assert not victim.exists()
+
+
+@pytest.mark.parametrize("module", [b"numpy.core.multiarray", b"numpy._core.multiarray"])
+def test_numpy_arrays_load_under_both_module_names(tmp_path, module):
+    data = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": [np.float64(2.5), {"c": (1, "x")}],
+            "s": {1, 2}}
+    # protocol 3 names globals as text lines (``c<module>\n<name>\n``) and has no length-prefixed
+    # frames, so the module can be renamed in place. numpy 1 writes numpy.core, numpy 2
+    # numpy._core: rewrite whichever this numpy wrote.
+    raw = pickle.dumps(data, protocol=3)
+    for old in (b"numpy.core.multiarray\n", b"numpy._core.multiarray\n"):
+        raw = raw.replace(b"c" + old, b"c" + module + b"\n")
+    assert module in raw
+    path = tmp_path / "ok.pkl"
+    path.write_bytes(raw)
+    out = sn.load_pickle(path)
+    np.testing.assert_array_equal(out["a"], data["a"])
+    assert out["a"].dtype == np.float32 and out["b"][0] == 2.5 and out["b"][1] == {"c": (1, "x")}
+    assert out["s"] == {1, 2}
+
+
+def test_corrupt_and_missing_files_raise_dataset_error(tmp_path):
+    bad = tmp_path / "bad.pkl"
+    bad.write_bytes(b"\x80\x04not a pickle")
+    with pytest.raises(DatasetError, match="bad.pkl"):
+        sn.load_pickle(bad)
+    with pytest.raises(DatasetError, match="not found"):
+        sn.load_pickle(tmp_path / "nope.pkl")
+    lst = _write(tmp_path, [1, 2], "list.pkl")
+    with pytest.raises(DatasetError, match="top level must be a dict"):
+        sn.load_pickle(lst)
+
+
+# ----------------------------------------------------------------------------------- conversion
+def test_synthetic_scene_windows_targets_and_ego_size(tmp_path):
+    path = _write(tmp_path, _scene())
+    scen = list(sn.scenarios_from_file(path))
+    # 10 s at dt 0.5 -> 21 steps; windows of 17 steps every 2 steps: starts 0, 2, 4 -> 3 windows;
+    # targets: 'a' only (ego excluded, 'b' parked, cone static)
+    assert len(scen) == 3
+    s = scen[1]
+    assert s.meta[0].scenario_id == "scene-x/a/1"
+    assert s.num_steps == 17 and int(s.current) == 4 and s.dt == 0.5
+    # target 'a' at current: t = 1 + 2 = 3 s -> x = 1000 + 30 + 20 = 1050, y = 500; local origin there
+    assert s.meta[0].global_offset == (1050.0, 500.0)
+    torch.testing.assert_close(s.xy[0, 4], torch.zeros(2))
+    torch.testing.assert_close(s.xy[0, 16], torch.tensor([60.0, 0.0]))  # 6 s later at 10 m/s
+    torch.testing.assert_close(s.vel[0, 8], torch.tensor([10.0, 0.0]), atol=1e-4, rtol=0)
+    assert s.num_agents == 4  # all four present in the window
+    kinds = s.kind.tolist()
+    assert kinds[0] == AgentKind.VEHICLE and sorted(kinds) == [0, 0, 0, 3]
+    # the ego's placeholder 1.73 x 4.08 is replaced by the Renault ZOE's 4.084 x 1.730
+    ego = [i for i in range(4) if abs(float(s.xy[i, 4, 1]) + 3.5) < 1e-4][0]
+    torch.testing.assert_close(s.size[ego], torch.tensor(sn.NUSCENES_EGO_SIZE))
+    # ...and moved from the rear axle (ego_pose) to the box centre: x = 1000 + 10 * 3 + 1.385
+    assert float(s.xy[ego, 4, 0]) == pytest.approx(1030.0 + 1.385 - 1050.0, abs=1e-4)
+    torch.testing.assert_close(s.size[0], torch.tensor([4.5, 1.9]))
+    # lanes: two 200 m lanes (x 950..1150) cut into 7 pieces of 28.6 m; the map window is the target's
+    # track x 1030..1090 +- 50 m, which drops the first piece (x <= 978.6) of each: 12 pieces, 10 links
+    assert s.num_lanes == 12
+    assert int(s.lane_successors.sum()) == 10
+    assert float(s.lanes[s.lanes_mask][:, 0].min()) == pytest.approx(978.571 - 1050, abs=1e-3)
+    # drivable area = union of lane polygons: y in [494.5, 502] -> local [-5.5, 2]
+    share, n = drivable_share([s], target_only=True)
+    assert share == 1.0 and n == 17
+    assert collision_free_share(scen) == 1.0
+
+
+def test_drivable_area_from_boundary_rings_even_odd(tmp_path):
+    data = _scene()
+    # ScenarioNet's nuScenes converter: drivable-area outline as closed "boundary_<i>" lines
+    outer = np.array([[900, 490], [1200, 490], [1200, 520], [900, 520], [900, 490]], float)
+    hole = np.array([[1040, 505], [1060, 505], [1060, 515], [1040, 515], [1040, 505]], float)
+    data["map_features"]["boundary_0"] = {"type": "ROAD_LINE_SOLID_SINGLE_WHITE", "polyline": outer}
+    data["map_features"]["boundary_1"] = {"type": "ROAD_LINE_SOLID_SINGLE_WHITE", "polyline": hole}
+    s = list(sn.scenarios_from_file(_write(tmp_path, data)))[1]  # origin (1050, 500)
+    bb = Scenario.stack([s])
+    q = torch.tensor([[[0.0, 10.0], [0.0, 3.0], [0.0, 19.5], [0.0, 20.5], [-60.0, -9.0]]])
+    on = drivable_lookup(bb.drivable_bits, bb.raster_origin, bb.raster_resolution, bb.raster_shape, q)
+    # local (0, 10) = global (1050, 510), the parked car 'b', lies in the hole; (0, 3) is drivable
+    # although no lane covers it (lanes end at y 502); y 520.5 is outside the outer ring
+    assert on.tolist() == [[False, True, True, False, True]]
+    assert sorted(s.drivable_polygons_hole.tolist()) == [False, True]
+
+
+def test_tracks_to_predict_and_stride_options(tmp_path):
+    path = _write(tmp_path, _scene(tracks_to_predict={"b": {"track_id": "b"}, "ego": {"track_id": "ego"}}))
+    cfg = WindowConfig(stride_s=0.5)
+    scen = list(sn.scenarios_from_file(path, cfg, ego_as_target=True))
+    # parked 'b' is predicted because the file asks for it; stride 0.5 s -> 5 windows x 2 targets
+    assert len(scen) == 10
+    assert {s.meta[0].scenario_id.split("/")[1] for s in scen} == {"b", "ego"}
+    short = list(sn.scenarios_from_file(path, WindowConfig(history_s=1.0, future_s=3.0, dt=1.0, stride_s=2.0)))
+    assert short[0].num_steps == 5 and int(short[0].current) == 1
+
+
+def test_ego_placeholder_left_for_other_datasets_but_swapped(tmp_path):
+    data = _scene()
+    data["metadata"]["dataset"] = "waymo"
+    tracks, _ = sn.parse_tracks(data, tmp_path / "x.pkl")
+    np.testing.assert_allclose(tracks.size[tracks.ids.index("ego")], [4.08, 1.73])
+
+
+@pytest.mark.parametrize("mutate, field", [
+    (lambda d: d.pop("tracks"), "tracks"),
+    (lambda d: d["tracks"]["a"]["state"].pop("heading"), "tracks['a'].state.heading"),
+    (lambda d: d["tracks"]["a"]["state"].__setitem__("position", np.zeros((5, 3))), "tracks['a'].state.position"),
+    (lambda d: d["tracks"]["a"]["state"].__setitem__("velocity", "fast"), "tracks['a'].state.velocity"),
+    (lambda d: d.__setitem__("tracks", {}), "tracks is empty"),
+    (lambda d: d["map_features"]["lane1"].pop("polyline"), "map_features['lane1'].polyline"),
+    (lambda d: d.__setitem__("metadata", []), "metadata"),
+])
+def test_malformed_files_name_the_file_and_field(tmp_path, mutate, field):
+    data = _scene()
+    mutate(data)
+    path = _write(tmp_path, data)
+    with pytest.raises(DatasetError) as e:
+        list(sn.scenarios_from_file(path))
+    assert str(path) in str(e.value) and field in str(e.value)
+
+
+def test_prepare_splits_cli_seam(tmp_path):
+    (tmp_path / "sub").mkdir()
+    _write(tmp_path / "sub", _scene(), "sd_a.pkl")
+    _write(tmp_path, _scene(), "sd_b.pkl")
+    parser = argparse.ArgumentParser()
+    sn.add_prepare_arguments(parser)
+    args = parser.parse_args(["--dir", str(tmp_path), "--stride-s", "2"])
+    prepared = sn.prepare_splits(args)
+    assert prepared.source == "scenarionet" and prepared.eval_split == "all"
+    assert list(prepared.splits) == ["all"]
+    scen = list(prepared.splits["all"])
+    assert len(scen) == 4 and len(list(prepared.splits["all"])) == 4  # 2 files x 2 windows, re-iterable
+    assert prepared.config["stride_s"] == 2.0 and prepared.config["files"] == 2
+    (tmp_path / "sub" / "nothing-here").mkdir()
+    with pytest.raises(DatasetError, match="no ScenarioNet"):
+        sn.prepare_splits(parser.parse_args(["--dir", str(tmp_path / "sub" / "nothing-here")]))
+
+
+# ----------------------------------------------------------------------------------- windows helpers
+def test_resample_tracks_interpolates_and_masks_gaps():
+    ts = np.arange(0, 1.01, 0.1)
+    xy = np.stack([ts * 10, np.zeros_like(ts)], -1)[None]
+    yaw = np.linspace(3.0, 3.0 + 0.5, len(ts))[None]  # crosses +pi: interpolate through the short arc
+    valid = np.ones((1, len(ts)), bool)
+    valid[0, 6] = False
+    out_xy, out_yaw, out_vel, ok = resample_tracks(ts, xy, yaw, valid, np.array([0.0, 0.23, 0.57, 0.6, 1.0, 1.2]))
+    assert ok.tolist() == [[True, True, False, False, True, False]]
+    np.testing.assert_allclose(out_xy[0, :2, 0], [0.0, 2.3])
+    np.testing.assert_allclose(out_yaw[0, 1], math.remainder(3.0 + 0.5 * 0.23, 2 * math.pi), atol=1e-9)
+
+
+def test_window_starts_and_config_validation():
+    cfg = WindowConfig()
+    assert cfg.num_steps == 17 and cfg.history_steps == 4 and cfg.stride_steps == 2
+    assert window_starts(39, cfg) == list(range(0, 23, 2))
+    assert window_starts(16, cfg) == []
+    with pytest.raises(ValueError, match="stride_s"):
+        WindowConfig(stride_s=0.3)
+    with pytest.raises(ValueError, match="dt"):
+        WindowConfig(dt=-1)
+
+
+def test_split_lanes_preserves_connectivity():
+    a = np.stack([np.linspace(0, 70, 8), np.zeros(8)], 1)       # 70 m -> 3 pieces
+    b = np.stack([np.linspace(70, 90, 3), np.zeros(3)], 1)      # 20 m -> 1 piece, successor of a
+    c = np.stack([np.linspace(0, 70, 8), np.full(8, 3.5)], 1)   # left neighbour of a, 3 pieces
+    g = split_lanes(LaneGraph([a, b, c], successors=[(0, 1)], neighbors=[(0, 2)]), 30.0, 1.0)
+    assert len(g) == 7
+    lengths = [np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in g.centerlines]
+    np.testing.assert_allclose(lengths, [70 / 3] * 3 + [20] + [70 / 3] * 3)
+    assert max(np.linalg.norm(np.diff(p, axis=0), axis=1).max() for p in g.centerlines) <= 1.0 + 1e-9
+    assert set(g.successors) == {(0, 1), (1, 2), (2, 3), (4, 5), (5, 6)}
+    assert set(g.neighbors) == {(0, 4), (4, 0), (1, 5), (5, 1), (2, 6), (6, 2)}
+    np.testing.assert_allclose(g.centerlines[2][-1], g.centerlines[3][0])
+
+
+def test_infer_successors_and_area_from_edges():
+    a = np.array([[0.0, 0.0], [10.0, 0.0]])
+    b = np.array([[10.3, 0.0], [20.0, 0.0]])
+    back = np.array([[10.0, 0.5], [0.0, 0.5]])   # starts near a's end but points back
+    assert infer_successors([a, b, back]) == [(0, 1)]
+    edges = [np.array([[-100.0, -2.0], [100.0, -2.0]]), np.array([[-100.0, 5.0], [100.0, 5.0]])]
+    area = area_from_edges(edges, np.array([[0.0, 0.0], [5.0, 1.0]]), (-20.0, -20.0, 20.0, 20.0))
+    assert area.area == pytest.approx(40 * 7)
+    assert area.contains(sg.Point(0, 4.9)) and not area.contains(sg.Point(0, 5.5))
+
+
+def test_scanline_raster_matches_shapely_oracle():
+    rng = np.random.default_rng(0)
+    outer = sg.Polygon(rng.normal(size=(40, 2)) * 0.2 + np.c_[np.cos(np.linspace(0, 6.2, 40)), np.sin(np.linspace(0, 6.2, 40))] * 20)
+    area = shapely.make_valid(outer.difference(sg.Point(3, 1).buffer(5)).union(sg.box(15, -30, 40, -25)))
+    rings = []
+    for poly in getattr(area, "geoms", [area]):
+        rings.append(np.asarray(poly.exterior.coords)[:-1])
+        rings += [np.asarray(i.coords)[:-1] for i in poly.interiors]
+    origin, shape = (-30.1, -35.05), (300, 290)
+    fast = scanline_rasterize(rings, origin, 0.25, shape)
+    exact = rasterize(area, origin, 0.25, shape)
+    assert exact.sum() > 10000
+    assert (fast != exact).sum() == 0
+
+
+# ----------------------------------------------------------------------------------- real data
+@pytest.fixture(scope="module")
+def real_scenarios():
+    if not SHARED.is_dir():
+        pytest.skip(f"shared data not found at {SHARED} (a user's clone has no ../shared/data)")
+    torch.set_num_threads(1)
+    return list(sn.load_scenarios(SHARED))
+
+
+@pytest.mark.shared_data
+def test_real_nuscenes_mini_scenes(real_scenarios):
+    scen = real_scenarios
+    # measured: 20 + 23 + 74 + 14 + 42 windows (scene-0061, 0103, 0553, 0655, 1094)
+    assert len(scen) == 173
+    by_scene = {}
+    for s in scen:
+        by_scene.setdefault(s.meta[0].scenario_id.split("/")[0], []).append(s)
+    assert {k: len(v) for k, v in by_scene.items()} == {
+        "scene-0061": 20, "scene-0103": 23, "scene-0553": 74, "scene-0655": 14, "scene-1094": 42}
+    assert by_scene["scene-0061"][0].num_agents == 174
+    assert {s.meta[0].map_name for s in scen} == {"singapore-onenorth", "boston-seaport", "singapore-hollandvillage"}
+    for s in scen:
+        assert s.num_steps == 17 and int(s.current) == 4
+        assert bool(s.valid[0].all()) and int(s.kind[0]) == AgentKind.VEHICLE
+        assert s.num_lanes >= 10
+        assert float(s.xy[0, 4].abs().max()) < 0.01  # scenario-local origin at the target now
+        s.validate()
+    # logged headings agree with the direction of motion of the moving targets
+    for s in scen[::10]:
+        d = s.xy[0, 1:] - s.xy[0, :-1]
+        moving = d.norm(dim=-1) > 1.0
+        if not moving.any():
+            continue
+        head = torch.atan2(d[:, 1], d[:, 0])
+        err = torch.remainder(head - s.yaw[0, :-1] + math.pi, 2 * math.pi) - math.pi
+        assert float(err[moving].abs().max()) < 0.5
+
+
+@pytest.mark.shared_data
+def test_real_drivable_and_collision_shares(real_scenarios):
+    target_share, n_target = drivable_share(real_scenarios, target_only=True)
+    all_share, n_all = drivable_share(real_scenarios)
+    # measured 0.985 (targets, 2941 positions) and 0.777 (all vehicles incl. parked, 56510 within
+    # the map windows); the drivable area is nuScenes' drivable_area outline ("boundary_*" rings)
+    assert n_target == 173 * 17
+    assert target_share >= 0.98
+    assert all_share >= 0.76
+    # logged target futures never overlap a vehicle/pedestrian/cyclist box: measured 1.0
+    assert collision_free_share(real_scenarios) >= 0.99

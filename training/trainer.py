@@ -1,0 +1,480 @@
+"""The trainer: open-loop (``ol``), closed-loop detached (``cl``, the paper's method) and
+closed-loop differentiable (``cl-diff``, the CL+Diff baseline), in one loop.
+
+Reading order (a cleanrl-style loop, top to bottom in :meth:`Trainer.fit`):
+
+1. every step draws ``batch_size`` training scenarios from a generator seeded by ``(seed, step)``
+   — so an interrupted run resumed from a checkpoint sees exactly the batches it would have seen;
+2. it builds the step's samples:
+
+   - ``ol``: the open-loop sample ``s = 0`` of each scenario;
+   - ``cl`` with ``cl_engine="collector"`` (default): torchrl's ``Collector`` rolls the *current*
+     weights out on those scenarios in the detached simulator and writes the ``B · S`` frames into
+     the replay buffer; the loss re-runs the predictor (with grad) on the buffer's frames. With
+     ``cl_engine="unroll"`` the same detached rollout runs in-graph instead (the same gradient —
+     ``tests/collectors/test_equivalence.py`` — without the second forward pass);
+   - ``cl-diff``: the in-graph rollout with ``detach=False``: the loss of later samples also flows
+     back through the executed states into earlier predictions;
+
+3. :class:`~rectify.losses.ClosedLoopNLL` (λ_s-weighted, mean over rollouts), AdamW, gradient
+   clipping, a warm-up + cosine schedule;
+4. logs (CSV, TensorBoard when installed, a progress bar); every ``val_every`` steps ("epoch") a
+   validation loss and a quick closed-loop collision rate on the validation split; atomic
+   checkpoints every ``checkpoint_every`` steps (``last.pt``) and the best on validation
+   (``best.pt``).
+
+Distributed: under ``torchrun --nproc_per_node=N`` (``WORLD_SIZE > 1``) each rank takes a shard of
+the step's scenarios and DDP averages gradients (gloo on CPU, nccl on CUDA); rank 0 logs and saves.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import importlib
+import inspect
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from rectify.collectors.rollout import unroll
+from rectify.envs import core
+from rectify.errors import CheckpointError, RectifyError
+from rectify.horizons import Horizons
+from rectify.losses import ClosedLoopNLL
+from rectify.policies.checkpoint import load_checkpoint, save_checkpoint
+from rectify.seeding import derive_seed, rng_scope
+
+MODES = ("ol", "cl", "cl-diff")
+CSV_FIELDS = ("step", "loss", "loss_regression", "loss_classification", "lr", "grad_norm", "samples",
+              "samples_per_s", "val_loss", "val_collision_pct", "val_minADE_5")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs; defaults run on the synthetic data on a CPU.
+
+    Attributes:
+        mode: ``ol`` (open-loop samples only), ``cl`` (open-loop + detached closed-loop samples,
+            the paper's method) or ``cl-diff`` (differentiable closed-loop rollout baseline).
+        train_h_step: the training ``H_step`` in seconds (paper: 3, 2, 1.5).
+        h_pred: prediction horizon (s).
+        data: ``"synthetic"`` or a prepared dataset folder.
+        split / val_split: dataset splits for training and validation.
+        model: LMFormer preset (``tiny``, ``default``, ``lmformer``) when ``predictor`` is None.
+        predictor: ``"package.module:Class"`` of another trainable predictor (see
+            :func:`load_predictor_class`).
+        init: a checkpoint to start from (e.g. closed-loop fine-tuning of an OL model).
+        batch_size: rollouts (scenarios) per optimisation step.
+        steps: optimisation steps.
+        lr / weight_decay / warmup_steps / grad_clip: AdamW, linear warm-up then cosine decay to
+            ``min_lr_ratio · lr``, gradient-norm clipping.
+        lambdas: λ_s schedule of the loss (``uniform`` or ``linear-decay``).
+        classification: the loss's mode-classification term.
+        cl_engine: ``collector`` (torchrl Collector + replay buffer) or ``unroll`` (in-graph).
+        collector_workers: 0 = in-process; ≥ 2 = multi-process collection.
+        storage: replay-buffer storage (``memory`` or ``memmap``).
+        reuse: passes over each collected batch (1 = on-policy; > 1 reuses samples: off-policy).
+        seed: every random draw of the run derives from it.
+        device: ``cpu`` or ``cuda``.
+        out: run folder (checkpoints, ``metrics.csv``, TensorBoard events).
+        name: model name written into checkpoints (default: ``<mode>-h<train_h_step>-s<seed>``).
+        checkpoint_every / val_every / val_scenarios: checkpoint and validation cadence, and how
+            many validation scenarios the quick closed-loop check uses.
+        resume: continue from ``out/last.pt`` when it exists.
+        progress: show a progress bar.
+        tensorboard: also write TensorBoard events (when tensorboard is installed).
+    """
+
+    mode: Literal["ol", "cl", "cl-diff"] = "cl"
+    train_h_step: float = 2.0
+    h_pred: float = 6.0
+    data: str = "synthetic"
+    split: str = "train"
+    val_split: str = "val"
+    model: str = "tiny"
+    predictor: str | None = None
+    init: str | None = None
+    batch_size: int = 32
+    steps: int = 300
+    lr: float = 1e-3
+    min_lr_ratio: float = 0.05
+    weight_decay: float = 1e-4
+    warmup_steps: int = 20
+    grad_clip: float = 5.0
+    lambdas: str = "uniform"
+    classification: Literal["cross_entropy", "mixture"] = "cross_entropy"
+    cl_engine: Literal["collector", "unroll"] = "collector"
+    collector_workers: int = 0
+    storage: Literal["memory", "memmap"] = "memory"
+    reuse: int = 1
+    seed: int = 0
+    device: str = "cpu"
+    out: str = "runs/train"
+    name: str | None = None
+    checkpoint_every: int = 100
+    val_every: int = 100
+    val_scenarios: int = 64
+    resume: bool = False
+    progress: bool = True
+    tensorboard: bool = True
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"TrainConfig.mode must be one of {MODES}, got {self.mode!r}")
+        for name in ("batch_size", "steps", "checkpoint_every", "val_every", "reuse"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("lr", "train_h_step", "h_pred"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if self.cl_engine not in ("collector", "unroll"):
+            raise ValueError(f"TrainConfig.cl_engine must be 'collector' or 'unroll', got {self.cl_engine!r}")
+        if self.val_scenarios < 0 or self.warmup_steps < 0 or self.grad_clip <= 0:
+            raise ValueError("TrainConfig.val_scenarios/warmup_steps must be >= 0 and grad_clip > 0")
+
+    @property
+    def run_name(self) -> str:
+        return self.name or f"{self.mode}-h{self.train_h_step:g}-s{self.seed}"
+
+
+def load_predictor_class(spec: str) -> type:
+    """Import ``"package.module:Class"``; the class is built with the keyword arguments it accepts
+    among ``pred_steps``, ``dt``, ``num_modes``, and must return ``loc``/``scale``/``logits``
+    (plus the contract's ``trajectories``/``scores``) from a batched observation."""
+    if ":" not in spec:
+        raise RectifyError(f"--predictor must look like 'package.module:Class', got {spec!r}")
+    module_name, _, attr = spec.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise RectifyError(f"cannot import predictor module {module_name!r}: {e}") from e
+    try:
+        return getattr(module, attr)
+    except AttributeError:
+        raise RectifyError(f"module {module_name!r} has no attribute {attr!r}") from None
+
+
+def build_predictor(config: TrainConfig, *, pred_steps: int, dt: float, num_modes: int = 5,
+                    observation: dict | None = None) -> tuple[torch.nn.Module, dict]:
+    """The model to train and the plain-dict config that rebuilds it from a checkpoint.
+
+    ``observation`` (one batched observation of the data) sizes an LMFormer preset to the data's
+    history length and observation slots (``LMFormerConfig.matching``)."""
+    if config.predictor:
+        cls = load_predictor_class(config.predictor)
+        accepted = inspect.signature(cls).parameters
+        kwargs = {k: v for k, v in {"pred_steps": pred_steps, "dt": dt, "num_modes": num_modes}.items()
+                  if k in accepted}
+        model = cls(**kwargs)
+        if not isinstance(model, torch.nn.Module):
+            raise RectifyError(f"{config.predictor} must be a torch.nn.Module to be trained")
+        return model, {"predictor": config.predictor, **kwargs}
+    from rectify.policies.lmformer import LMFormerD, preset
+
+    model_config = preset(config.model)
+    if observation is not None:
+        model_config = model_config.matching(observation, pred_steps)
+    else:
+        model_config = dataclasses.replace(model_config, pred_steps=pred_steps)
+    return LMFormerD(model_config), model_config.to_dict()
+
+
+def _lr_lambda(warmup: int, total: int, min_ratio: float) -> Callable[[int], float]:
+    def f(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = min(1.0, (step - warmup) / max(1, total - warmup))
+        return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    return f
+
+
+class Trainer:
+    """Trains a predictor in one of the three modes; resumable and deterministic per seed.
+
+    Args:
+        config: :class:`TrainConfig`.
+        predictor: a trainable predictor module to train instead of building one from the config
+            (any ``nn.Module`` following the contract: batched observation → ``loc``, ``scale``,
+            ``logits``, ``trajectories``, ``scores``).
+        train_scenarios / val_scenarios: ScenarioSets to use instead of loading ``config.data``.
+    """
+
+    def __init__(self, config: TrainConfig, *, predictor: torch.nn.Module | None = None,
+                 train_scenarios: Any = None, val_scenarios: Any = None) -> None:
+        from rectify.scenarios import load_scenarios
+
+        self.config = config
+        self.device = torch.device(config.device)
+        self.train_set = train_scenarios if train_scenarios is not None else load_scenarios(config.data, config.split)
+        self.val_set = val_scenarios
+        if self.val_set is None and config.val_scenarios > 0:
+            try:
+                self.val_set = load_scenarios(config.data, config.val_split)
+            except RectifyError:
+                self.val_set = None
+        dt = _dt(self.train_set)
+        self.horizons = Horizons.create(config.train_h_step, dt, config.h_pred)
+        self.sim_config = core.SimConfig(h_step=config.train_h_step, h_pred=config.h_pred,
+                                         mode_selection="ground_truth", detach=config.mode != "cl-diff")
+        if predictor is None:
+            # one observation of the data sizes the model (history length, agent/lane slots)
+            probe = core.reset(self.train_set.batch([0]), self.sim_config)
+            obs, _ = core.observe(probe, self.sim_config)
+            # the initial weights are a function of the seed alone, never of the caller's global RNG
+            with rng_scope(derive_seed(config.seed, "init")):
+                predictor, self.model_config = build_predictor(config, pred_steps=self.horizons.pred_steps, dt=dt,
+                                                               observation=obs)
+        else:
+            self.model_config = predictor.config.to_dict() if hasattr(getattr(predictor, "config", None), "to_dict") else {}
+        self.model = predictor.to(self.device)
+        self.num_modes = int(getattr(self.model, "num_modes", 5))
+        self.loss_fn = ClosedLoopNLL(lambdas=config.lambdas, num_samples=self.horizons.num_samples,
+                                     classification=config.classification)
+        # fused: one kernel per step instead of a loop over parameters (~5x faster on CPU here)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay,
+                                           fused=self.device.type in ("cpu", "cuda"))
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, _lr_lambda(config.warmup_steps, config.steps, config.min_lr_ratio))
+        self.step = 0
+        self.best_val = math.inf
+        self.out = Path(config.out)
+        self.rank, self.world = _dist_rank_world()
+        self.ddp = None
+        if self.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            self.ddp = DistributedDataParallel(self.model)
+        self._collector = None
+        if config.init:
+            self._load_weights(config.init)
+        if config.resume and (self.out / "last.pt").is_file():
+            self._resume(self.out / "last.pt")
+
+    # ------------------------------------------------------------------ the loop
+    def fit(self) -> list[dict]:
+        """Train until ``config.steps``; returns the logged rows (one per step)."""
+        cfg = self.config
+        history: list[dict] = []
+        bar = None
+        if cfg.progress and self.rank == 0:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=cfg.steps, initial=self.step, desc=f"train {cfg.run_name}", unit="step")
+        writer = self._tensorboard()
+        self.model.train()
+        try:
+            while self.step < cfg.steps:
+                t0 = time.perf_counter()
+                # every step's random draws (dropout, anything torchrl draws while collecting) come
+                # from a stream of (seed, step): the same seed gives the same run, and a resumed run
+                # continues exactly as the uninterrupted one would have
+                with rng_scope(derive_seed(cfg.seed, "step", self.step), self.device):
+                    row = self.train_step()
+                row["samples_per_s"] = row["samples"] / max(time.perf_counter() - t0, 1e-9)
+                if self.step % cfg.val_every == 0 or self.step == cfg.steps:
+                    with rng_scope(derive_seed(cfg.seed, "validate", self.step), self.device):
+                        row.update(self.validate())
+                    if row.get("val_loss", math.inf) < self.best_val and self.rank == 0:
+                        self.best_val = row["val_loss"]
+                        self.save(self.out / "best.pt")
+                if self.rank == 0:
+                    self._log(row, writer)
+                    if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
+                        self.save(self.out / "last.pt")
+                history.append(row)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{row['loss']:.3f}")
+        finally:
+            if bar is not None:
+                bar.close()
+            if writer is not None:
+                writer.close()
+            if self._collector is not None:
+                self._collector.shutdown()
+                self._collector = None
+        return history
+
+    def batch_indices(self, step: int) -> list[int]:
+        """The training scenarios of ``step`` (this rank's shard): a pure function of (seed, step)."""
+        gen = torch.Generator().manual_seed(self.config.seed * 1_000_003 + step)
+        idx = torch.randint(len(self.train_set), (self.config.batch_size,), generator=gen).tolist()
+        return idx[self.rank::self.world]
+
+    def train_step(self) -> dict:
+        cfg = self.config
+        losses = None
+        samples = 0
+        for _ in range(cfg.reuse if cfg.mode == "cl" and cfg.cl_engine == "collector" else 1):
+            data = self.step_samples(self.step) if losses is None else self._replay()
+            samples += int(data["gt_mask"].shape[0] * (data["gt_mask"].shape[1] if data["gt_mask"].dim() == 3 else 1))
+            losses = self.loss_fn(data)
+            self.optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+            self.optimizer.step()
+        lr = self.scheduler.get_last_lr()[0]
+        self.scheduler.step()
+        self.step += 1
+        return {"step": self.step, "loss": float(losses["loss"].detach()), "loss_regression": float(losses["loss_regression"].detach()),
+                "loss_classification": float(losses["loss_classification"].detach()), "lr": lr,
+                "grad_norm": float(grad_norm), "samples": samples}
+
+    def step_samples(self, step: int) -> dict[str, torch.Tensor]:
+        """The loss input of ``step`` (with grad through the current weights)."""
+        cfg = self.config
+        model = self.ddp or self.model
+        if cfg.mode == "cl" and cfg.cl_engine == "collector":
+            return self._collect(step)
+        idx = self.batch_indices(step)
+        scenario = self.train_set.batch(idx).to(self.device)
+        return unroll(model, scenario, self.sim_config, max_samples=1 if cfg.mode == "ol" else None)
+
+    def _collect(self, step: int) -> dict[str, torch.Tensor]:
+        """Collect iteration ``step`` with the current weights (scenarios drawn by the collector
+        from a seed derived from ``(seed, rank, step)``) and build the loss input from the buffer."""
+        from rectify.collectors.collector import (
+            frames_as_loss_input,
+        )
+
+        if self._collector is None:
+            per_rank = max(1, self.config.batch_size // self.world)
+            # Building the collector draws from the global RNG (torchrl probes the env and policy);
+            # its own scope keeps the step's stream the same whether or not the collector is new.
+            with rng_scope(derive_seed(self.config.seed, "collector")):
+                self._collector = self._make_collector(per_rank)
+        frames = self._collector.collect(step)
+        return frames_as_loss_input(frames.to(self.device), self.ddp or self.model)
+
+    def _make_collector(self, per_rank: int):
+        from rectify.collectors.collector import ClosedLoopCollector, CollectorConfig
+
+        return ClosedLoopCollector(
+                self.model, self.train_set,
+                CollectorConfig(rollouts_per_iteration=per_rank, h_step=self.config.train_h_step,
+                                h_pred=self.config.h_pred, num_modes=self.num_modes,
+                                workers=self.config.collector_workers, storage=self.config.storage,
+                                device=self.config.device, observation=self.sim_config.observation),
+                seed=self.config.seed * 7_717 + self.rank)
+
+    def _replay(self) -> dict[str, torch.Tensor]:
+        from rectify.collectors.collector import frames_as_loss_input
+
+        frames = self._collector.buffer.sample(len(self._collector.buffer))
+        return frames_as_loss_input(frames.to(self.device), self.ddp or self.model)
+
+    # ------------------------------------------------------------------ validation
+    @torch.no_grad()
+    def validate(self) -> dict:
+        """Validation loss (detached closed-loop rollout at the training H_step, all S samples)
+        and a quick closed-loop collision rate / minADE_5 on ``val_scenarios`` scenarios."""
+        cfg = self.config
+        if self.val_set is None or cfg.val_scenarios == 0 or len(self.val_set) == 0:
+            return {}
+        from rectify.eval.evaluate import EvalConfig, evaluate
+
+        n = min(cfg.val_scenarios, len(self.val_set))
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            scenario = self.val_set.batch(list(range(n))).to(self.device)
+            detached = dataclasses.replace(self.sim_config, detach=True)
+            val_loss = float(self.loss_fn(unroll(self.model, scenario, detached))["loss"])
+            metrics = evaluate(self.model, self.val_set, EvalConfig(eval_h_steps=(cfg.train_h_step,), k=self.num_modes,
+                                                                    batch_size=n, device=cfg.device, num_scenarios=n),
+                               progress=False)
+        finally:
+            self.model.train(was_training)
+        m = next(iter(metrics.values()))
+        return {"val_loss": val_loss, "val_collision_pct": m["collision_pct"], "val_minADE_5": m.get(f"minADE_{self.num_modes}", m.get("minADE_5"))}
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        return {"model": self.model.state_dict(), "config": self.model_config, "name": self.config.run_name,
+                "train_config": dataclasses.asdict(self.config), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "step": self.step, "best_val": self.best_val}
+
+    def save(self, path: Path) -> Path:
+        return save_checkpoint(path, self.state_dict())
+
+    def _load_weights(self, path: str | Path) -> None:
+        ckpt = load_checkpoint(path, map_location=self.device)
+        try:
+            self.model.load_state_dict(ckpt["model"])
+        except RuntimeError as e:
+            raise CheckpointError(f"--init {path}: weights do not fit this model ({str(e).splitlines()[0]})") from e
+
+    def _resume(self, path: Path) -> None:
+        ckpt = load_checkpoint(path, map_location=self.device)
+        try:
+            self.model.load_state_dict(ckpt["model"])
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+            self.scheduler.load_state_dict(ckpt["scheduler"])
+        except (RuntimeError, KeyError, ValueError) as e:
+            raise CheckpointError(f"cannot resume from {path}: {str(e).splitlines()[0]}") from e
+        self.step = int(ckpt["step"])
+        self.best_val = float(ckpt.get("best_val", math.inf))
+        # no RNG state to restore: every step's draws derive from (seed, step) (rectify.seeding)
+        self._truncate_csv(self.step)
+
+    # ------------------------------------------------------------------ logging
+    def _log(self, row: dict, writer) -> None:
+        path = self.out / "metrics.csv"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        if writer is not None:
+            for k, v in row.items():
+                if k != "step" and v is not None:
+                    writer.add_scalar(f"train/{k}" if not k.startswith("val_") else f"val/{k[4:]}", v, row["step"])
+
+    def _truncate_csv(self, step: int) -> None:
+        path = self.out / "metrics.csv"
+        if not path.exists():
+            return
+        with path.open(newline="") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+        tmp = path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+            w.writeheader()
+            w.writerows(rows)
+        os.replace(tmp, path)
+
+    def _tensorboard(self):
+        if not self.config.tensorboard or self.rank != 0:
+            return None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            return None
+        return SummaryWriter(str(self.out / "tensorboard"))
+
+
+def _dt(scenarios: Any) -> float:
+    return float(scenarios.dt) if hasattr(scenarios, "dt") else float(scenarios[0].dt)
+
+
+def _dist_rank_world() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), dist.get_world_size()
+
+
+__all__ = ["MODES", "TrainConfig", "Trainer", "build_predictor", "load_predictor_class"]
