@@ -91,10 +91,11 @@ def synthetic_default_dataset(*, progress: bool | None = None) -> Path:
     from rectify.errors import DatasetError
     from rectify.scenarios.schema import SCHEMA_VERSION
     from rectify.scenarios.sources.synthetic import SyntheticConfig
-    from rectify.scenarios.storage import MANIFEST, write_dataset
+    from rectify.scenarios.storage import FORMAT_VERSION, MANIFEST, write_dataset
 
-    key = json.dumps({"generator": dataclasses.asdict(SyntheticConfig()), "splits": SYNTHETIC_DEFAULT_SPLITS},
-                     sort_keys=True, default=str)
+    # the storage format is part of the key: a new format builds a fresh cache, never reads a stale one
+    key = json.dumps({"generator": dataclasses.asdict(SyntheticConfig()), "splits": SYNTHETIC_DEFAULT_SPLITS,
+                      "format": FORMAT_VERSION}, sort_keys=True, default=str)
     digest = hashlib.sha256((key + synthetic_code_digest()).encode()).hexdigest()[:12]
     path = cache_dir() / f"synthetic-v{SCHEMA_VERSION}-{digest}"
     if not (path / MANIFEST).is_file():
@@ -108,12 +109,14 @@ def synthetic_default_dataset(*, progress: bool | None = None) -> Path:
     return path
 
 
-def load_scenarios(data: str | Path = SYNTHETIC, split: str | None = None) -> ScenarioSet:
+def load_scenarios(data: str | Path = SYNTHETIC, split: str | None = None, *, verify: str = "size") -> ScenarioSet:
     """Scenarios of ``split`` (default: the dataset's ``eval_split``) of a dataset.
 
     Args:
         data: ``"synthetic"`` (the cached default synthetic dataset) or a prepared folder.
         split: split name; ``None`` uses the manifest's ``eval_split``.
+        verify: ``"size"`` or ``"full"`` (hash every file), see
+            :func:`rectify.scenarios.storage.open_dataset`.
 
     Raises:
         DatasetError: the folder is not a readable prepared dataset, or has no such split.
@@ -121,7 +124,7 @@ def load_scenarios(data: str | Path = SYNTHETIC, split: str | None = None) -> Sc
     from rectify.scenarios.storage import open_dataset
 
     path = synthetic_default_dataset() if str(data) == SYNTHETIC else Path(data)
-    return open_dataset(path).split(split)
+    return open_dataset(path, verify=verify).split(split)
 
 
 def __getattr__(name: str):

@@ -1,48 +1,63 @@
-"""Prepared datasets on disk: memory-mapped tensors per split, a manifest, atomic writes.
+"""Prepared datasets on disk: one compressed record per scenario, a manifest, atomic writes.
 
-Layout of a prepared dataset ``DIR``::
+Layout of a prepared dataset ``DIR`` (format v2)::
 
     DIR/manifest.json          # written last; without it nothing loads
     DIR/<split>/meta.jsonl     # one line per scenario: ScenarioMeta fields + dt
-    DIR/<split>/tensors/       # a TensorDict memmap folder (meta.json + one <field>.memmap per field)
+    DIR/<split>/sizes.npy      # int64 [N, 8]: each scenario's own size of A, T, L, P, G, V, H, Wb
+    DIR/<split>/index.npy      # int64 [N, F + 1]: byte offsets of each record's F field chunks in data.bin
+    DIR/<split>/data.bin       # the records, back to back: per scenario one zlib chunk per tensor field
 
-Every tensor field of :class:`~rectify.scenarios.schema.Scenario` is stored ``[N, ...]`` padded to
-the split's largest size of each dimension (``A, T, L, P, G, V, H, Wb``) with the padding of
-:meth:`Scenario.stack`; two extra tensors record each scenario's own sizes (``_sizes [N, 8]``)
-and time step (``_dt [N]`` float64), so :meth:`ScenarioSet.__getitem__` returns a scenario with
-exactly the shapes it was written with and :meth:`ScenarioSet.batch` pads only to the batch's
-largest sizes.
+A record holds the exact bytes of each tensor field of :class:`~rectify.scenarios.schema.Scenario`
+at the scenario's own (unpadded) shape, zlib-compressed field by field: lossless, so
+:meth:`ScenarioSet.__getitem__` returns bit-identical tensors with exactly the shapes written, and
+:meth:`ScenarioSet.batch` pads only to the batch's largest sizes (with :meth:`Scenario.stack`'s
+padding). Format v1 (one padded memmap per field: 130-200 KB per synthetic scenario, mostly the
+padded raster) is refused with a hint to re-run ``rectify prepare``.
 
 ``manifest.json``::
 
-    {"format_version": 1, "schema_version": 1, "source": "synthetic", "eval_split": "test",
-     "splits": {"train": 512, ...}, "split_info": {"train": {"max_sizes": {...}, "dt": 0.5}},
+    {"format_version": 2, "schema_version": 1, "source": "synthetic", "eval_split": "test",
+     "splits": {"train": 512, ...},
+     "split_info": {"train": {"max_sizes": {...}, "dt": 0.5, "codec": "zlib", "fields": [...],
+                              "field_bytes": {"xy": ..., ...}}},
      "config": {...}, "created": "2026-...Z", "rectify_version": "0.1.0",
      "files": {"train/meta.jsonl": {"size": 1234, "sha256": "..."}, ...}}
 
-Writes are atomic: everything goes to a sibling ``DIR.tmp-<random>`` folder, the manifest is
-written last, then the folder is renamed to ``DIR``. An exception (or a kill) mid-write leaves at
-most a ``*.tmp-*`` folder without a manifest, which never loads as a dataset; an existing ``DIR``
-is replaced only once the new one is complete.
+Writes are atomic: everything goes to a sibling ``DIR.tmp-<random>`` folder (marked with its
+writer's pid, process start time and host), the manifest is written last, then the folder is
+renamed to ``DIR``. An exception or SIGTERM mid-write removes the temporary folder; a SIGKILL
+leaves it without a manifest, which never loads as a dataset, and the next write of ``DIR``
+removes it once its writer is dead (:func:`remove_stale_temporaries`). An existing ``DIR`` is
+replaced only once the new one is complete.
 
-Opening checks the format and schema versions and the size of every file (a truncated memmap
-would otherwise crash the process with SIGBUS on access), and the SHA-256 of small files;
-``open_dataset(path, verify="full")`` also hashes the large tensor files.
+Reading never writes. Opening validates the manifest (split names are plain folder names inside
+``DIR``; malformed fields give a one-line :class:`DatasetError` naming the field), checks the
+format and schema versions, the size of every file the manifest lists and the SHA-256 of small
+files; ``open_dataset(path, verify="full")`` (``--verify full`` on the command line) hashes every
+file. A split reads only files the manifest lists, and its record index must tile ``data.bin``
+exactly. The record file is opened read-only and read with ``pread`` (no memory map: a file that
+shrinks later gives an error, never SIGBUS or a zero-filled extension); each chunk's zlib
+checksum and decoded length are checked on every read.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import hashlib
 import json
 import os
 import shutil
 import uuid
+import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
+
 from rectify.errors import DatasetError
 from rectify.scenarios.schema import (
     _FIELDS,
@@ -51,15 +66,23 @@ from rectify.scenarios.schema import (
     TENSOR_FIELDS,
     Scenario,
     ScenarioMeta,
+    _pad_stack,
 )
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
-# The variable dimensions of the schema, in the column order of ``_sizes``.
+# The variable dimensions of the schema, in the column order of ``sizes.npy``.
 SIZE_DIMS: tuple[str, ...] = ("A", "T", "L", "P", "G", "V", "H", "Wb")
 SMALL_FILE_BYTES = 8 << 20  # files up to this size are hashed on every open
-CHUNK_SIZE = 256  # scenarios held in memory at once while writing
+CHUNK_SIZE = 256  # kept for API compatibility: records stream straight to disk
+CODEC = "zlib"
+ZLIB_LEVEL = 6
+SPLIT_FILES = ("meta.jsonl", "sizes.npy", "index.npy", "data.bin")
+WRITER_MARK = ".writer.json"  # inside a DIR.tmp-* folder while it is written: pid, start time, host
+VERIFY_MODES = ("size", "sizes", "full")
 _HASH_BLOCK = 1 << 22
+_NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64, torch.int64: np.int64,
+              torch.bool: np.bool_, torch.uint8: np.uint8}
 
 
 @dataclass(frozen=True)
@@ -101,9 +124,13 @@ def write_dataset(out_dir: str | Path, prepared: PreparedSplits, *, progress: bo
                   overwrite: bool = False, chunk_size: int = CHUNK_SIZE) -> Path:
     """Write ``prepared`` as a dataset folder at ``out_dir``, atomically; return its path.
 
-    Scenarios stream in: at most ``chunk_size`` of them are held in memory; each full chunk is
-    padded and spilled to a temporary file, and the final per-split memmaps (padded to the
-    split's max sizes) are filled from those chunks.
+    Scenarios stream in and go straight to disk, one compressed record each (see the module
+    docstring), so memory stays flat whatever the number of scenarios. ``chunk_size`` is accepted
+    for compatibility and no longer matters.
+
+    Temporary folders of earlier writes of ``out_dir`` whose writer process is gone (killed) are
+    removed first. While writing, SIGTERM (in the main thread) removes the temporary folder and
+    exits with status 143.
 
     Raises:
         DatasetError: ``out_dir`` exists and ``overwrite`` is False, or it exists and is not a
@@ -115,38 +142,42 @@ def write_dataset(out_dir: str | Path, prepared: PreparedSplits, *, progress: bo
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     _check_target(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(out)
     tmp = out.parent / f"{out.name}.tmp-{uuid.uuid4().hex[:10]}"
     tmp.mkdir()
-    try:
-        split_info = {}
-        for name, scenarios in prepared.splits.items():
-            split_info[name] = _write_split(tmp / name, name, scenarios, progress=progress,
-                                            chunk_size=chunk_size)
-        files = {}
-        for p in sorted(tmp.rglob("*")):
-            if p.is_file():
-                files[p.relative_to(tmp).as_posix()] = {"size": p.stat().st_size, "sha256": _sha256(p)}
-        from rectify import __version__
+    with _removed_on_sigterm(tmp):
+        try:
+            _write_json_atomic(tmp / WRITER_MARK, _writer_identity())
+            split_info = {}
+            for name, scenarios in prepared.splits.items():
+                split_info[name] = _write_split(tmp / name, name, scenarios, progress=progress)
+            files = {}
+            for p in sorted(tmp.rglob("*")):
+                if p.is_file() and p.name != WRITER_MARK:
+                    files[p.relative_to(tmp).as_posix()] = {"size": p.stat().st_size, "sha256": _sha256(p)}
+            from rectify import __version__
 
-        manifest = {
-            "format_version": FORMAT_VERSION,
-            "schema_version": SCHEMA_VERSION,
-            "source": prepared.source,
-            "eval_split": prepared.eval_split,
-            "splits": {name: info["count"] for name, info in split_info.items()},
-            "split_info": {name: {k: v for k, v in info.items() if k != "count"}
-                           for name, info in split_info.items()},
-            "config": prepared.config,
-            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "rectify_version": __version__,
-            "files": files,
-        }
-        _write_json_atomic(tmp / MANIFEST, manifest)
-        _check_target(out, overwrite)  # someone may have created it meanwhile
-        _swap_into_place(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+            manifest = {
+                "format_version": FORMAT_VERSION,
+                "schema_version": SCHEMA_VERSION,
+                "source": prepared.source,
+                "eval_split": prepared.eval_split,
+                "splits": {name: info["count"] for name, info in split_info.items()},
+                "split_info": {name: {k: v for k, v in info.items() if k != "count"}
+                               for name, info in split_info.items()},
+                "config": prepared.config,
+                "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                "rectify_version": __version__,
+                "files": files,
+            }
+            _write_json_atomic(tmp / MANIFEST, manifest)
+            _check_target(out, overwrite)  # someone may have created it meanwhile
+            _swap_into_place(tmp, out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    with contextlib.suppress(OSError):
+        (out / WRITER_MARK).unlink()
     return out
 
 
@@ -175,6 +206,95 @@ def _swap_into_place(tmp: Path, out: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+# ------------------------------------------------------------------- interrupted writes
+def _process_start(pid: int) -> str | None:
+    """The start time of process ``pid`` (clock ticks since boot, Linux), to tell a reused pid."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return stat[stat.rindex(")") + 2:].split()[19]
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _writer_identity() -> dict:
+    import socket
+
+    return {"pid": os.getpid(), "start": _process_start(os.getpid()), "host": socket.gethostname()}
+
+
+def _writer_alive(mark: dict) -> bool:
+    import socket
+
+    pid = mark.get("pid")
+    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0 or mark.get("host") != socket.gethostname():
+        return True  # not ours to judge: keep it
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process holds the pid
+        return mark.get("start") is None or _process_start(pid) in (None, mark.get("start"))
+    start = mark.get("start")
+    return start is None or _process_start(pid) in (None, start)
+
+
+def remove_stale_temporaries(out: str | Path) -> list[Path]:
+    """Remove the ``out.tmp-*`` folders of earlier writes of ``out`` whose writer process is dead.
+
+    Only folders that carry this module's writer mark (pid, process start time, host) are
+    touched, and only when that process no longer runs on this host; folders of live writers,
+    of other hosts, and anything without a mark are left alone. Returns the removed folders.
+    """
+    out = Path(out).expanduser().absolute()
+    removed = []
+    if not out.parent.is_dir():
+        return removed
+    for p in out.parent.glob(f"{out.name}.tmp-*"):
+        mark_file = p / WRITER_MARK
+        if not p.is_dir() or p.is_symlink() or not mark_file.is_file():
+            continue
+        try:
+            mark = json.loads(mark_file.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if isinstance(mark, dict) and not _writer_alive(mark):
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+    return removed
+
+
+@contextlib.contextmanager
+def _removed_on_sigterm(tmp: Path):
+    """While writing ``tmp`` in the main thread, SIGTERM removes it and exits (status 143)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    owner = os.getpid()
+    previous = signal.getsignal(signal.SIGTERM)
+
+    def on_term(signum, frame):
+        if os.getpid() != owner:  # a forked worker inherited the handler: die as by default
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise SystemExit(128 + signum)
+
+    try:
+        signal.signal(signal.SIGTERM, on_term)
+    except (ValueError, OSError):  # pragma: no cover - no signals here
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
+# ------------------------------------------------------------------------------ records
 def _sizes_of(s: Scenario) -> list[int]:
     dims: dict[str, int] = {}
     for name, (_, names) in _FIELDS.items():
@@ -183,70 +303,51 @@ def _sizes_of(s: Scenario) -> list[int]:
     return [dims[d] for d in SIZE_DIMS]
 
 
-def _write_split(folder: Path, split: str, scenarios: Iterable[Scenario], *, progress: bool,
-                 chunk_size: int) -> dict:
-    """Stream one split into ``folder``; return ``{"count", "max_sizes", "dt"}``."""
+def _shape(name: str, dims: Mapping[str, int]) -> tuple[int, ...]:
+    return tuple(2 if d == "2" else dims[d] for d in _FIELDS[name][1])
+
+
+def _encode(s: Scenario) -> list[bytes]:
+    """One zlib chunk per tensor field (exact bytes of the scenario's own, unpadded tensors)."""
+    return [zlib.compress(getattr(s, name).contiguous().numpy().tobytes(), ZLIB_LEVEL) for name in TENSOR_FIELDS]
+
+
+def _write_split(folder: Path, split: str, scenarios: Iterable[Scenario], *, progress: bool) -> dict:
+    """Stream one split into ``folder``; return ``{"count", "max_sizes", "dt", "bytes"}``."""
     folder.mkdir(parents=True)
-    chunk_dir = folder / "_chunks"
-    chunk_dir.mkdir()
-    chunks: list[tuple[int, int, Path]] = []
-    buffer: list[Scenario] = []
     all_sizes: list[list[int]] = []
+    offsets: list[list[int]] = []
     dts: list[float] = []
-    count = 0
-
-    def spill() -> None:
-        if not buffer:
-            return
-        path = chunk_dir / f"{len(chunks):06d}.pt"
-        torch.save({name: _pad_stack([getattr(s, name) for s in buffer], _PAD_VALUE.get(name, 0))
-                    for name in TENSOR_FIELDS}, path)
-        chunks.append((count - len(buffer), count, path))
-        buffer.clear()
-
+    count = pos = 0
+    field_bytes = dict.fromkeys(TENSOR_FIELDS, 0)
     bar = _progress(progress, split, len(scenarios) if hasattr(scenarios, "__len__") else None)
-    with open(folder / "meta.jsonl", "w", encoding="utf-8") as meta_file:
+    with open(folder / "meta.jsonl", "w", encoding="utf-8") as meta_file, open(folder / "data.bin", "wb") as data:
         for s in _singles(scenarios, split):
             if s.device.type != "cpu":
                 s = s.to("cpu")
             all_sizes.append(_sizes_of(s))
             dts.append(float(s.dt))
             meta_file.write(json.dumps({**s.meta[0].to_dict(), "dt": float(s.dt)}) + "\n")
-            buffer.append(s)
+            row = [pos]
+            for name, chunk in zip(TENSOR_FIELDS, _encode(s)):
+                data.write(chunk)
+                pos += len(chunk)
+                field_bytes[name] += len(chunk)
+                row.append(pos)
+            offsets.append(row)
             count += 1
             if bar is not None:
                 bar.update(1)
-            if len(buffer) >= chunk_size:
-                spill()
-        spill()
     if bar is not None:
         bar.close()
-
-    sizes = torch.tensor(all_sizes, dtype=torch.int64).reshape(count, len(SIZE_DIMS))
-    max_sizes = dict(zip(SIZE_DIMS, sizes.max(0).values.tolist())) if count else dict.fromkeys(SIZE_DIMS, 0)
-    if count:
-        from tensordict import TensorDict
-
-        td = TensorDict(batch_size=[count]).memmap_(folder / "tensors")
-        td.make_memmap("_sizes", (count, len(SIZE_DIMS)), dtype=torch.int64)
-        td["_sizes"].copy_(sizes)
-        td.make_memmap("_dt", (count,), dtype=torch.float64)
-        td["_dt"].copy_(torch.tensor(dts, dtype=torch.float64))
-        for name in TENSOR_FIELDS:
-            dtype, names = _FIELDS[name]
-            shape = (count, *(2 if d == "2" else max_sizes[d] for d in names))
-            td.make_memmap(name, shape, dtype=dtype)
-            if name in _PAD_VALUE:  # new memmaps are zero-filled; other pads are 0/False
-                td[name].fill_(_PAD_VALUE[name])
-        for start, stop, path in chunks:
-            part = torch.load(path, weights_only=True)
-            for name, t in part.items():
-                td[name][(slice(start, stop), *(slice(0, n) for n in t.shape[1:]))] = t
-            path.unlink()
-        del td
-    shutil.rmtree(chunk_dir)
+    sizes = np.array(all_sizes, dtype=np.int64).reshape(count, len(SIZE_DIMS))
+    np.save(folder / "sizes.npy", sizes, allow_pickle=False)
+    np.save(folder / "index.npy", np.array(offsets, dtype=np.int64).reshape(count, len(TENSOR_FIELDS) + 1),
+            allow_pickle=False)
+    max_sizes = dict(zip(SIZE_DIMS, sizes.max(0).tolist())) if count else dict.fromkeys(SIZE_DIMS, 0)
     uniform_dt = dts[0] if dts and max(dts) - min(dts) < 1e-9 else None
-    return {"count": count, "max_sizes": max_sizes, "dt": uniform_dt}
+    return {"count": count, "max_sizes": max_sizes, "dt": uniform_dt, "codec": CODEC,
+            "fields": list(TENSOR_FIELDS), "field_bytes": field_bytes}
 
 
 def _singles(scenarios: Iterable[Scenario], split: str) -> Iterator[Scenario]:
@@ -266,14 +367,6 @@ def _progress(enabled: bool, split: str, total: int | None):
 
     # disable=None: no bar when stderr is not a terminal (CI logs)
     return tqdm(desc=f"writing {split}", total=total, unit="scn", leave=False, disable=None)
-
-
-def _pad_stack(parts: list[torch.Tensor], value: int | float) -> torch.Tensor:
-    shape = [max(sizes) for sizes in zip(*(p.shape for p in parts))] if parts[0].dim() else []
-    out = torch.full((len(parts), *shape), value, dtype=parts[0].dtype)
-    for i, p in enumerate(parts):
-        out[(i, *(slice(0, n) for n in p.shape))] = p
-    return out
 
 
 def _sha256(path: Path) -> str:
@@ -296,22 +389,27 @@ def _write_json_atomic(path: Path, obj) -> None:
 
 # ---------------------------------------------------------------------------------------- reading
 class ScenarioSet:
-    """The scenarios of one split of a prepared dataset, read lazily from memory-mapped files.
+    """The scenarios of one split of a prepared dataset, read lazily from its record file.
 
     ``len(s)``; ``s[i]`` is a single :class:`Scenario` with exactly the shapes it was written
-    with (a copy, not a view of the file); ``s.batch(indices)`` a batch ``[B, ...]`` padded to
-    the largest sizes within the batch; iteration yields single scenarios in order.
+    with (decoded from its record; nothing stays tied to the file); ``s.batch(indices)`` a batch
+    ``[B, ...]`` padded to the largest sizes within the batch; iteration yields single scenarios
+    in order. The record file is opened read-only and read with ``pread``: reading never writes,
+    and a file that shrinks after opening gives a :class:`DatasetError`, never SIGBUS.
     """
 
     def __init__(self, path: Path, name: str, count: int, metas: list[ScenarioMeta], dts: list[float],
-                 tensors=None) -> None:
+                 sizes: np.ndarray | None = None, index: np.ndarray | None = None) -> None:
         self.path = path
         self.name = name
         self._count = count
         self._metas = metas
         self._dts = dts
-        self._td = tensors
-        self._sizes = tensors["_sizes"].clone() if count else torch.zeros(0, len(SIZE_DIMS), dtype=torch.int64)
+        self._sizes = (torch.from_numpy(np.array(sizes, dtype=np.int64)) if count
+                       else torch.zeros(0, len(SIZE_DIMS), dtype=torch.int64))
+        self._index = index
+        self._fd: int | None = None
+        self._fd_pid: int | None = None
 
     def __repr__(self) -> str:
         return f"ScenarioSet({str(self.path)!r}, split={self.name!r}, len={self._count})"
@@ -320,8 +418,18 @@ class ScenarioSet:
         return self._count
 
     def __reduce__(self):
-        # pickled by reference (worker processes reopen the memmaps instead of copying data)
+        # pickled by reference (worker processes reopen the files instead of copying data)
         return _reopen_split, (str(self.path.parent), self.name)
+
+    def __del__(self) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the record file (reopened on the next read)."""
+        fd, self._fd = getattr(self, "_fd", None), None
+        if fd is not None and getattr(self, "_fd_pid", None) == os.getpid():
+            with contextlib.suppress(OSError):
+                os.close(fd)
 
     @property
     def sizes(self) -> dict[str, torch.Tensor]:
@@ -346,15 +454,39 @@ class ScenarioSet:
             raise IndexError(f"index {index} out of range for split {self.name!r} with {self._count} scenarios")
         return i
 
+    def _record(self, i: int) -> dict[str, torch.Tensor]:
+        """Decode scenario ``i``'s record: its own tensors, bit for bit as written."""
+        if self._fd is None or self._fd_pid != os.getpid():  # (re)open after a fork too
+            self._fd = os.open(self.path / "data.bin", os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+            self._fd_pid = os.getpid()
+        row = self._index[i]
+        start, stop = int(row[0]), int(row[-1])
+        blob = os.pread(self._fd, stop - start, start)
+        if len(blob) != stop - start:
+            raise DatasetError(f"{self.path / 'data.bin'}: truncated (record {i} ends at byte {stop}, "
+                               f"read {start + len(blob)}): re-run rectify prepare")
+        dims = dict(zip(SIZE_DIMS, self._sizes[i].tolist()))
+        view = memoryview(blob)
+        out = {}
+        for k, name in enumerate(TENSOR_FIELDS):
+            dtype = _FIELDS[name][0]
+            shape = _shape(name, dims)
+            try:
+                raw = zlib.decompress(view[int(row[k]) - start:int(row[k + 1]) - start])
+            except zlib.error as e:
+                raise DatasetError(f"{self.path / 'data.bin'}: record {i} field {name} is corrupted ({e}): "
+                                   f"re-run rectify prepare") from e
+            itemsize = torch.empty((), dtype=dtype).element_size()
+            if len(raw) != itemsize * int(np.prod(shape)):
+                raise DatasetError(f"{self.path / 'data.bin'}: record {i} field {name} holds {len(raw)} bytes, "
+                                   f"expected {list(shape)} of {dtype}: re-run rectify prepare")
+            out[name] = (torch.frombuffer(bytearray(raw), dtype=dtype).reshape(shape) if raw
+                         else torch.empty(shape, dtype=dtype))
+        return out
+
     def __getitem__(self, index: int) -> Scenario:
         i = self._check_index(index)
-        dims = dict(zip(SIZE_DIMS, self._sizes[i].tolist()))
-        tensors = {}
-        for name in TENSOR_FIELDS:
-            _, names = _FIELDS[name]
-            sl = (i, *(slice(0, 2 if d == "2" else dims[d]) for d in names))
-            tensors[name] = self._td[name][sl].clone().as_subclass(torch.Tensor)
-        return self._build(tensors, [i])
+        return self._build(self._record(i), [i])
 
     def __iter__(self) -> Iterator[Scenario]:
         for i in range(self._count):
@@ -368,31 +500,32 @@ class ScenarioSet:
         idx = torch.where(idx < 0, idx + self._count, idx)
         if ((idx < 0) | (idx >= self._count)).any():
             raise IndexError(f"indices {indices} out of range for split {self.name!r} with {self._count} scenarios")
-        dims = dict(zip(SIZE_DIMS, self._sizes[idx].max(0).values.tolist()))
-        tensors = {}
-        for name in TENSOR_FIELDS:
-            _, names = _FIELDS[name]
-            sl = tuple(slice(0, 2 if d == "2" else dims[d]) for d in names)
-            # basic slicing first (a view), then the gather: reads only the rows and sizes needed
-            tensors[name] = self._td[name][(slice(None), *sl)][idx].as_subclass(torch.Tensor)
+        rows = idx.tolist()
+        self._check_dt(rows)
+        records = [self._record(i) for i in rows]
+        tensors = {name: _pad_stack([r[name] for r in records], _PAD_VALUE.get(name, 0)) for name in TENSOR_FIELDS}
         if device is not None:
             tensors = {k: v.to(device) for k, v in tensors.items()}
-        return self._build(tensors, idx.tolist(), batched=True)
+        return self._build(tensors, rows)
 
-    def _build(self, tensors: dict[str, torch.Tensor], rows: list[int], batched: bool = False) -> Scenario:
+    def _check_dt(self, rows: list[int]) -> None:
         dts = {self._dts[i] for i in rows}
         if max(dts) - min(dts) > 1e-9:
             raise DatasetError(f"{self.path}: scenarios {rows} of split {self.name!r} have different dt "
                                f"{sorted(dts)}; batch scenarios of one dt")
+
+    def _build(self, tensors: dict[str, torch.Tensor], rows: list[int]) -> Scenario:
+        self._check_dt(rows)
         return Scenario(dt=self._dts[rows[0]], meta=tuple(self._metas[i] for i in rows), **tensors)
 
 
 class PreparedDataset:
     """An opened prepared dataset: its manifest and its splits (opened on first use)."""
 
-    def __init__(self, path: Path, manifest: dict) -> None:
+    def __init__(self, path: Path, manifest: dict, verify: str = "size") -> None:
         self.path = path
         self.manifest = manifest
+        self.verify = verify
         self._open: dict[str, ScenarioSet] = {}
 
     def __repr__(self) -> str:
@@ -425,53 +558,136 @@ class PreparedDataset:
             self._open[name] = self._load_split(name)
         return self._open[name]
 
+    def _split_file(self, name: str, fname: str) -> Path:
+        """``DIR/<split>/<fname>``, which the manifest must list (its size was checked on open)."""
+        rel = f"{name}/{fname}"
+        if rel not in self.manifest["files"]:
+            raise DatasetError(f"{self.path / rel}: not listed in the manifest's files (an unverified file "
+                               f"is never read): re-run rectify prepare")
+        return self.path / rel
+
+    def _load_array(self, path: Path, shape: tuple[int, int]) -> np.ndarray:
+        try:
+            a = np.load(path, allow_pickle=False, mmap_mode=None)
+        except (OSError, ValueError) as e:
+            raise DatasetError(f"{path}: unreadable ({e}): re-run rectify prepare") from e
+        if a.dtype != np.int64 or a.shape != shape:
+            raise DatasetError(f"{path}: expected int64 {list(shape)}, got {a.dtype} {list(a.shape)}: "
+                               f"re-run rectify prepare")
+        return a
+
     def _load_split(self, name: str) -> ScenarioSet:
-        count = int(self.manifest["splits"][name])
+        count = self.manifest["splits"][name]
         folder = self.path / name
+        files = {f: self._split_file(name, f) for f in SPLIT_FILES}
         metas, dts = [], []
         try:
-            with open(folder / "meta.jsonl", encoding="utf-8") as f:
+            with open(files["meta.jsonl"], encoding="utf-8") as f:
                 for line in f:
                     d = json.loads(line)
                     metas.append(ScenarioMeta.from_dict(d))
                     dts.append(float(d["dt"]))
-        except (OSError, ValueError, KeyError) as e:
-            raise DatasetError(f"{folder / 'meta.jsonl'}: unreadable scenario metadata ({e}); "
+        except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
+            raise DatasetError(f"{files['meta.jsonl']}: unreadable scenario metadata ({e}); "
                                f"re-run rectify prepare") from e
         if len(metas) != count:
-            raise DatasetError(f"{folder / 'meta.jsonl'}: {len(metas)} lines, manifest says {count} scenarios")
-        td = None
+            raise DatasetError(f"{files['meta.jsonl']}: {len(metas)} lines, manifest says {count} scenarios")
+        sizes = self._load_array(files["sizes.npy"], (count, len(SIZE_DIMS)))
+        index = self._load_array(files["index.npy"], (count, len(TENSOR_FIELDS) + 1))
+        data_size = files["data.bin"].stat().st_size
         if count:
-            from tensordict import TensorDict
-
-            try:
-                td = TensorDict.load_memmap(folder / "tensors")
-            except Exception as e:  # tensordict raises assorted errors for a bad meta.json
-                raise DatasetError(f"{folder / 'tensors'}: cannot open the memory-mapped tensors ({e})") from e
-            missing = [k for k in (*TENSOR_FIELDS, "_sizes", "_dt") if k not in td.keys()]
-            if missing or td.batch_size != torch.Size([count]):
-                raise DatasetError(f"{folder / 'tensors'}: expected {count} scenarios with fields "
-                                   f"{list(TENSOR_FIELDS)}; missing {missing}, batch size {list(td.batch_size)}")
-        return ScenarioSet(folder, name, count, metas, dts, td)
+            # The record index must tile data.bin exactly: no record can point past its end.
+            flat = index.reshape(-1)
+            contiguous = (index[1:, 0] == index[:-1, -1]).all() if count > 1 else True
+            if (flat[0] != 0 or (np.diff(index, axis=1) < 0).any() or not contiguous
+                    or index[-1, -1] != data_size):
+                raise DatasetError(f"{files['index.npy']}: the record index does not match data.bin "
+                                   f"({data_size} bytes): re-run rectify prepare")
+            if (sizes < 0).any():
+                raise DatasetError(f"{files['sizes.npy']}: negative sizes: re-run rectify prepare")
+        elif data_size:
+            raise DatasetError(f"{files['data.bin']}: {data_size} bytes for an empty split: re-run rectify prepare")
+        return ScenarioSet(folder, name, count, metas, dts, sizes, index)
 
 
 def _reopen_split(root: str, name: str) -> ScenarioSet:
     return open_dataset(root).split(name)
 
 
-def open_dataset(path: str | Path, *, verify: str = "sizes") -> PreparedDataset:
-    """Open a prepared dataset folder, checking versions and file integrity.
+def _plain_name(name) -> bool:
+    return (isinstance(name, str) and bool(name) and name not in (".", "..") and not name.startswith(".")
+            and not any(c in name for c in "/\\\0") and ":" not in name)
+
+
+def _check_manifest(mpath: Path, manifest) -> None:
+    """Types and names of every manifest field a reader relies on; one-line DatasetErrors."""
+    hint = "re-run rectify prepare"
+    if not isinstance(manifest, dict):
+        raise DatasetError(f"{mpath}: the manifest is not a JSON object: {hint}")
+    for key in ("source", "eval_split", "splits", "files"):
+        if key not in manifest:
+            raise DatasetError(f"{mpath}: the manifest lacks {key!r}: {hint}")
+    if not isinstance(manifest["source"], str):
+        raise DatasetError(f"{mpath}: manifest field 'source' must be a string: {hint}")
+    splits = manifest["splits"]
+    if not isinstance(splits, dict):
+        raise DatasetError(f"{mpath}: manifest field 'splits' must be an object {{name: count}}, "
+                           f"got {type(splits).__name__}: {hint}")
+    for name, count in splits.items():
+        if not _plain_name(name):
+            raise DatasetError(f"{mpath}: manifest field 'splits' names {name!r}, which is not a plain folder "
+                               f"name inside the dataset: {hint}")
+        if not isinstance(count, int) or isinstance(count, bool) or count < 0:
+            raise DatasetError(f"{mpath}: manifest field 'splits.{name}' must be a non-negative integer, "
+                               f"got {count!r}: {hint}")
+    if not isinstance(manifest["eval_split"], str) or manifest["eval_split"] not in splits:
+        raise DatasetError(f"{mpath}: eval_split {manifest['eval_split']!r} is not a split: {hint}")
+    files = manifest["files"]
+    if not isinstance(files, dict):
+        raise DatasetError(f"{mpath}: manifest field 'files' must be an object {{path: {{size, sha256}}}}, "
+                           f"got {type(files).__name__}: {hint}")
+    for rel, info in files.items():
+        parts = rel.split("/") if isinstance(rel, str) else []
+        if not parts or not all(_plain_name(p) for p in parts):
+            raise DatasetError(f"{mpath}: manifest field 'files' names {rel!r}, which is not a path inside "
+                               f"the dataset: {hint}")
+        if not isinstance(info, dict):
+            raise DatasetError(f"{mpath}: manifest field 'files.{rel}' must be an object, got "
+                               f"{type(info).__name__}: {hint}")
+        size = info.get("size")
+        if not isinstance(size, int) or isinstance(size, bool) or size < 0:
+            raise DatasetError(f"{mpath}: manifest field 'files.{rel}.size' must be a non-negative integer, "
+                               f"got {size!r}: {hint}")
+        if not isinstance(info.get("sha256"), str):
+            raise DatasetError(f"{mpath}: manifest field 'files.{rel}.sha256' must be a hex string: {hint}")
+    info = manifest.get("split_info", {})
+    if not isinstance(info, dict):
+        raise DatasetError(f"{mpath}: manifest field 'split_info' must be an object: {hint}")
+    for name in splits:
+        si = info.get(name, {})
+        if not isinstance(si, dict):
+            raise DatasetError(f"{mpath}: manifest field 'split_info.{name}' must be an object: {hint}")
+        if si.get("codec", CODEC) != CODEC or si.get("fields", list(TENSOR_FIELDS)) != list(TENSOR_FIELDS):
+            raise DatasetError(f"{mpath}: split {name!r} was written with codec {si.get('codec')!r} and fields "
+                               f"{si.get('fields')}; this rectify reads {CODEC!r} records of "
+                               f"{list(TENSOR_FIELDS)}: {hint}")
+
+
+def open_dataset(path: str | Path, *, verify: str = "size") -> PreparedDataset:
+    """Open a prepared dataset folder, checking versions, the manifest and file integrity.
 
     Args:
-        verify: ``"sizes"`` checks every file's size and the SHA-256 of files up to
-            :data:`SMALL_FILE_BYTES`; ``"full"`` hashes every file (reads everything once).
+        verify: ``"size"`` (alias ``"sizes"``) checks every file's size and the SHA-256 of files up
+            to :data:`SMALL_FILE_BYTES`; ``"full"`` hashes every file (reads everything once).
+            Either way every record is checked again (zlib's checksum) when it is read.
 
     Raises:
-        DatasetError: no or unreadable manifest, another format or schema version, a missing,
-            truncated or corrupted file.
+        DatasetError: no or unreadable or malformed manifest, another format or schema version,
+            a missing, truncated or corrupted file.
     """
-    if verify not in ("sizes", "full"):
-        raise ValueError(f"verify must be 'sizes' or 'full', got {verify!r}")
+    if verify not in VERIFY_MODES:
+        raise DatasetError(f"verify must be 'size' or 'full', got {verify!r}")
+    verify = "size" if verify == "sizes" else verify
     root = Path(path).expanduser()
     if not root.is_dir():
         raise DatasetError(f"{root}: no such dataset folder (create one with rectify prepare)")
@@ -493,19 +709,15 @@ def open_dataset(path: str | Path, *, verify: str = "sizes") -> PreparedDataset:
     if schema != SCHEMA_VERSION:
         raise DatasetError(f"{root}: prepared with schema v{schema}, this rectify reads "
                            f"v{SCHEMA_VERSION}: re-run rectify prepare")
-    for key in ("source", "eval_split", "splits", "files"):
-        if key not in manifest:
-            raise DatasetError(f"{mpath}: the manifest lacks {key!r}: re-run rectify prepare")
-    if manifest["eval_split"] not in manifest["splits"]:
-        raise DatasetError(f"{mpath}: eval_split {manifest['eval_split']!r} is not a split")
+    _check_manifest(mpath, manifest)
     for rel, info in manifest["files"].items():
         f = root / rel
-        if not f.is_file():
+        if not f.is_file() or f.is_symlink():
             raise DatasetError(f"{f}: missing file of the dataset: re-run rectify prepare")
         size = f.stat().st_size
         if size != info["size"]:
             raise DatasetError(f"{f}: truncated or corrupted ({size} bytes, expected {info['size']}): "
                                f"re-run rectify prepare")
-        if "sha256" in info and (verify == "full" or size <= SMALL_FILE_BYTES) and _sha256(f) != info["sha256"]:
+        if (verify == "full" or size <= SMALL_FILE_BYTES) and _sha256(f) != info["sha256"]:
             raise DatasetError(f"{f}: corrupted (checksum mismatch): re-run rectify prepare")
-    return PreparedDataset(root, manifest)
+    return PreparedDataset(root, manifest, verify)

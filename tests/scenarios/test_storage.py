@@ -146,13 +146,13 @@ def test_other_schema_version_asks_to_re_prepare(tmp_path):
         open_dataset(out)
 
 
-def test_truncated_memmap_file_is_detected(tmp_path):
+def test_truncated_record_file_is_detected(tmp_path):
     out = write_dataset(tmp_path / "ds", _prepared(_variety(3), []), progress=False)
-    f = out / "train" / "tensors" / "drivable_bits.memmap"
+    f = out / "train" / "data.bin"
     size = f.stat().st_size
     with open(f, "r+b") as fh:
         fh.truncate(size - 7)
-    with pytest.raises(DatasetError, match=r"drivable_bits\.memmap: truncated or corrupted"):
+    with pytest.raises(DatasetError, match=r"data\.bin: truncated or corrupted"):
         open_dataset(out)
 
 
@@ -170,13 +170,13 @@ def test_full_verification_hashes_large_files(tmp_path, monkeypatch):
     from rectify.scenarios import storage
 
     out = write_dataset(tmp_path / "ds", _prepared(_variety(3), []), progress=False)
-    f = out / "train" / "tensors" / "xy.memmap"
+    f = out / "train" / "data.bin"
     data = bytearray(f.read_bytes())
-    data[0] ^= 0xFF
+    data[len(data) // 2] ^= 0xFF
     f.write_bytes(bytes(data))
     monkeypatch.setattr(storage, "SMALL_FILE_BYTES", 0)  # pretend every file is large
     open_dataset(out)  # sizes only: not detected
-    with pytest.raises(DatasetError, match="xy.memmap: corrupted"):
+    with pytest.raises(DatasetError, match=r"data\.bin: corrupted"):
         open_dataset(out, verify="full")
 
 
