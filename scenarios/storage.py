@@ -47,6 +47,7 @@ import contextlib
 import datetime
 import hashlib
 import json
+import math
 import os
 import shutil
 import uuid
@@ -66,7 +67,6 @@ from rectify.scenarios.schema import (
     TENSOR_FIELDS,
     Scenario,
     ScenarioMeta,
-    _pad_stack,
 )
 
 FORMAT_VERSION = 2
@@ -83,6 +83,11 @@ VERIFY_MODES = ("size", "sizes", "full")
 _HASH_BLOCK = 1 << 22
 _NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64, torch.int64: np.int64,
               torch.bool: np.bool_, torch.uint8: np.uint8}
+# per tensor field, in record order: name, numpy dtype, item size, dims as indices into a sizes
+# row (SIZE_DIMS order) extended by the literal 2 at index -1
+_LAYOUT = tuple((name, _NP_DTYPES[dtype], np.dtype(_NP_DTYPES[dtype]).itemsize,
+                 tuple(-1 if d == "2" else SIZE_DIMS.index(d) for d in dims))
+                for name, (dtype, dims) in _FIELDS.items())
 
 
 @dataclass(frozen=True)
@@ -407,7 +412,9 @@ class ScenarioSet:
         self._dts = dts
         self._sizes = (torch.from_numpy(np.array(sizes, dtype=np.int64)) if count
                        else torch.zeros(0, len(SIZE_DIMS), dtype=torch.int64))
-        self._index = index
+        # plain lists: per-record lookups in Python are much faster than indexing arrays
+        self._size_rows: list[list[int]] = sizes.tolist() if count else []
+        self._index_rows: list[list[int]] = index.tolist() if count else []
         self._fd: int | None = None
         self._fd_pid: int | None = None
 
@@ -454,39 +461,38 @@ class ScenarioSet:
             raise IndexError(f"index {index} out of range for split {self.name!r} with {self._count} scenarios")
         return i
 
-    def _record(self, i: int) -> dict[str, torch.Tensor]:
-        """Decode scenario ``i``'s record: its own tensors, bit for bit as written."""
+    def _record(self, i: int) -> list[np.ndarray]:
+        """Decode scenario ``i``'s record: its own arrays (read-only), bit for bit as written."""
         if self._fd is None or self._fd_pid != os.getpid():  # (re)open after a fork too
             self._fd = os.open(self.path / "data.bin", os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
             self._fd_pid = os.getpid()
-        row = self._index[i]
-        start, stop = int(row[0]), int(row[-1])
+        row = self._index_rows[i]
+        start, stop = row[0], row[-1]
         blob = os.pread(self._fd, stop - start, start)
         if len(blob) != stop - start:
             raise DatasetError(f"{self.path / 'data.bin'}: truncated (record {i} ends at byte {stop}, "
                                f"read {start + len(blob)}): re-run rectify prepare")
-        dims = dict(zip(SIZE_DIMS, self._sizes[i].tolist()))
+        dims = (*self._size_rows[i], 2)  # index -1: the literal dimension "2"
         view = memoryview(blob)
-        out = {}
-        for k, name in enumerate(TENSOR_FIELDS):
-            dtype = _FIELDS[name][0]
-            shape = _shape(name, dims)
+        out = []
+        for k, (name, np_dtype, itemsize, dim_idx) in enumerate(_LAYOUT):
+            shape = tuple(dims[d] for d in dim_idx)
             try:
-                raw = zlib.decompress(view[int(row[k]) - start:int(row[k + 1]) - start])
+                raw = zlib.decompress(view[row[k] - start:row[k + 1] - start])
             except zlib.error as e:
                 raise DatasetError(f"{self.path / 'data.bin'}: record {i} field {name} is corrupted ({e}): "
                                    f"re-run rectify prepare") from e
-            itemsize = torch.empty((), dtype=dtype).element_size()
-            if len(raw) != itemsize * int(np.prod(shape)):
+            n = math.prod(shape)
+            if len(raw) != itemsize * n:
                 raise DatasetError(f"{self.path / 'data.bin'}: record {i} field {name} holds {len(raw)} bytes, "
-                                   f"expected {list(shape)} of {dtype}: re-run rectify prepare")
-            out[name] = (torch.frombuffer(bytearray(raw), dtype=dtype).reshape(shape) if raw
-                         else torch.empty(shape, dtype=dtype))
+                                   f"expected {list(shape)} of {np_dtype.__name__}: re-run rectify prepare")
+            out.append(np.frombuffer(raw, dtype=np_dtype).reshape(shape))
         return out
 
     def __getitem__(self, index: int) -> Scenario:
         i = self._check_index(index)
-        return self._build(self._record(i), [i])
+        tensors = {name: torch.from_numpy(a.copy()) for name, a in zip(TENSOR_FIELDS, self._record(i))}
+        return self._build(tensors, [i])
 
     def __iter__(self) -> Iterator[Scenario]:
         for i in range(self._count):
@@ -502,8 +508,13 @@ class ScenarioSet:
             raise IndexError(f"indices {indices} out of range for split {self.name!r} with {self._count} scenarios")
         rows = idx.tolist()
         self._check_dt(rows)
-        records = [self._record(i) for i in rows]
-        tensors = {name: _pad_stack([r[name] for r in records], _PAD_VALUE.get(name, 0)) for name in TENSOR_FIELDS}
+        dims = (*(max(col) for col in zip(*(self._size_rows[i] for i in rows))), 2)
+        arrays = [np.full((len(rows), *(dims[d] for d in dim_idx)), _PAD_VALUE.get(name, 0), dtype=np_dtype)
+                  for name, np_dtype, _, dim_idx in _LAYOUT]
+        for b, i in enumerate(rows):
+            for out, a in zip(arrays, self._record(i)):
+                out[(b, *map(slice, a.shape))] = a
+        tensors = {name: torch.from_numpy(a) for name, a in zip(TENSOR_FIELDS, arrays)}
         if device is not None:
             tensors = {k: v.to(device) for k, v in tensors.items()}
         return self._build(tensors, rows)
