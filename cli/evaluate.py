@@ -42,6 +42,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                     help=f"built-in predictor(s): {', '.join(BASELINES)}")
     p.add_argument("--data", default="synthetic", help="'synthetic' or a prepared dataset folder (default: synthetic)")
     p.add_argument("--split", default=None, help="split to evaluate (default: the dataset's eval split)")
+    p.add_argument("--verify", choices=("size", "full"), default="size",
+                   help="dataset check before reading: file sizes and small files' hashes, or every hash (default: size)")
     add_list_option(p, "--eval-h-steps", float_list, default=None, metavar="H",
                     help=f"evaluation H_step values in seconds (default: {','.join(f'{h:g}' for h in EVAL_H_STEPS)})")
     p.add_argument("--k", type=int, default=5, help="per-mode rollouts for minADE_k/minFDE_k/MR_k (default: 5)")
@@ -104,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         raise EvalUsageError(str(e)) from e
     if args.panels < 0:
         raise EvalUsageError(f"--panels must be >= 0, got {args.panels}")
-    scenarios = load_scenarios(args.data, args.split)
+    scenarios = load_scenarios(args.data, args.split, verify=args.verify)
     if len(scenarios) == 0:
         raise EvalUsageError(f"{args.data} split {scenarios.name!r} has no scenarios")
     dt = getattr(scenarios, "dt", None) or scenarios[0].dt

@@ -20,6 +20,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("data", metavar="DIR", help="a prepared dataset folder, or 'synthetic'")
     parser.add_argument("--index", type=int, default=0, help="scenario index in the split (default: 0)")
     parser.add_argument("--split", default=None, help="split name (default: the dataset's eval split)")
+    parser.add_argument("--verify", choices=("size", "full"), default="size",
+                        help="dataset check before reading: file sizes and small files' hashes, or every hash "
+                             "(default: size)")
     parser.add_argument("--time-index", type=int, default=None,
                         help="time step whose boxes are drawn (default: the scenario's current step)")
     parser.add_argument("--size", type=int, nargs=2, default=(900, 900), metavar=("W", "H"),
@@ -32,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from rectify.envs.render import save_png
     from rectify.scenarios import load_scenarios
 
-    scenarios = load_scenarios(args.data, args.split)
+    scenarios = load_scenarios(args.data, args.split, verify=args.verify)
     n = len(scenarios)
     if not -n <= args.index < n:
         raise DatasetError(f"--index {args.index} is out of range: split {scenarios.name!r} of {args.data} "
