@@ -308,3 +308,230 @@ def test_load_scenarios_synthetic_generates_once_into_the_cache(tmp_path, monkey
 
     monkeypatch.setattr(storage, "write_dataset", no_write)
     assert len(load_scenarios("synthetic", "train")) == 2
+
+
+# ------------------------------------------------------------------ reading never writes (issue 16.1)
+def _snapshot(root: Path) -> dict[str, tuple[int, int, bytes]]:
+    return {p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _edit_manifest(out: Path, edit) -> None:
+    m = json.loads((out / MANIFEST).read_text())
+    edit(m)
+    (out / MANIFEST).write_text(json.dumps(m))
+
+
+def test_reading_every_scenario_and_batch_changes_no_file(tmp_path):
+    # data changed: tensordict's memmap loader opened the tensor files read-write (shared=True)
+    out = write_dataset(tmp_path / "ds", _prepared(_variety(5), _variety(2, 5)), progress=False)
+    before = _snapshot(out)
+    ds = open_dataset(out, verify="full")
+    for name in ds.splits:
+        s = ds.split(name)
+        list(s)
+        if len(s):
+            s.batch(list(range(len(s))))
+    assert _snapshot(out) == before
+
+
+def test_an_unlisted_truncated_record_file_is_refused_and_left_as_it_is(tmp_path):
+    # data changed: a tensor file missing from the manifest's files was never size-checked, and
+    # torch.from_file(shared=True) zero-extended the truncated file to its declared size
+    out = write_dataset(tmp_path / "ds", _prepared(_variety(3), _variety(2)), progress=False)
+    f = out / "test" / "data.bin"
+    _edit_manifest(out, lambda m: m["files"].pop("test/data.bin"))
+    with open(f, "r+b") as fh:
+        fh.truncate(f.stat().st_size // 2)
+    truncated = f.read_bytes()
+    ds = open_dataset(out)
+    with pytest.raises(DatasetError, match=r"test/data\.bin: not listed in the manifest"):
+        ds.split("test")
+    assert f.read_bytes() == truncated
+
+
+def test_a_record_file_that_shrinks_after_opening_gives_an_error_not_zeros(tmp_path):
+    # data changed / silently wrong before: a memory map of a shrunken file reads zeros or SIGBUSes
+    out = write_dataset(tmp_path / "ds", _prepared(_variety(4), []), progress=False)
+    train = open_dataset(out).split("train")
+    train[0]
+    f = out / "train" / "data.bin"
+    with open(f, "r+b") as fh:
+        fh.truncate(f.stat().st_size - 5)
+    size = f.stat().st_size
+    with pytest.raises(DatasetError, match="truncated"):
+        train[3]
+    with pytest.raises(DatasetError, match="truncated"):
+        train.batch([0, 3])
+    assert f.stat().st_size == size
+
+
+def test_a_record_index_pointing_past_the_data_is_refused(tmp_path):
+    import numpy as np
+
+    out = write_dataset(tmp_path / "ds", _prepared(_variety(3), []), progress=False)
+    idx = np.load(out / "train" / "index.npy")
+    idx[-1, -1] += 100
+    np.save(out / "train" / "index.npy", idx)
+    _edit_manifest(out, lambda m: m["files"]["train/index.npy"].update(
+        size=(out / "train" / "index.npy").stat().st_size,
+        sha256=__import__("hashlib").sha256((out / "train" / "index.npy").read_bytes()).hexdigest()))
+    with pytest.raises(DatasetError, match="record index does not match data.bin"):
+        open_dataset(out).split("train")
+
+
+def test_a_corrupted_record_is_caught_on_read_and_by_full_verification(tmp_path, monkeypatch):
+    # silently wrong: files over 8 MiB were only size-checked (a zeroed 17 MB raster gave OffRoad 1.000)
+    from rectify.scenarios import storage
+
+    out = write_dataset(tmp_path / "ds", _prepared(_variety(3), []), progress=False)
+    f = out / "train" / "data.bin"
+    f.write_bytes(bytes(f.stat().st_size))  # zeroed, same size
+    monkeypatch.setattr(storage, "SMALL_FILE_BYTES", 0)  # pretend every file is large
+    with pytest.raises(DatasetError, match=r"data\.bin: corrupted \(checksum mismatch\)"):
+        open_dataset(out, verify="full")
+    train = open_dataset(out, verify="size").split("train")  # sizes agree
+    with pytest.raises(DatasetError, match=r"record 0 field xy is corrupted"):
+        train[0]
+
+
+def test_split_names_must_be_plain_names_inside_the_dataset(tmp_path):
+    # silently wrong: "splits": {"../../other/test": 20} loaded another dataset without checks
+    other = write_dataset(tmp_path / "other", _prepared(_variety(2), _variety(2)), progress=False)
+    out = write_dataset(tmp_path / "a" / "b" / "ds", _prepared(_variety(1), _variety(1)), progress=False)
+    assert other.exists()
+    for bad in ("../../../other/test", "..", ".hidden", "sub/dir", "c:\\x"):
+        _edit_manifest(out, lambda m, bad=bad: m.update(splits={bad: 2}, eval_split=bad))
+        with pytest.raises(DatasetError, match=r"manifest field 'splits' names .* not a plain folder name"):
+            open_dataset(out)
+    _edit_manifest(out, lambda m: (m.update(splits={"train": 1, "test": 1}, eval_split="test"),
+                                   m["files"].update({"../../../other/test/data.bin": {"size": 1, "sha256": "x"}})))
+    with pytest.raises(DatasetError, match="not a path inside the dataset"):
+        open_dataset(out)
+
+
+@pytest.mark.parametrize(("edit", "field"), [
+    (lambda m: m["files"]["train/meta.jsonl"].pop("size"), r"files\.train/meta\.jsonl\.size"),
+    (lambda m: m.update(files=list(m["files"])), r"'files' must be an object"),
+    (lambda m: m.update(splits={k: str(v) for k, v in m["splits"].items()}), r"'splits\.train' must be a non-negative integer"),
+    (lambda m: m["files"]["train/meta.jsonl"].update(size="12"), r"files\.train/meta\.jsonl\.size"),
+    (lambda m: m["files"].update({"train/meta.jsonl": 5}), r"files\.train/meta\.jsonl' must be an object"),
+    (lambda m: m.update(splits=[["train", 2]]), r"'splits' must be an object"),
+    (lambda m: m["files"]["train/meta.jsonl"].pop("sha256"), r"files\.train/meta\.jsonl\.sha256"),
+    (lambda m: m.update(eval_split=["test"]), r"eval_split"),
+    (lambda m: m.update(split_info=[]), r"'split_info' must be an object"),
+    (lambda m: m["split_info"]["train"].update(codec="lz4"), r"codec 'lz4'"),
+])
+def test_malformed_manifest_gives_one_line_error_naming_the_field(tmp_path, edit, field):
+    # traceback before (KeyError, AttributeError, TypeError from the manifest walk)
+    out = write_dataset(tmp_path / "ds", _prepared(_variety(2), _variety(1)), progress=False)
+    _edit_manifest(out, edit)
+    with pytest.raises(DatasetError, match=field) as e:
+        open_dataset(out).split("train")
+    assert "\n" not in str(e.value) and "re-run rectify prepare" in str(e.value)
+
+
+def test_an_old_format_folder_is_refused_with_a_hint(tmp_path):
+    out = write_dataset(tmp_path / "ds", _prepared(_variety(1), []), progress=False)
+    _edit_manifest(out, lambda m: m.update(format_version=1))
+    with pytest.raises(DatasetError, match=r"dataset format v1, this rectify reads v2: re-run rectify prepare"):
+        open_dataset(out)
+
+
+def test_verify_accepts_size_and_full_only(tmp_path):
+    out = write_dataset(tmp_path / "ds", _prepared(_variety(1), []), progress=False)
+    for mode in ("size", "sizes", "full"):
+        open_dataset(out, verify=mode)
+    with pytest.raises(DatasetError, match="verify must be 'size' or 'full'"):
+        open_dataset(out, verify="fast")
+
+
+# ------------------------------------------------------------------ interrupted writes (issue 16.8)
+def test_next_write_removes_temporary_folders_of_dead_writers_only(tmp_path):
+    import subprocess
+    import sys
+
+    from rectify.scenarios.storage import WRITER_MARK, _writer_identity
+
+    out = tmp_path / "ds"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / "ds.tmp-dead000001"
+    (stale / "train").mkdir(parents=True)
+    (stale / "train" / "data.bin").write_bytes(b"x" * 1000)
+    me = _writer_identity()
+    (stale / WRITER_MARK).write_text(json.dumps({**me, "pid": int(dead.stdout)}))
+    reused = tmp_path / "ds.tmp-reused0001"  # our pid, but another process start time: a reused pid
+    reused.mkdir()
+    (reused / WRITER_MARK).write_text(json.dumps({**me, "start": "1"}))
+    live = tmp_path / "ds.tmp-live000001"  # this very process is writing it
+    live.mkdir()
+    (live / WRITER_MARK).write_text(json.dumps(me))
+    unmarked = tmp_path / "ds.tmp-unmarked01"  # not provably ours: never touched
+    unmarked.mkdir()
+    elsewhere = tmp_path / "other.tmp-dead000001"
+    elsewhere.mkdir()
+    (elsewhere / WRITER_MARK).write_text(json.dumps({**me, "pid": int(dead.stdout)}))
+    write_dataset(out, _prepared(_variety(1), []), progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "ds.tmp-live000001", "ds.tmp-unmarked01",
+                                                         "other.tmp-dead000001"]
+    assert not (out / WRITER_MARK).exists()
+    assert WRITER_MARK not in json.loads((out / MANIFEST).read_text())["files"]
+
+
+def _run_writer_and_signal(tmp_path, sig):
+    import os
+    import subprocess
+    import sys
+    import time
+
+    out, flag = tmp_path / "ds", tmp_path / "flag"
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(out), str(flag),
+                             str(Path(__file__).resolve().parents[1])])
+    try:
+        deadline = time.monotonic() + 60
+        while not flag.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert flag.exists(), "the writer never reached the middle of the write"
+        os.kill(proc.pid, sig)
+        rc = proc.wait(30)
+    finally:
+        proc.kill()
+        proc.wait()
+    return out, rc
+
+
+def test_sigterm_during_write_leaves_nothing_behind(tmp_path):
+    # data changed: SIGTERM during prepare left an X.tmp-* folder (up to 198 MB) forever
+    import signal
+
+    out, rc = _run_writer_and_signal(tmp_path, signal.SIGTERM)
+    assert rc == 128 + signal.SIGTERM
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["flag"]
+
+
+def test_sigkill_leftover_is_removed_by_the_next_write(tmp_path):
+    import signal
+
+    out, _ = _run_writer_and_signal(tmp_path, signal.SIGKILL)
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith("ds.tmp-")]
+    write_dataset(out, _prepared(_variety(2), []), progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "flag"]
+
+
+# ------------------------------------------------------------------ disk (issue 17.7)
+def test_synthetic_scenarios_take_under_50_kb_each_and_read_back_bit_identical(tmp_path):
+    pytest.importorskip("rectify.scenarios.sources.synthetic.generator")
+    from rectify.scenarios.sources.synthetic import SyntheticConfig, generate_scenario
+    from rectify.scenarios.sources.synthetic.generator import GROUP_SIZE
+
+    cfg = SyntheticConfig(seed=2)
+    scenarios = [generate_scenario(cfg, i) for i in range(2 * GROUP_SIZE)]
+    out = write_dataset(tmp_path / "ds", PreparedSplits("synthetic", {"train": scenarios}, "train"), progress=False)
+    total = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    assert total / len(scenarios) < 50_000  # format v1 (padded memmaps): 130-200 KB
+    train = open_dataset(out).split("train")
+    for i, s in enumerate(scenarios):
+        got = train[i]
+        for name in TENSOR_FIELDS:
+            assert getattr(got, name).numpy().tobytes() == getattr(s, name).numpy().tobytes(), name
+    _assert_same(train.batch([3, 0, 9]), Scenario.stack([scenarios[i] for i in (3, 0, 9)]))
