@@ -58,7 +58,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from rectify.errors import DatasetError
 from rectify.scenarios.schema import (
     _FIELDS,

@@ -3,8 +3,10 @@
 ScenarioNet converts nuScenes, Waymo, nuPlan, Argoverse 2 and Lyft into one format: a pickle of a
 dict ``{id, version, length, metadata, tracks, dynamic_map_states, map_features}`` holding only
 builtins and numpy arrays. Pickles can run arbitrary code, so :func:`load_pickle` uses a
-restricted unpickler that admits only numpy array reconstruction and raises
-:class:`~rectify.errors.UnsafePickleError` for anything else — without executing it.
+restricted unpickler that admits only numpy array reconstruction (protocols 0-5), builtin
+containers, ``OrderedDict`` and ``defaultdict`` (conversions of other datasets use them), each
+with its arguments type-checked, and raises :class:`~rectify.errors.UnsafePickleError` for
+anything else — without executing it.
 
 Conversion (documented choices)
     * Time: ``metadata.ts`` (10 Hz) is resampled to ``--dt`` (default 0.5 s) on a grid starting at
@@ -36,6 +38,8 @@ Conversion (documented choices)
 from __future__ import annotations
 
 import argparse
+import collections
+import functools
 import pickle
 from collections.abc import Iterator
 from pathlib import Path
@@ -70,26 +74,116 @@ NUSCENES_EGO_SIZE = EGO_SIZE  # Renault ZOE (nuScenes ego): length, width in met
 # The only globals a pickle of numpy arrays in builtin containers needs (numpy 1.x writes
 # ``numpy.core``, numpy 2 ``numpy._core``); builtins.set/frozenset appear in protocol < 4 pickles.
 _NUMPY_GLOBALS = {"_reconstruct", "scalar"}
-_ALLOWED = {("numpy", "ndarray"), ("numpy", "dtype"), ("builtins", "set"), ("builtins", "frozenset"),
-            ("__builtin__", "set"), ("__builtin__", "frozenset")}
+_ALLOWED = {("numpy", "ndarray"), ("numpy", "dtype"), ("builtins", "set"), ("builtins", "frozenset")}
+# Types a ``collections.defaultdict`` may name as its default factory (it is only called on a
+# missing key, never while loading, but anything else could run code later).
+_FACTORY_TYPES = {"list": list, "dict": dict, "tuple": tuple, "int": int, "float": float, "str": str,
+                  "bool": bool}
+
+
+class _Factory:
+    """Stands for a builtin type a pickle names only as a defaultdict's factory; never callable."""
+
+    def __init__(self, path: Path, name: str) -> None:
+        self.path, self.name, self.type = path, name, _FACTORY_TYPES[name]
+
+    def __call__(self, *args, **kwargs):
+        raise UnsafePickleError(f"{self.path}: refusing to call builtins.{self.name} while unpickling "
+                                "(it may only be a defaultdict's default factory)")
 
 
 class _SafeUnpickler(pickle.Unpickler):
+    """Admits numpy array reconstruction, builtin containers, ``collections.OrderedDict`` and
+    ``collections.defaultdict`` (with a builtin factory), ``_codecs.encode`` of text as latin-1
+    (protocol 2 bytes) and numpy's ``_frombuffer`` (protocol 5 arrays) — each global wrapped so
+    that its arguments are type-checked before anything is built. Everything else is refused."""
+
     def __init__(self, file, path: Path):
         super().__init__(file)
         self._path = path
 
     def find_class(self, module: str, name: str):
+        if module == "__builtin__":  # protocol < 3 pickles written by Python 2 name builtins so
+            module = "builtins"
         if module in ("numpy.core.multiarray", "numpy._core.multiarray") and name in _NUMPY_GLOBALS:
             return getattr(_multiarray(), name)
         if (module, name) in _ALLOWED:
             return super().find_class(module, name)
+        if module == "builtins" and name in _FACTORY_TYPES:
+            return _Factory(self._path, name)
+        checked = _CHECKED.get((module, name))
+        if checked is not None:
+            return functools.partial(checked, self._path)
         raise UnsafePickleError(
             f"{self._path}: refusing to unpickle global {module}.{name} (only numpy arrays and builtin "
             "containers are allowed)")
 
     def persistent_load(self, pid):
         raise UnsafePickleError(f"{self._path}: refusing persistent id {pid!r} in pickle")
+
+
+def _refuse(path: Path, what: str, args) -> UnsafePickleError:
+    shown = ", ".join(type(a).__name__ for a in args)
+    return UnsafePickleError(f"{path}: refusing {what}({shown}) in pickle (unexpected argument types)")
+
+
+def _ordered_dict(path: Path, *args):
+    # protocol >= 2: OrderedDict() then SETITEMS; protocol 0/1 may pass the items as one list
+    if not args:
+        return collections.OrderedDict()
+    if len(args) == 1 and isinstance(args[0], (list, tuple)) and all(
+            isinstance(p, (list, tuple)) and len(p) == 2 for p in args[0]):
+        return collections.OrderedDict(args[0])
+    raise _refuse(path, "collections.OrderedDict", args)
+
+
+def _default_dict(path: Path, *args):
+    if len(args) > 1:
+        raise _refuse(path, "collections.defaultdict", args)
+    factory = args[0] if args else None
+    if isinstance(factory, _Factory):
+        factory = factory.type
+    elif factory is not None and factory not in (set, frozenset):
+        raise _refuse(path, "collections.defaultdict", args)
+    return collections.defaultdict(factory)
+
+
+def _codecs_encode(path: Path, *args):
+    # protocol 2 writes bytes (e.g. numpy's array data) as text plus ``_codecs.encode(text, "latin1")``
+    if len(args) == 2 and isinstance(args[0], str) and args[1] in ("latin1", "latin-1"):
+        return args[0].encode("latin1")
+    raise _refuse(path, "_codecs.encode", args)
+
+
+def _bytes(path: Path, *args):
+    # protocol < 3 writes an empty bytes object as ``bytes()``
+    if not args or (len(args) == 1 and isinstance(args[0], bytes)):
+        return bytes(*args)
+    raise _refuse(path, "builtins.bytes", args)
+
+
+def _frombuffer(path: Path, *args):
+    # protocol 5 arrays: numpy.core.numeric._frombuffer(buffer, dtype, shape, order)
+    if (len(args) == 4 and isinstance(args[0], (bytes, bytearray, pickle.PickleBuffer))
+            and isinstance(args[1], np.dtype) and not args[1].hasobject and isinstance(args[2], tuple)
+            and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in args[2])
+            and args[3] in ("C", "F")):
+        buf, dtype, shape, order = args
+        try:
+            return np.frombuffer(buf, dtype=dtype).reshape(shape, order=order)
+        except ValueError as e:
+            raise DatasetError(f"{path}: inconsistent array in pickle ({e})") from e
+    raise _refuse(path, "numpy _frombuffer", args)
+
+
+_CHECKED = {
+    ("collections", "OrderedDict"): _ordered_dict,
+    ("collections", "defaultdict"): _default_dict,
+    ("_codecs", "encode"): _codecs_encode,
+    ("builtins", "bytes"): _bytes,
+    ("numpy.core.numeric", "_frombuffer"): _frombuffer,
+    ("numpy._core.numeric", "_frombuffer"): _frombuffer,
+}
 
 
 def _multiarray():

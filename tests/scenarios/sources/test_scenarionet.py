@@ -119,6 +119,101 @@ def test_numpy_arrays_load_under_both_module_names(tmp_path, module):
     assert out["s"] == {1, 2}
 
 
+def _as_ordered(d):
+    """The same nested data with every dict an OrderedDict (as other datasets' conversions write)."""
+    import collections
+
+    if isinstance(d, dict):
+        return collections.OrderedDict((k, _as_ordered(v)) for k, v in d.items())
+    if isinstance(d, list):
+        return [_as_ordered(v) for v in d]
+    return d
+
+
+def _as_defaultdicts(d):
+    import collections
+
+    out = dict(d)
+    out["tracks"] = collections.defaultdict(dict, d["tracks"])
+    out["map_features"] = collections.defaultdict(dict, d["map_features"])
+    out["dynamic_map_states"] = collections.defaultdict(list)
+    out["metadata"] = collections.defaultdict(set, d["metadata"])
+    return out
+
+
+_VARIANTS = {
+    "protocol-2": (lambda d: d, 2),  # numpy emits _codecs.encode for the array bytes
+    "protocol-5": (lambda d: d, 5),  # numpy emits numpy.core.numeric._frombuffer
+    "protocol-0": (lambda d: d, 0),
+    "ordereddict": (_as_ordered, 4),
+    "ordereddict-protocol-2": (_as_ordered, 2),
+    "defaultdict": (_as_defaultdicts, 4),
+    "defaultdict-protocol-2": (_as_defaultdicts, 2),
+}
+
+
+def _same_scenarios(a: list[Scenario], b: list[Scenario]) -> None:
+    assert len(a) == len(b) > 0
+    for x, y in zip(a, b):
+        assert x.meta == y.meta
+        for name, t in x.tensors().items():
+            assert torch.equal(t, getattr(y, name)), name
+
+
+@pytest.mark.parametrize("variant", sorted(_VARIANTS))
+def test_benign_pickle_variants_give_the_same_scenarios(tmp_path, variant):
+    # clear error before: UnsafePickleError for collections.OrderedDict / defaultdict,
+    # _codecs.encode (protocol 2) and numpy.core.numeric._frombuffer (protocol 5)
+    rewrite, protocol = _VARIANTS[variant]
+    ref = list(sn.scenarios_from_file(_write(tmp_path, _scene(), "ref.pkl")))
+    path = _write(tmp_path, rewrite(_scene()), f"{variant}.pkl", protocol=protocol)
+    _same_scenarios(list(sn.scenarios_from_file(path)), ref)
+
+
+def test_protocol_5_arrays_and_bytes_round_trip(tmp_path):
+    data = {"a": np.arange(12, dtype=np.float32).reshape(3, 4), "f": np.asfortranarray(np.eye(3)),
+            "b": b"\x00\xffraw", "i": np.int64(7), "e": np.zeros((0, 2))}
+    for protocol in (0, 2, 5):
+        out = sn.load_pickle(_write(tmp_path, data, f"p{protocol}.pkl", protocol=protocol))
+        for k in ("a", "f", "e"):
+            np.testing.assert_array_equal(out[k], data[k])
+            assert out[k].dtype == data[k].dtype and out[k].shape == data[k].shape
+        assert out["b"] == data["b"] and out["i"] == 7
+
+
+@pytest.mark.parametrize(("payload", "match"), [
+    # _codecs.encode only turns text into latin-1 bytes
+    (b"c_codecs\nencode\n(I1\nS'latin1'\ntR.", r"_codecs\.encode\(int, str\)"),
+    (b"c_codecs\nencode\n(S'x'\nS'rot13'\ntR.", r"_codecs\.encode\(str, str\)"),
+    # a defaultdict factory must be a builtin container/number type, never another callable
+    (b"ccollections\ndefaultdict\n(c_codecs\nencode\ntR.", r"collections\.defaultdict\(partial\)"),
+    (b"ccollections\ndefaultdict\n(cos\nsystem\ntR.", r"os\.system"),
+    # builtin types allowed as factories cannot be called
+    (b"c__builtin__\nlist\n(S'abc'\ntR.", r"refusing to call builtins\.list"),
+    (b"cbuiltins\ndict\n(tR.", r"refusing to call builtins\.dict"),
+    (b"ccollections\nOrderedDict\n(I1\nI2\ntR.", r"collections\.OrderedDict\(int, int\)"),
+    # _frombuffer: only plain buffers, non-object dtypes, integer shapes
+    (b"cnumpy.core.numeric\n_frombuffer\n(S'abc'\nI1\n(I1\ntS'C'\ntR.", r"_frombuffer\(str, int, tuple, str\)"),
+    (b"cbuiltins\neval\n(S'1'\ntR.", r"builtins\.eval"),
+    (b"cbuiltins\ngetattr\n(I1\nS'real'\ntR.", r"builtins\.getattr"),
+])
+def test_checked_globals_refuse_unexpected_arguments(tmp_path, payload, match):
+    path = tmp_path / "evil.pkl"
+    path.write_bytes(payload)
+    with pytest.raises(UnsafePickleError, match=match):
+        sn.load_pickle(path)
+
+
+def test_object_dtype_frombuffer_is_refused(tmp_path):
+    # bytes (via _codecs.encode), an object dtype, a shape: only the dtype is wrong
+    payload = (b"cnumpy.core.numeric\n_frombuffer\n(c_codecs\nencode\n(S'12345678'\nS'latin1'\ntR"
+               b"cnumpy\ndtype\n(S'O8'\nI0\nI1\ntR(I1\ntS'C'\ntR.")
+    path = tmp_path / "objdtype.pkl"
+    path.write_bytes(payload)
+    with pytest.raises(UnsafePickleError, match=r"_frombuffer\(bytes, \w+, tuple, str\)"):
+        sn.load_pickle(path)
+
+
 def test_corrupt_and_missing_files_raise_dataset_error(tmp_path):
     bad = tmp_path / "bad.pkl"
     bad.write_bytes(b"\x80\x04not a pickle")
@@ -337,6 +432,18 @@ def test_real_nuscenes_mini_scenes(real_scenarios):
         head = torch.atan2(d[:, 1], d[:, 0])
         err = torch.remainder(head - s.yaw[0, :-1] + math.pi, 2 * math.pi) - math.pi
         assert float(err[moving].abs().max()) < 0.5
+
+
+@pytest.mark.shared_data
+@pytest.mark.parametrize("variant", ["protocol-2", "protocol-5", "ordereddict", "defaultdict"])
+def test_real_scene_repickled_gives_the_same_scenarios(tmp_path, variant):
+    if not SHARED.is_dir():
+        pytest.skip(f"shared data not found at {SHARED} (a user's clone has no ../shared/data)")
+    src = SHARED / "sd_nuscenes_v1.0-mini_scene-0655.pkl"
+    rewrite, protocol = _VARIANTS[variant]
+    ref = list(sn.scenarios_from_file(src))
+    path = _write(tmp_path, rewrite(sn.load_pickle(src)), src.name, protocol=protocol)
+    _same_scenarios(list(sn.scenarios_from_file(path)), ref)
 
 
 @pytest.mark.shared_data
