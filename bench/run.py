@@ -28,6 +28,7 @@ import json
 import logging
 import math
 import pstats
+import statistics
 import sys
 import time
 import traceback
@@ -40,7 +41,7 @@ sys.path.insert(0, str(BENCH))
 import torch  # noqa: E402
 from common import FULL, QUICK, SMOKE, figure, machine_info, num_threads, pick, ratio, thread_counts  # noqa: E402
 
-SECTIONS = ("machine", "core", "geometry", "policy", "training", "collector", "env", "eval", "synthetic")
+SECTIONS = ("machine", "core", "geometry", "policy", "training", "collector", "env", "eval", "synthetic", "storage")
 SCHEMA_VERSION = 1
 
 
@@ -276,6 +277,34 @@ def section_synthetic(level: str) -> dict:
     return {"figures": _figures(values, units), "ratios": {}, "config": {**config, "workers": list(workers)}}
 
 
+def section_storage(level: str) -> dict:
+    import bench_storage
+
+    num = pick(level, 16, 96, 512)
+    repeats = pick(level, 1, 1, 2)
+    units: dict[str, tuple[str, int | None]] = {"bytes_per_scenario": ("bytes/scenario", None),
+                                                "v1_padded_bytes_per_scenario": ("bytes/scenario", None),
+                                                "batch32_ms_t1": ("ms", 1), "getitem_ms_t1": ("ms", 1)}
+    config: dict = {"num": num, "repeats": repeats}
+
+    def extract(raw: dict, vals: dict) -> None:
+        _collect(vals, "bytes_per_scenario", raw["bytes_per_scenario"])
+        _collect(vals, "v1_padded_bytes_per_scenario", raw["v1_padded_bytes_per_scenario"])
+        for name, b in {**raw["field_bytes_per_scenario"], **raw["bookkeeping_bytes_per_scenario"],
+                        "manifest.json": raw["manifest_bytes_per_scenario"]}.items():
+            key = f"bytes_per_scenario_{name}"
+            units[key] = ("bytes/scenario", None)
+            _collect(vals, key, b)
+        _collect(vals, "batch32_ms_t1", statistics.median(raw["batch32_ms"]))
+        _collect(vals, "getitem_ms_t1", statistics.median(raw["getitem_ms"]))
+
+    values, _ = _repeat(lambda: bench_storage.run(num, repeats=pick(level, 5, 20, 50)), repeats, extract)
+    figures = _figures(values, units)
+    ratios = {"v1_vs_v2_bytes": ratio(figures, "v1_padded_bytes_per_scenario", "bytes_per_scenario",
+                                      note="format v1 padded memmaps / v2 zlib records, same scenarios")}
+    return {"figures": figures, "ratios": ratios, "config": config}
+
+
 RUNNERS: dict[str, Callable[[str], dict]] = {name: globals()[f"section_{name}"] for name in SECTIONS}
 
 
@@ -384,6 +413,13 @@ def summary(results: dict) -> str:
          f"{v('collector/buffer_bytes_per_sample')} bytes/sample, {v('collector/buffer_disk_mb')} MiB on disk; peak RSS "
          f"{v('collector/buffer_peak_rss_mb')} MiB (growth {v('collector/buffer_rss_growth_mb')} MiB, file-backed; anonymous "
          f"{v('collector/buffer_anon_rss_growth_mb', '{:.1f}')} MiB)", "–"),
+        ("10. prepared synthetic data on disk (format v2), batch(32) / [i] read",
+         f"{v('storage/bytes_per_scenario')} bytes/scenario (v1 padded memmaps: "
+         f"{v('storage/v1_padded_bytes_per_scenario')}); largest fields lanes "
+         f"{v('storage/bytes_per_scenario_lanes')}, xy {v('storage/bytes_per_scenario_xy')}, vel "
+         f"{v('storage/bytes_per_scenario_vel')}, drivable_bits {v('storage/bytes_per_scenario_drivable_bits')}; "
+         f"{v('storage/batch32_ms_t1', '{:.1f}')} / {v('storage/getitem_ms_t1', '{:.2f}')} ms",
+         "<= 50,000 bytes"),
     ]
     cap = results["sections"].get("collector", {}).get("config", {}).get("buffer", {}).get("capacity")
     lines = ["| item | figure (median, min–max over repeats; 1 thread) | aim |", "|---|---|---|"]

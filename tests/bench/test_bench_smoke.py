@@ -35,6 +35,8 @@ EXPECTED = {  # section -> figures every run must contain (the issue's items)
     "env": ("gym_steps_per_s_t1",),
     "eval": ("h0.5_rollouts_per_s_t1",),
     "synthetic": ("scenarios_per_s_w1",),
+    "storage": ("bytes_per_scenario", "bytes_per_scenario_drivable_bits", "v1_padded_bytes_per_scenario",
+                "batch32_ms_t1"),
 }
 
 
