@@ -27,13 +27,15 @@ from typing import Any, Literal
 
 import torch
 from rectify.envs.observation import ObservationConfig
+from rectify.envs.schema import NESTED_LABEL_KEYS, OBSERVATION_KEYS, ROLLOUT_ID, SCENARIO_INDEX
 from rectify.envs.torch_env import TargetReplayTorchEnv
+from rectify.horizons import Horizons
 from rectify.policies.adapters import as_tensordict_module
-from rectify.policies.lmformer import OBSERVATION_KEYS
 from tensordict import TensorDict, TensorDictBase
 
-LABEL_KEYS = (("labels", "gt_future"), ("labels", "gt_mask"), ("labels", "sample_index"))
-STORED_KEYS = (*OBSERVATION_KEYS, *LABEL_KEYS, "scenario_index", "rollout_id", "iteration")
+ITERATION = "iteration"
+# what a frame keeps: the schema's observation and labels, and where it came from
+STORED_KEYS = (*OBSERVATION_KEYS, *NESTED_LABEL_KEYS, SCENARIO_INDEX, ROLLOUT_ID, ITERATION)
 
 
 @dataclass(frozen=True)
@@ -82,7 +84,8 @@ class CollectorConfig:
 
 
 def make_env(scenarios: Any, batch_size: int, config: CollectorConfig, seed: int) -> TargetReplayTorchEnv:
-    """A training env: best-mode execution, detached (the paper's non-differentiable simulator)."""
+    """A training env: best-mode execution, detached (``SimConfig.for_training``, the paper's
+    non-differentiable simulator)."""
     return TargetReplayTorchEnv(batch_size=[batch_size], scenarios=scenarios, h_step=config.h_step,
                                 h_pred=config.h_pred, num_modes=config.num_modes,
                                 mode_selection="ground_truth", detach=True,
@@ -110,10 +113,11 @@ class ClosedLoopCollector:
             the collector runs it under ``torch.no_grad()`` through a ``TensorDictModule``.
         scenarios: the training ``ScenarioSet`` (picklable, for workers).
         config: :class:`CollectorConfig`.
-        seed: base seed; iteration ``i`` draws its scenarios from ``seed_for(i)`` so collection is
-            reproducible and resumable from any iteration (in-process and ``MultiSyncCollector``;
-            asynchronous workers run ahead of the learner and are seeded once, so their samples
-            are reproducible only as a stream and may come from older weights — off-policy).
+        seed: base seed; iteration ``i`` draws its scenarios from ``seed_for(i)`` unless
+            :meth:`collect` is told which scenarios to roll out, so collection is reproducible and
+            resumable from any iteration (in-process and ``MultiSyncCollector``; asynchronous
+            workers run ahead of the learner and are seeded once, so their samples are
+            reproducible only as a stream and may come from older weights — off-policy).
     """
 
     def __init__(self, predictor: torch.nn.Module, scenarios: Any, config: CollectorConfig, *, seed: int = 0) -> None:
@@ -146,11 +150,21 @@ class ClosedLoopCollector:
     def seed_for(self, iteration: int) -> int:
         return (self.seed * 1_000_003 + iteration * 7_919) % (2**31 - 1)
 
-    def collect(self, iteration: int) -> TensorDictBase:
-        """Run one iteration with the current weights; store and return its ``B · S`` frames (flat)."""
-        if self._asynchronous:
-            pass  # async workers run ahead continuously: seeded once at construction, not per iteration
-        else:
+    def collect(self, iteration: int, scenario_index: Sequence[int] | None = None) -> TensorDictBase:
+        """Run one iteration with the current weights; store and return its ``B · S`` frames (flat).
+
+        Args:
+            iteration: the iteration number (seeds the scenario draw, numbers the rollouts).
+            scenario_index: the ``B`` scenarios to roll out (the trainer's ``batch_indices(step)``,
+                so that both CL engines train on the same scenarios); in-process collection only
+                (workers build their envs in other processes and draw from ``seed_for``).
+        """
+        if scenario_index is not None:
+            if self.config.workers:
+                raise ValueError("scenario_index needs in-process collection (workers=0): worker envs draw "
+                                 "their scenarios from the collector's seed")
+            self.env.plan_scenarios(scenario_index)  # consumed by the collector's reset of this iteration
+        if not self._asynchronous:  # async workers run ahead: seeded once at construction
             self._collector.set_seed(self.seed_for(iteration))
         if self.config.workers:
             self._collector.update_policy_weights_()
@@ -173,10 +187,11 @@ class ClosedLoopCollector:
         rollout_id = torch.arange(rollouts).add(iteration * rollouts)[:, None].expand(rollouts, s)
         flat = batch.reshape(-1)
         out = TensorDict({}, batch_size=[rollouts * s])
-        for key in STORED_KEYS[:-2]:
-            out.set(key, flat.get(key).detach())
-        out.set("rollout_id", rollout_id.reshape(-1).clone())
-        out.set("iteration", torch.full((rollouts * s,), iteration, dtype=torch.int64))
+        for key in STORED_KEYS:
+            if key not in (ROLLOUT_ID, ITERATION):
+                out.set(key, flat.get(key).detach())
+        out.set(ROLLOUT_ID, rollout_id.reshape(-1).clone())
+        out.set(ITERATION, torch.full((rollouts * s,), iteration, dtype=torch.int64))
         return out
 
     def shutdown(self) -> None:
@@ -184,19 +199,21 @@ class ClosedLoopCollector:
 
 
 def _num_samples(scenarios: Any, config: CollectorConfig) -> int:
-    from rectify.horizons import Horizons
-
     dt = scenarios.dt if hasattr(scenarios, "dt") else scenarios[0].dt
     return Horizons.create(config.h_step, dt, config.h_pred).num_samples
 
 
-def frames_as_loss_input(frames: TensorDictBase, predictor: torch.nn.Module) -> dict[str, torch.Tensor]:
-    """Re-run ``predictor`` (with grad) on stored frames → the loss's flat layout."""
-    obs = {k: frames.get(k) for k in OBSERVATION_KEYS}
-    out = predictor(obs)
-    return {"loc": out["loc"], "scale": out["scale"], "logits": out["logits"],
-            "gt_future": frames.get(("labels", "gt_future")), "gt_mask": frames.get(("labels", "gt_mask")),
-            "sample_index": frames.get(("labels", "sample_index")), "rollout_id": frames.get("rollout_id")}
+def frames_as_loss_input(frames: TensorDictBase, predictor: torch.nn.Module) -> TensorDict:
+    """Re-run ``predictor`` (with grad) on stored frames → the loss input: the one layout of
+    :mod:`rectify.envs.schema` (predictions at the root, ``("labels", …)``, ``rollout_id``),
+    the same that :func:`rectify.collectors.rollout.unroll` returns."""
+    out = predictor({k: frames.get(k) for k in OBSERVATION_KEYS})
+    data = TensorDict({}, batch_size=frames.batch_size, device=frames.device)
+    for key in (*NESTED_LABEL_KEYS, ROLLOUT_ID):
+        data.set(key, frames.get(key))
+    for key in ("loc", "scale", "logits"):
+        data.set(key, out[key])
+    return data
 
 
 __all__: Sequence[str] = ("ClosedLoopCollector", "CollectorConfig", "frames_as_loss_input", "make_env",

@@ -1,16 +1,17 @@
-"""In-graph closed-loop rollouts: the predictor and the simulation core unrolled for ``S`` samples.
+"""In-graph closed-loop rollouts: the training samples of :func:`rectify.envs.rollout.rollout` in the loss layout.
 
 One function serves all three training modes:
 
 * open loop (``max_samples=1``): the single sample ``s = 0`` from the logged history;
-* closed loop, detached (``SimConfig.detach=True``, the paper's method): the executed trajectory
-  is cut from the graph before it updates the state, so the loss of sample ``s`` only reaches
-  the prediction of sample ``s`` — exactly what the collector's replay buffer holds;
+* closed loop, detached (``SimConfig.for_training(h_step, detach=True)``, the paper's method): the
+  executed trajectory is cut from the graph before it updates the state, so the loss of sample
+  ``s`` only reaches the prediction of sample ``s`` — exactly what the collector's replay buffer
+  holds;
 * closed loop, differentiable (``detach=False``, CL+Diff): later observations and the frame of
   later labels stay functions of earlier predictions, and the loss back-propagates through them.
 
-The executed mode is chosen by ``SimConfig.mode_selection`` (training: ``"ground_truth"``, the
-contract's best mode, as the paper "simulates only the best-matching mode").
+The output has the one loss layout every engine produces (:mod:`rectify.envs.schema`): flat
+samples ``[B · S]``, rollout-major (sample ``s`` of rollout ``b`` at ``b · S + s``).
 """
 
 from __future__ import annotations
@@ -19,47 +20,48 @@ from collections.abc import Callable, Mapping
 
 import torch
 from rectify.envs import core
+from rectify.envs.rollout import rollout
+from rectify.envs.schema import LABELS, ROLLOUT_ID
 from rectify.scenarios.schema import Scenario
+from tensordict import TensorDict
 
 Tensor = torch.Tensor
 PREDICTION_KEYS = ("loc", "scale", "logits", "trajectories", "scores")
-LABEL_KEYS = ("gt_future", "gt_mask", "sample_index")
 
 
 def unroll(predictor: Callable[[Mapping[str, Tensor]], Mapping[str, Tensor]], scenario: Scenario,
-           config: core.SimConfig, *, max_samples: int | None = None,
-           keep_observations: bool = False) -> dict[str, Tensor]:
-    """Roll ``predictor`` out in closed loop and return the samples in the loss's rollout layout.
+           config: core.SimConfig, *, max_samples: int | None = None) -> TensorDict:
+    """Roll ``predictor`` out in closed loop and return its samples as the loss input.
 
     Args:
         predictor: a trainable predictor (batched observation → ``loc``, ``scale``, ``logits``,
             ``trajectories``, ``scores``).
         scenario: a batch ``[B]`` of scenarios.
-        config: the simulation config (``h_step``, ``detach``, ``mode_selection``).
+        config: the simulation config (:meth:`core.SimConfig.for_training`).
         max_samples: stop after this many samples (1 = open loop); default all ``S``.
-        keep_observations: also return the observations (``obs/<key>``, ``[B, S, …]``) and the
-            predictions' autograd leaves are left as they are (for :mod:`rectify.training.audit`).
 
     Returns:
-        ``loc``/``scale`` ``[B, S, M, T_pred, 2]``, ``logits``/``scores`` ``[B, S, M]``,
-        ``trajectories`` ``[B, S, M, T_pred, 2]``, ``gt_future`` ``[B, S, T_pred, 2]``,
-        ``gt_mask`` ``[B, S, T_pred]``, ``sample_index`` ``[B, S]``, and ``collision`` /
-        ``offroad`` ``[B, S]`` (during each sample's executed segment).
+        TensorDict ``[N = B · S']`` (``S'`` samples taken): ``loc``/``scale`` ``[N, M, T_pred, 2]``,
+        ``logits``/``scores`` ``[N, M]``, ``trajectories`` ``[N, M, T_pred, 2]``, ``("labels",
+        "gt_future"|"gt_mask"|"sample_index")``, ``rollout_id`` ``[N]`` (``b``) and, for executed
+        samples, ``collision`` / ``offroad`` ``[N]`` bool (during the sample's executed segment).
     """
-    state = core.reset(scenario, config)
     samples: list[dict[str, Tensor]] = []
-    while not core.is_done(state, config) and (max_samples is None or len(samples) < max_samples):
-        obs, _ = core.observe(state, config)
-        lab = core.labels(state, config)
-        out = predictor(obs)
-        sample = {k: out[k] for k in PREDICTION_KEYS if k in out}
-        sample.update(lab)
-        if keep_observations:
-            sample.update({f"obs/{k}": v for k, v in obs.items()})
-        if max_samples is None or len(samples) + 1 < max_samples:
-            state, result = core.execute_prediction(state, out["trajectories"], out["scores"], config, labels=lab)
-            sample["collision"] = result.collision.any(-1)
-            sample["offroad"] = result.offroad.any(-1)
+    for step in rollout(predictor, scenario, config, max_samples=max_samples):
+        sample = {k: step.prediction[k] for k in PREDICTION_KEYS if k in step.prediction}
+        sample.update({(LABELS, k): v for k, v in step.labels.items()})
+        sample[ROLLOUT_ID] = torch.arange(step.state.batch_size, device=step.state.device)
+        if step.result is not None:
+            sample["collision"] = step.result.collision.any(-1)
+            sample["offroad"] = step.result.offroad.any(-1)
         samples.append(sample)
     keys = set.intersection(*(set(s) for s in samples))
-    return {k: torch.stack([s[k] for s in samples], dim=1) for k in sorted(keys)}
+    # stacked on dim 1 then flattened: rollout-major, the order the collector stores frames in
+    flat = {k: torch.stack([s[k] for s in samples], dim=1).flatten(0, 1) for k in keys}
+    out = TensorDict({}, batch_size=[flat[ROLLOUT_ID].shape[0]], device=flat[ROLLOUT_ID].device)
+    for key in sorted(flat, key=str):
+        out.set(key, flat[key])
+    return out
+
+
+__all__ = ["PREDICTION_KEYS", "unroll"]

@@ -116,8 +116,25 @@ class SimConfig:
         object.__setattr__(self, "collision_kinds", kinds)
 
     def horizons(self, dt: float) -> Horizons:
-        """The step counts at ``dt``; raises :class:`HorizonError` (a ``ValueError``) if invalid."""
+        """The step counts at ``dt``; raises :class:`HorizonError` (a ``ValueError``) if invalid.
+
+        :func:`reset` calls this once and carries the result in :attr:`SimState.horizons`."""
         return Horizons.create(self.h_step, dt, self.h_pred)
+
+    @classmethod
+    def for_training(cls, h_step: float, *, detach: bool = True, h_pred: float = 6.0, **fields) -> SimConfig:
+        """The closed-loop training simulator: the best-matching mode is executed (the paper
+        "simulates only the best-matching mode"); ``detach=True`` is the paper's method,
+        ``detach=False`` the CL+Diff baseline. ``fields``: other :class:`SimConfig` fields."""
+        return cls(h_step=h_step, h_pred=h_pred, mode_selection="ground_truth", detach=detach, **fields)
+
+    @classmethod
+    def for_evaluation(cls, h_step: float, *, h_pred: float = 6.0, mode_selection: str | int = "most_likely",
+                       **fields) -> SimConfig:
+        """The closed-loop evaluation simulator: detached, the most likely mode executed (or
+        another rule/slot by ``mode_selection``). ``fields``: other :class:`SimConfig` fields
+        (e.g. ``collision_kinds``, ``observation``)."""
+        return cls(h_step=h_step, h_pred=h_pred, mode_selection=mode_selection, detach=True, **fields)
 
 
 @dataclass(frozen=True)
@@ -134,6 +151,8 @@ class SimState:
         sample_index: the index ``s`` of the next prediction (``0 … S``; ``S`` = done).
         log_xy: [B, T, 2] the target's *logged* track (a cache of ``scenario.target_track()``;
             filled by :func:`reset`, recomputed when None).
+        horizons: the step counts of the rollout (``H_step``, ``T_pred``, ``S`` at the scenario's
+            dt), computed once by :func:`reset` from its config.
     """
 
     scenario: Scenario
@@ -143,6 +162,7 @@ class SimState:
     time_index: Tensor
     sample_index: int = 0
     log_xy: Tensor | None = None
+    horizons: Horizons | None = None
 
     @property
     def batch_size(self) -> int:
@@ -154,6 +174,10 @@ class SimState:
 
     def replace(self, **changes) -> SimState:
         return dataclasses.replace(self, **changes)
+
+    def horizons_for(self, config: SimConfig) -> Horizons:
+        """The rollout's horizons (carried since :func:`reset`; computed for states built by hand)."""
+        return self.horizons if self.horizons is not None else config.horizons(self.scenario.dt)
 
     def logged_xy(self) -> Tensor:
         """[B, T, 2] the target's logged positions, scenario-local."""
@@ -211,12 +235,13 @@ def reset(scenario: Scenario, config: SimConfig) -> SimState:
         # part of the target's track the same convention keeps a policy from telling logged from
         # simulated history steps by the velocity feature alone.
         vel = torch.cat((vel[:, :1], (xy[:, 1:] - xy[:, :-1]) / scenario.dt), dim=1)
-    return SimState(scenario, xy.clone(), yaw.clone(), vel.clone(), scenario.current.clone(), 0, log_xy=xy)
+    return SimState(scenario, xy.clone(), yaw.clone(), vel.clone(), scenario.current.clone(), 0, log_xy=xy,
+                    horizons=hz)
 
 
 def is_done(state: SimState, config: SimConfig) -> bool:
     """Whether the ``S`` predictions of the rollout have all been executed."""
-    return state.sample_index >= config.horizons(state.scenario.dt).num_samples
+    return state.sample_index >= state.horizons_for(config).num_samples
 
 
 def frame(state: SimState) -> tuple[Tensor, Tensor]:
@@ -239,7 +264,7 @@ def labels(state: SimState, config: SimConfig) -> dict[str, Tensor]:
     (simulated pose — differentiable in it when ``detach=False``), zero-padded;
     ``gt_mask [B, T_pred]``: the first ``T_pred − s·k`` steps; ``sample_index [B]`` int64.
     """
-    hz = config.horizons(state.scenario.dt)
+    hz = state.horizons_for(config)
     if state.sample_index >= hz.num_samples:
         raise EpisodeFinishedError(f"the rollout is done after {hz.num_samples} samples; no labels for sample {state.sample_index}")
     scenario = state.scenario
@@ -316,7 +341,7 @@ def execute_prediction(state: SimState, trajectories: Tensor, scores: Tensor, co
     """
     scenario = state.scenario
     dt = scenario.dt
-    hz = config.horizons(dt)
+    hz = state.horizons_for(config)
     bsz, dev = state.batch_size, state.device
     if state.sample_index >= hz.num_samples:
         raise EpisodeFinishedError(f"the rollout finished after {hz.num_samples} predictions; call reset")

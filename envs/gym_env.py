@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -11,14 +12,15 @@ import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
-from rectify.envs import core
+from rectify.envs import core, schema
 from rectify.envs.observation import ObservationConfig, observation_bounds
+from rectify.envs.rollout import step as sim_step
+from rectify.envs.schema import ACTION_KEYS
 from rectify.errors import ActionError, EpisodeFinishedError
 from rectify.scenarios.schema import Scenario
 
 ACTION_BOUND = 1000.0  # metres: the action space's waypoint bound (6 s at 60 m/s is 360 m)
-ACTION_KEYS = ("trajectories", "scores")
-LABEL_KEYS = ("gt_future", "gt_mask", "sample_index")
+_ACTION_BOUNDS = {"trajectories": (-ACTION_BOUND, ACTION_BOUND), "scores": (0.0, 1.0)}
 
 
 def observation_space(config: ObservationConfig, dt: float) -> spaces.Dict:
@@ -36,11 +38,12 @@ def observation_space(config: ObservationConfig, dt: float) -> spaces.Dict:
 
 
 def action_space(num_modes: int, pred_steps: int, bound: float = ACTION_BOUND) -> spaces.Dict:
-    """``{"trajectories": Box(-bound, bound, (M, T_pred, 2)), "scores": Box(0, 1, (M,))}``, float32."""
-    return spaces.Dict({
-        "trajectories": spaces.Box(-np.float32(bound), np.float32(bound), (num_modes, pred_steps, 2), np.float32),
-        "scores": spaces.Box(np.float32(0.0), np.float32(1.0), (num_modes,), np.float32),
-    })
+    """``{"trajectories": Box(-bound, bound, (M, T_pred, 2)), "scores": Box(0, 1, (M,))}``, float32
+    (the entries of :data:`rectify.envs.schema.ACTION`)."""
+    dims = {"M": num_modes, "T_pred": pred_steps}
+    bounds = {**_ACTION_BOUNDS, "trajectories": (-bound, bound)}
+    return spaces.Dict({e.key: spaces.Box(np.float32(bounds[e.key][0]), np.float32(bounds[e.key][1]),
+                                          e.resolve(dims), np.float32) for e in schema.ACTION})
 
 
 class _Scenarios:
@@ -102,8 +105,13 @@ def make_sim_config(h_step: float, h_pred: float, mode_selection: str | int, det
         observation = ObservationConfig()
     elif isinstance(observation, Mapping):
         observation = ObservationConfig(**observation)
-    return core.SimConfig(h_step=float(h_step), h_pred=float(h_pred), mode_selection=mode_selection,
-                          detach=detach, observation=observation, **extra)
+    if mode_selection == "ground_truth":  # the training simulator
+        return core.SimConfig.for_training(float(h_step), detach=detach, h_pred=float(h_pred),
+                                           observation=observation, **extra)
+    config = core.SimConfig.for_evaluation(float(h_step), h_pred=float(h_pred), mode_selection=mode_selection,
+                                           observation=observation, **extra)
+    # detach=False with another mode rule: a differentiable env outside training (leak studies)
+    return config if detach is True else dataclasses.replace(config, detach=detach)
 
 
 class TargetReplayEnv(gym.Env):
@@ -273,7 +281,7 @@ class TargetReplayEnv(gym.Env):
         t = torch.from_numpy(traj).to(self.device)[None]
         p = torch.from_numpy(scores).to(self.device)[None]
         origin, yaw = core.frame(state)
-        new_state, result = core.execute_prediction(state, t, p, self.config, labels=self._labels)
+        new_state, result = sim_step(state, t, p, self.config, labels=self._labels)
         self._state = new_state
         if self.render_mode is not None:  # keep the prediction, scenario frame, for the frame
             c, s = math.cos(float(yaw[0])), math.sin(float(yaw[0]))
@@ -359,4 +367,4 @@ class TargetReplayEnv(gym.Env):
         return out[0], out[1]
 
 
-__all__ = ["ACTION_BOUND", "ACTION_KEYS", "LABEL_KEYS", "TargetReplayEnv", "action_space", "observation_space"]
+__all__ = ["ACTION_BOUND", "TargetReplayEnv", "action_space", "observation_space"]

@@ -46,11 +46,12 @@ import math
 from dataclasses import dataclass
 
 import torch
+from rectify.envs import schema
 from rectify.geometry.frames import expand_frame, heading_to_frame, to_frame, vector_to_frame
-from rectify.scenarios.schema import AgentKind, Scenario
+from rectify.scenarios.schema import Scenario
 
 Tensor = torch.Tensor
-NUM_KINDS = len(AgentKind)
+NUM_KINDS = schema.NUM_KINDS
 
 
 @dataclass(frozen=True)
@@ -99,27 +100,12 @@ class ObservationConfig:
 def observation_bounds(config: ObservationConfig, dt: float) -> dict[str, tuple[tuple[int, ...], torch.dtype, float, float]]:
     """Per key: ``(shape, dtype, low, high)`` of one (unbatched) observation — for env spaces.
 
-    The bound is the loosest over the key's features (e.g. ``target_history`` mixes positions,
+    Derived from :data:`rectify.envs.schema.OBSERVATION` (the one declaration of the layout). The
+    bound is the loosest over the key's features (e.g. ``target_history`` mixes positions,
     cos/sin and velocities: ``±max(coordinate_bound, velocity_bound)``).
     """
-    th, n, lanes, p = config.history_steps(dt), config.max_agents, config.max_lanes, config.points_per_lane
-    feat = max(config.coordinate_bound, config.velocity_bound, 1.0)
-    c = config.coordinate_bound
-    f32, b = torch.float32, torch.bool
-    return {
-        "target_history": ((th, 6), f32, -feat, feat),
-        "target_history_mask": ((th,), b, 0, 1),
-        "target_size": ((2,), f32, 0.0, config.size_bound),
-        "agents_history": ((n, th, 6), f32, -feat, feat),
-        "agents_history_mask": ((n, th), b, 0, 1),
-        "agents_attributes": ((n, 2 + NUM_KINDS), f32, 0.0, max(config.size_bound, 1.0)),
-        "agents_mask": ((n,), b, 0, 1),
-        "lanes": ((lanes, p, 2), f32, -c, c),
-        "lanes_mask": ((lanes, p), b, 0, 1),
-        "lanes_attributes": ((lanes, 2), f32, 0.0, max(config.velocity_bound, 1.0)),
-        "lanes_adjacency": ((3, lanes, lanes), b, 0, 1),
-        "lanes_valid": ((lanes,), b, 0, 1),
-    }
+    dims = schema.observation_dims(config, dt)
+    return {e.key: (e.resolve(dims), e.dtype, *e.bound(config)) for e in schema.OBSERVATION}
 
 
 def _features(xy: Tensor, yaw: Tensor, vel: Tensor, origin: Tensor, frame_yaw: Tensor,

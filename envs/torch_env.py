@@ -12,15 +12,15 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from rectify.envs import core
+from rectify.envs import core, schema
 from rectify.envs.gym_env import ACTION_BOUND, check_env_arguments, load_source, make_sim_config
 from rectify.envs.observation import ObservationConfig, observation_bounds
+from rectify.envs.rollout import step as sim_step
+from rectify.envs.schema import ACTION_KEYS, LABELS, SCENARIO_INDEX
 from rectify.errors import ActionError, EpisodeFinishedError
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
-
-LABELS = "labels"
 
 
 class TargetReplayTorchEnv(EnvBase):
@@ -49,7 +49,9 @@ class TargetReplayTorchEnv(EnvBase):
     resets the whole batch; a partial ``"_reset"`` mask raises ``ValueError`` unless the rollouts
     it leaves out are done as well. ``reset`` draws the B scenarios from the env's
     ``torch.Generator`` (seeded by ``set_seed``); a ``"scenario_index"`` ``[B]`` entry in the
-    reset input picks them instead. Bad actions raise :class:`rectify.errors.ActionError`
+    reset input picks them instead, and so does :meth:`plan_scenarios` for the next reset (how
+    the trainer hands torchrl's ``Collector`` — which resets without input — the step's
+    scenarios). Bad actions raise :class:`rectify.errors.ActionError`
     (wrong shape/dtype, NaN/inf), ``step`` after the end :class:`EpisodeFinishedError`.
 
     Args:
@@ -80,35 +82,54 @@ class TargetReplayTorchEnv(EnvBase):
         self._generator = torch.Generator().manual_seed(int(seed))
         self._sim: core.SimState | None = None
         self._labels: dict[str, torch.Tensor] | None = None
+        self._planned: torch.Tensor | None = None
         self._make_specs()
+
+    def plan_scenarios(self, scenario_index) -> None:
+        """Roll out these ``B`` scenarios at the next full reset (once; later resets draw again)."""
+        index = torch.as_tensor(scenario_index, dtype=torch.int64).reshape(-1).cpu()
+        if index.numel() != self.batch_size[0]:
+            raise ValueError(f"plan_scenarios needs B={self.batch_size[0]} scenario indices, got {index.numel()}")
+        self._planned = self._check_index(index)
+
+    def _check_index(self, index: torch.Tensor) -> torch.Tensor:
+        if bool((index < 0).any()) or bool((index >= len(self.scenarios)).any()):
+            raise ValueError(f"scenario_index must lie in [0, {len(self.scenarios)}), got {index.tolist()}")
+        return index
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
         bsz = self.batch_size
         dev = self.device
         hz = self.horizons
+        dims = {"T_pred": hz.pred_steps, "M": self.num_modes}
         obs = {}
         for key, (shape, dtype, low, high) in observation_bounds(self.config.observation, self.scenarios.dt).items():
             full = (*bsz, *shape)
             if dtype == torch.bool:
                 obs[key] = Binary(n=shape[-1], shape=full, device=dev, dtype=torch.bool)
             else:
-                obs[key] = Bounded(low=float(low), high=float(high), shape=full, device=dev, dtype=torch.float32)
-        obs[LABELS] = Composite(
-            gt_future=Unbounded(shape=(*bsz, hz.pred_steps, 2), device=dev, dtype=torch.float32),
-            gt_mask=Binary(n=hz.pred_steps, shape=(*bsz, hz.pred_steps), device=dev, dtype=torch.bool),
-            sample_index=Bounded(low=0, high=hz.num_samples, shape=bsz, device=dev, dtype=torch.int64),
-            shape=bsz, device=dev)
-        obs["scenario_index"] = Bounded(low=0, high=len(self.scenarios) - 1, shape=bsz, device=dev, dtype=torch.int64)
+                obs[key] = Bounded(low=float(low), high=float(high), shape=full, device=dev, dtype=dtype)
+        label_bounds = {"sample_index": (0, hz.num_samples)}  # S after the last step
+        labels = {}
+        for e in schema.LABEL_ENTRIES:
+            full = (*bsz, *e.resolve(dims))
+            if e.key in label_bounds:
+                labels[e.key] = Bounded(*label_bounds[e.key], shape=full, device=dev, dtype=e.dtype)
+            elif e.is_mask:
+                labels[e.key] = Binary(n=full[-1], shape=full, device=dev, dtype=e.dtype)
+            else:
+                labels[e.key] = Unbounded(shape=full, device=dev, dtype=e.dtype)
+        obs[LABELS] = Composite(labels, shape=bsz, device=dev)
+        obs[SCENARIO_INDEX] = Bounded(low=0, high=len(self.scenarios) - 1, shape=bsz, device=dev, dtype=torch.int64)
         obs["collision"] = Binary(n=1, shape=(*bsz, 1), device=dev, dtype=torch.bool)
         obs["offroad"] = Binary(n=1, shape=(*bsz, 1), device=dev, dtype=torch.bool)
         obs["displacement"] = Unbounded(shape=(*bsz, 1), device=dev, dtype=torch.float32)
         self.observation_spec = Composite(obs, shape=bsz, device=dev)
-        m, t = self.num_modes, hz.pred_steps
+        action_bounds = {"trajectories": (-ACTION_BOUND, ACTION_BOUND), "scores": (0.0, 1.0)}
         self.action_spec = Composite(
-            trajectories=Bounded(low=-ACTION_BOUND, high=ACTION_BOUND, shape=(*bsz, m, t, 2), device=dev,
-                                 dtype=torch.float32),
-            scores=Bounded(low=0.0, high=1.0, shape=(*bsz, m), device=dev, dtype=torch.float32),
+            {e.key: Bounded(*action_bounds[e.key], shape=(*bsz, *e.resolve(dims)), device=dev, dtype=e.dtype)
+             for e in schema.ACTION},
             shape=bsz, device=dev)
         self.reward_spec = Unbounded(shape=(*bsz, 1), device=dev, dtype=torch.float32)
         self.done_spec = Composite(
@@ -127,10 +148,10 @@ class TargetReplayTorchEnv(EnvBase):
             if not bool(mask.all()) and self._sim is not None and not core.is_done(self._sim, self.config):
                 raise ValueError("TargetReplayTorchEnv resets all B rollouts together (they share S steps); "
                                  "a partial '_reset' while some rollouts are running is not supported")
-        if tensordict is not None and "scenario_index" in tensordict.keys():
-            index = tensordict.get("scenario_index").reshape(bsz).to("cpu", torch.int64)
-            if bool((index < 0).any()) or bool((index >= len(self.scenarios)).any()):
-                raise ValueError(f"scenario_index must lie in [0, {len(self.scenarios)}), got {index.tolist()}")
+        if tensordict is not None and SCENARIO_INDEX in tensordict.keys():
+            index = self._check_index(tensordict.get(SCENARIO_INDEX).reshape(bsz).to("cpu", torch.int64))
+        elif self._planned is not None:
+            index, self._planned = self._planned, None
         else:
             index = torch.randint(len(self.scenarios), (bsz,), generator=self._generator)
         scenario = self.scenarios.batch(index.tolist()).to(self.device)
@@ -150,7 +171,7 @@ class TargetReplayTorchEnv(EnvBase):
         if core.is_done(sim, self.config):
             raise EpisodeFinishedError(f"the rollouts terminated after {self.horizons.num_samples} steps; call reset()")
         traj, scores = self._check_action(tensordict)
-        new_sim, result = core.execute_prediction(sim, traj, scores, self.config, labels=self._labels)
+        new_sim, result = sim_step(sim, traj, scores, self.config, labels=self._labels)
         self._sim = new_sim
         collision = result.collision.any(-1, keepdim=True)
         offroad = result.offroad.any(-1, keepdim=True)
@@ -179,11 +200,11 @@ class TargetReplayTorchEnv(EnvBase):
         # detach=False keeps obs/labels in the graph of earlier actions; TensorDict carries them.
         obs = {k: obs[k] for k in self.observation_spec.keys() if isinstance(k, str) and k in obs}
         return TensorDict({**obs, LABELS: TensorDict(lab, batch_size=[bsz], device=dev),
-                           "scenario_index": self._scenario_index}, batch_size=[bsz], device=dev)
+                           SCENARIO_INDEX: self._scenario_index}, batch_size=[bsz], device=dev)
 
     def _check_action(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         keys = tensordict.keys()
-        missing = [k for k in ("trajectories", "scores") if k not in keys]
+        missing = [k for k in ACTION_KEYS if k not in keys]
         if missing:
             raise ActionError(f"the input TensorDict lacks the action keys {missing} (at its root)")
         traj, scores = tensordict.get("trajectories"), tensordict.get("scores")

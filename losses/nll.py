@@ -29,16 +29,8 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor, nn
 
-try:  # THE best-mode rule lives in the sim core (CONTRACTS.md: one function, used everywhere)
-    from rectify.envs.core import best_mode
-except ImportError:  # pragma: no cover - only while envs/core.py is missing
-
-    def best_mode(trajectories: Tensor, gt_future: Tensor, gt_mask: Tensor) -> Tensor:
-        """Identical fallback of ``rectify.envs.core.best_mode`` ([B, M, T, 2] -> [B])."""
-        with torch.no_grad():
-            d = torch.linalg.vector_norm(trajectories - gt_future[:, None], dim=-1)
-            m = gt_mask[:, None].to(d.dtype)
-            return ((d * m).sum(-1) / m.sum(-1).clamp_min(1.0)).argmin(-1)
+from rectify.envs.core import best_mode  # THE best-mode rule: one function, used everywhere
+from rectify.envs.schema import LABELS, ROLLOUT_ID
 
 
 NestedKey = str | tuple[str, ...]
@@ -86,18 +78,16 @@ class ClosedLoopNLL(nn.Module):
             from ``layer_loc``/``layer_scale`` ``[*lead, D, M, T, 2]`` (``LMFormerD(...,
             return_layers=True)``); reported as ``loss_layers``.
         reduction: ``"mean"`` — mean over rollouts of ``J_rollout``; ``"sum"`` — sum over rollouts;
-            ``"none"`` — ``J`` per rollout (rollout layout: ``[B]``) or per sample (flat layout:
-            ``[N]``, ``lambda_s`` applied).
+            ``"none"`` — the λ-weighted term of every sample ``[N]``.
 
-    Input layouts (a TensorDict or a plain mapping; keys set by :class:`ClosedLoopNLL._AcceptedKeys`):
-        rollout: ``loc``/``scale`` ``[B, S, M, T, 2]``, ``logits`` ``[B, S, M]``, ``gt_future``
-            ``[B, S, T, 2]``, ``gt_mask`` ``[B, S, T]``, ``sample_index`` ``[B, S]`` (optional:
-            ``0 … S-1`` when the key is absent).
-        flat: ``loc``/``scale`` ``[N, M, T, 2]``, ``logits`` ``[N, M]``, ``gt_future`` ``[N, T, 2]``,
-            ``gt_mask`` ``[N, T]``, ``sample_index`` ``[N]`` (required). With a ``rollout_id``
-            key ``[N]`` (int) the mean is over the distinct rollouts; without it every sample
-            counts as its own rollout, i.e. the mean is over samples — for complete rollouts
-            of ``S`` samples that is ``1/S`` times the per-rollout mean, the same optimum.
+    Input (one layout for every engine — the in-graph unroll, the collector's replay buffer and
+    validation; :mod:`rectify.envs.schema`): a TensorDict (or nested mapping) of ``N`` flat samples,
+    keys set by :class:`ClosedLoopNLL._AcceptedKeys`: ``loc``/``scale`` ``[N, M, T, 2]``,
+    ``logits`` ``[N, M]`` at the root, ``("labels", "gt_future")`` ``[N, T, 2]``, ``("labels",
+    "gt_mask")`` ``[N, T]``, ``("labels", "sample_index")`` ``[N]`` and ``rollout_id`` ``[N]``
+    (int): ``J_rollout`` sums the samples of one rollout and the mean is over the distinct
+    rollouts — whatever order or grouping the samples come in. ``set_keys(rollout_id=None)``
+    makes every sample its own rollout (a mean over samples).
 
     Returns:
         TensorDict with ``loss_regression``, ``loss_classification`` (both λ-weighted and
@@ -108,9 +98,10 @@ class ClosedLoopNLL(nn.Module):
         >>> import torch
         >>> loss_fn = ClosedLoopNLL()
         >>> td = {"loc": torch.zeros(4, 5, 12, 2), "scale": torch.ones(4, 5, 12, 2),
-        ...       "logits": torch.zeros(4, 5), "gt_future": torch.zeros(4, 12, 2),
-        ...       "gt_mask": torch.ones(4, 12, dtype=torch.bool),
-        ...       "sample_index": torch.zeros(4, dtype=torch.long)}
+        ...       "logits": torch.zeros(4, 5), "rollout_id": torch.arange(4),
+        ...       "labels": {"gt_future": torch.zeros(4, 12, 2),
+        ...                  "gt_mask": torch.ones(4, 12, dtype=torch.bool),
+        ...                  "sample_index": torch.zeros(4, dtype=torch.long)}}
         >>> round(float(loss_fn(td)["loss"]), 3)  # 24 * log 2 + log 5
         18.245
     """
@@ -122,10 +113,10 @@ class ClosedLoopNLL(nn.Module):
         loc: NestedKey = "loc"
         scale: NestedKey = "scale"
         logits: NestedKey = "logits"
-        gt_future: NestedKey = "gt_future"
-        gt_mask: NestedKey = "gt_mask"
-        sample_index: NestedKey | None = "sample_index"
-        rollout_id: NestedKey | None = None
+        gt_future: NestedKey = (LABELS, "gt_future")
+        gt_mask: NestedKey = (LABELS, "gt_mask")
+        sample_index: NestedKey = (LABELS, "sample_index")
+        rollout_id: NestedKey | None = ROLLOUT_ID
         layer_loc: NestedKey = "layer_loc"
         layer_scale: NestedKey = "layer_scale"
 
@@ -197,58 +188,51 @@ class ClosedLoopNLL(nn.Module):
         k = self.in_keys_
         loc, scale, logits = self._get(data, "loc"), self._get(data, "scale"), self._get(data, "logits")
         gt, mask = self._get(data, "gt_future"), self._get(data, "gt_mask").bool()
-        rollout = loc.dim() == 5
-        if loc.dim() not in (4, 5) or loc.shape[-1] != 2:
-            raise ValueError(f"loc must be [N, M, T, 2] (flat) or [B, S, M, T, 2] (rollouts), got {list(loc.shape)}")
-        lead = loc.shape[:-3]  # [N] or [B, S]
-        m, t = loc.shape[-3], loc.shape[-2]
-        expected = {"scale": (scale, (*lead, m, t, 2)), "logits": (logits, (*lead, m)),
-                    "gt_future": (gt, (*lead, t, 2)), "gt_mask": (mask, (*lead, t))}
+        if loc.dim() != 4 or loc.shape[-1] != 2:
+            raise ValueError(f"loc must be [N, M, T, 2] (flat samples), got {list(loc.shape)}")
+        n, m, t = loc.shape[:3]
+        expected = {"scale": (scale, (n, m, t, 2)), "logits": (logits, (n, m)),
+                    "gt_future": (gt, (n, t, 2)), "gt_mask": (mask, (n, t))}
         for name, (value, shape) in expected.items():
             if tuple(value.shape) != tuple(shape):
                 raise ValueError(f"{name} has shape {list(value.shape)} but loc {list(loc.shape)} needs "
-                                 f"{list(shape)}; prediction and labels must share the leading dims and T_pred")
+                                 f"{list(shape)}; prediction and labels must share the sample dim and T_pred")
         empty = ~mask.any(-1)
         if bool(empty.any()):
             raise ValueError(f"gt_mask selects no step for {int(empty.sum())} sample(s) (e.g. index "
-                             f"{tuple(int(i) for i in empty.nonzero()[0])}); drop such samples (a sample "
+                             f"{int(empty.nonzero()[0, 0])}); drop such samples (a sample "
                              f"beyond the horizon has no label) or fix the label construction")
-        if k.sample_index is not None and (not rollout or self._has(data, "sample_index")):
-            sample_index = self._get(data, "sample_index").long()
-            if tuple(sample_index.shape) != tuple(lead):
-                raise ValueError(f"sample_index has shape {list(sample_index.shape)}, expected {list(lead)}")
-        elif rollout:
-            sample_index = torch.arange(lead[1], device=loc.device).expand(lead)
-        else:
-            sample_index = torch.zeros(lead, dtype=torch.long, device=loc.device)
+        sample_index = self._get(data, "sample_index").long()
+        if tuple(sample_index.shape) != (n,):
+            raise ValueError(f"sample_index has shape {list(sample_index.shape)}, expected [{n}]")
         weight = self._weights(sample_index).to(loc.dtype)
 
-        flat = (-1, m, t)
-        loc_f, scale_f = loc.reshape(*flat, 2), _clamp_scale(scale.reshape(*flat, 2), self.min_scale)
-        gt_f, mask_f, logits_f = gt.reshape(-1, t, 2), mask.reshape(-1, t), logits.reshape(-1, m)
-        gt_f = torch.where(mask_f[..., None], gt_f, torch.zeros_like(gt_f))  # padding may hold anything
-        reg, best = self._wta(loc_f, scale_f, gt_f, mask_f)
-        log_pi = torch.log_softmax(logits_f, dim=-1)
+        scale = _clamp_scale(scale, self.min_scale)
+        gt = torch.where(mask[..., None], gt, torch.zeros_like(gt))  # padding may hold anything
+        reg, best = self._wta(loc, scale, gt, mask)
+        log_pi = torch.log_softmax(logits, dim=-1)
         if self.classification == "cross_entropy":
             cls = -log_pi.gather(1, best[:, None])[:, 0]
         else:
-            ll = -laplace_nll(loc_f.detach(), scale_f.detach(), gt_f[:, None], mask_f[:, None])  # [N', M]
+            ll = -laplace_nll(loc.detach(), scale.detach(), gt[:, None], mask[:, None])  # [N, M]
             cls = -torch.logsumexp(log_pi + ll, dim=-1)
-        terms = {"loss_regression": reg.view(lead) * weight, "loss_classification": cls.view(lead) * weight}
+        terms = {"loss_regression": reg * weight, "loss_classification": cls * weight}
         if self.layer_weight > 0.0:
-            terms["loss_layers"] = self._layers(data, lead, m, t, gt_f, mask_f).view(lead) * weight
+            terms["loss_layers"] = self._layers(data, n, m, t, gt, mask) * weight
 
-        if rollout:
-            terms = {name: v.sum(1) for name, v in terms.items()}  # J per rollout [B]
-            count = lead[0]
-        elif k.rollout_id is not None:
-            count = int(torch.unique(self._get(data, "rollout_id")).numel())
-        else:
-            count = lead[0]
-        if self.reduction == "mean":
-            terms = {name: v.sum() / count for name, v in terms.items()}
-        elif self.reduction == "sum":
-            terms = {name: v.sum() for name, v in terms.items()}
+        if self.reduction != "none":
+            if k.rollout_id is None:  # every sample its own rollout
+                per_rollout = terms
+            else:
+                rollout_id = self._get(data, "rollout_id")
+                if tuple(rollout_id.shape) != (n,):
+                    raise ValueError(f"rollout_id has shape {list(rollout_id.shape)}, expected [{n}]")
+                _, inverse = torch.unique(rollout_id, return_inverse=True)
+                count = int(inverse.max()) + 1 if n else 0
+                # J per rollout: its samples summed first, then the mean over rollouts (Eq. 1)
+                per_rollout = {name: v.new_zeros(count).index_add(0, inverse, v) for name, v in terms.items()}
+            terms = {name: v.sum() / v.shape[0] if self.reduction == "mean" else v.sum()
+                     for name, v in per_rollout.items()}
         loss = terms["loss_regression"] + self.classification_weight * terms["loss_classification"]
         if "loss_layers" in terms:
             loss = loss + self.layer_weight * terms["loss_layers"]
@@ -261,27 +245,16 @@ class ClosedLoopNLL(nn.Module):
         idx = best[:, None, None, None].expand(-1, 1, loc.shape[-2], 2)
         return laplace_nll(loc.gather(1, idx)[:, 0], scale.gather(1, idx)[:, 0], gt, mask), best
 
-    def _layers(self, data: Mapping, lead: torch.Size, m: int, t: int, gt: Tensor, mask: Tensor) -> Tensor:
-        """Deep supervision: sum over decoder layers but the last of the WTA regression ``[N']``."""
+    def _layers(self, data: Mapping, n: int, m: int, t: int, gt: Tensor, mask: Tensor) -> Tensor:
+        """Deep supervision: sum over decoder layers but the last of the WTA regression ``[N]``."""
         loc, scale = self._get(data, "layer_loc"), self._get(data, "layer_scale")
-        nd = len(lead)
-        if loc.dim() != nd + 4 or tuple(loc.shape[:nd]) != tuple(lead) or tuple(loc.shape[nd + 1:]) != (m, t, 2) \
-                or loc.shape != scale.shape:
-            raise ValueError(f"layer_loc/layer_scale must be [{', '.join(map(str, lead))}, D, {m}, {t}, 2], got "
+        if loc.dim() != 5 or loc.shape[0] != n or tuple(loc.shape[2:]) != (m, t, 2) or loc.shape != scale.shape:
+            raise ValueError(f"layer_loc/layer_scale must be [{n}, D, {m}, {t}, 2], got "
                              f"{list(loc.shape)} / {list(scale.shape)}; call the model with return_layers=True")
-        total = torch.zeros(gt.shape[0], dtype=loc.dtype, device=loc.device)
-        for i in range(loc.shape[nd] - 1):
-            li = loc.select(nd, i).reshape(-1, m, t, 2)
-            si = _clamp_scale(scale.select(nd, i).reshape(-1, m, t, 2), self.min_scale)
-            total = total + self._wta(li, si, gt, mask)[0]
+        total = torch.zeros(n, dtype=loc.dtype, device=loc.device)
+        for i in range(loc.shape[1] - 1):
+            total = total + self._wta(loc[:, i], _clamp_scale(scale[:, i], self.min_scale), gt, mask)[0]
         return total
-
-    def _has(self, data: Mapping, name: str) -> bool:
-        try:
-            self._get(data, name)
-        except KeyError:
-            return False
-        return True
 
     def _weights(self, sample_index: Tensor) -> Tensor:
         if bool((sample_index < 0).any()):

@@ -23,6 +23,7 @@ from collections.abc import Mapping
 from typing import Protocol, runtime_checkable
 
 import torch
+from rectify.envs.rollout import predict, requires_labels  # the one calling rule, beside the driver
 
 Tensor = torch.Tensor
 
@@ -34,25 +35,6 @@ class Predictor(Protocol):
     num_modes: int
 
     def __call__(self, observation: Mapping[str, Tensor]) -> Mapping[str, Tensor]: ...
-
-
-def requires_labels(predictor: object) -> bool:
-    """Whether ``predictor`` must be given the current labels (an oracle)."""
-    return bool(getattr(predictor, "requires_labels", False))
-
-
-def predict(predictor: Predictor, observation: Mapping[str, Tensor],
-            labels: Mapping[str, Tensor] | None = None) -> Mapping[str, Tensor]:
-    """Call ``predictor``, handing it ``labels`` only if it :func:`requires_labels`.
-
-    Raises:
-        ValueError: the predictor is an oracle and ``labels`` is None.
-    """
-    if requires_labels(predictor):
-        if labels is None:
-            raise ValueError(f"{type(predictor).__name__} is an oracle and needs labels=...; pass the current sample's labels")
-        return predictor(observation, labels=labels)
-    return predictor(observation)
 
 
 __all__ = ["Predictor", "predict", "requires_labels"]

@@ -11,8 +11,9 @@ Reading order (a cleanrl-style loop, top to bottom in :meth:`Trainer.fit`):
    - ``cl`` with ``cl_engine="collector"`` (default): torchrl's ``Collector`` rolls the *current*
      weights out on those scenarios in the detached simulator and writes the ``B · S`` frames into
      the replay buffer; the loss re-runs the predictor (with grad) on the buffer's frames. With
-     ``cl_engine="unroll"`` the same detached rollout runs in-graph instead (the same gradient —
-     ``tests/collectors/test_equivalence.py`` — without the second forward pass);
+     ``cl_engine="unroll"`` the same detached rollout runs in-graph instead (the same scenarios,
+     loss and gradient for a predictor without dropout — ``tests/collectors/test_equivalence.py``
+     runs both through the Trainer — without the second forward pass);
    - ``cl-diff``: the in-graph rollout with ``detach=False``: the loss of later samples also flows
      back through the executed states into earlier predictions;
 
@@ -45,10 +46,10 @@ import torch
 from rectify.collectors.rollout import unroll
 from rectify.envs import core
 from rectify.errors import CheckpointError, RectifyError
-from rectify.horizons import Horizons
 from rectify.losses import ClosedLoopNLL
 from rectify.policies.checkpoint import load_checkpoint, save_checkpoint
 from rectify.seeding import derive_seed, rng_scope
+from tensordict import TensorDict
 
 MODES = ("ol", "cl", "cl-diff")
 CSV_FIELDS = ("step", "loss", "loss_regression", "loss_classification", "lr", "grad_norm", "samples",
@@ -220,9 +221,9 @@ class Trainer:
             except RectifyError:
                 self.val_set = None
         dt = _dt(self.train_set)
-        self.horizons = Horizons.create(config.train_h_step, dt, config.h_pred)
-        self.sim_config = core.SimConfig(h_step=config.train_h_step, h_pred=config.h_pred,
-                                         mode_selection="ground_truth", detach=config.mode != "cl-diff")
+        self.sim_config = core.SimConfig.for_training(config.train_h_step, h_pred=config.h_pred,
+                                                      detach=config.mode != "cl-diff")
+        self.horizons = self.sim_config.horizons(dt)
         if predictor is None:
             # one observation of the data sizes the model (history length, agent/lane slots)
             probe = core.reset(self.train_set.batch([0]), self.sim_config)
@@ -314,7 +315,7 @@ class Trainer:
         samples = 0
         for _ in range(cfg.reuse if cfg.mode == "cl" and cfg.cl_engine == "collector" else 1):
             data = self.step_samples(self.step) if losses is None else self._replay()
-            samples += int(data["gt_mask"].shape[0] * (data["gt_mask"].shape[1] if data["gt_mask"].dim() == 3 else 1))
+            samples += data.batch_size[0]  # the one loss layout: flat samples
             losses = self.loss_fn(data)
             self.optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
@@ -327,8 +328,9 @@ class Trainer:
                 "loss_classification": float(losses["loss_classification"].detach()), "lr": lr,
                 "grad_norm": float(grad_norm), "samples": samples}
 
-    def step_samples(self, step: int) -> dict[str, torch.Tensor]:
-        """The loss input of ``step`` (with grad through the current weights)."""
+    def step_samples(self, step: int) -> TensorDict:
+        """The loss input of ``step`` (with grad through the current weights): flat samples with
+        ``rollout_id`` and ``("labels", …)`` (:mod:`rectify.envs.schema`), whichever the engine."""
         cfg = self.config
         model = self.ddp or self.model
         if cfg.mode == "cl" and cfg.cl_engine == "collector":
@@ -337,20 +339,20 @@ class Trainer:
         scenario = self.train_set.batch(idx).to(self.device)
         return unroll(model, scenario, self.sim_config, max_samples=1 if cfg.mode == "ol" else None)
 
-    def _collect(self, step: int) -> dict[str, torch.Tensor]:
-        """Collect iteration ``step`` with the current weights (scenarios drawn by the collector
-        from a seed derived from ``(seed, rank, step)``) and build the loss input from the buffer."""
-        from rectify.collectors.collector import (
-            frames_as_loss_input,
-        )
+    def _collect(self, step: int) -> TensorDict:
+        """Collect iteration ``step`` with the current weights on the step's scenarios
+        (:meth:`batch_indices`, as the unroll engine; multi-process collection draws them from a
+        seed of ``(seed, rank, step)`` instead) and build the loss input from the buffer."""
+        from rectify.collectors.collector import frames_as_loss_input
 
+        index = self.batch_indices(step)
         if self._collector is None:
-            per_rank = max(1, self.config.batch_size // self.world)
+            per_rank = len(index)  # this rank's shard of the batch (constant over steps)
             # Building the collector draws from the global RNG (torchrl probes the env and policy);
             # its own scope keeps the step's stream the same whether or not the collector is new.
             with rng_scope(derive_seed(self.config.seed, "collector")):
                 self._collector = self._make_collector(per_rank)
-        frames = self._collector.collect(step)
+        frames = self._collector.collect(step, None if self.config.collector_workers else index)
         return frames_as_loss_input(frames.to(self.device), self.ddp or self.model)
 
     def _make_collector(self, per_rank: int):
@@ -364,7 +366,7 @@ class Trainer:
                                 device=self.config.device, observation=self.sim_config.observation),
                 seed=self.config.seed * 7_717 + self.rank)
 
-    def _replay(self) -> dict[str, torch.Tensor]:
+    def _replay(self) -> TensorDict:
         from rectify.collectors.collector import frames_as_loss_input
 
         frames = self._collector.buffer.sample(len(self._collector.buffer))
@@ -385,7 +387,7 @@ class Trainer:
         self.model.eval()
         try:
             scenario = self.val_set.batch(list(range(n))).to(self.device)
-            detached = dataclasses.replace(self.sim_config, detach=True)
+            detached = core.SimConfig.for_training(cfg.train_h_step, h_pred=cfg.h_pred, detach=True)
             val_loss = float(self.loss_fn(unroll(self.model, scenario, detached))["loss"])
             metrics = evaluate(self.model, self.val_set, EvalConfig(eval_h_steps=(cfg.train_h_step,), k=self.num_modes,
                                                                     batch_size=n, device=cfg.device, num_scenarios=n),
