@@ -17,7 +17,7 @@ import statistics
 import time
 
 import torch
-from rectify.losses import ClosedLoopNLL
+from rectify.losses import ClosedLoopNLL, loss_input
 from rectify.policies import LMFormerD, count_parameters, preset, random_observation
 from rectify.policies.flops import lmformer_cost
 
@@ -94,7 +94,7 @@ def run(quick: bool = False, preset_name: str = "default", threads: int | None =
 
         def step() -> None:
             model.zero_grad(set_to_none=True)
-            loss_fn({**model(obs), **labels})["loss"].backward()
+            loss_fn(loss_input(model(obs), labels))["loss"].backward()
 
         sec, median = _time(step, repeats=3 if quick else 10, min_time=0.2 if quick else 1.0)
         result["train_step_b32"] = {"batch_size": bsz, "ms": 1e3 * sec, "ms_median": 1e3 * median,

@@ -25,9 +25,9 @@ from typing import Any
 
 import torch
 from rectify.envs import core
+from rectify.envs.rollout import rollout
 from rectify.eval.evaluate import EvalMode, iter_batches
 from rectify.geometry.frames import vector_to_frame
-from rectify.policies.protocol import predict
 
 
 @dataclass(frozen=True)
@@ -56,32 +56,26 @@ def closed_loop_drift(predictor: Callable, scenarios: Any, h_step: float = 2.0, 
     Returns:
         One :class:`DriftStats` per sample index ``s = 0 … S − 1``.
     """
-    config = core.SimConfig(h_step=h_step, h_pred=h_pred, mode_selection="ground_truth")
+    config = core.SimConfig.for_training(h_step, h_pred=h_pred)
     total = len(scenarios) if num_scenarios is None else min(len(scenarios), num_scenarios)
     if total < 1:
         raise ValueError("closed_loop_drift needs at least one scenario")
     per_s: dict[int, dict[str, list[torch.Tensor]]] = {}
     with EvalMode(predictor):
         for batch in iter_batches(scenarios, list(range(total)), batch_size):
-            state = core.reset(batch.to(device), config)
-            rows = torch.arange(state.batch_size, device=state.device)
-            s = 0
-            while not core.is_done(state, config):
-                obs, (_, yaw) = core.observe(state, config)
-                lab = core.labels(state, config)
-                action = predict(predictor, obs, lab)
-                traj, scores = action["trajectories"], action["scores"]
+            for step in rollout(predictor, batch.to(device), config):
+                state, lab, (_, yaw) = step.state, step.labels, step.frame
+                traj = step.prediction["trajectories"]
+                rows = torch.arange(state.batch_size, device=state.device)
                 now = state.time_index
                 v_now = vector_to_frame(state.target_vel[rows, now], yaw)  # target frame, m/s
                 first_label = lab["gt_future"][:, 0]
                 best = core.best_mode(traj, lab["gt_future"], lab["gt_mask"])
-                acc = per_s.setdefault(s, {"drift": [], "jump": [], "first": []})
+                acc = per_s.setdefault(step.sample_index, {"drift": [], "jump": [], "first": []})
                 acc["drift"].append(torch.linalg.vector_norm(
                     state.target_xy[rows, now] - state.logged_xy()[rows, now], dim=-1))
                 acc["jump"].append(torch.linalg.vector_norm(first_label - v_now * batch.dt, dim=-1))
                 acc["first"].append(torch.linalg.vector_norm(traj[rows, best, 0] - first_label, dim=-1))
-                state, _ = core.execute_prediction(state, traj, scores, config, labels=lab)
-                s += 1
     out = []
     for s, acc in sorted(per_s.items()):
         drift, jump, first = (torch.cat(acc[k]).double().cpu() for k in ("drift", "jump", "first"))

@@ -36,6 +36,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
+from rectify.envs.core import SimConfig
+from rectify.envs.rollout import predict, rollout
 from rectify.errors import CheckpointError
 from rectify.eval.metrics import MISS_THRESHOLD_M, MetricAccumulator, displacement_errors
 from rectify.horizons import EVAL_H_STEPS, H_PRED_DEFAULT, Horizons, h_step_key
@@ -136,15 +138,8 @@ class _RolloutResult:
 
 
 # ---------------------------------------------------------------------------- predictors
-def _needs_labels(predictor: Any) -> bool:
-    """Oracles (log replay) declare ``requires_labels = True`` (``needs_labels`` also accepted)."""
-    from rectify.policies.protocol import requires_labels
-
-    return requires_labels(predictor) or bool(getattr(predictor, "needs_labels", False))
-
-
-def _call_predictor(predictor: Callable, obs: Mapping[str, torch.Tensor], lab: Mapping | None) -> tuple[torch.Tensor, torch.Tensor]:
-    out = predictor(obs, labels=lab) if lab is not None else predictor(obs)
+def _call_predictor(predictor: Callable, obs: Mapping[str, torch.Tensor], lab: Mapping) -> tuple[torch.Tensor, torch.Tensor]:
+    out = predict(predictor, obs, lab)  # the one calling rule: labels only for oracles
     try:
         traj, scores = out["trajectories"], out["scores"]
     except (KeyError, TypeError) as e:
@@ -219,11 +214,9 @@ def load_predictor_checkpoint(path: str | Path, *, device: str | torch.device = 
 
 
 # ---------------------------------------------------------------------------- the rollout
-def _sim_config(h_step: float, config: EvalConfig):
-    from rectify.envs.core import SimConfig
-
-    return SimConfig(h_step=h_step, h_pred=config.h_pred, mode_selection="most_likely", detach=True,
-                     collision_kinds=tuple(AgentKind(k) for k in config.collision_kinds))
+def _sim_config(h_step: float, config: EvalConfig) -> SimConfig:
+    return SimConfig.for_evaluation(h_step, h_pred=config.h_pred,
+                                    collision_kinds=tuple(AgentKind(k) for k in config.collision_kinds))
 
 
 def _from_frame(xy: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
@@ -255,40 +248,36 @@ def _unique_rows(state, rows: int) -> tuple[torch.Tensor, torch.Tensor]:
     return is_rep.nonzero().squeeze(1), position[rep]
 
 
-def _predict_unique(predictor: Callable, obs: Mapping[str, torch.Tensor], lab: Mapping | None,
+def _predict_unique(predictor: Callable, obs: Mapping[str, torch.Tensor], lab: Mapping,
                     unique: torch.Tensor, inverse: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     if unique.numel() == inverse.numel():
         return _call_predictor(predictor, obs, lab)
     obs_u = {key: v[unique] for key, v in obs.items()}
-    lab_u = None if lab is None else {key: v[unique] for key, v in lab.items()}
+    lab_u = {key: v[unique] for key, v in lab.items()}
     traj, scores = _call_predictor(predictor, obs_u, lab_u)
     return traj[inverse], scores[inverse]
 
 
 def _first_prediction(predictor: Callable, scenario: Scenario, config: EvalConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """The open-loop prediction ``s = 0`` from the logged state (the same for every ``H_step``)."""
-    from rectify.envs.core import labels, observe, reset
-
-    sim = _sim_config(config.h_pred, config)
-    state = reset(scenario.to(config.device), sim)
-    obs, _ = observe(state, sim)
-    lab = labels(state, sim) if _needs_labels(predictor) else None
-    return _call_predictor(predictor, obs, lab)
+    first = next(rollout(None, scenario.to(config.device), _sim_config(config.h_pred, config), max_samples=1,
+                         predict_fn=lambda state, obs, lab: dict(zip(("trajectories", "scores"),
+                                                                     _call_predictor(predictor, obs, lab)))))
+    return first.prediction["trajectories"], first.prediction["scores"]
 
 
 def _rollout(predictor: Callable, scenario: Scenario, h_step: float, config: EvalConfig, *,
              record: bool = False, first: tuple[torch.Tensor, torch.Tensor] | None = None) -> _RolloutResult:
     """Roll a batch ``[B]`` of scenarios out as ``B · (1 + k)`` rows; see the module docstring.
 
+    The loop is :func:`rectify.envs.rollout.rollout`; this function supplies how the predictor is
+    called (the cached ``s = 0`` prediction, once per distinct row) and which mode each row executes.
     ``first``: the ``s = 0`` prediction ``(trajectories [B, M, T, 2], scores [B, M])`` if already
     made (it does not depend on ``H_step``).
     """
-    from rectify.envs.core import execute_prediction, frame, labels, observe, reset
-
     k = config.k
     rows = 1 + k
     b = len(scenario)
-    hz = Horizons.create(h_step, scenario.dt, config.h_pred)
     sim = _sim_config(h_step, config)
     device = torch.device(config.device)
     expanded = scenario[torch.arange(b).repeat_interleave(rows)] if rows > 1 else scenario
@@ -296,22 +285,24 @@ def _rollout(predictor: Callable, scenario: Scenario, h_step: float, config: Eva
     n = b * rows
     row_kind = torch.arange(n, device=device) % rows  # 0: k = 1; j ≥ 1: rollout j − 1
     rollout_rows = row_kind > 0
-    state = reset(expanded, sim)
     ar = torch.arange(n, device=device)
-    slot = torch.zeros(n, dtype=torch.long, device=device)  # mode slot followed by each k-row
-    prev_cont = None  # [N, T − step, 2] continuation of the executed mode, scenario frame
     chunks: dict[str, list[torch.Tensor]] = {"displacement": [], "collision": [], "offroad": [],
                                              "executed_xy": [], "executed_yaw": [], "logged_xy": []}
     result = _RolloutResult(*(torch.empty(0),) * 6)
-    needs_labels = _needs_labels(predictor)
-    for s in range(hz.num_samples):
-        if s == 0 and first is not None:
-            origin, yaw = frame(state)
+    memory = {"slot": torch.zeros(n, dtype=torch.long, device=device),  # mode slot followed by each k-row
+              "prev_cont": None}  # [N, T − step, 2] continuation of the executed mode, scenario frame
+
+    def predict_fn(state, obs, lab):
+        if state.sample_index == 0 and first is not None:
             traj, scores = (t.to(device).repeat_interleave(rows, 0) for t in first)
         else:
-            obs, (origin, yaw) = observe(state, sim)
-            lab = labels(state, sim) if needs_labels else None
             traj, scores = _predict_unique(predictor, obs, lab, *_unique_rows(state, rows))
+        return {"trajectories": traj, "scores": scores}
+
+    def act(step):
+        s, hz = step.sample_index, step.state.horizons_for(sim)
+        origin, yaw = step.frame
+        traj, scores = step.prediction["trajectories"], step.prediction["scores"]
         num_modes = traj.shape[1]
         if k > num_modes:
             raise ValueError(f"k={k} rollouts need at least k modes, the predictor returns {num_modes}")
@@ -320,26 +311,27 @@ def _rollout(predictor: Callable, scenario: Scenario, h_step: float, config: Eva
         mode = ranked[:, 0]
         if k:
             if s == 0:
-                slot = ranked.gather(1, (row_kind - 1).clamp(min=0).unsqueeze(1)).squeeze(1)
+                memory["slot"] = ranked.gather(1, (row_kind - 1).clamp(min=0).unsqueeze(1)).squeeze(1)
             elif config.mode_matching == "nearest":
                 new_xy = _from_frame(traj, origin, yaw)  # [N, M, T, 2]
                 n_cmp = min(hz.step_steps, hz.pred_steps - hz.step_steps)
-                dist = displacement_errors(new_xy[:, :, :n_cmp], prev_cont[:, None, :n_cmp]).mean(-1)
-                slot = dist.argmin(-1)
-            mode = torch.where(rollout_rows, slot, mode)
+                dist = displacement_errors(new_xy[:, :, :n_cmp], memory["prev_cont"][:, None, :n_cmp]).mean(-1)
+                memory["slot"] = dist.argmin(-1)
+            mode = torch.where(rollout_rows, memory["slot"], mode)
         chosen = traj[ar, mode]  # [N, T, 2] target-centric
         if config.mode_matching == "nearest" and k:
-            prev_cont = _from_frame(chosen[:, hz.step_steps:], origin, yaw)
+            memory["prev_cont"] = _from_frame(chosen[:, hz.step_steps:], origin, yaw)
         if record:
             sel = ar[::rows]
             result.predictions.append(_from_frame(traj[sel], origin[sel], yaw[sel]).cpu())
             result.scores.append(scores[sel].cpu())
             result.replan_xy.append(origin[sel].cpu())
-        one = torch.ones(n, 1, dtype=scores.dtype, device=device)
         # the chosen mode as a single-mode action: the core only executes it
-        state, step = execute_prediction(state, chosen.unsqueeze(1), one, sim)
+        return chosen.unsqueeze(1), torch.ones(n, 1, dtype=scores.dtype, device=device)
+
+    for step in rollout(None, expanded, sim, predict_fn=predict_fn, act=act):
         for key in chunks:
-            chunks[key].append(getattr(step, key))
+            chunks[key].append(getattr(step.result, key))
     for key, parts in chunks.items():
         full = torch.cat(parts, dim=1)
         setattr(result, key, full.reshape(b, rows, *full.shape[1:]))

@@ -26,12 +26,10 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-from tensordict import TensorDict
-from torch import Tensor, nn
-
 from rectify.envs.core import best_mode  # THE best-mode rule: one function, used everywhere
 from rectify.envs.schema import LABELS, ROLLOUT_ID
-
+from tensordict import TensorDict
+from torch import Tensor, nn
 
 NestedKey = str | tuple[str, ...]
 Reduction = Literal["mean", "sum", "none"]
@@ -59,6 +57,28 @@ def _clamp_scale(scale: Tensor, min_scale: float) -> Tensor:
     with torch.no_grad():
         scale.clamp_(min=min_scale)
     return scale
+
+
+def loss_input(prediction: Mapping[str, Tensor], labels: Mapping[str, Tensor],
+               rollout_id: Tensor | None = None) -> TensorDict:
+    """One batch of samples ``[N]`` in the loss's layout from a prediction and its labels.
+
+    Args:
+        prediction: the predictor's output (``loc``/``scale`` ``[N, M, T, 2]``, ``logits`` ``[N, M]``, …).
+        labels: ``gt_future``, ``gt_mask``, ``sample_index`` (:func:`rectify.envs.core.labels`).
+        rollout_id: ``[N]`` int; default ``arange(N)`` (each sample from its own rollout, e.g.
+            one sample per rollout of a batch).
+    """
+    loc = prediction["loc"]
+    n = loc.shape[0]
+    out = TensorDict({}, batch_size=[n], device=loc.device)
+    for key, value in prediction.items():
+        if torch.is_tensor(value) and value.shape[:1] == (n,):
+            out.set(key, value)
+    for key, value in labels.items():
+        out.set((LABELS, key), value)
+    out.set(ROLLOUT_ID, torch.arange(n, device=loc.device) if rollout_id is None else rollout_id)
+    return out
 
 
 class ClosedLoopNLL(nn.Module):

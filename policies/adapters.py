@@ -26,22 +26,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from rectify.envs.schema import ACTION_KEYS, LABEL_KEYS, LABELS, OBSERVATION, OBSERVATION_KEYS
 from rectify.policies.protocol import predict, requires_labels
 
-OBSERVATION_KEYS = (
-    "target_history", "target_history_mask", "target_size", "agents_history", "agents_history_mask",
-    "agents_attributes", "agents_mask", "lanes", "lanes_mask", "lanes_attributes", "lanes_adjacency",
-    "lanes_valid",
-)
-# Rank of each key for ONE rollout (no batch dim): how the module tells a batched TensorDict
-# (TargetReplayTorchEnv, [B]) from an unbatched one (GymEnv("TargetReplay-v0"), []).
-_UNBATCHED_RANK = {
-    "target_history": 2, "target_history_mask": 1, "target_size": 1, "agents_history": 3,
-    "agents_history_mask": 2, "agents_attributes": 2, "agents_mask": 1, "lanes": 3, "lanes_mask": 2,
-    "lanes_attributes": 2, "lanes_adjacency": 3, "lanes_valid": 1,
-}
-LABEL_KEYS = ("gt_future", "gt_mask", "sample_index")
-ACTION_KEYS = ("trajectories", "scores")
+# Rank of each key for ONE rollout (no batch dim), from the schema: how the module tells a batched
+# TensorDict (TargetReplayTorchEnv, [B]) from an unbatched one (GymEnv("TargetReplay-v0"), []).
+_UNBATCHED_RANK = {e.key: len(e.shape) for e in OBSERVATION}
 
 
 def _check_output(out: Any, who: str) -> None:
@@ -128,7 +118,7 @@ class _PredictorModule(torch.nn.Module):
 
 
 def as_tensordict_module(predictor: Any, observation_keys: Sequence[str] = OBSERVATION_KEYS, *,
-                         out_keys: Sequence[str] = ACTION_KEYS, labels_key: str | None = "labels"):
+                         out_keys: Sequence[str] = ACTION_KEYS, labels_key: str | None = LABELS):
     """Wrap ``predictor`` as a ``TensorDictModule`` for the TorchRL env (or ``GymEnv("TargetReplay-v0")``).
 
     Args:

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from rectify.envs.schema import OBSERVATION_KEYS  # the keys LMFormer-D reads: the whole observation
 from rectify.policies.layers import (
     MLP,
     FeedForward,
@@ -50,21 +51,6 @@ from rectify.policies.layers import (
     to_local,
 )
 from torch import Tensor, nn
-
-OBSERVATION_KEYS = (
-    "target_history",
-    "target_history_mask",
-    "target_size",
-    "agents_history",
-    "agents_history_mask",
-    "agents_attributes",
-    "agents_mask",
-    "lanes",
-    "lanes_mask",
-    "lanes_attributes",
-    "lanes_adjacency",
-    "lanes_valid",
-)
 
 _POS_SCALE = 20.0  # metres; keeps pose features O(1) within the 60 m observation radius
 _SEG_SCALE = 10.0  # metres; lane-local segment coordinates

@@ -17,13 +17,13 @@ both, or nothing would be learned).
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
 import torch
 from rectify.envs import core
-from rectify.losses import ClosedLoopNLL
+from rectify.envs.rollout import rollout
+from rectify.losses import ClosedLoopNLL, loss_input
 
 PATHS = ("observation", "labels")
 
@@ -41,15 +41,11 @@ def audit_rollout(predictor: torch.nn.Module, scenario: Any, config: core.SimCon
         "own_gradient_min": float}``.
     """
     loss_fn = ClosedLoopNLL()
-    state = core.reset(scenario, config)
     predictions: list[torch.Tensor] = []
     pairs: list[dict] = []
     own: list[float] = []
-    s = 0
-    while not core.is_done(state, config):
-        obs, _ = core.observe(state, config)
-        lab = core.labels(state, config)
-        out = predictor(obs)
+    for step in rollout(predictor, scenario, config):
+        s, obs, lab, out = step.sample_index, step.observation, step.labels, step.prediction
         # Path "observation": this sample's prediction from the live observation, labels fixed.
         loss_obs = loss_fn(_loss_input(out, {k: v.detach() for k, v in lab.items()}))["loss"]
         # Path "labels": a prediction from the observation cut off the graph, labels live.
@@ -60,8 +56,6 @@ def audit_rollout(predictor: torch.nn.Module, scenario: Any, config: core.SimCon
             pairs.append({"s": s, "s_prev": s_prev, "observation": _grad_norm(loss_obs, y_prev),
                           "labels": _grad_norm(loss_lab, y_prev)})
         predictions.append(out["trajectories"])
-        state, _ = core.execute_prediction(state, out["trajectories"], out["scores"], config, labels=lab)
-        s += 1
     paths = {p: max((row[p] for row in pairs), default=0.0) for p in PATHS}
     return {"max_leak": max(paths.values(), default=0.0), "paths": paths, "pairs": pairs,
             "own_gradient_min": min(own) if own else 0.0}
@@ -69,19 +63,20 @@ def audit_rollout(predictor: torch.nn.Module, scenario: Any, config: core.SimCon
 
 def audit(predictor: torch.nn.Module, scenario: Any, *, h_step: float = 2.0, h_pred: float = 6.0) -> dict[str, Any]:
     """Both simulators on the same batch: ``{"detached": {...}, "differentiable": {...}}``."""
-    base = core.SimConfig(h_step=h_step, h_pred=h_pred, mode_selection="ground_truth")
     was_training = predictor.training
     predictor.eval()  # no dropout: the two modes see identical forward passes
     try:
-        return {"detached": audit_rollout(predictor, scenario, dataclasses.replace(base, detach=True)),
-                "differentiable": audit_rollout(predictor, scenario, dataclasses.replace(base, detach=False)),
+        return {"detached": audit_rollout(predictor, scenario, core.SimConfig.for_training(h_step, h_pred=h_pred)),
+                "differentiable": audit_rollout(predictor, scenario,
+                                                core.SimConfig.for_training(h_step, h_pred=h_pred, detach=False)),
                 "h_step": h_step, "num_rollouts": len(scenario)}
     finally:
         predictor.train(was_training)
 
 
-def _loss_input(out: Mapping[str, torch.Tensor], lab: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    return {"loc": out["loc"], "scale": out["scale"], "logits": out["logits"], **lab}
+def _loss_input(out: Mapping[str, torch.Tensor], lab: Mapping[str, torch.Tensor]):
+    """One sample ``[B]`` in the loss's layout (each rollout its own ``rollout_id``)."""
+    return loss_input({k: out[k] for k in ("loc", "scale", "logits")}, lab)
 
 
 def format_table(report: Mapping[str, Any]) -> str:

@@ -66,10 +66,25 @@ def test_frames_feed_the_loss_with_a_gradient(tiny_dataset):
     model = _model()
     collector = ClosedLoopCollector(model, tiny_dataset.split("train"), CollectorConfig(rollouts_per_iteration=2), seed=0)
     data = frames_as_loss_input(collector.collect(0), model)
-    loss = ClosedLoopNLL(keys={"rollout_id": "rollout_id"})(data)["loss"]
+    loss = ClosedLoopNLL()(data)["loss"]  # the default keys read the collector's layout
     loss.backward()
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
     collector.shutdown()
+
+
+def test_collect_rolls_out_the_scenarios_it_is_given(tiny_dataset):
+    collector = ClosedLoopCollector(_model(), tiny_dataset.split("train"), CollectorConfig(rollouts_per_iteration=2), seed=0)
+    try:
+        frames = collector.collect(0, scenario_index=[5, 17])
+        s = collector.num_samples
+        assert frames.get("scenario_index").tolist() == [5] * s + [17] * s
+        assert frames.get("rollout_id").tolist() == [0] * s + [1] * s
+        # without an index the next iteration draws from the collector's seed again
+        assert collector.collect(1).get("scenario_index").shape == (2 * s,)
+        with pytest.raises(ValueError, match="B=2"):
+            collector.collect(2, scenario_index=[1])
+    finally:
+        collector.shutdown()
 
 
 def test_config_validation():

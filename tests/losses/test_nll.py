@@ -14,11 +14,19 @@ from tensordict import TensorDict
 LOG2 = math.log(2.0)
 
 
-def _sample(n: int = 2, m: int = 2, t: int = 3, seed: int = 0) -> dict[str, torch.Tensor]:
+def _sample(n: int = 2, m: int = 2, t: int = 3, seed: int = 0) -> dict:
+    """``n`` samples in the loss's one layout: predictions at the root, nested labels, rollout_id
+    (each sample its own rollout)."""
     g = torch.Generator().manual_seed(seed)
     return {"loc": torch.randn(n, m, t, 2, generator=g), "scale": 0.5 + torch.rand(n, m, t, 2, generator=g),
-            "logits": torch.randn(n, m, generator=g), "gt_future": torch.randn(n, t, 2, generator=g),
-            "gt_mask": torch.ones(n, t, dtype=torch.bool), "sample_index": torch.zeros(n, dtype=torch.long)}
+            "logits": torch.randn(n, m, generator=g), "rollout_id": torch.arange(n),
+            "labels": {"gt_future": torch.randn(n, t, 2, generator=g), "gt_mask": torch.ones(n, t, dtype=torch.bool),
+                       "sample_index": torch.zeros(n, dtype=torch.long)}}
+
+
+def _with(d: dict, **labels) -> dict:
+    """``d`` with some labels replaced."""
+    return {**d, "labels": {**d["labels"], **labels}}
 
 
 def test_laplace_nll_matches_a_hand_computation():
@@ -37,8 +45,9 @@ def test_closed_loop_nll_hand_computed_two_modes():
     # mode 1 is the best (exact); its NLL with scale 1 is 2 steps * 2 coords * log 2
     loc = torch.tensor([[[[5.0, 5.0], [5.0, 5.0]], [[1.0, 0.0], [2.0, 0.0]]]])  # [1, M=2, T=2, 2]
     data = {"loc": loc, "scale": torch.ones_like(loc), "logits": torch.tensor([[0.0, math.log(3.0)]]),
-            "gt_future": torch.tensor([[[1.0, 0.0], [2.0, 0.0]]]), "gt_mask": torch.ones(1, 2, dtype=torch.bool),
-            "sample_index": torch.zeros(1, dtype=torch.long)}
+            "rollout_id": torch.zeros(1, dtype=torch.long),
+            "labels": {"gt_future": torch.tensor([[[1.0, 0.0], [2.0, 0.0]]]), "gt_mask": torch.ones(1, 2, dtype=torch.bool),
+                       "sample_index": torch.zeros(1, dtype=torch.long)}}
     out = ClosedLoopNLL()(data)
     assert float(out["loss_regression"]) == pytest.approx(4 * LOG2, rel=1e-6)
     assert float(out["loss_classification"]) == pytest.approx(-math.log(0.75), rel=1e-6)
@@ -59,20 +68,19 @@ def test_best_mode_is_the_contract_rule_and_ignores_masked_steps():
 
 def test_masked_steps_contribute_nothing():
     data = _sample(n=3, t=4)
-    data["gt_mask"] = torch.tensor([[True, True, False, False]] * 3)
+    data = _with(data, gt_mask=torch.tensor([[True, True, False, False]] * 3))
     base = ClosedLoopNLL()(data)
-    changed = dict(data)
+    gt = data["labels"]["gt_future"].clone()
+    gt[:, 2:] = float("nan")
+    changed = _with(data, gt_future=gt)
     changed["loc"] = data["loc"].clone()
     changed["loc"][..., 2:, :] = 1e6  # huge errors on masked steps (also must not flip the best mode)
-    changed["gt_future"] = data["gt_future"].clone()
-    changed["gt_future"][:, 2:] = float("nan")
     after = ClosedLoopNLL()(changed)
     torch.testing.assert_close(after["loss"], base["loss"])
 
 
 def test_lambda_weights_the_samples():
-    data = _sample(n=3)
-    data["sample_index"] = torch.tensor([0, 1, 2])
+    data = _with(_sample(n=3), sample_index=torch.tensor([0, 1, 2]))
     per = ClosedLoopNLL(reduction="none")(data)["loss"]  # uniform: per sample, lambda = 1
     weighted = ClosedLoopNLL(lambdas=(1.0, 0.5, 0.0), reduction="none")(data)["loss"]
     torch.testing.assert_close(weighted, per * torch.tensor([1.0, 0.5, 0.0]))
@@ -84,29 +92,43 @@ def test_lambda_weights_the_samples():
         ClosedLoopNLL(lambdas=(1.0, 0.5))(data)
 
 
-def test_rollout_layout_sums_samples_then_averages_rollouts():
+def test_samples_of_a_rollout_are_summed_then_rollouts_averaged():
     flat = _sample(n=6, seed=3)
-    flat["gt_mask"][3:, 2:] = False  # later samples have shorter labels
-    flat["sample_index"] = torch.tensor([0, 1, 2, 0, 1, 2])
-    per = ClosedLoopNLL(reduction="none", lambdas=(1.0, 2.0, 3.0))(flat)["loss"]
-    rollout = {k: v.reshape(2, 3, *v.shape[1:]) for k, v in flat.items()}
-    del rollout["sample_index"]  # optional in the rollout layout: 0 … S-1
-    loss = ClosedLoopNLL(reduction="none", lambdas=(1.0, 2.0, 3.0))(rollout)["loss"]
-    torch.testing.assert_close(loss, per.view(2, 3).sum(1))
-    mean = ClosedLoopNLL(lambdas=(1.0, 2.0, 3.0))(rollout)["loss"]
-    torch.testing.assert_close(mean, per.sum() / 2)
+    flat["labels"]["gt_mask"][3:, 2:] = False  # later samples have shorter labels
+    flat = _with(flat, sample_index=torch.tensor([0, 1, 2, 0, 1, 2]))
+    per = ClosedLoopNLL(reduction="none", lambdas=(1.0, 2.0, 3.0))(flat)["loss"]  # [N]: per sample
+    assert per.shape == (6,)
     flat["rollout_id"] = torch.tensor([7, 7, 7, 9, 9, 9])
-    by_id = ClosedLoopNLL(lambdas=(1.0, 2.0, 3.0), keys={"rollout_id": "rollout_id"})(flat)["loss"]
-    torch.testing.assert_close(by_id, mean)
-    without_id = ClosedLoopNLL(lambdas=(1.0, 2.0, 3.0))(flat)["loss"]
-    torch.testing.assert_close(without_id, per.mean())
+    mean = ClosedLoopNLL(lambdas=(1.0, 2.0, 3.0))(flat)["loss"]
+    torch.testing.assert_close(mean, per.view(2, 3).sum(1).mean())  # J per rollout, mean over B = 2
+    total = ClosedLoopNLL(lambdas=(1.0, 2.0, 3.0), reduction="sum")(flat)["loss"]
+    torch.testing.assert_close(total, per.sum())
+    # the order of the samples does not matter, only their rollout ids
+    perm = torch.tensor([4, 0, 5, 2, 1, 3])
+    shuffled = {"loc": flat["loc"][perm], "scale": flat["scale"][perm], "logits": flat["logits"][perm],
+                "rollout_id": flat["rollout_id"][perm], "labels": {k: v[perm] for k, v in flat["labels"].items()}}
+    torch.testing.assert_close(ClosedLoopNLL(lambdas=(1.0, 2.0, 3.0))(shuffled)["loss"], mean)
+    # without rollout ids every sample is its own rollout: the mean over samples
+    loss_fn = ClosedLoopNLL(lambdas=(1.0, 2.0, 3.0))
+    loss_fn.set_keys(rollout_id=None)
+    torch.testing.assert_close(loss_fn(flat)["loss"], per.mean())
+
+
+def test_only_flat_samples_are_accepted():
+    d = _sample(n=6)
+    rollout = {k: v.reshape(2, 3, *v.shape[1:]) for k, v in d.items() if k != "labels"}
+    rollout["labels"] = {k: v.reshape(2, 3, *v.shape[1:]) for k, v in d["labels"].items()}
+    with pytest.raises(ValueError, match=r"\[N, M, T, 2\]"):
+        ClosedLoopNLL()(rollout)
+    with pytest.raises(ValueError, match="rollout_id has shape"):
+        ClosedLoopNLL()(dict(d, rollout_id=torch.zeros(5, dtype=torch.long)))
 
 
 def test_scale_clamp_keeps_the_gradient():
     data = _sample(n=1, m=1, t=1)
     scale = torch.full((1, 1, 1, 2), 1e-6, requires_grad=True)
     data["scale"] = scale
-    data["loc"] = data["gt_future"][:, None].clone()  # zero error: d/db log(2b) = 1/b at the clamp
+    data["loc"] = data["labels"]["gt_future"][:, None].clone()  # zero error: d/db log(2b) = 1/b at the clamp
     out = ClosedLoopNLL(min_scale=0.1)(data)
     assert float(out["loss_regression"].detach()) == pytest.approx(2 * math.log(0.2), rel=1e-5)
     out["loss"].backward()
@@ -114,25 +136,26 @@ def test_scale_clamp_keeps_the_gradient():
     torch.testing.assert_close(scale.grad, torch.full_like(scale, 10.0))
 
 
-def test_nested_keys_and_tensordict_input():
+def test_tensordict_input_and_set_keys():
     d = _sample(n=2)
-    td = TensorDict({"loc": d["loc"], "scale": d["scale"], "logits": d["logits"],
-                     "labels": {"gt_future": d["gt_future"], "gt_mask": d["gt_mask"],
-                                "sample_index": d["sample_index"]}}, batch_size=[2])
-    loss_fn = ClosedLoopNLL()
-    loss_fn.set_keys(gt_future=("labels", "gt_future"), gt_mask=("labels", "gt_mask"),
-                     sample_index=("labels", "sample_index"))
-    torch.testing.assert_close(loss_fn(td)["loss"], ClosedLoopNLL()(d)["loss"])
+    td = TensorDict({"loc": d["loc"], "scale": d["scale"], "logits": d["logits"], "rollout_id": d["rollout_id"],
+                     "labels": d["labels"]}, batch_size=[2])
+    torch.testing.assert_close(ClosedLoopNLL()(td)["loss"], ClosedLoopNLL()(d)["loss"])
+    flat = TensorDict({"loc": d["loc"], "scale": d["scale"], "logits": d["logits"], "rollout_id": d["rollout_id"],
+                       **d["labels"]}, batch_size=[2])
     with pytest.raises(KeyError, match="set_keys"):
-        ClosedLoopNLL()(td)
+        ClosedLoopNLL()(flat)
+    loss_fn = ClosedLoopNLL()
+    loss_fn.set_keys(gt_future="gt_future", gt_mask="gt_mask", sample_index="sample_index")
+    torch.testing.assert_close(loss_fn(flat)["loss"], ClosedLoopNLL()(d)["loss"])
 
 
 def test_bad_inputs_say_what_to_fix():
     d = _sample(n=2, t=3)
     with pytest.raises(ValueError, match="gt_future has shape"):
-        ClosedLoopNLL()(dict(d, gt_future=d["gt_future"][:, :2]))
+        ClosedLoopNLL()(_with(d, gt_future=d["labels"]["gt_future"][:, :2]))
     with pytest.raises(ValueError, match="gt_mask selects no step"):
-        ClosedLoopNLL()(dict(d, gt_mask=torch.tensor([[True, True, True], [False, False, False]])))
+        ClosedLoopNLL()(_with(d, gt_mask=torch.tensor([[True, True, True], [False, False, False]])))
     with pytest.raises(ValueError, match="reduction"):
         ClosedLoopNLL(reduction="avg")
     with pytest.raises(ValueError, match="classification"):

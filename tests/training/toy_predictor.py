@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+from rectify.policies.lmformer import LMFormerD, preset
 from torch import nn
 
 
@@ -20,3 +23,11 @@ class ToyPredictor(nn.Module):
         scale = nn.functional.softplus(out[..., self.pred_steps * 2: self.pred_steps * 4]).reshape_as(loc) + 0.1
         logits = out[..., -1]
         return {"loc": loc, "scale": scale, "logits": logits, "trajectories": loc, "scores": logits.softmax(-1)}
+
+
+class DropoutFreeLMFormer(LMFormerD):
+    """The ``tiny`` LMFormer-D without dropout: its closed-loop samples do not depend on the
+    train/eval switch, so both CL engines must train on identical samples (the engine test)."""
+
+    def __init__(self, pred_steps: int = 12, num_modes: int = 5) -> None:
+        super().__init__(dataclasses.replace(preset("tiny"), dropout=0.0, pred_steps=pred_steps, num_modes=num_modes))
