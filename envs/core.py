@@ -29,13 +29,14 @@ Oracles: the observation never holds the target's logged future; the log-replay 
 as ``labels`` — ``predictor(observation, labels=labels(state, config))`` — see
 :mod:`rectify.policies.protocol`.
 
-Typical loop::
+The loop (owned by :func:`rectify.envs.rollout.rollout`, the one driver of training, evaluation,
+drift and audit; the env shells call the same transition with the action they are given)::
 
-    state = reset(scenario_batch, cfg)
+    state = reset(scenario_batch, cfg)          # cfg = SimConfig.for_training(h_step) / for_evaluation(h_step)
     while not is_done(state, cfg):
         obs, frame = observe(state, cfg)
         lab = labels(state, cfg)
-        action = predictor(obs)
+        action = predict(predictor, obs, lab)    # labels only for oracles
         state, result = execute_prediction(state, action["trajectories"], action["scores"], cfg, labels=lab)
 """
 

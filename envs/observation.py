@@ -6,28 +6,9 @@ Frame
     round(history_s / dt) + 1`` steps ending at now (5 at dt = 0.5 s, history 2 s).
 
 Layout (per scenario; batched ``[B, …]`` on the torch path)
-
-==========================  ===============  =======  ===============================================
-key                         shape            dtype    meaning
-==========================  ===============  =======  ===============================================
-``target_history``          ``[T_h, 6]``     float32  x, y, cos ψ, sin ψ, vx, vy of the target
-                                                      (simulated where the sim ran, logged before)
-``target_history_mask``     ``[T_h]``        bool     valid steps (False only before the log starts)
-``target_size``             ``[2]``          float32  length, width (m)
-``agents_history``          ``[N, T_h, 6]``  float32  same features, N nearest other agents (log)
-``agents_history_mask``     ``[N, T_h]``     bool     valid steps of used slots
-``agents_attributes``       ``[N, 6]``       float32  length, width, one-hot kind (vehicle,
-                                                      pedestrian, cyclist, static)
-``agents_mask``             ``[N]``          bool     slot used: agent valid now, within radius
-``lanes``                   ``[L, P, 2]``    float32  L nearest lanes, each resampled to P points
-                                                      equally spaced along its whole length
-``lanes_mask``              ``[L, P]``       bool     all True for a used slot, False for padding
-``lanes_attributes``        ``[L, 2]``       float32  in_intersection (0/1), speed limit (m/s, 0
-                                                      unknown)
-``lanes_adjacency``         ``[3, L, L]``    bool     [0] successor (j continues i), [1] predecessor
-                                                      (j precedes i), [2] neighbour, used slots only
-``lanes_valid``             ``[L]``          bool     slot used: lane within ``lane_radius``
-==========================  ===============  =======  ===============================================
+    Declared once in :data:`rectify.envs.schema.OBSERVATION` (key, symbolic shape, dtype, unit,
+    meaning, bound); the table in ``docs/ARCHITECTURE.md`` is generated from it. A new feature
+    is one entry there and its computation in :func:`build_observation`.
 
 Agents are sorted by distance at now (nearest first); lanes by the distance from the target to
 their nearest point (point-to-segment). Padded slots and masked steps hold exact zeros.
