@@ -113,6 +113,29 @@ def test_same_seed_gives_identical_rollouts_and_scenario_index_picks(scenarios):
         env.reset(TensorDict({"scenario_index": torch.tensor([3, 0, 0])}, batch_size=[3]))
 
 
+def test_planned_scenarios_are_used_by_the_next_reset_only(scenarios):
+    env = TargetReplayTorchEnv(batch_size=[2], scenarios=scenarios, seed=3)
+    env.plan_scenarios([2, 1])
+    assert env.reset()["scenario_index"].tolist() == [2, 1]  # torchrl's Collector resets without input
+    drawn = [env.reset()["scenario_index"].tolist() for _ in range(8)]
+    assert drawn != [[2, 1]] * 8  # later resets draw from the env's generator again
+    with pytest.raises(ValueError, match="B=2"):
+        env.plan_scenarios([0, 1, 2])
+    with pytest.raises(ValueError, match="scenario_index"):
+        env.plan_scenarios([0, 3])
+
+
+def test_specs_follow_the_schema(scenarios):
+    from rectify.envs import schema
+
+    env = TargetReplayTorchEnv(batch_size=[2], scenarios=scenarios, num_modes=3)
+    keys = set(env.observation_spec.keys())
+    assert set(schema.OBSERVATION_KEYS) <= keys and schema.LABELS in keys
+    assert set(env.observation_spec[schema.LABELS].keys()) == set(schema.LABEL_KEYS)
+    assert set(env.action_spec.keys()) == set(schema.ACTION_KEYS)
+    assert env.action_spec["trajectories"].shape == (2, 3, 12, 2)
+
+
 def test_bad_actions_raise_action_error(scenarios):
     env = TargetReplayTorchEnv(batch_size=[2], scenarios=scenarios)
     gen = torch.Generator().manual_seed(0)
