@@ -72,8 +72,7 @@ def measure_collector(scenarios: MemorySet, *, batch_size: int, repeats: int, th
 
     model = _tiny_model()
     cfg = CollectorConfig(rollouts_per_iteration=batch_size, h_step=2.0)
-    sim = core.SimConfig(h_step=cfg.h_step, h_pred=cfg.h_pred, mode_selection="ground_truth", detach=True,
-                         observation=cfg.observation)
+    sim = core.SimConfig.for_training(cfg.h_step, h_pred=cfg.h_pred, observation=cfg.observation)
     out: dict = {"collect": [], "inference": [], "unroll": []}
     with num_threads(threads) as got:
         collector = ClosedLoopCollector(model, scenarios, cfg, seed=0)
