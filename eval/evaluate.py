@@ -260,9 +260,12 @@ def _predict_unique(predictor: Callable, obs: Mapping[str, torch.Tensor], lab: M
 
 def _first_prediction(predictor: Callable, scenario: Scenario, config: EvalConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """The open-loop prediction ``s = 0`` from the logged state (the same for every ``H_step``)."""
-    first = next(rollout(None, scenario.to(config.device), _sim_config(config.h_pred, config), max_samples=1,
-                         predict_fn=lambda state, obs, lab: dict(zip(("trajectories", "scores"),
-                                                                     _call_predictor(predictor, obs, lab)))))
+    def predict_fn(state, obs, lab):
+        traj, scores = _call_predictor(predictor, obs, lab)
+        return {"trajectories": traj, "scores": scores}
+
+    (first,) = rollout(None, scenario.to(config.device), _sim_config(config.h_pred, config), max_samples=1,
+                       predict_fn=predict_fn)
     return first.prediction["trajectories"], first.prediction["scores"]
 
 
