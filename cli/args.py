@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import types
 import typing
 from collections.abc import Callable
 
@@ -41,10 +42,13 @@ def add_list_option(parser: argparse.ArgumentParser, flag: str, parse: Callable[
 
 def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix: str = "",
                           skip: tuple[str, ...] = ()) -> None:
-    """Expose the scalar fields of a config dataclass as ``--field-name`` options.
+    """Expose the fields of a config dataclass as ``--field-name`` options.
 
-    Defaults come from the dataclass; help text from ``field(metadata={"help": ...})``. Booleans
-    become ``--x/--no-x`` (``BooleanOptionalAction``), so ``--x False`` can't silently mean True.
+    Defaults come from the dataclass; help text from ``field(metadata={"help": ...})``; a field
+    without a default is a required option. ``metadata`` may also give ``"flag"`` (the option's
+    name, e.g. ``"--split"``) and ``"choices"``. Booleans become ``--x/--no-x``
+    (``BooleanOptionalAction``), so ``--x False`` can't silently mean True. A field that is itself
+    a config dataclass (an adapter's options) adds its own fields, less its ``metadata["skip"]``.
     """
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
@@ -53,18 +57,27 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix:
         typ = hints[f.name]
         origin = typing.get_origin(typ)
         args = [a for a in typing.get_args(typ) if a is not type(None)]
-        if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)) and len(args) == 1:
+        if origin in (typing.Union, types.UnionType) and len(args) == 1:
             typ = args[0]
-        flag = "--" + prefix + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else (
-            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        if dataclasses.is_dataclass(typ):
+            add_dataclass_options(parser, typ, prefix=prefix, skip=tuple(f.metadata.get("skip", ())))
+            continue
+        flag = f.metadata.get("flag") or "--" + prefix + f.name.replace("_", "-")
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        default = None if required else (
+            f.default if f.default is not dataclasses.MISSING else f.default_factory())
         help_text = f.metadata.get("help", "")
-        help_text = f"{help_text} (default: {default})" if help_text else f"(default: {default})"
+        choices = f.metadata.get("choices")
+        if choices and typing.get_origin(typ) in (tuple, list):
+            help_text = f"{help_text}; any of {', '.join(map(str, choices))}"
+        if not required:
+            help_text = f"{help_text} (default: {default})" if help_text else f"(default: {default})"
         dest = prefix.replace("-", "_") + f.name
         if typ is bool:
             parser.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=default, help=help_text)
         elif typ in (int, float, str):
-            parser.add_argument(flag, dest=dest, type=typ, default=default, help=help_text)
+            parser.add_argument(flag, dest=dest, type=typ, default=default, help=help_text, required=required,
+                                **({"choices": choices} if choices else {}))
         elif typing.get_origin(typ) is typing.Literal:
             choices = typing.get_args(typ)
             parser.add_argument(flag, dest=dest, choices=choices, default=default, help=help_text)
@@ -72,14 +85,18 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix:
             inner = typing.get_args(typ)[0]
             parse = float_list if inner is float else int_list if inner is int else str_list
             parser.add_argument(flag, dest=dest, type=parse, nargs="+", action="extend", default=None,
-                                help=help_text)
-        # other types (nested configs) are not exposed
+                                help=help_text, required=required)
+        # other types are not exposed
 
 
 def dataclass_from_args(cls: type, args: argparse.Namespace, *, prefix: str = "", **overrides):
     """Build ``cls`` from the options :func:`add_dataclass_options` added (plus ``overrides``)."""
+    hints = typing.get_type_hints(cls)
     values = {}
     for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]):
+            values[f.name] = dataclass_from_args(hints[f.name], args, prefix=prefix)
+            continue
         dest = prefix.replace("-", "_") + f.name
         if hasattr(args, dest):
             v = getattr(args, dest)

@@ -1,10 +1,11 @@
 """``rectify prepare <source> [source options] --out DIR [--overwrite]``: write a prepared dataset.
 
-Each source module exposes ``add_prepare_arguments(parser)`` (its own options) and
-``prepare_splits(args) -> PreparedSplits``; this command adds ``--out``, ``--overwrite`` and
+Each source module exposes a config dataclass and ``prepare(config, progress=...) ->
+PreparedSplits``; this command builds the source's options from the dataclass
+(:func:`rectify.cli.args.add_dataclass_options`), adds ``--out``, ``--overwrite`` and
 ``--no-progress``, writes the dataset atomically (:func:`rectify.scenarios.storage.write_dataset`)
-and prints a summary. Sources whose module does not exist yet are left out; a source whose
-optional dependencies are missing still appears and says which extra to install.
+and prints a summary. A source whose optional dependencies are missing still appears and says
+which extra to install.
 """
 
 from __future__ import annotations
@@ -14,28 +15,24 @@ import importlib
 import sys
 from pathlib import Path
 
+from rectify.cli.args import add_dataclass_options, dataclass_from_args
 from rectify.errors import DependencyNotInstalled, RectifyError
 
-# source name -> module exposing add_prepare_arguments(parser) and prepare_splits(args)
-SOURCES: dict[str, str] = {
-    "synthetic": "rectify.scenarios.sources.synthetic.prepare",
-    "nuscenes": "rectify.scenarios.sources.nuscenes",
-    "scenarionet": "rectify.scenarios.sources.scenarionet",
-    "av2": "rectify.scenarios.sources.av2",
-    "deepscenario": "rectify.scenarios.sources.deepscenario",
+# source name -> (module, name of its config dataclass); the module has prepare(config, progress=...)
+SOURCES: dict[str, tuple[str, str]] = {
+    "synthetic": ("rectify.scenarios.sources.synthetic.prepare", "SyntheticPrepareConfig"),
+    "nuscenes": ("rectify.scenarios.sources.nuscenes", "NuScenesPrepareConfig"),
+    "scenarionet": ("rectify.scenarios.sources.scenarionet", "ScenarioNetPrepareConfig"),
+    "av2": ("rectify.scenarios.sources.av2", "AV2PrepareConfig"),
+    "deepscenario": ("rectify.scenarios.sources.deepscenario", "DeepScenarioPrepareConfig"),
 }
 EXTRAS = {"nuscenes": "nuscenes", "av2": "av2", "deepscenario": "deepscenario"}
 
 
 def _import_source(name: str):
-    """The source's module, None when it does not exist, or the ImportError it raised."""
-    module = SOURCES[name]
+    """The source's module, or the ImportError it raised (a missing optional extra)."""
     try:
-        return importlib.import_module(module)
-    except ModuleNotFoundError as e:
-        if e.name is not None and module.startswith(e.name):
-            return None  # not built yet
-        return e
+        return importlib.import_module(SOURCES[name][0])
     except ImportError as e:
         return e
 
@@ -49,8 +46,6 @@ def register(subparsers) -> argparse.ArgumentParser:
     sources.required = True
     for name in SOURCES:
         mod = _import_source(name)
-        if mod is None:
-            continue
         doc = (getattr(mod, "__doc__", None) or "").strip().splitlines() if not isinstance(mod, Exception) else []
         sp = sources.add_parser(name, help=doc[0] if doc else f"the {name} data source",
                                 description=(mod.__doc__ if not isinstance(mod, Exception) else None),
@@ -62,7 +57,7 @@ def register(subparsers) -> argparse.ArgumentParser:
             sp.set_defaults(_prepare_error=mod)
             sp.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
         else:
-            mod.add_prepare_arguments(sp)
+            add_dataclass_options(sp, getattr(mod, SOURCES[name][1]))
     return parser
 
 
@@ -85,17 +80,18 @@ def run(args: argparse.Namespace) -> int:
     out = args.out.expanduser()
     if out.exists() and not args.overwrite:  # fail before spending time on the source
         raise RectifyError(f"{out} already exists (pass --overwrite to replace it)")
-    mod = importlib.import_module(SOURCES[args.source])
+    module, config_name = SOURCES[args.source]
+    mod = importlib.import_module(module)
     try:
-        prepared = mod.prepare_splits(args)
+        config = dataclass_from_args(getattr(mod, config_name), args)
+        prepared = mod.prepare(config, progress=args.progress)
     except ValueError as e:  # config validation: a user error, one line
         if isinstance(e, RectifyError):
             raise
         sys.stderr.write(f"rectify prepare: error: {e}\n")
         return 2
     if not isinstance(prepared, PreparedSplits):
-        raise TypeError(f"{SOURCES[args.source]}.prepare_splits returned {type(prepared).__name__}, "
-                        f"expected PreparedSplits")
+        raise TypeError(f"{module}.prepare returned {type(prepared).__name__}, expected PreparedSplits")
     path = write_dataset(out, prepared, progress=args.progress, overwrite=args.overwrite)
     ds = open_dataset(path)
     total = sum(f["size"] for f in ds.manifest["files"].values())

@@ -20,8 +20,12 @@ Tensor = torch.Tensor
 
 
 def wrap_angle(angle: Tensor) -> Tensor:
-    """Wrap radians into ``[-pi, pi)``. Gradient 1 almost everywhere."""
-    return torch.remainder(angle + math.pi, 2.0 * math.pi) - math.pi
+    """Wrap radians into ``[-pi, pi)``. Gradient 1 almost everywhere.
+
+    The one angle wrap of the package: a tensor gives a tensor, a numpy array (or float) the same
+    type (``%`` is ``torch.remainder`` on tensors, floor-mod on arrays).
+    """
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def rotate(vec: Tensor, yaw: Tensor) -> Tensor:

@@ -25,27 +25,40 @@ The shared sample maps are cropped around their logs, so targets must keep ``min
 count as off-road in every evaluation. Overlapping logged boxes remain where the annotation has
 them (e.g. ``TRUCK_CAB`` + ``VEHICULAR_TRAILER`` of one articulated truck).
 
-Windows, targets, map cropping and scenario assembly are :mod:`rectify.scenarios.windows`'s;
-this module adds per-track resampling (the ego poses and the boxes come at different times), the
-on-map target rule and :class:`LogWindowConfig`, which the DeepScenario adapter shares.
+Tracks come at their own times (the ego poses and the boxes), so each is resampled on its own
+(:func:`rectify.scenarios.tracks.tracks_on_grid`); windows, the on-map target rule and
+:class:`~rectify.scenarios.logs.LogWindowConfig` are :mod:`rectify.scenarios.logs`'s, which the
+DeepScenario adapter shares.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import warnings
-from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from collections.abc import Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import shapely
 from rectify.errors import DatasetError, DependencyNotInstalled
-from rectify.scenarios import windows as W
+from rectify.scenarios.lanes import LaneGraph
+from rectify.scenarios.logs import (
+    LogWindowConfig,
+    MapData,
+    PrepareSummary,
+    cut,
+    log_windows,
+    on_road_ok,
+    prepare_log_source,
+    prepare_map,
+    read_table,
+    require_columns,
+)
 from rectify.scenarios.schema import AgentKind, Scenario
+from rectify.scenarios.storage import PreparedSplits
+from rectify.scenarios.tracks import Track, tracks_on_grid
 from shapely.geometry import Polygon
-from shapely.geometry.base import BaseGeometry
 
 # ---------------------------------------------------------------------------------------------
 # Defaults (documented choices)
@@ -90,207 +103,12 @@ EGO_ID = "ego"
 
 
 @dataclass(frozen=True)
-class LogWindowConfig(W.WindowConfig):
-    """How logs are cut into scenarios: :class:`rectify.scenarios.windows.WindowConfig` (history,
-    future, dt, stride, target travel, lane pieces, map margin, raster) plus what the Argoverse 2
-    and DeepScenario adapters add (shared by both)."""
-
-    max_gap_s: float = field(default=0.5, metadata={"help": "interpolate a track across gaps up to this long (s)"})
-    max_targets_per_window: int = field(default=0, metadata={
-        "help": "keep the N targets that travel furthest per window; 0 = every eligible target"})
-    min_target_on_road: float = field(default=0.8, metadata={
-        "help": "share of a target's window positions that must lie on the map's drivable area "
-                "(sample maps are cropped: a target driving off the map would count as off-road); 0 disables"})
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        name = type(self).__name__
-        if not (isinstance(self.max_gap_s, (int, float)) and math.isfinite(self.max_gap_s) and self.max_gap_s > 0):
-            raise ValueError(f"{name}.max_gap_s must be a positive number, got {self.max_gap_s!r}")
-        if not (isinstance(self.min_target_on_road, (int, float)) and 0 <= self.min_target_on_road <= 1):
-            raise ValueError(f"{name}.min_target_on_road must lie in [0, 1], got {self.min_target_on_road!r}")
-        if not isinstance(self.max_targets_per_window, int) or self.max_targets_per_window < 0:
-            raise ValueError(f"{name}.max_targets_per_window must be an integer >= 0, got {self.max_targets_per_window!r}")
-
-
-@dataclass(frozen=True)
 class AV2Config(LogWindowConfig):
     """Argoverse 2 options (plus :class:`LogWindowConfig`)."""
 
     scored_targets: bool = field(default=False, metadata={
         "help": "motion forecasting: also make a scenario for every scored track (not only the focal one)"})
 
-
-@dataclass
-class PrepareSummary:
-    """What an adapter made of its input (reported, never an error)."""
-
-    logs: int = 0
-    scenarios: int = 0
-    too_short: list[str] = field(default_factory=list)  # logs too short for any window
-    no_target: list[str] = field(default_factory=list)  # logs with windows but no eligible target
-
-    def report(self, source: str) -> str:
-        parts = [f"{source}: {self.scenarios} scenarios from {self.logs} logs"]
-        if self.too_short:
-            parts.append(f"{len(self.too_short)} too short for a window ({', '.join(self.too_short)})")
-        if self.no_target:
-            parts.append(f"{len(self.no_target)} without an eligible target ({', '.join(self.no_target)})")
-        return "; ".join(parts)
-
-
-# ---------------------------------------------------------------------------------------------
-# Tracks at their own rates → one grid (shared with deepscenario.py). windows.resample_tracks
-# wants one source time base for all agents; here the ego poses (≈100 Hz) and the boxes (10 Hz)
-# come at different times, so each track is resampled on its own.
-@dataclass
-class _Track:
-    """One agent at its source rate: ``t [N]`` s (increasing), ``xy [N, 2]`` m and ``yaw [N]``
-    rad in the global frame, ``vel [N, 2]`` m/s or None (finite differences), ``size`` (l, w) m."""
-
-    track_id: str
-    kind: AgentKind
-    t: np.ndarray
-    xy: np.ndarray
-    yaw: np.ndarray
-    vel: np.ndarray | None
-    size: tuple[float, float]
-
-
-def _resample(track: _Track, grid: np.ndarray, max_gap: float):
-    """Linear interpolation onto ``grid`` (s); valid inside the track's span where the bracketing
-    samples are at most ``max_gap`` apart (or the grid time hits a sample)."""
-    t = track.t
-    n = len(t)
-    vel = track.vel
-    if vel is None:
-        vel = np.gradient(track.xy, t, axis=0) if n >= 2 else np.zeros_like(track.xy)
-    i0 = np.clip(np.searchsorted(t, grid + 1e-6, side="right") - 1, 0, n - 1)
-    i1 = np.clip(i0 + 1, 0, n - 1)
-    t0, t1 = t[i0], t[i1]
-    hit = np.abs(grid - t0) < 1e-6
-    inside = (grid >= t[0] - 1e-6) & (grid <= t[-1] + 1e-6)
-    valid = inside & (hit | ((t1 - t0) <= max_gap + 1e-9))
-    w = np.where(t1 > t0, (grid - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0).clip(0.0, 1.0)
-    w2 = w[:, None]
-    yaw = np.unwrap(track.yaw)
-    yaw = (yaw[i0] * (1 - w) + yaw[i1] * w + np.pi) % (2 * np.pi) - np.pi
-    return track.xy[i0] * (1 - w2) + track.xy[i1] * w2, yaw, vel[i0] * (1 - w2) + vel[i1] * w2, valid
-
-
-def _build_scene(tracks: Sequence[_Track], grid: np.ndarray, max_gap: float) -> W.Tracks:
-    a, t = len(tracks), len(grid)
-    scene = W.Tracks(np.zeros((a, t, 2)), np.zeros((a, t)), np.zeros((a, t, 2)), np.zeros((a, t), dtype=bool),
-                     np.array([tr.size for tr in tracks], dtype=np.float64).reshape(a, 2),
-                     np.array([int(tr.kind) for tr in tracks], dtype=np.int64), [tr.track_id for tr in tracks],
-                     np.asarray(grid, dtype=np.float64))
-    for i, tr in enumerate(tracks):
-        xy, yaw, vel, valid = _resample(tr, grid, max_gap)
-        scene.xy[i], scene.yaw[i], scene.vel[i], scene.valid[i] = (np.where(valid[:, None], xy, 0.0),
-                                                                   np.where(valid, yaw, 0.0),
-                                                                   np.where(valid[:, None], vel, 0.0), valid)
-    return scene
-
-
-@dataclass
-class _MapData:
-    """A map prepared once for all windows of a log: lanes cut into pieces (global frame) and the
-    drivable area (prepared for point queries)."""
-
-    lanes: W.LaneGraph
-    drivable: BaseGeometry
-
-    def __post_init__(self) -> None:
-        shapely.prepare(self.drivable)
-
-    def on_road(self, xy: np.ndarray) -> np.ndarray:
-        """Whether global points ``[..., 2]`` lie on the drivable area."""
-        if self.drivable.is_empty:
-            return np.zeros(xy.shape[:-1], dtype=bool)
-        return shapely.contains_xy(self.drivable, xy[..., 0], xy[..., 1])
-
-
-def _prepare_map(lanes: W.LaneGraph, drivable: BaseGeometry, config: LogWindowConfig) -> _MapData:
-    return _MapData(W.split_lanes(lanes, config.lane_piece_m, config.lane_spacing_m), drivable)
-
-
-def _on_road_ok(map_data: _MapData, xy: np.ndarray, config: LogWindowConfig) -> bool:
-    return config.min_target_on_road <= 0 or float(map_data.on_road(xy).mean()) >= config.min_target_on_road
-
-
-def _eligible_targets(scene: W.Tracks, start: int, config: LogWindowConfig, map_data: _MapData) -> list[int]:
-    """Moving vehicles valid over the window (:func:`windows.choose_targets`) that keep
-    ``min_target_on_road`` of it on the drivable area; at most ``max_targets_per_window``.
-
-    "Moving" also asks the net displacement to reach ``min_target_travel_m``: the boxes of parked
-    cars jitter by ~10 cm per frame, which adds up to metres of path over a window."""
-    sl = slice(start, start + config.num_steps)
-    cand = [i for i in W.choose_targets(scene, start, config)
-            if np.linalg.norm(scene.xy[i, sl][-1] - scene.xy[i, sl][0]) >= config.min_target_travel_m
-            and _on_road_ok(map_data, scene.xy[i, sl], config)]
-    if config.max_targets_per_window and len(cand) > config.max_targets_per_window:
-        travel = {i: np.linalg.norm(np.diff(scene.xy[i, sl], axis=0), axis=-1).sum() for i in cand}
-        cand = sorted(sorted(cand, key=lambda i: -travel[i])[:config.max_targets_per_window])
-    return cand
-
-
-def _cut(scene: W.Tracks, start: int, target: int, map_data: _MapData, config: LogWindowConfig, *,
-         source: str, scenario_id: str, map_name: str) -> Scenario:
-    """One scenario (:func:`windows.build_scenario`): the target is agent 0, the origin its position
-    at ``current``, the map the target's track box plus ``map_margin_m``."""
-    return W.build_scenario(scene, target, start, config, lanes=map_data.lanes, area=map_data.drivable,
-                            source=source, scenario_id=scenario_id, map_name=map_name, presplit=True)
-
-
-def _log_windows(scene: W.Tracks, map_data: _MapData, config: LogWindowConfig, summary: PrepareSummary, *,
-                 source: str, log_id: str, map_name: str) -> list[Scenario]:
-    """Every ``stride_s`` window of a log × every eligible target in it."""
-    summary.logs += 1
-    starts = W.window_starts(scene.valid.shape[1], config)
-    if not starts:
-        summary.too_short.append(log_id)
-        return []
-    out = []
-    for start in starts:
-        for tgt in _eligible_targets(scene, start, config, map_data):
-            out.append(_cut(scene, start, tgt, map_data, config, source=source,
-                            scenario_id=f"{log_id}/{start * config.dt:.1f}s/{scene.ids[tgt]}", map_name=map_name))
-    if not out:
-        summary.no_target.append(log_id)
-    summary.scenarios += len(out)
-    return out
-
-# ---------------------------------------------------------------------------------------------
-# file checks
-def _require_columns(df, path: Path, columns: dict[str, str]) -> None:
-    """``columns``: name → "num" | "int" | "str"; raise DatasetError naming the file and field."""
-    import pandas as pd
-
-    for name, kind in columns.items():
-        if name not in df.columns:
-            raise DatasetError(f"{path}: missing column {name!r}")
-        col = df[name]
-        if kind in ("num", "int") and not pd.api.types.is_numeric_dtype(col) or kind == "int" and not (
-                pd.api.types.is_integer_dtype(col)):
-            raise DatasetError(f"{path}: column {name!r} must be {'integer' if kind == 'int' else 'numeric'}, "
-                               f"got {col.dtype}")
-        if kind == "num" and not np.isfinite(col.to_numpy(dtype=np.float64)).all():
-            raise DatasetError(f"{path}: column {name!r} holds NaN/inf")
-        if kind == "str" and col.isna().any():
-            raise DatasetError(f"{path}: column {name!r} has missing values")
-    if len(df) == 0:
-        raise DatasetError(f"{path}: no rows (empty tracks)")
-
-
-def _read_table(path: Path):
-    import pandas as pd
-
-    if not path.is_file():
-        raise DatasetError(f"{path}: file not found")
-    try:
-        return pd.read_feather(path) if path.suffix == ".feather" else pd.read_parquet(path)
-    except Exception as e:  # pyarrow raises a zoo of types for corrupt files
-        raise DatasetError(f"{path}: cannot read ({type(e).__name__}: {e})") from e
 
 
 def _import_av2():
@@ -304,7 +122,7 @@ def _import_av2():
     return ArgoverseStaticMap, compute_midpoint_line
 
 
-def load_av2_map(path: Path, config: LogWindowConfig) -> _MapData:
+def load_av2_map(path: Path, config: LogWindowConfig) -> MapData:
     """A log map archive JSON → lane graph + drivable area (city frame)."""
     ArgoverseStaticMap, compute_midpoint_line = _import_av2()
     if not path.is_file():
@@ -322,7 +140,7 @@ def load_av2_map(path: Path, config: LogWindowConfig) -> _MapData:
                      np.linalg.norm(np.diff(right[:, :2], axis=0), axis=1).sum())
         n = max(2, int(math.ceil(length / config.lane_spacing_m)) + 1)
         centre[lid] = compute_midpoint_line(left, right, num_interp_pts=n)[0][:, :2]
-    graph = W.LaneGraph.from_ids(
+    graph = LaneGraph.from_ids(
         centre, successors={lid: [str(s) for s in ls.successors] for lid, ls in segments.items()},
         neighbors={lid: [str(n) for n in (ls.left_neighbor_id, ls.right_neighbor_id) if n is not None]
                    for lid, ls in segments.items()},
@@ -332,7 +150,7 @@ def load_av2_map(path: Path, config: LogWindowConfig) -> _MapData:
         p = Polygon(np.asarray(da.xyz)[:, :2])
         polys.append(p if p.is_valid else p.buffer(0))
     drivable = shapely.union_all(polys) if polys else Polygon()
-    return _prepare_map(graph, drivable, config)
+    return prepare_map(graph, drivable, config)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -351,8 +169,8 @@ def load_motion_forecasting(scenario_path: Path, map_path: Path, config: AV2Conf
     )
 
     summary = summary if summary is not None else PrepareSummary()
-    df = _read_table(scenario_path)
-    _require_columns(df, scenario_path, {k: v for k, v in _MF_COLUMNS.items() if v != "bool"})
+    df = read_table(scenario_path)
+    require_columns(df, scenario_path, {k: v for k, v in _MF_COLUMNS.items() if v != "bool"})
     if "observed" not in df.columns:
         raise DatasetError(f"{scenario_path}: missing column 'observed'")
     unknown = sorted(set(df["object_type"].astype(str)) - set(MF_KIND))
@@ -373,7 +191,7 @@ def load_motion_forecasting(scenario_path: Path, map_path: Path, config: AV2Conf
         if not st:
             continue
         t = np.array([s.timestep for s in st], dtype=np.float64) * 0.1  # 10 Hz
-        tracks.append(_Track(str(tr.track_id), MF_KIND[otype], t, np.array([s.position for s in st], dtype=np.float64),
+        tracks.append(Track(str(tr.track_id), MF_KIND[otype], t, np.array([s.position for s in st], dtype=np.float64),
                              np.array([s.heading for s in st], dtype=np.float64),
                              np.array([s.velocity for s in st], dtype=np.float64), MF_DEFAULT_SIZE[otype]))
         if str(tr.track_id) == str(sc.focal_track_id):
@@ -384,7 +202,7 @@ def load_motion_forecasting(scenario_path: Path, map_path: Path, config: AV2Conf
     if focal_current is None:
         raise DatasetError(f"{scenario_path}: field focal_track_id={sc.focal_track_id!r} names no track")
     grid = focal_current + config.dt * np.arange(-config.history_steps, config.num_steps - config.history_steps)
-    scene = _build_scene(tracks, grid, config.max_gap_s)
+    scene = tracks_on_grid(tracks, grid, config.max_gap_s)
     ids = [str(sc.focal_track_id)] + (scored if config.scored_targets else [])
     summary.logs += 1
     out = []
@@ -392,10 +210,10 @@ def load_motion_forecasting(scenario_path: Path, map_path: Path, config: AV2Conf
         i = scene.ids.index(tid)
         if not scene.valid[i].all() or scene.kind[i] != int(AgentKind.VEHICLE):
             continue  # a scored pedestrian/cyclist, or a track ending before the window does
-        if not _on_road_ok(map_data, scene.xy[i], config):
+        if not on_road_ok(map_data, scene.xy[i], config):
             continue  # drives off the (cropped) map
-        out.append(_cut(scene, 0, i, map_data, config, source="av2", scenario_id=f"{sc.scenario_id}/{tid}",
-                        map_name=str(sc.city_name)))
+        out.append(cut(scene, 0, i, map_data, config, source="av2", scenario_id=f"{sc.scenario_id}/{tid}",
+                       map_name=str(sc.city_name)))
     if not out:
         (summary.too_short if not scene.valid[scene.ids.index(ids[0])].all() else summary.no_target).append(
             str(sc.scenario_id))
@@ -423,16 +241,16 @@ def _quat_to_mat(qw, qx, qy, qz) -> np.ndarray:
         np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
-def sensor_log_tracks(log_dir: Path) -> list[_Track]:
+def sensor_log_tracks(log_dir: Path) -> list[Track]:
     """Annotations (ego frame) joined with the ego poses → tracks in the city frame, ego first."""
     anns = sorted(log_dir.glob("annotations*.feather"))
     if not anns:
         raise DatasetError(f"{log_dir / 'annotations.feather'}: file not found")
     ann_path, pose_path = anns[0], log_dir / "city_SE3_egovehicle.feather"
-    ann = _read_table(ann_path)
-    _require_columns(ann, ann_path, _ANN_COLUMNS)
-    poses = _read_table(pose_path)
-    _require_columns(poses, pose_path, _POSE_COLUMNS)
+    ann = read_table(ann_path)
+    require_columns(ann, ann_path, _ANN_COLUMNS)
+    poses = read_table(pose_path)
+    require_columns(poses, pose_path, _POSE_COLUMNS)
     poses = poses.sort_values("timestamp_ns").drop_duplicates("timestamp_ns")
     ann = ann[ann["category"].astype(str) != "EGO_VEHICLE"]
     if len(ann) == 0:
@@ -460,11 +278,11 @@ def sensor_log_tracks(log_dir: Path) -> list[_Track]:
     heading = np.arctan2(r_pose[:, 1, 0], r_pose[:, 0, 0])
     ego_xy = poses[["tx_m", "ty_m"]].to_numpy(np.float64) + EGO_CENTER_OFFSET * np.stack(
         [np.cos(heading), np.sin(heading)], 1)
-    tracks.append(_Track(EGO_ID, AgentKind.VEHICLE, pt, ego_xy, heading, None, EGO_SIZE))
+    tracks.append(Track(EGO_ID, AgentKind.VEHICLE, pt, ego_xy, heading, None, EGO_SIZE))
     for uuid, g in joined.sort_values("t").groupby("track_uuid", sort=True):
         g = g.drop_duplicates("t")
         cat = str(g["category"].mode().iloc[0])
-        tracks.append(_Track(str(uuid), SENSOR_KIND.get(cat, AgentKind.STATIC), g["t"].to_numpy(),
+        tracks.append(Track(str(uuid), SENSOR_KIND.get(cat, AgentKind.STATIC), g["t"].to_numpy(),
                              g[["cx", "cy"]].to_numpy(), g["cyaw"].to_numpy(), None,
                              (float(g["length_m"].median()), float(g["width_m"].median()))))
     return tracks
@@ -481,9 +299,9 @@ def load_sensor_log(log_dir: Path, config: LogWindowConfig, summary: PrepareSumm
     # the grid spans the annotated time (ego poses extend beyond it)
     t_end = max(tr.t[-1] for tr in tracks[1:])
     grid = np.arange(0.0, t_end + 1e-6, config.dt)
-    scene = _build_scene(tracks, grid, config.max_gap_s)
+    scene = tracks_on_grid(tracks, grid, config.max_gap_s)
     city = maps[0].stem.split("____")[-1].split("_")[0] if "____" in maps[0].stem else ""
-    return _log_windows(scene, map_data, config, summary, source="av2", log_id=log_dir.name, map_name=city)
+    return log_windows(scene, map_data, config, summary, source="av2", log_id=log_dir.name, map_name=city)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -524,44 +342,22 @@ def load_av2(root: str | Path, config: AV2Config = AV2Config(),
 
 
 # ---------------------------------------------------------------------------------------------
-# CLI hooks for `rectify prepare av2`
-def add_window_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
-    from rectify.cli.args import add_dataclass_options
+# `rectify prepare av2`
+@dataclass(frozen=True)
+class AV2PrepareConfig:
+    """``rectify prepare av2``: the folder searched recursively for the data, and the options."""
 
-    parser.add_argument("--dir", required=True, type=Path, help="folder searched recursively for the data")
-    add_dataclass_options(parser, cls)
-
-
-def config_from_args(cls: type, args: argparse.Namespace):
-    return cls(**{f.name: getattr(args, f.name) for f in fields(cls) if getattr(args, f.name, None) is not None})
+    dir: str = field(metadata={"help": "folder searched recursively for the data"})
+    options: AV2Config = AV2Config()
 
 
-def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
-    add_window_arguments(parser, AV2Config)
-
-
-def prepare_all_split(source: str, load, config_cls: type, args: argparse.Namespace):
-    """``rectify prepare <source> --dir D …`` → one split ``all`` (evaluated as ``all``), with a
-    summary line of what was made of the input (shared by the av2 and deepscenario adapters)."""
-    from rectify.scenarios.storage import PreparedSplits
-
-    config = config_from_args(config_cls, args)
-    summary = PrepareSummary()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the summary line below says the same
-        scenarios = load(args.dir, config, summary)
-    print(summary.report(source))
-    return PreparedSplits(source=source, splits={"all": scenarios}, eval_split="all",
-                          config={**asdict(config), "dir": str(args.dir)})
-
-
-def prepare_splits(args: argparse.Namespace):
+def prepare(config: AV2PrepareConfig) -> PreparedSplits:
     """``rectify prepare av2 --dir D …`` → one split ``all`` (evaluated as ``all``)."""
-    return prepare_all_split("av2", load_av2, AV2Config, args)
+    return prepare_log_source("av2", load_av2, config.dir, config.options)
 
 
 __all__: Iterable[str] = [
     "AV2Config", "LogWindowConfig", "PrepareSummary", "MF_DEFAULT_SIZE", "MF_KIND", "SENSOR_KIND", "EGO_SIZE",
     "EGO_CENTER_OFFSET", "find_av2", "load_av2", "load_av2_map", "load_motion_forecasting", "load_sensor_log",
-    "sensor_log_tracks", "add_prepare_arguments", "prepare_splits",
+    "sensor_log_tracks", "AV2PrepareConfig", "prepare",
 ]

@@ -20,29 +20,27 @@ is reported (a warning and the summary's ``too_short``), not an error: the publi
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from rectify.errors import DatasetError
-from rectify.scenarios.schema import AgentKind, Scenario
-from rectify.scenarios.sources.av2 import (
+from rectify.scenarios.logs import (
     LogWindowConfig,
     PrepareSummary,
-    _build_scene,
-    _log_windows,
-    _prepare_map,
-    _read_table,
-    _require_columns,
-    _Track,
-    add_window_arguments,
-    prepare_all_split,
+    log_windows,
+    prepare_log_source,
+    prepare_map,
+    read_table,
+    require_columns,
 )
+from rectify.scenarios.schema import AgentKind, Scenario
 from rectify.scenarios.sources.opendrive import parse_opendrive
+from rectify.scenarios.storage import PreparedSplits
+from rectify.scenarios.tracks import Track, tracks_on_grid
 
 #: DeepScenario categories → kind; anything else (e.g. "animal", "other") is STATIC.
 CATEGORY_KIND: dict[str, AgentKind] = {
@@ -57,7 +55,7 @@ _COLUMNS = {"frame_id": "int", "track_id": "int", "category": "str", "translatio
 
 @dataclass(frozen=True)
 class DeepScenarioConfig(LogWindowConfig):
-    """DeepScenario options: the shared :class:`~rectify.scenarios.sources.av2.LogWindowConfig`."""
+    """DeepScenario options: the shared :class:`~rectify.scenarios.logs.LogWindowConfig`."""
 
 
 def _meta(root: Path) -> dict:
@@ -86,19 +84,19 @@ def _map_path(root: Path, recording: str, meta: dict) -> Path:
     raise DatasetError(f"{direct}: OpenDRIVE map not found (nor map/<location id>/map.xodr for {recording})")
 
 
-def recording_tracks(rec_dir: Path, frame_rate: float) -> list[_Track]:
+def recording_tracks(rec_dir: Path, frame_rate: float) -> list[Track]:
     """One recording's annotations → tracks (seconds from the first annotated frame)."""
     import pandas as pd
 
     path = rec_dir / "annotations.parquet"
-    df = _read_table(path)
-    _require_columns(df, path, _COLUMNS)
+    df = read_table(path)
+    require_columns(df, path, _COLUMNS)
     if ((df["dimension_x"] <= 0) | (df["dimension_y"] <= 0)).any():
         raise DatasetError(f"{path}: column 'dimension_x'/'dimension_y' must be positive")
     frames_path = rec_dir / "frames.parquet"
     if frames_path.is_file():
-        frames = _read_table(frames_path)
-        _require_columns(frames, frames_path, {"frame_id": "int"})
+        frames = read_table(frames_path)
+        require_columns(frames, frames_path, {"frame_id": "int"})
         if "time" not in frames.columns:
             raise DatasetError(f"{frames_path}: missing column 'time'")
         if not pd.api.types.is_datetime64_any_dtype(frames["time"]):
@@ -119,7 +117,7 @@ def recording_tracks(rec_dir: Path, frame_rate: float) -> list[_Track]:
     for tid, g in df.sort_values("_t").groupby("track_id", sort=True):
         g = g.drop_duplicates("_t")
         cat = str(g["category"].mode().iloc[0]).lower()
-        tracks.append(_Track(
+        tracks.append(Track(
             str(tid), CATEGORY_KIND.get(cat, AgentKind.STATIC), g["_t"].to_numpy(),
             g[["translation_x", "translation_y"]].to_numpy(np.float64), g["rotation_z"].to_numpy(np.float64),
             g[["velocity_x", "velocity_y"]].to_numpy(np.float64) if has_vel else None,
@@ -145,21 +143,25 @@ def load_deepscenario(root: str | Path, config: DeepScenarioConfig = DeepScenari
         mp = _map_path(root, rec.name, meta)
         if mp not in maps:
             od = parse_opendrive(mp, spacing=config.lane_spacing_m)
-            maps[mp] = _prepare_map(od.lanes, od.drivable, config)
+            maps[mp] = prepare_map(od.lanes, od.drivable, config)
         t_end = max(tr.t[-1] for tr in tracks)
         grid = np.arange(0.0, t_end + 1e-6, config.dt)
-        scene = _build_scene(tracks, grid, config.max_gap_s)
-        out += _log_windows(scene, maps[mp], config, summary, source="deepscenario", log_id=rec.name,
+        scene = tracks_on_grid(tracks, grid, config.max_gap_s)
+        out += log_windows(scene, maps[mp], config, summary, source="deepscenario", log_id=rec.name,
                             map_name=str(meta.get("dataset_name", "")))
     if summary.too_short or summary.no_target:
         warnings.warn(summary.report("deepscenario"), stacklevel=2)
     return out
 
 
-def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
-    add_window_arguments(parser, DeepScenarioConfig)
+@dataclass(frozen=True)
+class DeepScenarioPrepareConfig:
+    """``rectify prepare deepscenario``: the dataset folder and the options."""
+
+    dir: str = field(metadata={"help": "DeepScenario folder (holds data_meta.json, annotations/, map/)"})
+    options: DeepScenarioConfig = DeepScenarioConfig()
 
 
-def prepare_splits(args: argparse.Namespace):
+def prepare(config: DeepScenarioPrepareConfig) -> PreparedSplits:
     """``rectify prepare deepscenario --dir D …`` → one split ``all`` (evaluated as ``all``)."""
-    return prepare_all_split("deepscenario", load_deepscenario, DeepScenarioConfig, args)
+    return prepare_log_source("deepscenario", load_deepscenario, config.dir, config.options)

@@ -28,29 +28,22 @@ Conversion (documented choices)
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import shapely
 import shapely.geometry as sg
 from rectify.errors import DatasetError, DependencyNotInstalled
+from rectify.scenarios.build import build_scenario
+from rectify.scenarios.lanes import LaneGraph
 from rectify.scenarios.schema import AgentKind, Scenario
-from rectify.scenarios.windows import (
-    LaneGraph,
-    Tracks,
-    WindowConfig,
-    add_window_arguments,
-    build_scenario,
-    parse_kind,
-    resample_tracks,
-    target_bounds,
-    velocity_from_positions,
-    window_config_from_args,
-)
+from rectify.scenarios.storage import PreparedSplits
+from rectify.scenarios.tracks import Tracks, parse_kind, resample_tracks
+from rectify.scenarios.windows import WindowConfig, target_bounds
 
 SOURCE = "nuscenes"
 SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")
@@ -229,9 +222,8 @@ class NuScenesSource:
                                f"has no annotation in the scene of sample {sample_tok!r}")
         t_now = times[sample_toks.index(sample_tok)]
         grid = t_now + (np.arange(cfg.num_steps) - cfg.history_steps) * cfg.dt
-        xy, yaw, _, valid = resample_tracks(times, scene_tracks.xy, scene_tracks.yaw, scene_tracks.valid, grid,
-                                            snap_s=SNAP_S)
-        vel = velocity_from_positions(xy, valid, cfg.dt)
+        xy, yaw, vel, valid = resample_tracks(times, scene_tracks.xy, scene_tracks.yaw, scene_tracks.valid, grid,
+                                              snap_s=SNAP_S)
         tracks = Tracks(xy, yaw, vel, valid, scene_tracks.size, scene_tracks.kind, scene_tracks.ids, grid)
         target = scene_tracks.ids.index(inst)
         if not valid[target].all():
@@ -298,23 +290,35 @@ class NuScenesSource:
                 yield s
 
 
-# ----------------------------------------------------------------------------------- CLI seam
-def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``rectify prepare nuscenes``."""
-    parser.add_argument("--dataroot", required=True, help="nuScenes root (holds v1.0-*/ and maps/)")
-    parser.add_argument("--version", default="v1.0-trainval", choices=VERSIONS)
-    parser.add_argument("--split", action="append", choices=SPLITS,
-                        help="prediction split(s) to prepare (repeatable; default: all of the version's splits)")
-    add_window_arguments(parser, stride=False)
+# ----------------------------------------------------------------------------------- `rectify prepare nuscenes`
+@dataclass(frozen=True)
+class NuScenesPrepareConfig:
+    """``rectify prepare nuscenes``: the dataset, its version and splits, and the window options
+    (one window per prediction token: no stride)."""
+
+    dataroot: str = field(metadata={"help": "nuScenes root (holds v1.0-*/ and maps/)"})
+    version: str = field(default="v1.0-trainval", metadata={"help": "dataset version", "choices": VERSIONS})
+    split: tuple[str, ...] = field(default=(), metadata={
+        "help": "prediction split(s) to prepare (repeatable; default: all of the version's splits)",
+        "choices": SPLITS, "flag": "--split"})
+    options: WindowConfig = field(default=WindowConfig(), metadata={"skip": ("stride_s",)})
+
+    def __post_init__(self) -> None:
+        if self.version not in VERSIONS:
+            raise ValueError(f"NuScenesPrepareConfig.version must be one of {', '.join(VERSIONS)}, got {self.version!r}")
+        bad = [s for s in self.split if s not in SPLITS]
+        if bad:
+            raise ValueError(f"NuScenesPrepareConfig.split: unknown split {bad[0]!r}; expected one of {', '.join(SPLITS)}")
 
 
-def prepare_splits(args: argparse.Namespace):
+def prepare(config: NuScenesPrepareConfig, *, progress: bool = False) -> PreparedSplits:
     """``PreparedSplits`` with the requested prediction splits (eval ``val``; ``mini_val`` for mini)."""
-    cfg = window_config_from_args(args)
-    source = NuScenesSource(args.dataroot, args.version, cfg)
-    splits = args.split or (["mini_train", "mini_val"] if args.version == "v1.0-mini" else ["train", "train_val", "val"])
+    cfg = config.options
+    source = NuScenesSource(config.dataroot, config.version, cfg)
+    splits = list(config.split) or (["mini_train", "mini_val"] if config.version == "v1.0-mini"
+                                    else ["train", "train_val", "val"])
     tokens = {s: source.tokens(s) for s in splits}  # fail early on a missing split file
-    eval_split = EVAL_SPLIT[args.version] if EVAL_SPLIT[args.version] in splits else splits[-1]
+    eval_split = EVAL_SPLIT[config.version] if EVAL_SPLIT[config.version] in splits else splits[-1]
 
     class _Split:
         def __init__(self, toks):
@@ -326,12 +330,11 @@ def prepare_splits(args: argparse.Namespace):
                 if s is not None:
                     yield s
 
-    from rectify.scenarios.sources.scenarionet import _prepared_splits
+    meta = {"dataroot": str(config.dataroot), "version": config.version,
+            "tokens": {k: len(v) for k, v in tokens.items()}, **cfg.to_dict()}
+    return PreparedSplits(source=SOURCE, splits={s: _Split(tokens[s]) for s in splits}, eval_split=eval_split,
+                          config=meta)
 
-    config = {"dataroot": str(args.dataroot), "version": args.version, "tokens": {k: len(v) for k, v in tokens.items()},
-              **cfg.to_dict()}
-    return _prepared_splits(SOURCE, {s: _Split(tokens[s]) for s in splits}, eval_split, config)
 
-
-__all__ = ["EGO_REAR_AXLE_TO_CENTER", "EGO_SIZE", "NuScenesSource", "SOURCE", "SPLITS", "add_prepare_arguments",
-           "prepare_splits"]
+__all__ = ["EGO_REAR_AXLE_TO_CENTER", "EGO_SIZE", "NuScenesPrepareConfig", "NuScenesSource", "SOURCE",
+           "SPLITS", "prepare"]

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 from rectify.errors import DatasetError
-from rectify.scenarios.windows import LaneGraph
+from rectify.scenarios.lanes import LaneGraph
 from scipy.special import fresnel
 from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
@@ -39,7 +39,7 @@ _SPEED_UNITS = {"m/s": 1.0, "km/h": 1 / 3.6, "kmh": 1 / 3.6, "mph": 0.44704}
 
 
 # ---------------------------------------------------------------------------------------------
-# Lanes as the parser collects them (per-lane lists); handed out as a windows.LaneGraph
+# Lanes as the parser collects them (per-lane lists); handed out as a lanes.LaneGraph
 @dataclass
 class _Lanes:
     points: list[np.ndarray] = field(default_factory=list)
@@ -255,7 +255,7 @@ class _Road:
 @dataclass
 class OpenDriveMap:
     """A parsed road network: lane centerlines sampled every ~``spacing`` m with successors (driving
-    direction) and neighbours (:class:`rectify.scenarios.windows.LaneGraph`, ids
+    direction) and neighbours (:class:`rectify.scenarios.lanes.LaneGraph`, ids
     ``"road R / section k / lane i"``), and the drivable area (shapely, union of the lane strips)."""
 
     lanes: LaneGraph

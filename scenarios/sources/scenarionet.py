@@ -35,33 +35,23 @@ Conversion (documented choices)
 
 from __future__ import annotations
 
-import argparse
 import pickle
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import shapely
 import shapely.geometry as sg
 from rectify.errors import DatasetError, UnsafePickleError
+from rectify.scenarios.build import build_scenario
+from rectify.scenarios.drivable import area_from_edges, lanes_union
+from rectify.scenarios.lanes import LaneGraph, infer_successors, split_lanes
 from rectify.scenarios.schema import AgentKind, Scenario
 from rectify.scenarios.sources.nuscenes import EGO_REAR_AXLE_TO_CENTER, EGO_SIZE
-from rectify.scenarios.windows import (
-    LaneGraph,
-    Tracks,
-    WindowConfig,
-    add_window_arguments,
-    area_from_edges,
-    build_scenario,
-    choose_targets,
-    infer_successors,
-    lanes_union,
-    resample_tracks,
-    split_lanes,
-    target_bounds,
-    window_config_from_args,
-    window_starts,
-)
+from rectify.scenarios.storage import PreparedSplits
+from rectify.scenarios.tracks import Tracks, resample_tracks
+from rectify.scenarios.windows import WindowConfig, choose_targets, target_bounds, window_starts
 
 SOURCE = "scenarionet"
 DEFAULT_WINDOW = WindowConfig()
@@ -318,26 +308,28 @@ def load_scenarios(directory: str | Path, cfg: WindowConfig = DEFAULT_WINDOW, *,
     return [s for p in find_files(directory) for s in scenarios_from_file(p, cfg, ego_as_target=ego_as_target)]
 
 
-# ----------------------------------------------------------------------------------- CLI seam
-def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``rectify prepare scenarionet``."""
-    parser.add_argument("--dir", required=True, help="folder searched recursively for ScenarioNet *.pkl files")
-    add_window_arguments(parser)
-    parser.add_argument("--ego-as-target", action="store_true", help="also use the ego (sdc) as a target")
+# ----------------------------------------------------------------------------------- `rectify prepare scenarionet`
+@dataclass(frozen=True)
+class ScenarioNetPrepareConfig:
+    """``rectify prepare scenarionet``: the folder of pickles and the window options."""
+
+    dir: str = field(metadata={"help": "folder searched recursively for ScenarioNet *.pkl files"})
+    ego_as_target: bool = field(default=False, metadata={"help": "also use the ego (sdc) as a target"})
+    options: WindowConfig = WindowConfig()
 
 
-def prepare_splits(args: argparse.Namespace):
+def prepare(config: ScenarioNetPrepareConfig, *, progress: bool = False) -> PreparedSplits:
     """``PreparedSplits`` with the single split ``all`` (eval ``all``), scenarios generated lazily."""
-    cfg = window_config_from_args(args)
-    files = find_files(args.dir)  # fail early, before any writing
-    ego = bool(getattr(args, "ego_as_target", False))
+    cfg = config.options
+    files = find_files(config.dir)  # fail early, before any writing
+    ego = bool(config.ego_as_target)
 
     def gen() -> Iterator[Scenario]:
         for p in files:
             yield from scenarios_from_file(p, cfg, ego_as_target=ego)
 
-    config = {"dir": str(args.dir), "files": len(files), "ego_as_target": ego, **cfg.to_dict()}
-    return _prepared_splits(SOURCE, {"all": _Lazy(gen)}, "all", config)
+    meta = {"dir": str(config.dir), "files": len(files), "ego_as_target": ego, **cfg.to_dict()}
+    return PreparedSplits(source=SOURCE, splits={"all": _Lazy(gen)}, eval_split="all", config=meta)
 
 
 class _Lazy:
@@ -350,14 +342,5 @@ class _Lazy:
         return iter(self._fn())
 
 
-def _prepared_splits(source: str, splits: dict, eval_split: str, config: dict):
-    try:
-        from rectify.scenarios.storage import PreparedSplits
-    except ImportError:  # storage not built yet: a structurally identical stand-in
-        from dataclasses import make_dataclass
-        PreparedSplits = make_dataclass("PreparedSplits", ["source", "splits", "eval_split", "config"])
-    return PreparedSplits(source=source, splits=splits, eval_split=eval_split, config=config)
-
-
-__all__ = ["NUSCENES_EGO_SIZE", "SOURCE", "add_prepare_arguments", "find_files", "load_pickle", "load_scenarios",
-           "parse_map", "parse_tracks", "prepare_splits", "scenarios_from_file"]
+__all__ = ["NUSCENES_EGO_SIZE", "SOURCE", "ScenarioNetPrepareConfig", "find_files", "load_pickle", "load_scenarios",
+           "parse_map", "parse_tracks", "prepare", "scenarios_from_file"]

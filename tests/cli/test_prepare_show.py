@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import sys
@@ -20,25 +21,28 @@ def _fake_source() -> types.ModuleType:
     mod = types.ModuleType("rectify_test_fake_source")
     mod.__doc__ = "A fake source for tests."
 
-    def add_prepare_arguments(parser):
-        parser.add_argument("--num", type=int, default=3)
+    @dataclasses.dataclass(frozen=True)
+    class FakeConfig:
+        num: int = 3
 
-    def prepare_splits(args):
-        if args.num < 1:
-            raise ValueError(f"FakeConfig.num must be >= 1, got {args.num}")
-        scenarios = (make_scenario(num_agents=2 + i % 3, scenario_id=f"f{i}") for i in range(args.num))
+        def __post_init__(self):
+            if self.num < 1:
+                raise ValueError(f"FakeConfig.num must be >= 1, got {self.num}")
+
+    def prepare(config, *, progress=False):
+        scenarios = (make_scenario(num_agents=2 + i % 3, scenario_id=f"f{i}") for i in range(config.num))
         return PreparedSplits("fake", {"all": scenarios, "extra": [make_scenario(scenario_id="x")]}, "all",
-                              {"num": args.num})
+                              {"num": config.num})
 
-    mod.add_prepare_arguments = add_prepare_arguments
-    mod.prepare_splits = prepare_splits
+    mod.FakeConfig = FakeConfig
+    mod.prepare = prepare
     return mod
 
 
 @pytest.fixture
 def fake_source(monkeypatch):
     monkeypatch.setitem(sys.modules, "rectify_test_fake_source", _fake_source())
-    monkeypatch.setitem(prepare_cmd.SOURCES, "fake", "rectify_test_fake_source")
+    monkeypatch.setitem(prepare_cmd.SOURCES, "fake", ("rectify_test_fake_source", "FakeConfig"))
 
 
 def _one_error_line(capsys) -> str:

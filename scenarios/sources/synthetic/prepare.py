@@ -7,20 +7,28 @@ simulated scene.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
+from dataclasses import dataclass, field
 
-from rectify.cli.args import add_dataclass_options, dataclass_from_args
 from rectify.scenarios.sources.synthetic.generator import GROUP_SIZE, SyntheticConfig, generate
+from rectify.scenarios.storage import PreparedSplits
 
 
-def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--num``, ``--workers`` and every :class:`SyntheticConfig` knob (``--seed``, ``--dt``, ...)."""
-    parser.add_argument("--num", type=int, default=1000, help="total number of scenarios (default: 1000)")
-    parser.add_argument("--workers", type=int, default=2, help="generator processes (default: 2)")
-    add_dataclass_options(parser, SyntheticConfig)
+@dataclass(frozen=True)
+class SyntheticPrepareConfig:
+    """``rectify prepare synthetic``: how many scenarios, how many processes, the generator's knobs."""
+
+    num: int = field(default=1000, metadata={"help": "total number of scenarios"})
+    workers: int = field(default=2, metadata={"help": "generator processes"})
+    generator: SyntheticConfig = SyntheticConfig()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.num, int) or self.num < 3:
+            raise ValueError(f"--num must be at least 3 (one scenario per split), got {self.num}")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
 
 
 def split_ranges(num: int) -> dict[str, range]:
@@ -37,22 +45,15 @@ def split_ranges(num: int) -> dict[str, range]:
     return out
 
 
-def prepare_splits(args: argparse.Namespace):
-    """The synthetic dataset for ``args`` as ``PreparedSplits`` (lazy generators)."""
-    cfg = dataclass_from_args(SyntheticConfig, args)
-    if args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
-    ranges = split_ranges(args.num)
-    splits = {name: generate(cfg, len(r), start=r.start, workers=args.workers,
-                             progress=bool(getattr(args, "progress", False)))
+def prepare(config: SyntheticPrepareConfig, *, progress: bool = False) -> PreparedSplits:
+    """The synthetic dataset for ``config`` as ``PreparedSplits`` (lazy generators)."""
+    cfg = config.generator
+    ranges = split_ranges(config.num)
+    splits = {name: generate(cfg, len(r), start=r.start, workers=config.workers, progress=progress)
               for name, r in ranges.items()}
-    config = json.loads(json.dumps({
+    meta = json.loads(json.dumps({
         "generator": dataclasses.asdict(cfg),
-        "num": args.num,
+        "num": config.num,
         "index_ranges": {k: [r.start, r.stop] for k, r in ranges.items()},
     }))
-    try:
-        from rectify.scenarios.storage import PreparedSplits
-    except ImportError:  # storage not built: the same content as a plain dict
-        return {"source": "synthetic", "splits": splits, "eval_split": "test", "config": config}
-    return PreparedSplits("synthetic", splits, "test", config)
+    return PreparedSplits("synthetic", splits, "test", meta)

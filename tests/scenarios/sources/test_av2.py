@@ -128,7 +128,7 @@ def test_sensor_log_windows(tmp_path):
     assert int(nbr.sum()) == 8 and (nbr == nbr.T).all()  # pieces of 1 ↔ pieces of 3, symmetric
     ys = sorted({round(float(y), 2) for y in car_sc.lanes[..., 1][car_sc.lanes_mask]})
     assert ys == [-3.5, 0.0]  # centres at y = −1.75 and 1.75 around the car at 1.75
-    from rectify.scenarios.windows import collision_free_share, drivable_share
+    from rectify.scenarios.quality import collision_free_share, drivable_share
     assert drivable_share(scs)[0] == 1.0 and collision_free_share(scs) == 1.0
 
 
@@ -286,7 +286,7 @@ def test_real_motion_forecasting(real):
 @pytest.mark.shared_data
 def test_real_sensor_logs(real):
     scs, summary = real
-    from rectify.scenarios.windows import collision_free_share, drivable_share
+    from rectify.scenarios.quality import collision_free_share, drivable_share
 
     counts = {log: sum(s.meta[0].scenario_id.startswith(log) for s in scs) for log in LOGS}
     assert counts == {LOGS[0]: 175, LOGS[1]: 134}
@@ -306,15 +306,21 @@ def test_real_sensor_logs(real):
     assert collision_free_share(scs) >= 0.93  # measured 0.945
 
 
+def _cli_config(cls, argv):
+    """The config ``rectify prepare`` builds from ``argv`` (its flags come from the dataclass)."""
+    from rectify.cli.args import add_dataclass_options, dataclass_from_args
+
+    parser = argparse.ArgumentParser()
+    add_dataclass_options(parser, cls)
+    return dataclass_from_args(cls, parser.parse_args(argv))
+
+
 @pytest.mark.shared_data
-def test_real_prepare_splits():
+def test_real_prepare():
     if not SHARED.is_dir():
         pytest.skip(f"shared data not found at {SHARED}")
-    pytest.importorskip("rectify.scenarios.storage")
-    parser = argparse.ArgumentParser()
-    A.add_prepare_arguments(parser)
-    args = parser.parse_args(["--dir", str(SHARED / "motion_forecasting"), "--future-s", "5"])
-    prepared = A.prepare_splits(args)
+    prepared = A.prepare(_cli_config(A.AV2PrepareConfig, ["--dir", str(SHARED / "motion_forecasting"),
+                                                           "--future-s", "5"]))
     assert prepared.source == "av2" and prepared.eval_split == "all"
     (s,) = list(prepared.splits["all"])
     assert s.num_steps == 15 and prepared.config["future_s"] == 5.0

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 from rectify.errors import DatasetError
+from rectify.scenarios.logs import PrepareSummary
 from rectify.scenarios.schema import AgentKind
-from rectify.scenarios.sources.av2 import PrepareSummary
 
 pd = pytest.importorskip("pandas")
 pytest.importorskip("pyarrow")
@@ -96,7 +96,7 @@ def test_hand_made_recording(tmp_path, frames_file):
     # three lanes (split into ≤ 50 m pieces), the truck's lane runs along −x
     assert car.lanes.shape[0] > 3 and car.lanes_mask.sum(-1).min() >= 2
     # the vehicles drive on the drivable area; the pedestrian stands beside it
-    from rectify.scenarios.windows import collision_free_share, drivable_share
+    from rectify.scenarios.quality import collision_free_share, drivable_share
     assert drivable_share(scs)[0] == 1.0
     assert drivable_share(scs, kinds=(AgentKind.PEDESTRIAN,))[0] == 0.0
     assert collision_free_share(scs) == 1.0
@@ -187,7 +187,7 @@ def test_real_sample_is_too_short_for_the_default_window():
 
 @pytest.mark.shared_data
 def test_real_sample_facts():
-    from rectify.scenarios.windows import collision_free_share, drivable_share
+    from rectify.scenarios.quality import collision_free_share, drivable_share
 
     scs = ds.load_deepscenario(_real(), ds.DeepScenarioConfig(history_s=1.0, future_s=3.0))
     assert [s.meta[0].scenario_id for s in scs] == [f"{REC}/0.0s/{i}" for i in (2, 3, 4)]
@@ -209,14 +209,20 @@ def test_real_sample_facts():
     assert collision_free_share(scs) == 1.0
 
 
-@pytest.mark.shared_data
-def test_real_sample_prepare_splits():
-    root = _real()
-    pytest.importorskip("rectify.scenarios.storage")
+def _cli_config(cls, argv):
+    """The config ``rectify prepare`` builds from ``argv`` (its flags come from the dataclass)."""
+    from rectify.cli.args import add_dataclass_options, dataclass_from_args
+
     parser = argparse.ArgumentParser()
-    ds.add_prepare_arguments(parser)
-    args = parser.parse_args(["--dir", str(root), "--history-s", "1", "--future-s", "3"])
-    prepared = ds.prepare_splits(args)
+    add_dataclass_options(parser, cls)
+    return dataclass_from_args(cls, parser.parse_args(argv))
+
+
+@pytest.mark.shared_data
+def test_real_sample_prepare():
+    root = _real()
+    config = _cli_config(ds.DeepScenarioPrepareConfig, ["--dir", str(root), "--history-s", "1", "--future-s", "3"])
+    prepared = ds.prepare(config)
     assert prepared.source == "deepscenario" and prepared.eval_split == "all"
     assert len(list(prepared.splits["all"])) == 3
     assert prepared.config["history_s"] == 1.0 and prepared.config["dir"] == str(root)

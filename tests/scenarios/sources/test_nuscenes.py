@@ -18,9 +18,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import nuscenes_fixture as fx  # noqa: E402
 from rectify.errors import DatasetError  # noqa: E402
 from rectify.geometry.raster import drivable_lookup  # noqa: E402
+from rectify.scenarios.quality import collision_free_share, drivable_share  # noqa: E402
 from rectify.scenarios.schema import AgentKind, Scenario  # noqa: E402
 from rectify.scenarios.sources import nuscenes as ns  # noqa: E402
-from rectify.scenarios.windows import WindowConfig, collision_free_share, drivable_share  # noqa: E402
+from rectify.scenarios.windows import WindowConfig  # noqa: E402
 
 pytestmark = pytest.mark.needs_extra
 
@@ -51,7 +52,9 @@ def test_agents_sizes_headings_ego_and_frame(source):
     torch.testing.assert_close(s.xy[0, 4], torch.zeros(2))
     # keyframes 0..16 at 10 m/s; jittered timestamps snap to the keyframes
     torch.testing.assert_close(s.xy[0, :, 0], torch.arange(-4, 13, dtype=torch.float32) * 5.0)
-    torch.testing.assert_close(s.vel[0, 8], torch.tensor([10.0, 0.0]), atol=1e-4, rtol=0)
+    # velocity: finite differences of the keyframes at their own (jittered) timestamps, the one
+    # rule of rectify.scenarios.tracks; the fixture's few ms of jitter move it by < 0.5 %
+    torch.testing.assert_close(s.vel[0, 8], torch.tensor([10.0, 0.0]), atol=0.05, rtol=0)
     # size (w, l, h) = (1.9, 4.6, 1.7) -> (length, width) = (4.6, 1.9)
     torch.testing.assert_close(s.size[0], torch.tensor([4.6, 1.9]))
     assert s.num_agents == 5  # target, ego, parked car, barrier, pedestrian
@@ -174,17 +177,22 @@ def test_malformed_input_names_the_file_and_field(tmp_path):
         ns.NuScenesSource(root, "v1.0-mini").scenario("insta_s0061n4")
 
 
-def test_prepare_splits_cli_seam(root):
+def _cli_config(cls, argv):
+    """The config ``rectify prepare`` builds from ``argv`` (its flags come from the dataclass)."""
+    from rectify.cli.args import add_dataclass_options, dataclass_from_args
+
     parser = argparse.ArgumentParser()
-    ns.add_prepare_arguments(parser)
-    args = parser.parse_args(["--dataroot", str(root), "--version", "v1.0-mini"])
-    prepared = ns.prepare_splits(args)
+    add_dataclass_options(parser, cls)
+    return dataclass_from_args(cls, parser.parse_args(argv))
+
+
+def test_prepare_cli_seam(root):
+    prepared = ns.prepare(_cli_config(ns.NuScenesPrepareConfig, ["--dataroot", str(root), "--version", "v1.0-mini"]))
     assert prepared.source == "nuscenes" and prepared.eval_split == "mini_val"
     assert list(prepared.splits) == ["mini_train", "mini_val"]
     assert [len(list(prepared.splits[k])) for k in prepared.splits] == [3, 1]
     assert prepared.config["tokens"] == {"mini_train": 3, "mini_val": 1}
-    args = parser.parse_args(["--dataroot", str(root), "--version", "v1.0-mini", "--split", "mini_val",
-                              "--history-s", "1", "--future-s", "3"])
-    prepared = ns.prepare_splits(args)
+    prepared = ns.prepare(_cli_config(ns.NuScenesPrepareConfig, [
+        "--dataroot", str(root), "--version", "v1.0-mini", "--split", "mini_val", "--history-s", "1", "--future-s", "3"]))
     s = next(iter(prepared.splits["mini_val"]))
     assert s.num_steps == 9 and int(s.current) == 2 and np.isclose(s.dt, 0.5)

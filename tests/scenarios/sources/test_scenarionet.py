@@ -1,4 +1,4 @@
-"""ScenarioNet adapter and the shared window helpers (rectify.scenarios.windows)."""
+"""ScenarioNet adapter and the shared window, lane and drivable-area helpers of rectify.scenarios."""
 
 from __future__ import annotations
 
@@ -14,20 +14,12 @@ import shapely.geometry as sg
 import torch
 from rectify.errors import DatasetError, UnsafePickleError
 from rectify.geometry.raster import drivable_lookup, rasterize
+from rectify.scenarios.drivable import area_from_edges, scanline_rasterize
+from rectify.scenarios.lanes import LaneGraph, infer_successors, split_lanes
+from rectify.scenarios.quality import collision_free_share, drivable_share
 from rectify.scenarios.schema import AgentKind, Scenario
 from rectify.scenarios.sources import scenarionet as sn
-from rectify.scenarios.windows import (
-    LaneGraph,
-    WindowConfig,
-    area_from_edges,
-    collision_free_share,
-    drivable_share,
-    infer_successors,
-    resample_tracks,
-    scanline_rasterize,
-    split_lanes,
-    window_starts,
-)
+from rectify.scenarios.windows import WindowConfig, window_starts
 
 SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "scenarionet_nuscenes"
 
@@ -219,14 +211,11 @@ def test_malformed_files_name_the_file_and_field(tmp_path, mutate, field):
     assert str(path) in str(e.value) and field in str(e.value)
 
 
-def test_prepare_splits_cli_seam(tmp_path):
+def test_prepare_config_seam(tmp_path):
     (tmp_path / "sub").mkdir()
     _write(tmp_path / "sub", _scene(), "sd_a.pkl")
     _write(tmp_path, _scene(), "sd_b.pkl")
-    parser = argparse.ArgumentParser()
-    sn.add_prepare_arguments(parser)
-    args = parser.parse_args(["--dir", str(tmp_path), "--stride-s", "2"])
-    prepared = sn.prepare_splits(args)
+    prepared = sn.prepare(sn.ScenarioNetPrepareConfig(dir=str(tmp_path), options=WindowConfig(stride_s=2)))
     assert prepared.source == "scenarionet" and prepared.eval_split == "all"
     assert list(prepared.splits) == ["all"]
     scen = list(prepared.splits["all"])
@@ -234,22 +223,23 @@ def test_prepare_splits_cli_seam(tmp_path):
     assert prepared.config["stride_s"] == 2.0 and prepared.config["files"] == 2
     (tmp_path / "sub" / "nothing-here").mkdir()
     with pytest.raises(DatasetError, match="no ScenarioNet"):
-        sn.prepare_splits(parser.parse_args(["--dir", str(tmp_path / "sub" / "nothing-here")]))
+        sn.prepare(sn.ScenarioNetPrepareConfig(dir=str(tmp_path / "sub" / "nothing-here")))
+
+
+def test_cli_flags_come_from_the_config_dataclass(tmp_path):
+    from rectify.cli.args import add_dataclass_options, dataclass_from_args
+
+    parser = argparse.ArgumentParser()
+    add_dataclass_options(parser, sn.ScenarioNetPrepareConfig)
+    args = parser.parse_args(["--dir", str(tmp_path), "--stride-s", "2", "--ego-as-target"])
+    cfg = dataclass_from_args(sn.ScenarioNetPrepareConfig, args)
+    assert cfg == sn.ScenarioNetPrepareConfig(dir=str(tmp_path), ego_as_target=True,
+                                              options=WindowConfig(stride_s=2.0))
+    with pytest.raises(SystemExit):  # --dir is required: the field has no default
+        parser.parse_args([])
 
 
 # ----------------------------------------------------------------------------------- windows helpers
-def test_resample_tracks_interpolates_and_masks_gaps():
-    ts = np.arange(0, 1.01, 0.1)
-    xy = np.stack([ts * 10, np.zeros_like(ts)], -1)[None]
-    yaw = np.linspace(3.0, 3.0 + 0.5, len(ts))[None]  # crosses +pi: interpolate through the short arc
-    valid = np.ones((1, len(ts)), bool)
-    valid[0, 6] = False
-    out_xy, out_yaw, out_vel, ok = resample_tracks(ts, xy, yaw, valid, np.array([0.0, 0.23, 0.57, 0.6, 1.0, 1.2]))
-    assert ok.tolist() == [[True, True, False, False, True, False]]
-    np.testing.assert_allclose(out_xy[0, :2, 0], [0.0, 2.3])
-    np.testing.assert_allclose(out_yaw[0, 1], math.remainder(3.0 + 0.5 * 0.23, 2 * math.pi), atol=1e-9)
-
-
 def test_window_starts_and_config_validation():
     cfg = WindowConfig()
     assert cfg.num_steps == 17 and cfg.history_steps == 4 and cfg.stride_steps == 2

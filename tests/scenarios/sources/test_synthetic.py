@@ -249,22 +249,24 @@ def test_split_ranges_are_disjoint_group_aligned_and_80_10_10():
         split_ranges(2)
 
 
-def test_prepare_splits_builds_lazy_splits_from_cli_options():
+def test_prepare_builds_lazy_splits_from_cli_options():
     import argparse
 
-    from rectify.scenarios.sources.synthetic.prepare import add_prepare_arguments, prepare_splits
+    from rectify.cli.args import add_dataclass_options, dataclass_from_args
+    from rectify.scenarios.sources.synthetic.prepare import SyntheticPrepareConfig, prepare
 
     parser = argparse.ArgumentParser()
-    add_prepare_arguments(parser)
+    add_dataclass_options(parser, SyntheticPrepareConfig)
     args = parser.parse_args(["--num", "10", "--seed", "4", "--workers", "1", "--density", "0.5",
                               "--family-weights", "1,0,0", "0", "0"])
-    prepared = prepare_splits(args)
-    get = (lambda k: prepared[k]) if isinstance(prepared, dict) else (lambda k: getattr(prepared, k))
-    assert get("source") == "synthetic" and get("eval_split") == "test"
-    assert get("config")["generator"]["density"] == 0.5
-    test = list(get("splits")["test"])
+    prepared = prepare(dataclass_from_args(SyntheticPrepareConfig, args))
+    assert prepared.source == "synthetic" and prepared.eval_split == "test"
+    assert prepared.config["generator"]["density"] == 0.5
+    test = list(prepared.splits["test"])
     assert len(test) == 1 and test[0].meta[0].map_name == "straight"
-    assert test[0].meta[0].scenario_id == f"synthetic-4-{get('config')['index_ranges']['test'][0]}"
+    assert test[0].meta[0].scenario_id == f"synthetic-4-{prepared.config['index_ranges']['test'][0]}"
+    with pytest.raises(ValueError, match="--workers"):
+        SyntheticPrepareConfig(workers=0)
 
 
 def test_pedestrians_walk_on_sidewalks_off_the_road():
