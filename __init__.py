@@ -4,15 +4,22 @@
 it does not import torchrl (which would switch multiprocessing to ``spawn`` for the whole
 process). Subpackages:
 
-- :mod:`rectify.envs` — scenario schema, data sources, the batched simulation core and its
-  Gymnasium / TorchRL shells;
-- :mod:`rectify.policies` — the ``Predictor`` protocol, built-in predictors and LMFormer-D;
+- :mod:`rectify.geometry` — boxes, frames, kinematics, the drivable raster;
+- :mod:`rectify.scenarios` — the scenario schema, the data sources and prepared datasets;
+- :mod:`rectify.envs` — the batched simulation core and its Gymnasium / TorchRL shells;
+- :mod:`rectify.policies` — the ``Predictor`` protocol, baselines, LMFormer-D, checkpoints;
+- :mod:`rectify.collectors` — the TorchRL collector and the in-graph rollout;
 - :mod:`rectify.losses` — the weighted closed-loop NLL;
-- :mod:`rectify.collectors` — the TorchRL collector and the trainer;
-- :mod:`rectify.eval` — closed-loop metrics, evaluation and the paper's experiment.
+- :mod:`rectify.eval` — closed-loop metrics, evaluation, drift and reports;
+- :mod:`rectify.training` — the trainer and the gradient-leak audit;
+- :mod:`rectify.experiments` — the paper's experiment (``rectify reproduce``).
+
+See docs/ARCHITECTURE.md for the layering.
 """
 
 from __future__ import annotations
+
+import gymnasium
 
 __version__ = "0.1.0"
 
@@ -20,8 +27,6 @@ ENV_ID = "TargetReplay-v0"
 
 
 def _register_envs() -> None:
-    import gymnasium
-
     if ENV_ID not in gymnasium.registry:
         gymnasium.register(
             id=ENV_ID,

@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     batch = scenarios.batch(list(range(n)))
     pred_steps = Horizons.create(args.h_step, batch.dt).pred_steps
     if args.checkpoint:
-        from rectify.eval.evaluate import load_predictor_checkpoint
+        from rectify.policies.registry import load_predictor_checkpoint
 
         model, _ = load_predictor_checkpoint(args.checkpoint)
     else:

@@ -61,7 +61,8 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def _models(args: argparse.Namespace, dt: float, k: int) -> list[tuple[str, object]]:
-    from rectify.eval.evaluate import BASELINES, load_predictor_checkpoint, make_baseline
+    from rectify.eval.evaluate import BASELINES, make_baseline
+    from rectify.policies.registry import load_predictor_checkpoint
 
     checkpoints = flatten(args.checkpoint) or []
     predictors = flatten(args.predictor) or []

@@ -28,6 +28,7 @@ from typing import Any, Literal
 import torch
 from rectify.envs.observation import ObservationConfig
 from rectify.envs.torch_env import TargetReplayTorchEnv
+from rectify.horizons import Horizons
 from rectify.policies.adapters import as_tensordict_module
 from rectify.policies.lmformer import OBSERVATION_KEYS
 from tensordict import TensorDict, TensorDictBase
@@ -184,8 +185,6 @@ class ClosedLoopCollector:
 
 
 def _num_samples(scenarios: Any, config: CollectorConfig) -> int:
-    from rectify.horizons import Horizons
-
     dt = scenarios.dt if hasattr(scenarios, "dt") else scenarios[0].dt
     return Horizons.create(config.h_step, dt, config.h_pred).num_samples
 

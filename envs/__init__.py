@@ -2,15 +2,12 @@
 
 from rectify.envs import core
 from rectify.envs.core import SimConfig, SimState, StepResult, best_mode, execute_prediction
+from rectify.envs.gym_env import TargetReplayEnv
 
 
 def __getattr__(name: str):
-    # The env shells load lazily: torch_env imports torchrl (which switches multiprocessing to
+    # The TorchRL shell loads lazily: torch_env imports torchrl (which switches multiprocessing to
     # spawn for the whole process), so `import rectify.envs` must not pull it in.
-    if name == "TargetReplayEnv":
-        from rectify.envs.gym_env import TargetReplayEnv
-
-        return TargetReplayEnv
     if name == "TargetReplayTorchEnv":
         from rectify.envs.torch_env import TargetReplayTorchEnv
 

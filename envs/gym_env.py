@@ -14,6 +14,7 @@ from gymnasium import spaces
 from rectify.envs import core
 from rectify.envs.observation import ObservationConfig, observation_bounds
 from rectify.errors import ActionError, EpisodeFinishedError
+from rectify.scenarios import load_scenarios
 from rectify.scenarios.schema import Scenario
 
 ACTION_BOUND = 1000.0  # metres: the action space's waypoint bound (6 s at 60 m/s is 360 m)
@@ -77,8 +78,6 @@ class _Scenarios:
 def load_source(data: str | Path, split: str | None, scenarios: Any) -> _Scenarios:
     """The env's scenarios: ``scenarios`` if given, else ``load_scenarios(data, split)``."""
     if scenarios is None:
-        from rectify.scenarios import load_scenarios
-
         scenarios = load_scenarios(data, split)
     return _Scenarios(scenarios)
 

@@ -23,6 +23,7 @@ from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import PathPatch
 from matplotlib.path import Path as MplPath
+from rectify.geometry.raster import unpack_bits
 from rectify.scenarios.schema import AgentKind, Scenario
 
 KIND_COLORS: dict[int, str] = {
@@ -212,8 +213,6 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
 
 
 def _draw_raster(ax, s: Scenario) -> None:
-    from rectify.geometry.raster import unpack_bits
-
     h, w = (int(v) for v in s.raster_shape)
     if h == 0 or w == 0:
         return

@@ -9,7 +9,6 @@ from rectify.eval.evaluate import (
     RolloutTrace,
     evaluate,
     evaluate_accumulators,
-    load_predictor_checkpoint,
     make_baseline,
     rollout_traces,
 )
@@ -33,6 +32,6 @@ from rectify.eval.report import (
 )
 
 __all__ = ["BASELINES", "MISS_THRESHOLD_M", "DriftStats", "EvalConfig", "MetricAccumulator", "RolloutTrace",
-           "aggregate_runs", "closed_loop_drift", "drift_table", "evaluate", "evaluate_accumulators", "format_mean_std", "load_predictor_checkpoint", "make_baseline",
+           "aggregate_runs", "closed_loop_drift", "drift_table", "evaluate", "evaluate_accumulators", "format_mean_std", "make_baseline",
            "markdown_table", "mean_std_table", "metric_names", "open_loop_metrics", "plot_drift", "plot_metric_vs_h_step",
            "plot_qualitative", "reduction_pct", "rollout_traces", "write_metrics_json", "write_report"]

@@ -32,14 +32,17 @@ import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Literal
 
 import torch
-from rectify.errors import CheckpointError
+from rectify.envs.core import SimConfig, execute_prediction, frame, labels, observe, reset
 from rectify.eval.metrics import MISS_THRESHOLD_M, MetricAccumulator, displacement_errors
+from rectify.geometry.frames import from_frame
 from rectify.horizons import EVAL_H_STEPS, H_PRED_DEFAULT, Horizons, h_step_key
+from rectify.policies.baselines import make_predictor
+from rectify.policies.protocol import requires_labels
 from rectify.scenarios.schema import AgentKind, Scenario
+from tqdm.auto import tqdm
 
 BASELINES = ("constant-velocity", "lane-following", "log-replay")
 DEFAULT_COLLISION_KINDS = (int(AgentKind.VEHICLE), int(AgentKind.PEDESTRIAN), int(AgentKind.CYCLIST))
@@ -138,7 +141,6 @@ class _RolloutResult:
 # ---------------------------------------------------------------------------- predictors
 def _needs_labels(predictor: Any) -> bool:
     """Oracles (log replay) declare ``requires_labels = True`` (``needs_labels`` also accepted)."""
-    from rectify.policies.protocol import requires_labels
 
     return requires_labels(predictor) or bool(getattr(predictor, "needs_labels", False))
 
@@ -176,59 +178,19 @@ class EvalMode:
 
 def make_baseline(name: str, *, dt: float, num_modes: int, h_pred: float = H_PRED_DEFAULT):
     """A built-in baseline predictor by CLI name (``constant-velocity`` | ``lane-following`` | ``log-replay``)."""
-    from rectify.policies.baselines import make_predictor
 
     pred_steps = Horizons.create(h_pred, dt, h_pred).pred_steps
     return make_predictor(name, pred_steps=pred_steps, dt=dt, num_modes=max(num_modes, 1))
 
 
-def load_predictor_checkpoint(path: str | Path, *, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, str]:
-    """Build the LMFormerD saved in ``path`` (``{"config": dict, "model": state_dict, "name": str}``).
-
-    Returns ``(model in eval mode on device, name)``; the name is the checkpoint's ``name`` entry or
-    the file stem. Raises :class:`CheckpointError` on a missing, corrupt or mismatching file.
-    """
-    from rectify.policies.checkpoint import load_checkpoint
-    from rectify.policies.lmformer import LMFormerConfig, LMFormerD
-
-    path = Path(path)
-    ckpt = load_checkpoint(path, map_location="cpu")
-    cfg = ckpt["config"]
-    if not isinstance(cfg, Mapping):
-        raise CheckpointError(f"checkpoint {path}: 'config' must be a dict of LMFormerConfig fields, got {type(cfg).__name__}")
-    known = {f.name for f in dataclasses.fields(LMFormerConfig)}
-    unknown = sorted(set(cfg) - known)
-    if unknown:
-        raise CheckpointError(f"checkpoint {path}: config has fields LMFormerConfig does not know: {unknown}")
-    try:
-        config = LMFormerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
-        model = LMFormerD(config)
-        missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
-    except (TypeError, ValueError, RuntimeError) as e:  # bad config values, shape mismatches
-        text = " ".join(str(e).split())
-        raise CheckpointError(f"checkpoint {path} does not match LMFormerD: {text[:300]}") from e
-    if missing or unexpected:
-        def few(keys):
-            return ", ".join(list(keys)[:3]) + (" …" if len(keys) > 3 else "")
-        raise CheckpointError(
-            f"checkpoint {path} does not match LMFormerD ({type(model).__name__} of this rectify): "
-            f"{len(missing)} missing weights ({few(missing) or '-'}), {len(unexpected)} unexpected "
-            f"({few(unexpected) or '-'}); was it written by another version?")
-    name = str(ckpt.get("name") or path.stem)
-    return model.to(device).eval(), name
-
-
 # ---------------------------------------------------------------------------- the rollout
 def _sim_config(h_step: float, config: EvalConfig):
-    from rectify.envs.core import SimConfig
-
     return SimConfig(h_step=h_step, h_pred=config.h_pred, mode_selection="most_likely", detach=True,
                      collision_kinds=tuple(AgentKind(k) for k in config.collision_kinds))
 
 
 def _from_frame(xy: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
     """Target-centric ``xy [N, ..., 2]`` → scenario frame, for a frame ``origin [N, 2]``, ``yaw [N]``."""
-    from rectify.geometry.frames import from_frame
 
     extra = xy.dim() - 2
     o = origin.reshape(origin.shape[0], *([1] * extra), 2)
@@ -267,7 +229,6 @@ def _predict_unique(predictor: Callable, obs: Mapping[str, torch.Tensor], lab: M
 
 def _first_prediction(predictor: Callable, scenario: Scenario, config: EvalConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """The open-loop prediction ``s = 0`` from the logged state (the same for every ``H_step``)."""
-    from rectify.envs.core import labels, observe, reset
 
     sim = _sim_config(config.h_pred, config)
     state = reset(scenario.to(config.device), sim)
@@ -283,7 +244,6 @@ def _rollout(predictor: Callable, scenario: Scenario, h_step: float, config: Eva
     ``first``: the ``s = 0`` prediction ``(trajectories [B, M, T, 2], scores [B, M])`` if already
     made (it does not depend on ``H_step``).
     """
-    from rectify.envs.core import execute_prediction, frame, labels, observe, reset
 
     k = config.k
     rows = 1 + k
@@ -379,8 +339,6 @@ def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfi
     num_batches = math.ceil(len(indices) / config.batch_size)
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=num_batches * len(config.eval_h_steps), desc="eval", unit="batch", leave=False)
     with EvalMode(predictor):
         for batch in iter_batches(scenarios, indices, config.batch_size):

@@ -13,6 +13,7 @@ standard deviation (ddof = 1); reductions are ``100 · (baseline − ours) / bas
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -20,7 +21,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from rectify.errors import HorizonError
+from rectify.eval.evaluate import iter_batches, rollout_traces
 from rectify.eval.metrics import metric_names
+from rectify.geometry.boxes import obb_overlap
+from rectify.horizons import Horizons
 
 # Metric display order and how many decimals the table shows (paper: collisions .2f, k=5 .3f).
 METRIC_DIGITS: dict[str, int] = {
@@ -216,9 +222,7 @@ def _box(center, yaw, size) -> np.ndarray:
 def _draw_collision(ax, scenario, executed: np.ndarray, heading: float, step: int, size) -> None:
     """The first collision: the agents the target overlaps then (orange, dashed), the target there
     (dark red) and a cross. ``executed [1 + T_pred, 2]`` starts at the current position."""
-    import torch
     from matplotlib.patches import Polygon
-    from rectify.geometry.boxes import obb_overlap
 
     t = int(scenario.current) + 1 + step
     xy, yaw, valid = scenario.xy.numpy(), scenario.yaw.numpy(), scenario.valid.numpy()
@@ -415,8 +419,6 @@ def pick_disagreeing_scenarios(models: Sequence[tuple[str, Any]], scenarios: Any
                                h_steps: Sequence[float] = QUALITATIVE_H_STEPS) -> list[int]:
     """Indices of the scenarios where the models disagree most at ``h_steps``: collision
     outcomes first, then the spread of their ADE_1 (among the first ``PANEL_CANDIDATES``)."""
-    import torch
-    from rectify.eval.evaluate import iter_batches, rollout_traces
 
     n = min(len(scenarios), PANEL_CANDIDATES, config.num_scenarios or len(scenarios))
     batch = next(iter_batches(scenarios, list(range(n)), n))
@@ -435,11 +437,6 @@ def write_qualitative_panels(models: Sequence[tuple[str, Any]], scenarios: Any, 
                              count: int, h_steps: Sequence[float] = QUALITATIVE_H_STEPS) -> dict[str, Path]:
     """Fig.-3-like panels (``qualitative_<i>.png``) of the ``count`` most disagreeing scenarios,
     at the ``h_steps`` valid for the data's ``dt``."""
-    import dataclasses
-
-    from rectify.errors import HorizonError
-    from rectify.eval.evaluate import rollout_traces
-    from rectify.horizons import Horizons
 
     dt = getattr(scenarios, "dt", None) or scenarios[0].dt
     valid = []

@@ -22,6 +22,7 @@ setup differs is refused rather than resumed onto stale stages):
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -33,7 +34,24 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from rectify import __version__
+from rectify.errors import DatasetError, RunMismatchError
+from rectify.eval import report as rep
+from rectify.eval.evaluate import EvalConfig, evaluate, make_baseline
+from rectify.eval.report import (
+    format_mean_std,
+    plot_metric_vs_h_step,
+    reduction_pct,
+    write_qualitative_panels,
+)
 from rectify.horizons import EVAL_H_STEPS, h_step_key
+from rectify.policies.checkpoint import load_checkpoint
+from rectify.policies.flops import lmformer_cost
+from rectify.policies.lmformer import preset
+from rectify.policies.registry import load_predictor_checkpoint
+from rectify.scenarios import load_scenarios, synthetic_code_digest, synthetic_default_prepared
+from rectify.scenarios.storage import MANIFEST, open_dataset, write_dataset
+from rectify.training.trainer import TrainConfig, Trainer
 
 OL, CL, DIFF = "OL", "CL", "CL+Diff"
 RUN_FILE = "run.json"  # the fingerprint of the run in OUT (see Reproduction.check_fingerprint)
@@ -135,20 +153,13 @@ class Reproduction:
     def fingerprint(self) -> dict[str, Any]:
         """What the cached stages depend on: the config (less device, threads and panels), the
         rectify version and the data (the synthetic generator's code, or the dataset manifest)."""
-        import hashlib
-
-        from rectify import __version__
 
         cfg = self.config
         fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("device", "threads", "panels")}
         fp: dict[str, Any] = {"config": json.loads(json.dumps(fields)), "rectify_version": __version__}
         if cfg.data == "synthetic":
-            from rectify.scenarios import synthetic_code_digest
-
             fp["synthetic_code"] = synthetic_code_digest()
         else:
-            from rectify.scenarios.storage import MANIFEST
-
             manifest = Path(cfg.data) / MANIFEST
             fp["data_manifest"] = hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None
         return fp
@@ -160,7 +171,6 @@ class Reproduction:
         Raises:
             RunMismatchError: ``out`` holds such a run, or stages without a ``run.json``.
         """
-        from rectify.errors import RunMismatchError
 
         file = self.out / RUN_FILE
         now = self.fingerprint()
@@ -187,9 +197,6 @@ class Reproduction:
         cfg = self.config
         if cfg.data != "synthetic":
             return cfg.data
-        from rectify.errors import DatasetError
-        from rectify.scenarios import synthetic_default_prepared
-        from rectify.scenarios.storage import open_dataset, write_dataset
 
         path = self.out / "data"
         try:
@@ -205,9 +212,6 @@ class Reproduction:
         return str(path)
 
     def _train(self, data: str, name: str, run_dir: Path, **overrides) -> Path:
-        from rectify.policies.checkpoint import load_checkpoint
-        from rectify.training.trainer import TrainConfig, Trainer
-
         cfg = self.config
         settings = dict(data=data, model=cfg.model, batch_size=cfg.batch_size, lr=cfg.lr, device=cfg.device,
                         out=str(run_dir), name=name, val_scenarios=64, tensorboard=False, resume=True,
@@ -246,14 +250,6 @@ class Reproduction:
         return ckpts
 
     def evaluate_all(self, data: str, checkpoints: Mapping[str, Path]) -> dict[str, dict]:
-        from rectify.eval.evaluate import (
-            EvalConfig,
-            evaluate,
-            load_predictor_checkpoint,
-            make_baseline,
-        )
-        from rectify.scenarios import load_scenarios
-
         cfg = self.config
         scenarios = load_scenarios(data)
         eval_cfg = EvalConfig(eval_h_steps=tuple(cfg.eval_h_steps), k=5, device=cfg.device,
@@ -279,8 +275,6 @@ class Reproduction:
 
     # ------------------------------------------------------------------ report
     def report(self, data: str, checkpoints: Mapping[str, Path], results: Mapping[str, dict]) -> dict[str, Any]:
-        from rectify.eval import report as rep
-
         cfg = self.config
         rep.write_metrics_json(results, self.out / "metrics.json")
         agg = {}
@@ -301,9 +295,6 @@ class Reproduction:
         return {"tables": str(self.out / "tables.md"), "claims": str(self.out / "claims.md")}
 
     def _table1_cost(self) -> dict[str, dict]:
-        from rectify.policies.flops import lmformer_cost
-        from rectify.policies.lmformer import preset
-
         names = {"LMFormer-D": self.config.model,
                  "LMFormer": "lmformer" if self.config.model == "default" else f"{self.config.model}-lmformer"}
         out = {}
@@ -313,8 +304,6 @@ class Reproduction:
         return out
 
     def _plots(self, agg: Mapping[str, Mapping[str, Any]]) -> None:
-        from rectify.eval.report import plot_metric_vs_h_step
-
         means = {g: a["mean"] for g, a in agg.items()}
         plot_metric_vs_h_step(means, self.out / "collisions.png")
 
@@ -322,9 +311,6 @@ class Reproduction:
         cfg = self.config
         if cfg.panels <= 0:
             return
-        from rectify.eval.evaluate import EvalConfig, load_predictor_checkpoint
-        from rectify.eval.report import write_qualitative_panels
-        from rectify.scenarios import load_scenarios
 
         seed, h = cfg.seeds[0], 2.0 if 2.0 in cfg.train_h_steps else cfg.train_h_steps[0]
         pair = [(f"OL (s{seed})", model_name(OL, seed)), (f"CL H_step={h:g} (s{seed})", model_name(CL, seed, h))]
@@ -334,8 +320,6 @@ class Reproduction:
 
 # ---------------------------------------------------------------------------- tables and claims
 def _cell(agg: Mapping, h: float, metric: str, digits: int = 2) -> str:
-    from rectify.eval.report import format_mean_std
-
     m = agg["mean"].get(h_step_key(h), {}).get(metric, math.nan)
     s = agg["std"].get(h_step_key(h), {}).get(metric, math.nan)
     return format_mean_std(m, s, digits)
@@ -346,8 +330,6 @@ def _mean(agg: Mapping, h: float, metric: str) -> float:
 
 
 def _red(base: float, ours: float) -> str:
-    from rectify.eval.report import reduction_pct
-
     r = reduction_pct(base, ours)
     return "n/a" if not math.isfinite(r) else f"{r:.2f}%"
 

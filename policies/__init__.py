@@ -1,15 +1,15 @@
-"""Trajectory predictors: LMFormer-D (trainable) and, lazily, the protocol and the baselines.
+"""Trajectory predictors: LMFormer-D (trainable), the protocol, the baselines, and where they come from.
 
-``rectify.policies.LMFormerD(config)`` is the paper's predictor; ``Predictor`` (the protocol) and
-the baselines (``ConstantVelocity``, ``LaneFollowing``, ``LogReplay``, ``make_predictor``) live in
-``protocol.py`` / ``baselines.py`` and are resolved on first access, so importing this package
-never fails because one of those modules is missing or broken.
+``rectify.policies.LMFormerD(config)`` is the paper's predictor; ``Predictor`` (the protocol,
+``protocol.py``), the baselines (``ConstantVelocity``, ``LaneFollowing``, ``LogReplay``,
+``make_predictor``, ``baselines.py``) and building/loading predictors (``build_predictor``,
+``load_predictor_class``, ``load_predictor_checkpoint``, ``registry.py``; checkpoint files in
+``checkpoint.py``) complete it.
 """
 
 from __future__ import annotations
 
-import importlib
-
+from rectify.policies.baselines import ConstantVelocity, LaneFollowing, LogReplay, make_predictor
 from rectify.policies.lmformer import (
     DEFAULT,
     LMFORMER,
@@ -21,25 +21,16 @@ from rectify.policies.lmformer import (
     preset,
     random_observation,
 )
-
-_LAZY = {
-    "Predictor": "rectify.policies.protocol",
-    "ConstantVelocity": "rectify.policies.baselines",
-    "LaneFollowing": "rectify.policies.baselines",
-    "LogReplay": "rectify.policies.baselines",
-    "make_predictor": "rectify.policies.baselines",
-}
+from rectify.policies.protocol import Predictor
+from rectify.policies.registry import (
+    build_predictor,
+    load_predictor_checkpoint,
+    load_predictor_class,
+)
 
 __all__ = [
     "DEFAULT", "LMFORMER", "PRESETS", "TINY", "LMFormerConfig", "LMFormerD", "count_parameters",
-    "preset", "random_observation", *_LAZY,
+    "preset", "random_observation", "Predictor", "ConstantVelocity", "LaneFollowing", "LogReplay",
+    "make_predictor", "build_predictor", "load_predictor_checkpoint", "load_predictor_class",
 ]
 
-
-def __getattr__(name: str):
-    if name in _LAZY:
-        module = importlib.import_module(_LAZY[name])
-        value = getattr(module, name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'rectify.policies' has no attribute {name!r}")

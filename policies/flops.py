@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import torch
 from rectify.policies.layers import math_attention
+from rectify.policies.lmformer import PRESETS, LMFormerD, count_parameters, random_observation
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -66,7 +67,6 @@ def lmformer_cost(config, batch_size: int = 1) -> dict:
     The cost depends only on the padded sizes (``max_agents``, ``max_lanes``,
     ``points_per_lane``), not on how many slots are valid: every slot is computed then masked.
     """
-    from rectify.policies.lmformer import LMFormerD, count_parameters, random_observation
 
     model = LMFormerD(config).eval()
     obs = random_observation(batch_size, config, generator=torch.Generator().manual_seed(0))
@@ -77,8 +77,6 @@ def lmformer_cost(config, batch_size: int = 1) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from rectify.policies.lmformer import PRESETS
-
     parser = argparse.ArgumentParser(description="Parameters and FLOPs per scene of LMFormer presets")
     parser.add_argument("presets", nargs="*", default=list(PRESETS))
     args = parser.parse_args(argv)

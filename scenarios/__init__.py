@@ -4,26 +4,37 @@
 use: ``data="synthetic"`` gives the built-in default synthetic dataset (generated on first use
 and cached under ``$RECTIFY_CACHE``, default ``~/.cache/rectify``), anything else is the path of
 a folder written by ``rectify prepare``. The storage API (:mod:`rectify.scenarios.storage`)
-is re-exported lazily, so importing an adapter does not import tensordict.
+is re-exported.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    from rectify.scenarios.storage import ScenarioSet
+from rectify.errors import DatasetError
+from rectify.geometry import kinematics
+from rectify.scenarios.schema import SCHEMA_VERSION
+from rectify.scenarios.sources import synthetic
+from rectify.scenarios.sources.synthetic import SyntheticConfig, generate
+from rectify.scenarios.sources.synthetic.generator import GROUP_SIZE
+from rectify.scenarios.storage import (
+    MANIFEST,
+    PreparedDataset,
+    PreparedSplits,
+    ScenarioSet,
+    open_dataset,
+    write_dataset,
+)
 
 SYNTHETIC = "synthetic"
 # `rectify prepare synthetic` options of the default dataset (512 train / 128 val / 128 test).
 # the default synthetic dataset: split -> number of scenarios (consecutive generator indices)
 SYNTHETIC_DEFAULT_SPLITS: dict[str, int] = {"train": 512, "val": 128, "test": 128}
-_STORAGE_NAMES = ("PreparedSplits", "PreparedDataset", "ScenarioSet", "write_dataset", "open_dataset")
 
 
 def cache_dir() -> Path:
@@ -45,22 +56,13 @@ def synthetic_default_prepared(splits: dict[str, int] | None = None, config=None
     previous split (as ``rectify prepare synthetic`` does), so splits never share a simulated
     scene; the evaluation split is ``test``.
     """
-    import dataclasses
-
-    from rectify.scenarios.sources.synthetic import SyntheticConfig, generate
-    from rectify.scenarios.storage import PreparedSplits
-
     splits = dict(SYNTHETIC_DEFAULT_SPLITS if splits is None else splits)
     config = SyntheticConfig() if config is None else config
-    try:  # scenarios come in groups sharing one simulated scene: never split a group
-        from rectify.scenarios.sources.synthetic.generator import GROUP_SIZE
-    except ImportError:
-        GROUP_SIZE = 1
     gens, ranges, start = {}, {}, 0
     for name, num in splits.items():
         gens[name] = generate(config, num, start=start, workers=workers)
         ranges[name] = [start, start + num]
-        start = -(-(start + num) // GROUP_SIZE) * GROUP_SIZE
+        start = -(-(start + num) // GROUP_SIZE) * GROUP_SIZE  # groups share one simulated scene: never split one
     cfg = {"generator": dataclasses.asdict(config), "splits": splits, "index_ranges": ranges}
     return PreparedSplits("synthetic", gens, "test" if "test" in splits else next(iter(splits)),
                           json.loads(json.dumps(cfg)))
@@ -69,8 +71,6 @@ def synthetic_default_prepared(splits: dict[str, int] | None = None, config=None
 def synthetic_code_digest() -> str:
     """SHA-256 of the synthetic generator's source and of the heading rule it logs by: a change of
     either changes the data, so caches and resumable runs key on it."""
-    from rectify.geometry import kinematics
-    from rectify.scenarios.sources import synthetic
 
     h = hashlib.sha256()
     for src in [*sorted(Path(synthetic.__file__).parent.glob("*.py")), Path(kinematics.__file__)]:
@@ -86,12 +86,6 @@ def synthetic_default_dataset(*, progress: bool | None = None) -> Path:
     dataset instead of reusing a stale one. ``progress=None`` shows a bar when stderr is a
     terminal.
     """
-    import dataclasses
-
-    from rectify.errors import DatasetError
-    from rectify.scenarios.schema import SCHEMA_VERSION
-    from rectify.scenarios.sources.synthetic import SyntheticConfig
-    from rectify.scenarios.storage import MANIFEST, write_dataset
 
     key = json.dumps({"generator": dataclasses.asdict(SyntheticConfig()), "splits": SYNTHETIC_DEFAULT_SPLITS},
                      sort_keys=True, default=str)
@@ -118,19 +112,11 @@ def load_scenarios(data: str | Path = SYNTHETIC, split: str | None = None) -> Sc
     Raises:
         DatasetError: the folder is not a readable prepared dataset, or has no such split.
     """
-    from rectify.scenarios.storage import open_dataset
 
     path = synthetic_default_dataset() if str(data) == SYNTHETIC else Path(data)
     return open_dataset(path).split(split)
 
 
-def __getattr__(name: str):
-    if name in _STORAGE_NAMES:
-        from rectify.scenarios import storage
-
-        return getattr(storage, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 __all__ = ["SYNTHETIC", "SYNTHETIC_DEFAULT_SPLITS", "cache_dir", "load_scenarios", "synthetic_code_digest",
-           "synthetic_default_dataset", "synthetic_default_prepared", *_STORAGE_NAMES]
+           "synthetic_default_dataset", "synthetic_default_prepared", "PreparedSplits", "PreparedDataset",
+           "ScenarioSet", "write_dataset", "open_dataset"]

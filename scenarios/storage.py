@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+from rectify import __version__
 from rectify.errors import DatasetError
 from rectify.scenarios.schema import (
     _FIELDS,
@@ -52,6 +53,7 @@ from rectify.scenarios.schema import (
     Scenario,
     ScenarioMeta,
 )
+from tqdm.auto import tqdm
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -126,7 +128,6 @@ def write_dataset(out_dir: str | Path, prepared: PreparedSplits, *, progress: bo
         for p in sorted(tmp.rglob("*")):
             if p.is_file():
                 files[p.relative_to(tmp).as_posix()] = {"size": p.stat().st_size, "sha256": _sha256(p)}
-        from rectify import __version__
 
         manifest = {
             "format_version": FORMAT_VERSION,
@@ -262,7 +263,6 @@ def _singles(scenarios: Iterable[Scenario], split: str) -> Iterator[Scenario]:
 def _progress(enabled: bool, split: str, total: int | None):
     if not enabled:
         return None
-    from tqdm.auto import tqdm
 
     # disable=None: no bar when stderr is not a terminal (CI logs)
     return tqdm(desc=f"writing {split}", total=total, unit="scn", leave=False, disable=None)

@@ -31,8 +31,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import importlib
-import inspect
 import math
 import os
 import time
@@ -42,13 +40,19 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
+import torch.distributed as dist
 from rectify.collectors.rollout import unroll
 from rectify.envs import core
 from rectify.errors import CheckpointError, RectifyError
+from rectify.eval.evaluate import EvalConfig, evaluate
 from rectify.horizons import Horizons
 from rectify.losses import ClosedLoopNLL
 from rectify.policies.checkpoint import load_checkpoint, save_checkpoint
+from rectify.policies.registry import build_predictor
+from rectify.scenarios import load_scenarios
 from rectify.seeding import derive_seed, rng_scope
+from torch.nn.parallel import DistributedDataParallel
+from tqdm.auto import tqdm
 
 MODES = ("ol", "cl", "cl-diff")
 CSV_FIELDS = ("step", "loss", "loss_regression", "loss_classification", "lr", "grad_norm", "samples",
@@ -68,7 +72,7 @@ class TrainConfig:
         split / val_split: dataset splits for training and validation.
         model: LMFormer preset (``tiny``, ``default``, ``lmformer``) when ``predictor`` is None.
         predictor: ``"package.module:Class"`` of another trainable predictor (see
-            :func:`load_predictor_class`).
+            :func:`rectify.policies.registry.load_predictor_class`).
         init: a checkpoint to start from (e.g. closed-loop fine-tuning of an OL model).
         batch_size: rollouts (scenarios) per optimisation step.
         steps: optimisation steps.
@@ -143,48 +147,6 @@ class TrainConfig:
         return self.name or f"{self.mode}-h{self.train_h_step:g}-s{self.seed}"
 
 
-def load_predictor_class(spec: str) -> type:
-    """Import ``"package.module:Class"``; the class is built with the keyword arguments it accepts
-    among ``pred_steps``, ``dt``, ``num_modes``, and must return ``loc``/``scale``/``logits``
-    (plus the contract's ``trajectories``/``scores``) from a batched observation."""
-    if ":" not in spec:
-        raise RectifyError(f"--predictor must look like 'package.module:Class', got {spec!r}")
-    module_name, _, attr = spec.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as e:
-        raise RectifyError(f"cannot import predictor module {module_name!r}: {e}") from e
-    try:
-        return getattr(module, attr)
-    except AttributeError:
-        raise RectifyError(f"module {module_name!r} has no attribute {attr!r}") from None
-
-
-def build_predictor(config: TrainConfig, *, pred_steps: int, dt: float, num_modes: int = 5,
-                    observation: dict | None = None) -> tuple[torch.nn.Module, dict]:
-    """The model to train and the plain-dict config that rebuilds it from a checkpoint.
-
-    ``observation`` (one batched observation of the data) sizes an LMFormer preset to the data's
-    history length and observation slots (``LMFormerConfig.matching``)."""
-    if config.predictor:
-        cls = load_predictor_class(config.predictor)
-        accepted = inspect.signature(cls).parameters
-        kwargs = {k: v for k, v in {"pred_steps": pred_steps, "dt": dt, "num_modes": num_modes}.items()
-                  if k in accepted}
-        model = cls(**kwargs)
-        if not isinstance(model, torch.nn.Module):
-            raise RectifyError(f"{config.predictor} must be a torch.nn.Module to be trained")
-        return model, {"predictor": config.predictor, **kwargs}
-    from rectify.policies.lmformer import LMFormerD, preset
-
-    model_config = preset(config.model)
-    if observation is not None:
-        model_config = model_config.matching(observation, pred_steps)
-    else:
-        model_config = dataclasses.replace(model_config, pred_steps=pred_steps)
-    return LMFormerD(model_config), model_config.to_dict()
-
-
 def _lr_lambda(warmup: int, total: int, min_ratio: float) -> Callable[[int], float]:
     def f(step: int) -> float:
         if step < warmup:
@@ -208,8 +170,6 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, *, predictor: torch.nn.Module | None = None,
                  train_scenarios: Any = None, val_scenarios: Any = None) -> None:
-        from rectify.scenarios import load_scenarios
-
         self.config = config
         self.device = torch.device(config.device)
         self.train_set = train_scenarios if train_scenarios is not None else load_scenarios(config.data, config.split)
@@ -229,7 +189,7 @@ class Trainer:
             obs, _ = core.observe(probe, self.sim_config)
             # the initial weights are a function of the seed alone, never of the caller's global RNG
             with rng_scope(derive_seed(config.seed, "init")):
-                predictor, self.model_config = build_predictor(config, pred_steps=self.horizons.pred_steps, dt=dt,
+                predictor, self.model_config = build_predictor(config.model, config.predictor, pred_steps=self.horizons.pred_steps, dt=dt,
                                                                observation=obs)
         else:
             self.model_config = predictor.config.to_dict() if hasattr(getattr(predictor, "config", None), "to_dict") else {}
@@ -248,8 +208,6 @@ class Trainer:
         self.rank, self.world = _dist_rank_world()
         self.ddp = None
         if self.world > 1:
-            from torch.nn.parallel import DistributedDataParallel
-
             self.ddp = DistributedDataParallel(self.model)
         self._collector = None
         if config.init:
@@ -264,8 +222,6 @@ class Trainer:
         history: list[dict] = []
         bar = None
         if cfg.progress and self.rank == 0:
-            from tqdm.auto import tqdm
-
             bar = tqdm(total=cfg.steps, initial=self.step, desc=f"train {cfg.run_name}", unit="step")
         writer = self._tensorboard()
         self.model.train()
@@ -378,7 +334,6 @@ class Trainer:
         cfg = self.config
         if self.val_set is None or cfg.val_scenarios == 0 or len(self.val_set) == 0:
             return {}
-        from rectify.eval.evaluate import EvalConfig, evaluate
 
         n = min(cfg.val_scenarios, len(self.val_set))
         was_training = self.model.training
@@ -470,11 +425,10 @@ def _dist_rank_world() -> tuple[int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return 0, 1
-    import torch.distributed as dist
 
     if not dist.is_initialized():
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     return dist.get_rank(), dist.get_world_size()
 
 
-__all__ = ["MODES", "TrainConfig", "Trainer", "build_predictor", "load_predictor_class"]
+__all__ = ["MODES", "TrainConfig", "Trainer"]

@@ -12,11 +12,11 @@ from rectify.eval.evaluate import (
     EvalConfig,
     evaluate,
     evaluate_accumulators,
-    load_predictor_checkpoint,
     make_baseline,
     rollout_traces,
 )
 from rectify.horizons import EVAL_H_STEPS, h_step_key
+from rectify.policies.registry import load_predictor_checkpoint
 from rectify.scenarios.schema import AgentKind, Scenario
 
 H_KEYS = [h_step_key(h) for h in EVAL_H_STEPS]

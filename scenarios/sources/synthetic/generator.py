@@ -44,6 +44,7 @@ from rectify.scenarios.sources.synthetic.maps import (
     lane_pieces,
 )
 from rectify.scenarios.sources.synthetic.traffic import SIM_DT, pedestrians, simulate
+from tqdm import tqdm
 
 INTERACTION_RADIUS = 15.0  # m: some agent must come this close to the target in the future
 MANOEUVRES: tuple[str, ...] = ("turn", "lane_change", "stop", "any")
@@ -446,8 +447,6 @@ def generate(config: SyntheticConfig, num: int, *, start: int = 0, workers: int 
         jobs[-1][1].append(i)
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=num, desc="synthetic", unit="scn")
     try:
         if workers == 1 or len(jobs) < 2:

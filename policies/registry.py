@@ -1,0 +1,101 @@
+"""Where predictors come from: a preset or a user class to train, a checkpoint to evaluate.
+
+``policies`` owns building and loading predictors, so training, evaluation and the experiments
+share one code path and none of them imports another for it:
+
+- :func:`build_predictor`: the model to train (an LMFormer preset sized to the data, or a user
+  class ``"package.module:Class"``) and the plain-dict config that rebuilds it;
+- :func:`load_predictor_class`: import such a user class;
+- :func:`load_predictor_checkpoint`: the LMFormer-D saved in a checkpoint
+  (:mod:`rectify.policies.checkpoint`), in eval mode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import inspect
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+from rectify.errors import CheckpointError, RectifyError
+from rectify.policies.checkpoint import load_checkpoint
+from rectify.policies.lmformer import LMFormerConfig, LMFormerD, preset
+
+
+def load_predictor_class(spec: str) -> type:
+    """Import ``"package.module:Class"``; the class is built with the keyword arguments it accepts
+    among ``pred_steps``, ``dt``, ``num_modes``, and must return ``loc``/``scale``/``logits``
+    (plus ``trajectories``/``scores``, docs/CONTRACTS.md) from a batched observation."""
+    if ":" not in spec:
+        raise RectifyError(f"--predictor must look like 'package.module:Class', got {spec!r}")
+    module_name, _, attr = spec.partition(":")
+    try:
+        module = importlib.import_module(module_name)  # a user's module: imported on demand
+    except ImportError as e:
+        raise RectifyError(f"cannot import predictor module {module_name!r}: {e}") from e
+    try:
+        return getattr(module, attr)
+    except AttributeError:
+        raise RectifyError(f"module {module_name!r} has no attribute {attr!r}") from None
+
+
+def build_predictor(model: str = "tiny", predictor: str | None = None, *, pred_steps: int, dt: float,
+                    num_modes: int = 5, observation: dict | None = None) -> tuple[torch.nn.Module, dict]:
+    """The model to train and the plain-dict config that rebuilds it from a checkpoint.
+
+    ``predictor`` (``"package.module:Class"``) wins over the LMFormer preset ``model``;
+    ``observation`` (one batched observation of the data) sizes the preset to the data's history
+    length and observation slots (``LMFormerConfig.matching``)."""
+    if predictor:
+        cls = load_predictor_class(predictor)
+        accepted = inspect.signature(cls).parameters
+        kwargs = {k: v for k, v in {"pred_steps": pred_steps, "dt": dt, "num_modes": num_modes}.items()
+                  if k in accepted}
+        built = cls(**kwargs)
+        if not isinstance(built, torch.nn.Module):
+            raise RectifyError(f"{predictor} must be a torch.nn.Module to be trained")
+        return built, {"predictor": predictor, **kwargs}
+    model_config = preset(model)
+    if observation is not None:
+        model_config = model_config.matching(observation, pred_steps)
+    else:
+        model_config = dataclasses.replace(model_config, pred_steps=pred_steps)
+    return LMFormerD(model_config), model_config.to_dict()
+
+
+def load_predictor_checkpoint(path: str | Path, *, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, str]:
+    """Build the LMFormerD saved in ``path`` (``{"config": dict, "model": state_dict, "name": str}``).
+
+    Returns ``(model in eval mode on device, name)``; the name is the checkpoint's ``name`` entry or
+    the file stem. Raises :class:`CheckpointError` on a missing, corrupt or mismatching file.
+    """
+    path = Path(path)
+    ckpt = load_checkpoint(path, map_location="cpu")
+    cfg = ckpt["config"]
+    if not isinstance(cfg, Mapping):
+        raise CheckpointError(f"checkpoint {path}: 'config' must be a dict of LMFormerConfig fields, got {type(cfg).__name__}")
+    known = {f.name for f in dataclasses.fields(LMFormerConfig)}
+    unknown = sorted(set(cfg) - known)
+    if unknown:
+        raise CheckpointError(f"checkpoint {path}: config has fields LMFormerConfig does not know: {unknown}")
+    try:
+        config = LMFormerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+        model = LMFormerD(config)
+        missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
+    except (TypeError, ValueError, RuntimeError) as e:  # bad config values, shape mismatches
+        text = " ".join(str(e).split())
+        raise CheckpointError(f"checkpoint {path} does not match LMFormerD: {text[:300]}") from e
+    if missing or unexpected:
+        def few(keys):
+            return ", ".join(list(keys)[:3]) + (" …" if len(keys) > 3 else "")
+        raise CheckpointError(
+            f"checkpoint {path} does not match LMFormerD ({type(model).__name__} of this rectify): "
+            f"{len(missing)} missing weights ({few(missing) or '-'}), {len(unexpected)} unexpected "
+            f"({few(unexpected) or '-'}); was it written by another version?")
+    name = str(ckpt.get("name") or path.stem)
+    return model.to(device).eval(), name
+
+
+__all__ = ["build_predictor", "load_predictor_checkpoint", "load_predictor_class"]
