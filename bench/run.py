@@ -39,6 +39,7 @@ BENCH = Path(__file__).resolve().parent
 sys.path.insert(0, str(BENCH))
 import torch  # noqa: E402
 from common import FULL, QUICK, SMOKE, figure, machine_info, num_threads, pick, ratio, thread_counts  # noqa: E402
+from rectify.io import atomic_write_text  # noqa: E402
 
 SECTIONS = ("machine", "core", "geometry", "policy", "training", "collector", "env", "eval", "synthetic")
 SCHEMA_VERSION = 1
@@ -457,9 +458,7 @@ def main(argv: list[str] | None = None) -> int:
     results = run_sections(level, args.only, args.profile)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    tmp.write_text(json.dumps(results, indent=2) + "\n")
-    tmp.replace(out)
+    atomic_write_text(out, json.dumps(results, indent=2) + "\n")
     print(markdown(results))
     print()
     print(summary(results))

@@ -37,12 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     for module in SUBCOMMANDS.values():
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as e:
-            if e.name != module:
-                raise
-            continue  # subcommand not built yet
+        mod = importlib.import_module(module)
         sub_parser = mod.register(sub)
         sub_parser.set_defaults(_run=mod.run)
     return parser

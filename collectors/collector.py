@@ -149,9 +149,7 @@ class ClosedLoopCollector:
 
     def collect(self, iteration: int) -> TensorDictBase:
         """Run one iteration with the current weights; store and return its ``B · S`` frames (flat)."""
-        if self._asynchronous:
-            pass  # async workers run ahead continuously: seeded once at construction, not per iteration
-        else:
+        if not self._asynchronous:  # async workers run ahead: seeded once at construction
             self._collector.set_seed(self.seed_for(iteration))
         if self.config.workers:
             self._collector.update_policy_weights_()

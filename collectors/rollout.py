@@ -23,7 +23,6 @@ from rectify.scenarios.schema import Scenario
 
 Tensor = torch.Tensor
 PREDICTION_KEYS = ("loc", "scale", "logits", "trajectories", "scores")
-LABEL_KEYS = ("gt_future", "gt_mask", "sample_index")
 
 
 def unroll(predictor: Callable[[Mapping[str, Tensor]], Mapping[str, Tensor]], scenario: Scenario,

@@ -23,6 +23,7 @@ from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import PathPatch
 from matplotlib.path import Path as MplPath
+from rectify.geometry.boxes import box_corners
 from rectify.geometry.raster import unpack_bits
 from rectify.scenarios.schema import AgentKind, Scenario
 
@@ -47,17 +48,6 @@ MARGIN = 8.0  # metres around the target's track, predictions and executed path
 
 def _np(x) -> np.ndarray:
     return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
-
-
-def box_corners(xy: np.ndarray, yaw: np.ndarray, size: np.ndarray) -> np.ndarray:
-    """Corners ``[N, 4, 2]`` of boxes centred at ``xy [N, 2]`` with heading ``yaw [N]`` and
-    ``size [N, 2]`` = (length, width), counter-clockwise from front-left."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    hl, hw = size[:, 0] / 2, size[:, 1] / 2
-    local = np.stack([np.stack([hl, hw], -1), np.stack([-hl, hw], -1),
-                      np.stack([-hl, -hw], -1), np.stack([hl, -hw], -1)], 1)  # [N, 4, 2]
-    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], 1)  # [N, 2, 2]
-    return np.einsum("nij,nkj->nki", rot, local) + xy[:, None, :]
 
 
 def _ring_signed_area(ring: np.ndarray) -> float:
@@ -169,7 +159,7 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
             ax.add_collection(LineCollection(trails, colors="#9db4d6", linewidths=0.8, alpha=0.7, zorder=2), autolim=False)
     shown = np.nonzero(valid[:, t])[0]
     if len(shown):
-        corners = box_corners(xy[shown, t], yaw[shown, t], size[shown])
+        corners = box_corners(np.concatenate([xy[shown, t], size[shown], yaw[shown, t][:, None]], -1))
         faces = [TARGET_COLOR if a == tgt else KIND_COLORS.get(int(kind[a]), "#333333") for a in shown]
         ax.add_collection(PolyCollection(corners, facecolors=faces, edgecolors="#222222", linewidths=0.6,
                                          zorder=4), autolim=False)

@@ -25,8 +25,9 @@ import torch
 from rectify.errors import HorizonError
 from rectify.eval.evaluate import iter_batches, rollout_traces
 from rectify.eval.metrics import metric_names
-from rectify.geometry.boxes import obb_overlap
+from rectify.geometry.boxes import box_corners, obb_overlap
 from rectify.horizons import Horizons
+from rectify.io import atomic_write, atomic_write_text
 
 # Metric display order and how many decimals the table shows (paper: collisions .2f, k=5 .3f).
 METRIC_DIGITS: dict[str, int] = {
@@ -101,7 +102,7 @@ def write_csv(results: Mapping[str, Mapping[str, Mapping[str, Any]]], path: str 
     """The same table as CSV, with full-precision numbers (no rounding)."""
     hs = _h_columns(results)
     path = Path(path)
-    with path.open("w", newline="") as f:
+    with atomic_write(path, newline="") as f:
         w = csv.writer(f)
         w.writerow(["model", "metric", *hs])
         for metric in _metric_rows(results):
@@ -119,7 +120,7 @@ def write_metrics_json(results: Mapping[str, Mapping[str, Mapping[str, Any]]], p
             return None
         return x
     path = Path(path)
-    path.write_text(json.dumps(clean(results), indent=2) + "\n")
+    atomic_write_text(path, json.dumps(clean(results), indent=2) + "\n")
     return path
 
 
@@ -185,38 +186,9 @@ def plot_drift(stats: Mapping[str, Sequence[Any]], path: str | Path) -> Path:
     return path
 
 
-def _draw_scene_fallback(ax, scenario, t: int) -> None:
-    """Road polygons, lane centerlines and agent boxes at step ``t`` (used without envs.render)."""
-    from matplotlib.patches import Polygon
-
-    polys = scenario.drivable_polygons.numpy()
-    pmask = scenario.drivable_polygons_mask.numpy()
-    holes = scenario.drivable_polygons_hole.numpy()
-    for g in range(polys.shape[0]):
-        ring = polys[g][pmask[g]]
-        if len(ring) >= 3:
-            ax.add_patch(Polygon(ring, closed=True, facecolor="white" if holes[g] else "0.9",
-                                 edgecolor="0.6", lw=0.6, zorder=0 if not holes[g] else 0.5))
-    lanes, lmask = scenario.lanes.numpy(), scenario.lanes_mask.numpy()
-    for i in range(lanes.shape[0]):
-        pts = lanes[i][lmask[i]]
-        if len(pts) >= 2:
-            ax.plot(pts[:, 0], pts[:, 1], color="0.75", lw=0.6, ls="--", zorder=1)
-    xy, yaw, size = scenario.xy.numpy(), scenario.yaw.numpy(), scenario.size.numpy()
-    valid, kind, target = scenario.valid.numpy(), scenario.kind.numpy(), int(scenario.target)
-    colors = {0: "tab:blue", 1: "tab:orange", 2: "tab:purple", 3: "0.4"}
-    for a in range(xy.shape[0]):
-        if a == target or not valid[a, t]:
-            continue
-        ax.add_patch(Polygon(_box(xy[a, t], yaw[a, t], size[a]), closed=True, facecolor=colors.get(int(kind[a]), "0.5"),
-                             alpha=0.6, edgecolor="k", lw=0.4, zorder=3))
-
-
 def _box(center, yaw, size) -> np.ndarray:
-    c, s = math.cos(float(yaw)), math.sin(float(yaw))
-    half_l, half_w = float(size[0]) / 2, float(size[1]) / 2
-    corners = np.array([[half_l, half_w], [-half_l, half_w], [-half_l, -half_w], [half_l, -half_w]])
-    return corners @ np.array([[c, s], [-s, c]]) + np.asarray(center)
+    """Corners ``[4, 2]`` of one box (:func:`rectify.geometry.boxes.box_corners`)."""
+    return box_corners(np.array([center[0], center[1], size[0], size[1], yaw], dtype=np.float64))
 
 
 def _draw_collision(ax, scenario, executed: np.ndarray, heading: float, step: int, size) -> None:
@@ -240,12 +212,9 @@ def _draw_collision(ax, scenario, executed: np.ndarray, heading: float, step: in
 
 
 def _draw_scene(ax, scenario, t: int, window: tuple[float, float, float]) -> None:
-    """The scene at step ``t`` via :func:`rectify.envs.render.draw_scenario` (fallback: our own)."""
-    try:
-        from rectify.envs.render import draw_scenario
-    except ImportError:
-        _draw_scene_fallback(ax, scenario, t)
-        return
+    """The scene at step ``t`` via :func:`rectify.envs.render.draw_scenario`."""
+    from rectify.envs.render import draw_scenario
+
     draw_scenario(ax, scenario, time_index=t, window=window, show_future=False)
 
 
@@ -342,7 +311,7 @@ def write_report(results: Mapping[str, Mapping[str, Mapping[str, Any]]], out_dir
         "json": write_metrics_json(results, out / "metrics.json"),
         "csv": write_csv(results, out / "metrics.csv"),
     }
-    (out / "metrics.md").write_text(markdown_table(results, title=title))
+    atomic_write_text(out / "metrics.md", markdown_table(results, title=title))
     paths["markdown"] = out / "metrics.md"
     paths["collisions_plot"] = plot_metric_vs_h_step(results, out / "collisions.png")
     return paths

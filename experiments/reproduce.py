@@ -45,6 +45,7 @@ from rectify.eval.report import (
     write_qualitative_panels,
 )
 from rectify.horizons import EVAL_H_STEPS, h_step_key
+from rectify.io import atomic_write_text
 from rectify.policies.checkpoint import load_checkpoint
 from rectify.policies.flops import lmformer_cost
 from rectify.policies.lmformer import preset
@@ -286,8 +287,8 @@ class Reproduction:
             agg[group] = rep.aggregate_runs([results[n] for n in names if n in results])
         tables = build_tables(cfg, agg, results, self._table1_cost() if cfg.table1 else None)
         claims = assess_claims(cfg, agg, results)
-        (self.out / "tables.md").write_text(tables + "\n")
-        (self.out / "claims.md").write_text(claims + "\n")
+        atomic_write_text(self.out / "tables.md", tables + "\n")
+        atomic_write_text(self.out / "claims.md", claims + "\n")
         _write_json(self.out / "results.json", {"config": dataclasses.asdict(cfg), "aggregated": agg,
                                                 "runs": results, "data": data})
         self._plots(agg)
@@ -451,9 +452,7 @@ def _differing_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=lambda v: None if isinstance(v, float) and not math.isfinite(v) else str(v)))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=2, default=lambda v: None if isinstance(v, float) and not math.isfinite(v) else str(v)))
 
 
 __all__: Sequence[str] = ("PRESETS", "ReproduceConfig", "Reproduction", "assess_claims", "build_tables")

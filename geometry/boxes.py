@@ -20,20 +20,24 @@ difference has no interior). NaN coordinates never collide.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 TOUCH_TOLERANCE = 1e-6  # metres: projected overlap at most this is "touching", not a collision
 
 
-def box_corners(boxes: torch.Tensor) -> torch.Tensor:
+def box_corners(boxes: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
     """Corners of oriented boxes, counter-clockwise from front-left: ``[..., 4, 2]`` metres.
 
     Order: front-left, rear-left, rear-right, front-right (front = +length/2 along the heading,
-    left = +width/2 to the left of it), same frame as the boxes' centres.
+    left = +width/2 to the left of it), same frame as the boxes' centres. The one box-corner
+    rule of the package: a numpy array (plots) gives a float64 numpy array.
 
     Args:
-        boxes: [..., 5] ``(x, y, length, width, yaw)``.
+        boxes: [..., 5] ``(x, y, length, width, yaw)``, a tensor or an array-like.
     """
+    if not torch.is_tensor(boxes):
+        return box_corners(torch.as_tensor(np.asarray(boxes, dtype=np.float64))).numpy()
     _check_boxes(boxes, "boxes")
     x, y, length, width, yaw = boxes.unbind(-1)
     c, s = torch.cos(yaw), torch.sin(yaw)

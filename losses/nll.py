@@ -26,20 +26,11 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
+
+# THE best-mode rule lives in the sim core (docs/CONTRACTS.md: one function, used everywhere)
+from rectify.envs.core import best_mode
 from tensordict import TensorDict
 from torch import Tensor, nn
-
-try:  # THE best-mode rule lives in the sim core (CONTRACTS.md: one function, used everywhere)
-    from rectify.envs.core import best_mode
-except ImportError:  # pragma: no cover - only while envs/core.py is missing
-
-    def best_mode(trajectories: Tensor, gt_future: Tensor, gt_mask: Tensor) -> Tensor:
-        """Identical fallback of ``rectify.envs.core.best_mode`` ([B, M, T, 2] -> [B])."""
-        with torch.no_grad():
-            d = torch.linalg.vector_norm(trajectories - gt_future[:, None], dim=-1)
-            m = gt_mask[:, None].to(d.dtype)
-            return ((d * m).sum(-1) / m.sum(-1).clamp_min(1.0)).argmin(-1)
-
 
 NestedKey = str | tuple[str, ...]
 Reduction = Literal["mean", "sum", "none"]

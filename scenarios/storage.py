@@ -35,9 +35,7 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
-import os
 import shutil
-import uuid
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +43,7 @@ from pathlib import Path
 import torch
 from rectify import __version__
 from rectify.errors import DatasetError
+from rectify.io import atomic_dir, atomic_write_json
 from rectify.scenarios.schema import (
     _FIELDS,
     _PAD_VALUE,
@@ -116,10 +115,7 @@ def write_dataset(out_dir: str | Path, prepared: PreparedSplits, *, progress: bo
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     _check_target(out, overwrite)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f"{out.name}.tmp-{uuid.uuid4().hex[:10]}"
-    tmp.mkdir()
-    try:
+    with atomic_dir(out) as tmp:
         split_info = {}
         for name, scenarios in prepared.splits.items():
             split_info[name] = _write_split(tmp / name, name, scenarios, progress=progress,
@@ -142,12 +138,8 @@ def write_dataset(out_dir: str | Path, prepared: PreparedSplits, *, progress: bo
             "rectify_version": __version__,
             "files": files,
         }
-        _write_json_atomic(tmp / MANIFEST, manifest)
+        atomic_write_json(tmp / MANIFEST, manifest, indent=1, sort_keys=False)
         _check_target(out, overwrite)  # someone may have created it meanwhile
-        _swap_into_place(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 
@@ -160,20 +152,6 @@ def _check_target(out: Path, overwrite: bool) -> None:
         raise DatasetError(f"{out} exists and is not a folder; refusing to replace it")
     if any(out.iterdir()) and not (out / MANIFEST).is_file():
         raise DatasetError(f"{out} exists and is not a prepared dataset (no {MANIFEST}); refusing to replace it")
-
-
-def _swap_into_place(tmp: Path, out: Path) -> None:
-    if not out.exists():
-        os.replace(tmp, out)
-        return
-    old = out.parent / f"{out.name}.old-{uuid.uuid4().hex[:10]}"
-    os.replace(out, old)
-    try:
-        os.replace(tmp, out)
-    except BaseException:
-        os.replace(old, out)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _sizes_of(s: Scenario) -> list[int]:
@@ -282,16 +260,6 @@ def _sha256(path: Path) -> str:
         while block := f.read(_HASH_BLOCK):
             h.update(block)
     return h.hexdigest()
-
-
-def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=1, sort_keys=False)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------------------- reading

@@ -46,6 +46,7 @@ from rectify.envs import core
 from rectify.errors import CheckpointError, RectifyError
 from rectify.eval.evaluate import EvalConfig, evaluate
 from rectify.horizons import Horizons
+from rectify.io import atomic_write
 from rectify.losses import ClosedLoopNLL
 from rectify.policies.checkpoint import load_checkpoint, save_checkpoint
 from rectify.policies.registry import build_predictor
@@ -400,12 +401,10 @@ class Trainer:
             return
         with path.open(newline="") as f:
             rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
-        tmp = path.with_suffix(".csv.tmp")
-        with tmp.open("w", newline="") as f:
+        with atomic_write(path, newline="") as f:
             w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
             w.writeheader()
             w.writerows(rows)
-        os.replace(tmp, path)
 
     def _tensorboard(self):
         if not self.config.tensorboard or self.rank != 0:
