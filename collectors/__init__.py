@@ -9,18 +9,15 @@ from __future__ import annotations
 
 import importlib
 
-_LAZY = {
-    "ClosedLoopCollector": "rectify.collectors.collector",
-    "CollectorConfig": "rectify.collectors.collector",
-    "make_replay_buffer": "rectify.collectors.collector",
-    "unroll": "rectify.collectors.rollout",
-}
-__all__ = list(_LAZY)
+from rectify.collectors.rollout import unroll
+
+_TORCHRL = ("ClosedLoopCollector", "CollectorConfig", "make_replay_buffer")  # rectify.collectors.collector
+__all__ = [*_TORCHRL, "unroll"]
 
 
 def __getattr__(name: str):
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
+    if name in _TORCHRL:  # `import rectify.collectors` must not import torchrl
+        value = getattr(importlib.import_module("rectify.collectors.collector"), name)
         globals()[name] = value
         return value
     raise AttributeError(f"module 'rectify.collectors' has no attribute {name!r}")

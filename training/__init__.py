@@ -1,24 +1,13 @@
 """Training: :class:`Trainer` / :class:`TrainConfig` — the three modes (``ol``, ``cl`` detached,
 ``cl-diff``) — and :func:`audit`, the gradient-leak measurement of both simulators.
 
-Loaded lazily: the collector engine imports torchrl, which ``import rectify.training`` must not.
+``import rectify.training`` does not import torchrl: the trainer loads the collector engine
+(:mod:`rectify.collectors.collector`) when a ``cl`` run with ``cl_engine="collector"`` needs it.
 """
 
 from __future__ import annotations
 
-import importlib
+from rectify.training.audit import audit
+from rectify.training.trainer import TrainConfig, Trainer
 
-_LAZY = {
-    "Trainer": "rectify.training.trainer",
-    "TrainConfig": "rectify.training.trainer",
-    "audit": "rectify.training.audit",
-}
-__all__ = list(_LAZY)
-
-
-def __getattr__(name: str):
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'rectify.training' has no attribute {name!r}")
+__all__ = ["TrainConfig", "Trainer", "audit"]

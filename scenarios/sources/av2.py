@@ -351,7 +351,7 @@ class AV2PrepareConfig:
     options: AV2Config = AV2Config()
 
 
-def prepare(config: AV2PrepareConfig) -> PreparedSplits:
+def prepare(config: AV2PrepareConfig, *, progress: bool = False) -> PreparedSplits:
     """``rectify prepare av2 --dir D …`` → one split ``all`` (evaluated as ``all``)."""
     return prepare_log_source("av2", load_av2, config.dir, config.options)
 

@@ -162,6 +162,6 @@ class DeepScenarioPrepareConfig:
     options: DeepScenarioConfig = DeepScenarioConfig()
 
 
-def prepare(config: DeepScenarioPrepareConfig) -> PreparedSplits:
+def prepare(config: DeepScenarioPrepareConfig, *, progress: bool = False) -> PreparedSplits:
     """``rectify prepare deepscenario --dir D …`` → one split ``all`` (evaluated as ``all``)."""
     return prepare_log_source("deepscenario", load_deepscenario, config.dir, config.options)

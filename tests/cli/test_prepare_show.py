@@ -127,3 +127,20 @@ def test_prepare_synthetic_tiny(tmp_path, capsys):
     assert s.meta[0].source == "synthetic" and s.is_batched is False
     png = tmp_path / "syn.png"
     assert main(["show-scenario", str(out), "--out", str(png)]) == 0 and png.stat().st_size > 1000
+
+
+def test_every_source_is_a_config_dataclass_plus_prepare():
+    """The data layer has no argparse: each source gives a config dataclass and prepare(config)."""
+    import dataclasses
+    import importlib
+    import inspect
+
+    for name, (module, config_name) in prepare_cmd.SOURCES.items():
+        try:
+            mod = importlib.import_module(module)
+        except ImportError:  # an optional extra that is not installed
+            continue
+        assert dataclasses.is_dataclass(getattr(mod, config_name)), name
+        params = inspect.signature(mod.prepare).parameters
+        assert list(params)[0] == "config" and "progress" in params, name
+        assert "argparse" not in inspect.getsource(mod), f"{module} uses argparse"
