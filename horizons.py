@@ -1,6 +1,6 @@
 """Time horizons: the one place where seconds become step counts.
 
-Contract (``CONTRACTS.md``): ``H_step`` must be a positive multiple of ``dt`` and must divide
+Contract (docs/CONTRACTS.md, "Time and horizons"): ``H_step`` must be a positive multiple of ``dt`` and must divide
 ``H_pred``, checked with a tolerance of 1e-6 s (never with ``int(h / dt)``, which silently floors
 0.3 / 0.1 to 2). A closed-loop rollout has ``S = H_pred / H_step`` samples.
 """

@@ -232,7 +232,7 @@ def observe(state: SimState, config: SimConfig) -> tuple[dict[str, Tensor], tupl
 
 
 def labels(state: SimState, config: SimConfig) -> dict[str, Tensor]:
-    """Supervision of the current sample ``s`` (CONTRACTS.md "Labels").
+    """Supervision of the current sample ``s`` (docs/CONTRACTS.md "Labels").
 
     ``gt_future [B, T_pred, 2]``: the logged target positions at ``time_index + 1 …`` up to the
     *original* horizon end ``current + T_pred``, in the frame of the current observation
@@ -260,7 +260,7 @@ _labels = labels  # execute_prediction's keyword argument shadows the function
 
 
 def best_mode(trajectories: Tensor, gt_future: Tensor, gt_mask: Tensor) -> Tensor:
-    """THE best-mode rule (CONTRACTS.md): argmin over modes of the mean displacement over ``gt_mask``.
+    """THE best-mode rule (docs/CONTRACTS.md): argmin over modes of the mean displacement over ``gt_mask``.
 
     Args:
         trajectories: [B, M, T, 2]; gt_future: [B, T, 2]; gt_mask: [B, T] bool.

@@ -14,6 +14,7 @@ from gymnasium import spaces
 from rectify.envs import core
 from rectify.envs.observation import ObservationConfig, observation_bounds
 from rectify.errors import ActionError, EpisodeFinishedError
+from rectify.geometry.frames import from_frame
 from rectify.scenarios import load_scenarios
 from rectify.scenarios.schema import Scenario
 
@@ -275,9 +276,7 @@ class TargetReplayEnv(gym.Env):
         new_state, result = core.execute_prediction(state, t, p, self.config, labels=self._labels)
         self._state = new_state
         if self.render_mode is not None:  # keep the prediction, scenario frame, for the frame
-            c, s = math.cos(float(yaw[0])), math.sin(float(yaw[0]))
-            rot = np.array([[c, s], [-s, c]], np.float32)  # row-vector form of R(yaw)
-            self._last_prediction = traj @ rot + origin[0].cpu().numpy()
+            self._last_prediction = from_frame(torch.from_numpy(traj), origin[0].cpu(), yaw[0].cpu()).numpy()
             self._last_scores = scores
         collision = bool(result.collision.any())
         offroad = bool(result.offroad.any())

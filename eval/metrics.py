@@ -1,6 +1,6 @@
 """Closed-loop evaluation metrics: pure functions over executed paths, and mergeable accumulators.
 
-Definitions (``../shared/CONTRACTS.md``, nuScenes prediction-challenge conventions):
+Definitions (docs/CONTRACTS.md "Metrics", nuScenes prediction-challenge conventions):
 
 * ``displacement`` ``[..., T]`` metres: the pointwise distance between an executed path and the
   logged future at each of the ``T = H_pred / dt`` executed steps (any rigid frame, distances are

@@ -1,6 +1,6 @@
 """Evaluation reports: ``metrics.json``, the paper-style table (markdown, CSV), plots, seed aggregates.
 
-Everything takes the contract's results layout (``../shared/CONTRACTS.md``)::
+Everything takes the contract's results layout (docs/CONTRACTS.md, "CLI and result files")::
 
     results = {"<model>": {"<h_step>": {"collision_pct": ..., ..., "num_scenarios": n}}}
 

@@ -5,7 +5,7 @@ the heading, ``width`` across it, ``yaw`` in radians counter-clockwise from the 
 function is pure torch, broadcasts over the leading dims, runs on any device and has no Python
 loop over boxes.
 
-Overlap semantics (the collision metric of ``CONTRACTS.md``): *strict* overlap — the interiors
+Overlap semantics (the collision metric of docs/CONTRACTS.md): *strict* overlap — the interiors
 intersect. Boxes that only touch (share an edge or a vertex) do not collide. A numerical band of
 ``eps`` metres (default :data:`TOUCH_TOLERANCE` = 1e-6 m, plus float rounding: ~1e-7 of the
 coordinates' magnitude in float32) separates the two: on every separating axis the projected

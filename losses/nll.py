@@ -1,4 +1,4 @@
-"""The closed-loop objective (paper Eq. 1, CONTRACTS.md "The objective") as a loss module.
+"""The closed-loop objective (paper Eq. 1, docs/CONTRACTS.md "The objective") as a loss module.
 
 For every sample ``s`` of a rollout (``s = 0`` open loop, ``s >= 1`` closed loop)::
 

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 import torch
+from rectify.geometry.frames import wrap_angle
 from rectify.geometry.kinematics import track_headings
 from rectify.geometry.raster import DEFAULT_RESOLUTION, pack_bits, raster_window
 from rectify.horizons import steps_in
@@ -235,7 +236,7 @@ def _target_classes(log, m, cfg):
     mv = log.lane[:, cand]
     movement = np.array([la.movement for la in m.lanes])
     on_turn = np.isin(movement[np.maximum(mv, 0)], (LEFT, RIGHT)) & (mv >= 0)
-    dyaw = np.abs((log.yaw[-1, cand] - log.yaw[0, cand] + np.pi) % (2 * np.pi) - np.pi)
+    dyaw = np.abs(wrap_angle(log.yaw[-1, cand] - log.yaw[0, cand]))
     sp = log.speed[:, cand]
     acc = np.diff(sp, axis=0) / cfg.dt
     return cand, {
@@ -496,11 +497,11 @@ def classify_manoeuvre(scenario: Scenario) -> set[str]:
     nearest = []
     for k in range(len(xy)):
         d = np.linalg.norm(lanes - xy[k], axis=-1)
-        dh = np.abs((seg_h - yaw[k] + np.pi) % (2 * np.pi) - np.pi)
+        dh = np.abs(wrap_angle(seg_h - yaw[k]))
         d = np.where(lmask & (dh < np.pi / 4), d, np.inf)
         li = int(np.unravel_index(np.argmin(d), d.shape)[0])
         nearest.append(li if np.isfinite(d.min()) and d.min() < 2.5 else -1)
-    dyaw = abs((yaw[-1] - yaw[0] + np.pi) % (2 * np.pi) - np.pi)
+    dyaw = abs(wrap_angle(yaw[-1] - yaw[0]))
     if dyaw > 0.6 and any(li >= 0 and inter[li] for li in nearest):
         out.add("turn")
     for a, b in zip(nearest[:-1], nearest[1:]):

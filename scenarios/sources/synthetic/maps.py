@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
+from rectify.geometry.frames import wrap_angle
 
 MAP_FAMILIES: tuple[str, ...] = ("straight", "curved", "intersection", "t_junction", "merge")
 PIECE_LENGTH = 30.0  # metres: longest lane token
@@ -267,7 +268,7 @@ def _junction(b: _Builder, three_way: bool) -> None:
         for m in arms:
             if m == k:
                 continue
-            delta = (angles[m] - h_in + np.pi) % (2 * np.pi) - np.pi
+            delta = wrap_angle(angles[m] - h_in)
             mv = THROUGH if abs(delta) < np.pi / 4 else (LEFT if delta > 0 else RIGHT)
             targets[mv] = m
         allowed: list[set[int]] = [set() for _ in fin]
@@ -370,7 +371,7 @@ def _finish(b: _Builder, family: str, rotation: float) -> SimMap:
     curve_speed = np.empty(n_l)
     for i, la in enumerate(lanes):
         h = _headings(la.pts)
-        dh = np.abs((np.diff(h) + np.pi) % (2 * np.pi) - np.pi) / spacing[i]
+        dh = np.abs(wrap_angle(np.diff(h))) / spacing[i]
         kappa = float(np.convolve(dh, np.ones(3) / 3, mode="same").max()) if len(dh) else 0.0
         curve_speed[i] = min(la.speed, np.sqrt(LAT_ACCEL / max(kappa, 1e-6)))
     in_inter = np.array([la.in_inter for la in lanes], dtype=bool)

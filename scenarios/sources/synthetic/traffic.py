@@ -28,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from rectify.geometry.frames import wrap_angle
 from rectify.scenarios.sources.synthetic.maps import SimMap
 
 SIM_DT = 0.1  # seconds per simulation step (10 Hz)
@@ -558,7 +559,7 @@ class Traffic:
             fr = np.clip(f - i0, 0.0, 1.0)
             j = m.start[lane] + i0
             p = m.pts[j] * (1 - fr[:, None]) + m.pts[j + 1] * fr[:, None]
-            dh = (m.heading[j + 1] - m.heading[j] + np.pi) % (2 * np.pi) - np.pi
+            dh = wrap_angle(m.heading[j + 1] - m.heading[j])
             h = m.heading[j] + fr * dh
             lc = self.lc[idx]
             q = np.clip((s - self.lc_s0[idx]) / np.maximum(self.lc_len[idx], 1e-6), 0.0, 1.0)
