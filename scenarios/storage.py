@@ -65,7 +65,7 @@ _HASH_BLOCK = 1 << 22
 
 @dataclass(frozen=True)
 class PreparedSplits:
-    """What a data source's ``prepare_splits(args)`` returns, ready for :func:`write_dataset`.
+    """What a data source's ``prepare(config)`` returns, ready for :func:`write_dataset`.
 
     Attributes:
         source: data source name (``"synthetic"``, ``"nuscenes"``, ...).
