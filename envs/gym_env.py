@@ -17,6 +17,8 @@ from rectify.envs.observation import ObservationConfig, observation_bounds
 from rectify.envs.rollout import step as sim_step
 from rectify.envs.schema import ACTION_KEYS
 from rectify.errors import ActionError, EpisodeFinishedError
+from rectify.geometry.frames import from_frame
+from rectify.scenarios import load_scenarios
 from rectify.scenarios.schema import Scenario
 
 ACTION_BOUND = 1000.0  # metres: the action space's waypoint bound (6 s at 60 m/s is 360 m)
@@ -80,8 +82,6 @@ class _Scenarios:
 def load_source(data: str | Path, split: str | None, scenarios: Any) -> _Scenarios:
     """The env's scenarios: ``scenarios`` if given, else ``load_scenarios(data, split)``."""
     if scenarios is None:
-        from rectify.scenarios import load_scenarios
-
         scenarios = load_scenarios(data, split)
     return _Scenarios(scenarios)
 
@@ -284,9 +284,7 @@ class TargetReplayEnv(gym.Env):
         new_state, result = sim_step(state, t, p, self.config, labels=self._labels)
         self._state = new_state
         if self.render_mode is not None:  # keep the prediction, scenario frame, for the frame
-            c, s = math.cos(float(yaw[0])), math.sin(float(yaw[0]))
-            rot = np.array([[c, s], [-s, c]], np.float32)  # row-vector form of R(yaw)
-            self._last_prediction = traj @ rot + origin[0].cpu().numpy()
+            self._last_prediction = from_frame(torch.from_numpy(traj), origin[0].cpu(), yaw[0].cpu()).numpy()
             self._last_scores = scores
         collision = bool(result.collision.any())
         offroad = bool(result.offroad.any())

@@ -50,7 +50,9 @@ import json
 import math
 import os
 import shutil
-import uuid
+import signal
+import socket
+import threading
 import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -58,7 +60,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from rectify import __version__
 from rectify.errors import DatasetError
+from rectify.io import atomic_dir, atomic_write_json
 from rectify.scenarios.schema import (
     _FIELDS,
     _PAD_VALUE,
@@ -67,6 +71,7 @@ from rectify.scenarios.schema import (
     Scenario,
     ScenarioMeta,
 )
+from tqdm.auto import tqdm
 
 FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
@@ -91,7 +96,7 @@ _LAYOUT = tuple((name, _NP_DTYPES[dtype], np.dtype(_NP_DTYPES[dtype]).itemsize,
 
 @dataclass(frozen=True)
 class PreparedSplits:
-    """What a data source's ``prepare_splits(args)`` returns, ready for :func:`write_dataset`.
+    """What a data source's ``prepare(config)`` returns, ready for :func:`write_dataset`.
 
     Attributes:
         source: data source name (``"synthetic"``, ``"nuscenes"``, ...).
@@ -145,41 +150,31 @@ def write_dataset(out_dir: str | Path, prepared: PreparedSplits, *, progress: bo
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     _check_target(out, overwrite)
-    out.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(out)
-    tmp = out.parent / f"{out.name}.tmp-{uuid.uuid4().hex[:10]}"
-    tmp.mkdir()
-    with _removed_on_sigterm(tmp):
-        try:
-            _write_json_atomic(tmp / WRITER_MARK, _writer_identity())
-            split_info = {}
-            for name, scenarios in prepared.splits.items():
-                split_info[name] = _write_split(tmp / name, name, scenarios, progress=progress)
-            files = {}
-            for p in sorted(tmp.rglob("*")):
-                if p.is_file() and p.name != WRITER_MARK:
-                    files[p.relative_to(tmp).as_posix()] = {"size": p.stat().st_size, "sha256": _sha256(p)}
-            from rectify import __version__
-
-            manifest = {
-                "format_version": FORMAT_VERSION,
-                "schema_version": SCHEMA_VERSION,
-                "source": prepared.source,
-                "eval_split": prepared.eval_split,
-                "splits": {name: info["count"] for name, info in split_info.items()},
-                "split_info": {name: {k: v for k, v in info.items() if k != "count"}
-                               for name, info in split_info.items()},
-                "config": prepared.config,
-                "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                "rectify_version": __version__,
-                "files": files,
-            }
-            _write_json_atomic(tmp / MANIFEST, manifest)
-            _check_target(out, overwrite)  # someone may have created it meanwhile
-            _swap_into_place(tmp, out)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+    with atomic_dir(out) as tmp, _removed_on_sigterm(tmp):
+        atomic_write_json(tmp / WRITER_MARK, _writer_identity())
+        split_info = {}
+        for name, scenarios in prepared.splits.items():
+            split_info[name] = _write_split(tmp / name, name, scenarios, progress=progress)
+        files = {}
+        for p in sorted(tmp.rglob("*")):
+            if p.is_file() and p.name != WRITER_MARK:
+                files[p.relative_to(tmp).as_posix()] = {"size": p.stat().st_size, "sha256": _sha256(p)}
+        manifest = {
+            "format_version": FORMAT_VERSION,
+            "schema_version": SCHEMA_VERSION,
+            "source": prepared.source,
+            "eval_split": prepared.eval_split,
+            "splits": {name: info["count"] for name, info in split_info.items()},
+            "split_info": {name: {k: v for k, v in info.items() if k != "count"}
+                           for name, info in split_info.items()},
+            "config": prepared.config,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "rectify_version": __version__,
+            "files": files,
+        }
+        atomic_write_json(tmp / MANIFEST, manifest, indent=1, sort_keys=False)
+        _check_target(out, overwrite)  # someone may have created it meanwhile
     with contextlib.suppress(OSError):
         (out / WRITER_MARK).unlink()
     return out
@@ -196,20 +191,6 @@ def _check_target(out: Path, overwrite: bool) -> None:
         raise DatasetError(f"{out} exists and is not a prepared dataset (no {MANIFEST}); refusing to replace it")
 
 
-def _swap_into_place(tmp: Path, out: Path) -> None:
-    if not out.exists():
-        os.replace(tmp, out)
-        return
-    old = out.parent / f"{out.name}.old-{uuid.uuid4().hex[:10]}"
-    os.replace(out, old)
-    try:
-        os.replace(tmp, out)
-    except BaseException:
-        os.replace(old, out)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
-
-
 # ------------------------------------------------------------------- interrupted writes
 def _process_start(pid: int) -> str | None:
     """The start time of process ``pid`` (clock ticks since boot, Linux), to tell a reused pid."""
@@ -221,14 +202,10 @@ def _process_start(pid: int) -> str | None:
 
 
 def _writer_identity() -> dict:
-    import socket
-
     return {"pid": os.getpid(), "start": _process_start(os.getpid()), "host": socket.gethostname()}
 
 
 def _writer_alive(mark: dict) -> bool:
-    import socket
-
     pid = mark.get("pid")
     if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0 or mark.get("host") != socket.gethostname():
         return True  # not ours to judge: keep it
@@ -270,9 +247,6 @@ def remove_stale_temporaries(out: str | Path) -> list[Path]:
 @contextlib.contextmanager
 def _removed_on_sigterm(tmp: Path):
     """While writing ``tmp`` in the main thread, SIGTERM removes it and exits (status 143)."""
-    import signal
-    import threading
-
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -367,7 +341,6 @@ def _singles(scenarios: Iterable[Scenario], split: str) -> Iterator[Scenario]:
 def _progress(enabled: bool, split: str, total: int | None):
     if not enabled:
         return None
-    from tqdm.auto import tqdm
 
     # disable=None: no bar when stderr is not a terminal (CI logs)
     return tqdm(desc=f"writing {split}", total=total, unit="scn", leave=False, disable=None)
@@ -379,16 +352,6 @@ def _sha256(path: Path) -> str:
         while block := f.read(_HASH_BLOCK):
             h.update(block)
     return h.hexdigest()
-
-
-def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=1, sort_keys=False)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------------------- reading

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import sys
@@ -20,25 +21,28 @@ def _fake_source() -> types.ModuleType:
     mod = types.ModuleType("rectify_test_fake_source")
     mod.__doc__ = "A fake source for tests."
 
-    def add_prepare_arguments(parser):
-        parser.add_argument("--num", type=int, default=3)
+    @dataclasses.dataclass(frozen=True)
+    class FakeConfig:
+        num: int = 3
 
-    def prepare_splits(args):
-        if args.num < 1:
-            raise ValueError(f"FakeConfig.num must be >= 1, got {args.num}")
-        scenarios = (make_scenario(num_agents=2 + i % 3, scenario_id=f"f{i}") for i in range(args.num))
+        def __post_init__(self):
+            if self.num < 1:
+                raise ValueError(f"FakeConfig.num must be >= 1, got {self.num}")
+
+    def prepare(config, *, progress=False):
+        scenarios = (make_scenario(num_agents=2 + i % 3, scenario_id=f"f{i}") for i in range(config.num))
         return PreparedSplits("fake", {"all": scenarios, "extra": [make_scenario(scenario_id="x")]}, "all",
-                              {"num": args.num})
+                              {"num": config.num})
 
-    mod.add_prepare_arguments = add_prepare_arguments
-    mod.prepare_splits = prepare_splits
+    mod.FakeConfig = FakeConfig
+    mod.prepare = prepare
     return mod
 
 
 @pytest.fixture
 def fake_source(monkeypatch):
     monkeypatch.setitem(sys.modules, "rectify_test_fake_source", _fake_source())
-    monkeypatch.setitem(prepare_cmd.SOURCES, "fake", "rectify_test_fake_source")
+    monkeypatch.setitem(prepare_cmd.SOURCES, "fake", ("rectify_test_fake_source", "FakeConfig"))
 
 
 def _one_error_line(capsys) -> str:
@@ -123,3 +127,20 @@ def test_prepare_synthetic_tiny(tmp_path, capsys):
     assert s.meta[0].source == "synthetic" and s.is_batched is False
     png = tmp_path / "syn.png"
     assert main(["show-scenario", str(out), "--out", str(png)]) == 0 and png.stat().st_size > 1000
+
+
+def test_every_source_is_a_config_dataclass_plus_prepare():
+    """The data layer has no argparse: each source gives a config dataclass and prepare(config)."""
+    import dataclasses
+    import importlib
+    import inspect
+
+    for name, (module, config_name) in prepare_cmd.SOURCES.items():
+        try:
+            mod = importlib.import_module(module)
+        except ImportError:  # an optional extra that is not installed
+            continue
+        assert dataclasses.is_dataclass(getattr(mod, config_name)), name
+        params = inspect.signature(mod.prepare).parameters
+        assert list(params)[0] == "config" and "progress" in params, name
+        assert "argparse" not in inspect.getsource(mod), f"{module} uses argparse"
