@@ -8,7 +8,11 @@
 Checkpoints and built-in predictors may be mixed; all models are evaluated on the same scenarios
 and reported side by side. ``DIR`` receives ``metrics.json`` (contract schema), ``metrics.md``,
 ``metrics.csv``, ``collisions.png`` and ``qualitative_<i>.png`` panels (rows: models, columns:
-``H_step`` 6 / 2 / 0.5 s) of the scenarios on which the models disagree most. ``--drift H``
+``H_step`` 6 / 2 / 0.5 s) of the scenarios on which the models disagree most, and
+``outcomes.npz``: every model × H_step × scenario outcome behind the metrics (read by
+``rectify compare``); ``metrics.json`` is derived from it, each metric with a 95% bootstrap
+interval ``<metric>_ci95`` and ``at_fault_collision_pct`` / ``collision_types`` beside the paper's
+``collision_pct``. ``--drift H``
 also writes ``drift.md`` and ``drift.png``: per model and closed-loop sample of training
 ``H_step = H``, the drift from the log and how far the sample's first label lies from the
 current motion (:func:`rectify.eval.closed_loop_drift`).
@@ -89,10 +93,40 @@ def _models(args: argparse.Namespace, dt: float, k: int) -> list[tuple[str, obje
     return unique
 
 
+def _write_outcomes(accumulators, scenarios, config, out: Path) -> dict:
+    """Write ``outcomes.npz`` (per model × H_step × scenario) and return the results derived
+    from it (the metrics with their ``_ci95`` intervals, collision types) for ``metrics.json``."""
+    from rectify.eval.outcomes import (
+        OUTCOMES_FILE,
+        Outcomes,
+        metrics_with_ci,
+        outcomes_from_accumulators,
+        write_outcomes,
+    )
+
+    per = outcomes_from_accumulators(accumulators)
+    first = next(iter(next(iter(per.values())).values()))
+    ids = _scenario_ids(scenarios, first["index"])
+    path = write_outcomes(out / OUTCOMES_FILE, per, k=config.k, scenario_ids=ids)
+    return metrics_with_ci(Outcomes.load(path))
+
+
+def _scenario_ids(scenarios, index) -> list[str]:
+    ids = []
+    for i in index:
+        try:
+            meta = scenarios.meta(int(i)) if callable(getattr(scenarios, "meta", None)) else scenarios[int(i)].meta[0]
+            ids.append(str(meta.scenario_id))
+        except Exception:  # noqa: BLE001 - an id is a label only
+            ids.append(str(int(i)))
+    return ids
+
+
 def run(args: argparse.Namespace) -> int:
 
     from rectify.eval import report
-    from rectify.eval.evaluate import EvalConfig, evaluate
+    from rectify.eval.evaluate import EvalConfig, evaluate_accumulators
+    from rectify.eval.outcomes import OUTCOMES_FILE
     from rectify.horizons import EVAL_H_STEPS, Horizons
     from rectify.scenarios import load_scenarios
 
@@ -116,9 +150,13 @@ def run(args: argparse.Namespace) -> int:
           f"[{getattr(scenarios, 'name', args.split)}] × H_step {', '.join(f'{h:g}' for h in h_steps)} s, k={config.k}",
           file=sys.stderr)
 
-    results = {name: evaluate(model, scenarios, config, progress=args.progress) for name, model in models}
+    accumulators = {name: evaluate_accumulators(model, scenarios, config, progress=args.progress)
+                    for name, model in models}
     out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = _write_outcomes(accumulators, scenarios, config, out)
     paths = report.write_report(results, out, title=f"Closed-loop evaluation on {args.data}")
+    paths["outcomes"] = out / OUTCOMES_FILE
 
     if args.panels:
         paths.update(report.write_qualitative_panels(models, scenarios, config, out, args.panels))

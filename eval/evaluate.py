@@ -361,6 +361,15 @@ def _num(scenarios: Any, config: EvalConfig) -> int:
     return total if config.num_scenarios is None else min(total, config.num_scenarios)
 
 
+def _outcome_extras(batch: Scenario, r: _RolloutResult, config: EvalConfig, index: Sequence[int]) -> dict:
+    """The per-scenario extras the accumulator keeps: scenario indices and collision types."""
+    from rectify.eval.collisions import classify_collisions
+
+    types = classify_collisions(batch, r.executed_xy[:, 0], r.executed_yaw[:, 0], r.collision[:, 0],
+                                r.offroad[:, 0], config.collision_kinds)
+    return {"collision_type": types, "index": list(index)}
+
+
 def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfig = EvalConfig(), *,
                           indices: Sequence[int] | None = None, progress: bool = True,
                           ) -> dict[str, MetricAccumulator]:
@@ -383,12 +392,14 @@ def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfi
 
         bar = tqdm(total=num_batches * len(config.eval_h_steps), desc="eval", unit="batch", leave=False)
     with EvalMode(predictor):
-        for batch in iter_batches(scenarios, indices, config.batch_size):
+        for start, batch in zip(range(0, len(indices), config.batch_size),
+                                iter_batches(scenarios, indices, config.batch_size)):
             first = _first_prediction(predictor, batch, config)
             for h in config.eval_h_steps:
                 r = _rollout(predictor, batch, h, config, first=first)
                 accs[h_step_key(h)].update(r.displacement[:, 0], r.collision[:, 0], r.offroad[:, 0],
-                                           r.displacement[:, 1:] if config.k else None)
+                                           r.displacement[:, 1:] if config.k else None,
+                                           **_outcome_extras(batch, r, config, indices[start:start + len(batch)]))
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix_str(f"H_step={h:g}")

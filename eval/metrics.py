@@ -25,9 +25,10 @@ accumulators built on different processes (or scenario shards) ``merge`` exactly
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 MISS_THRESHOLD_M = 2.0
@@ -131,6 +132,8 @@ class MetricAccumulator:
     miss_threshold: float = MISS_THRESHOLD_M
     counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_COUNT_KEYS, 0))
     sums: dict[str, float] = field(default_factory=lambda: dict.fromkeys(_SUM_KEYS, 0.0))
+    keep_outcomes: bool = True
+    parts: list[dict[str, np.ndarray]] = field(default_factory=list)  # per-batch per-scenario outcomes
 
     def __post_init__(self) -> None:
         if not isinstance(self.k, int) or self.k < 0:
@@ -139,8 +142,14 @@ class MetricAccumulator:
             raise ValueError(f"MetricAccumulator.miss_threshold must be positive, got {self.miss_threshold!r}")
 
     def update(self, displacement_1: torch.Tensor, collision_1: torch.Tensor, offroad_1: torch.Tensor,
-               displacement_k: torch.Tensor | None = None) -> None:
+               displacement_k: torch.Tensor | None = None, *, collision_type: torch.Tensor | None = None,
+               index: Sequence[int] | None = None) -> None:
         """Add a batch of ``B`` scenarios.
+
+        With ``keep_outcomes`` the per-scenario outcomes behind every metric are kept too
+        (:meth:`outcomes`): ``index`` (the scenarios' indices, default: running count) and
+        ``collision_type`` (``[B]`` codes of :mod:`rectify.eval.collisions`; ``-1`` where not given
+        and the scenario collided).
 
         Args:
             displacement_1: ``[B, T]`` metres, k = 1 executed path vs log at every executed step.
@@ -172,6 +181,44 @@ class MetricAccumulator:
             self.counts["misses_k"] += int(all_miss(dk, self.miss_threshold).sum())
             self.sums["min_ade_k"] += float(min_ade(dk).sum())
             self.sums["min_fde_k"] += float(min_fde(dk).sum())
+        if self.keep_outcomes:
+            self._keep(d1, collision_1, offroad_1, dk if self.k else None, collision_type, index)
+
+    def _keep(self, d1, collision_1, offroad_1, dk, collision_type, index) -> None:
+        b = d1.shape[0]
+        start = self.counts["num_scenarios"] - b
+        collided = any_event(collision_1).cpu().numpy()
+        if collision_type is None:
+            types = np.where(collided, -1, 0).astype(np.int8)
+        else:
+            types = np.asarray(collision_type.cpu() if torch.is_tensor(collision_type) else collision_type,
+                               dtype=np.int8).reshape(b)
+        part = {
+            "index": np.arange(start, start + b, dtype=np.int64) if index is None else np.asarray(index, np.int64),
+            "collided": collided, "collision_type": types,
+            "offroad": any_event(offroad_1).cpu().numpy(),
+            "ADE_1": ade(d1).cpu().numpy(), "FDE_1": fde(d1).cpu().numpy(),
+            "miss_1": misses(d1, self.miss_threshold).cpu().numpy(),
+        }
+        if dk is not None:
+            part.update({"minADE_k": min_ade(dk).cpu().numpy(), "minFDE_k": min_fde(dk).cpu().numpy(),
+                         "miss_k": all_miss(dk, self.miss_threshold).cpu().numpy()})
+        if part["index"].shape != (b,):
+            raise ValueError(f"index must name {b} scenarios, got {part['index'].shape}")
+        self.parts.append(part)
+
+    def outcomes(self) -> dict[str, np.ndarray]:
+        """The kept per-scenario outcomes, concatenated in update order: ``index`` int64,
+        ``collided`` / ``offroad`` / ``miss_1`` (/ ``miss_k``) bool, ``collision_type`` int8,
+        ``ADE_1`` / ``FDE_1`` (/ ``minADE_k`` / ``minFDE_k``) float64 metres — each ``[N]``."""
+        if not self.keep_outcomes:
+            raise ValueError("this MetricAccumulator was built with keep_outcomes=False")
+        keys = ["index", "collided", "collision_type", "offroad", "ADE_1", "FDE_1", "miss_1"]
+        keys += ["minADE_k", "minFDE_k", "miss_k"] if self.k else []
+        dtypes = {"index": np.int64, "collision_type": np.int8, "collided": bool, "offroad": bool,
+                  "miss_1": bool, "miss_k": bool}
+        return {key: (np.concatenate([p[key] for p in self.parts]) if self.parts
+                      else np.zeros(0, dtypes.get(key, np.float64))) for key in keys}
 
     def merge(self, other: MetricAccumulator) -> MetricAccumulator:
         """Add ``other``'s sums and counts into this one (in place); returns ``self``."""
@@ -182,6 +229,8 @@ class MetricAccumulator:
             self.counts[key] += other.counts[key]
         for key in _SUM_KEYS:
             self.sums[key] += other.sums[key]
+        self.parts += other.parts
+        self.keep_outcomes = self.keep_outcomes and other.keep_outcomes
         return self
 
     def compute(self) -> dict[str, float | int]:

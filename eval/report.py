@@ -24,13 +24,16 @@ from rectify.eval.metrics import metric_names
 
 # Metric display order and how many decimals the table shows (paper: collisions .2f, k=5 .3f).
 METRIC_DIGITS: dict[str, int] = {
-    "collision_pct": 2, "offroad_rate": 3, "ADE_1": 3, "FDE_1": 3, "MR_1": 3,
+    "collision_pct": 2, "at_fault_collision_pct": 2, "offroad_rate": 3, "ADE_1": 3, "FDE_1": 3, "MR_1": 3,
     "minADE_5": 3, "minFDE_5": 3, "MR_5": 3,
 }
 METRIC_LABELS: dict[str, str] = {
-    "collision_pct": "Collisions (%)", "offroad_rate": "OffRoad", "ADE_1": "ADE_1", "FDE_1": "FDE_1",
+    "collision_pct": "Collisions (%)", "at_fault_collision_pct": "At-fault collisions (%)", "offroad_rate": "OffRoad", "ADE_1": "ADE_1", "FDE_1": "FDE_1",
     "MR_1": "MR_1",
 }
+
+
+REFERENCE_MODELS = ("constant-velocity", "lane-following")
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -40,14 +43,21 @@ def _h_columns(results: Mapping[str, Mapping[str, Any]]) -> list[str]:
     return sorted(keys, key=lambda h: -float(h))
 
 
+def is_table_metric(key: str, value: Any) -> bool:
+    """Scalar metrics are table rows; ``num_scenarios``, ``<metric>_ci95`` intervals and the
+    ``collision_types`` counts are not."""
+    return key != "num_scenarios" and not key.endswith("_ci95") and not isinstance(value, (Mapping, list, tuple))
+
+
 def _metric_rows(results: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> list[str]:
     present: list[str] = []
     for per_model in results.values():
         for metrics in per_model.values():
-            for key in metrics:
-                if key != "num_scenarios" and key not in present:
+            for key, value in metrics.items():
+                if is_table_metric(key, value) and key not in present:
                     present.append(key)
-    known = [m for m in metric_names(5) if m in present]
+    order = ("collision_pct", "at_fault_collision_pct", *metric_names(5)[1:])
+    known = [m for m in order if m in present]
     extra = [m for m in present if m not in known]
     return known + extra
 
@@ -130,14 +140,28 @@ def _pyplot():
 def plot_metric_vs_h_step(results: Mapping[str, Mapping[str, Mapping[str, Any]]], path: str | Path, *,
                           metric: str = "collision_pct", ylabel: str = "Collisions (%)") -> Path:
     """A line per model of ``metric`` against eval ``H_step``, the paper's column order (6 s on the
-    left, replanning more often to the right; evenly spaced like the tables' columns)."""
+    left, replanning more often to the right; evenly spaced like the tables' columns). Where the
+    results carry ``<metric>_ci95`` intervals they are drawn as error bars (95%, bootstrap over
+    scenarios; over seeds and scenarios for groups); models in :data:`REFERENCE_MODELS`
+    (constant velocity, lane following) are drawn as grey dashed reference lines."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 3.6), dpi=120)
     columns = _h_columns(results)
     pos = {h: i for i, h in enumerate(columns)}
     for model, per_model in results.items():
         hs = [h for h in columns if h in per_model and per_model[h].get(metric) is not None]
-        ax.plot([pos[h] for h in hs], [float(per_model[h][metric]) for h in hs], marker="o", label=model)
+        x = [pos[h] for h in hs]
+        y = [float(per_model[h][metric]) for h in hs]
+        if model in REFERENCE_MODELS:  # a reference line, not a contender
+            ax.plot(x, y, color="0.35", ls="--", lw=1.2, label=f"{model} (reference)", zorder=1)
+            continue
+        line, = ax.plot(x, y, marker="o", label=model)
+        ci = [per_model[h].get(f"{metric}_ci95") for h in hs]
+        if all(c is not None and None not in c for c in ci) and ci:
+            lo = [v - float(c[0]) for v, c in zip(y, ci)]
+            hi = [float(c[1]) - v for v, c in zip(y, ci)]
+            ax.errorbar(x, y, yerr=[lo, hi], fmt="none", ecolor=line.get_color(), elinewidth=1, capsize=3,
+                        alpha=0.8)
     ax.set_xlabel("eval $H_{step}$ (s)")
     ax.set_ylabel(ylabel)
     ax.set_xticks(range(len(columns)))
@@ -338,10 +362,39 @@ def write_report(results: Mapping[str, Mapping[str, Mapping[str, Any]]], out_dir
         "json": write_metrics_json(results, out / "metrics.json"),
         "csv": write_csv(results, out / "metrics.csv"),
     }
-    (out / "metrics.md").write_text(markdown_table(results, title=title))
+    text = markdown_table(results, title=title)
+    types = collision_types_table(results)
+    if types:
+        text += "\n" + types
+    (out / "metrics.md").write_text(text)
     paths["markdown"] = out / "metrics.md"
     paths["collisions_plot"] = plot_metric_vs_h_step(results, out / "collisions.png")
     return paths
+
+
+def collision_types_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> str:
+    """Collision types per model and eval ``H_step`` (counts of scenarios, first colliding step;
+    :mod:`rectify.eval.collisions`), or ``""`` when the results carry none."""
+    from rectify.eval.collisions import AT_FAULT_TYPES, COLLISION_TYPES
+
+    hs = _h_columns(results)
+    names = [n for n in COLLISION_TYPES[1:]]
+    rows = []
+    for model, per_model in results.items():
+        for h in hs:
+            ct = per_model.get(h, {}).get("collision_types")
+            if isinstance(ct, Mapping):
+                extra = [n for n in ct if n not in names]
+                names += extra
+                rows.append((model, h, ct))
+    if not rows:
+        return ""
+    fault = {COLLISION_TYPES[c] for c in AT_FAULT_TYPES}
+    header = ["Model", "H_step (s)", *[f"{n}{' *' if n in fault else ''}" for n in names]]
+    lines = ["**Collision types** (scenarios; * = at fault, nuPlan's rule: rectify.eval.collisions)", "",
+             "| " + " | ".join(header) + " |", "|" + "|".join([":--", "--:"] + ["--:"] * len(names)) + "|"]
+    lines += [f"| {m} | {float(h):g} | " + " | ".join(str(ct.get(n, 0)) for n in names) + " |" for m, h, ct in rows]
+    return "\n".join(lines) + "\n"
 
 
 # ---------------------------------------------------------------------------- seed aggregation
@@ -368,6 +421,8 @@ def aggregate_runs(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             means, stds = {}, {}
             for k in keys:
                 sub = [p[k] for p in parts if k in p]
+                if str(k).endswith("_ci95") or isinstance(sub[0], (list, tuple)):
+                    continue  # per-run intervals do not average; groups get their own (outcomes)
                 means[k], stds[k] = walk(sub)
             return means, stds
         values = np.array([float("nan") if v is None else float(v) for v in parts], dtype=np.float64)
@@ -403,7 +458,7 @@ def mean_std_table(aggregated: Mapping[str, Mapping[str, Any]]) -> dict[str, dic
             out[model][h] = {
                 m: (v if m == "num_scenarios" else
                     format_mean_std(v, agg["std"][h][m], METRIC_DIGITS.get(m, 3)))
-                for m, v in metrics.items()}
+                for m, v in metrics.items() if not isinstance(v, Mapping)}
     return out
 
 

@@ -1,0 +1,209 @@
+"""Per-scenario outcomes (``outcomes.npz``) and the metrics derived from them, with 95% intervals.
+
+``outcomes.npz`` (``numpy.load(path)``; no pickles) holds, for ``M`` models × ``H`` evaluation
+``H_step``s × ``N`` scenarios (the same scenarios for every model):
+
+* ``models [M]``, ``h_steps [H]`` (keys such as ``"0.5"``), ``scenario_index [N]`` (position in the
+  evaluated split), ``scenario_id [N]``, ``k`` (the K of ``minADE_K``; 0: none);
+* ``collided``, ``offroad``, ``miss_1``, ``miss_k`` ``[M, H, N]`` bool (``miss_1`` is MR_1's
+  miss, ``miss_k`` MR_K's);
+* ``collision_type [M, H, N]`` int8, codes of :data:`rectify.eval.collisions.COLLISION_TYPES`
+  (0: none; -1: collided but not classified);
+* ``ADE_1``, ``FDE_1``, ``minADE_k``, ``minFDE_k`` ``[M, H, N]`` float64 metres.
+
+:func:`metrics_from_outcomes` derives every metric of ``metrics.json`` from them (the values
+:meth:`MetricAccumulator.compute` gives, plus ``at_fault_collision_pct`` and the counts of each
+collision type) and a ``"<metric>_ci95": [lo, hi]`` bootstrap interval over scenarios per metric.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rectify.eval import stats
+from rectify.eval.collisions import AT_FAULT_TYPES, COLLISION_TYPES
+
+OUTCOMES_FILE = "outcomes.npz"
+FIELDS = ("collided", "collision_type", "offroad", "ADE_1", "FDE_1", "miss_1", "minADE_k", "minFDE_k", "miss_k")
+# metric -> (outcome field, scale of its mean)
+_METRICS_1 = {"collision_pct": ("collided", 100.0), "at_fault_collision_pct": ("at_fault", 100.0),
+              "offroad_rate": ("offroad", 1.0), "ADE_1": ("ADE_1", 1.0), "FDE_1": ("FDE_1", 1.0),
+              "MR_1": ("miss_1", 1.0)}
+
+
+def metric_fields(k: int) -> dict[str, tuple[str, float]]:
+    """``{metric: (outcome field, scale)}`` of the metrics derived from outcomes."""
+    out = dict(_METRICS_1)
+    if k:
+        out.update({f"minADE_{k}": ("minADE_k", 1.0), f"minFDE_{k}": ("minFDE_k", 1.0), f"MR_{k}": ("miss_k", 1.0)})
+    return out
+
+
+def field_values(per: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+    """One outcome field as float64 (``at_fault`` is derived from ``collision_type``)."""
+    if name == "at_fault":
+        return np.isin(per["collision_type"], AT_FAULT_TYPES).astype(np.float64)
+    return np.asarray(per[name], dtype=np.float64)
+
+
+def metrics_from_outcomes(per: Mapping[str, np.ndarray], k: int, *, ci: bool = True, seed: int = 0,
+                          n_boot: int = stats.N_BOOT) -> dict[str, Any]:
+    """The metrics of one model at one ``H_step`` from its outcomes ``{field: [N]}`` (or ``[S, N]``
+    for a group of seeds, two-level bootstrap), with ``<metric>_ci95`` and ``collision_types``."""
+    first = np.asarray(per["collided"])
+    n = int(first.shape[-1])
+    out: dict[str, Any] = {}
+    for metric, (name, scale) in metric_fields(k).items():
+        if name not in per and name != "at_fault":
+            continue
+        v = field_values(per, name)
+        if name in ("collided", "offroad", "miss_1", "miss_k", "at_fault"):
+            # exactly MetricAccumulator.compute: count / n (times 100 for collisions)
+            value = scale * (float(v.sum()) / v.size) if v.size else float("nan")
+        else:
+            value = float(np.sum(v) / v.size) if v.size else float("nan")
+        out[metric] = value
+    if ci and n:
+        with_ci: dict[str, Any] = {}
+        for metric, (name, scale) in metric_fields(k).items():
+            if metric in out:
+                with_ci[metric] = out[metric]
+                lo, hi = stats.bootstrap_ci(field_values(per, name).reshape(-1, n), scale=scale, seed=seed,
+                                            n_boot=n_boot)
+                with_ci[f"{metric}_ci95"] = [lo, hi]
+        out = with_ci
+    types = np.asarray(per["collision_type"]).ravel()
+    out["collision_types"] = {name: int((types == code).sum()) for code, name in enumerate(COLLISION_TYPES)
+                              if code > 0}
+    unclassified = int((types == -1).sum())
+    if unclassified:
+        out["collision_types"]["unclassified"] = unclassified
+    out["num_scenarios"] = n
+    return out
+
+
+def outcomes_from_accumulators(accumulators: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, dict]]:
+    """``{model: {h: MetricAccumulator}}`` → ``{model: {h: {field: [N]}}}`` (sorted by scenario index)."""
+    out: dict[str, dict[str, dict]] = {}
+    for model, per_h in accumulators.items():
+        out[model] = {}
+        for h, acc in per_h.items():
+            o = acc.outcomes()
+            order = np.argsort(o["index"], kind="stable")
+            out[model][h] = {key: v[order] for key, v in o.items()}
+    return out
+
+
+def write_outcomes(path: str | Path, outcomes: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]], *, k: int,
+                   scenario_ids: Sequence[str] | None = None) -> Path:
+    """Write ``{model: {h: {field: [N]}}}`` (every model on the same scenarios) as ``outcomes.npz`` (atomic)."""
+    models = list(outcomes)
+    if not models:
+        raise ValueError("write_outcomes needs at least one model")
+    hs = list(outcomes[models[0]])
+    index = np.asarray(outcomes[models[0]][hs[0]]["index"], np.int64)
+    arrays: dict[str, np.ndarray] = {"models": np.array(models, dtype=str), "h_steps": np.array(hs, dtype=str),
+                                     "scenario_index": index, "k": np.array(k, np.int64)}
+    ids = np.array(list(scenario_ids) if scenario_ids is not None else [str(i) for i in index], dtype=str)
+    if ids.shape != index.shape:
+        raise ValueError(f"scenario_ids name {ids.size} scenarios, outcomes hold {index.size}")
+    arrays["scenario_id"] = ids
+    for name in FIELDS:
+        if name.endswith("_k") and not k:
+            continue
+        rows = []
+        for m in models:
+            if list(outcomes[m]) != hs:
+                raise ValueError(f"model {m!r} was evaluated at H_steps {list(outcomes[m])}, not {hs}")
+            for h in hs:
+                if not np.array_equal(outcomes[m][h]["index"], index):
+                    raise ValueError(f"model {m!r} at H_step {h} was evaluated on other scenarios")
+            rows.append(np.stack([np.asarray(outcomes[m][h][name]) for h in hs]))
+        arrays[name] = np.stack(rows)
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+    return path
+
+
+class Outcomes:
+    """A loaded ``outcomes.npz``: ``get(model, h) -> {field: [N]}``; ``group(name, h) -> {field: [S, N]}``."""
+
+    def __init__(self, arrays: Mapping[str, np.ndarray], source: str = "outcomes"):
+        self.source = source
+        self.models = [str(m) for m in arrays["models"]]
+        self.h_steps = [str(h) for h in arrays["h_steps"]]
+        self.k = int(arrays["k"])
+        self.scenario_index = np.asarray(arrays["scenario_index"])
+        self.scenario_id = np.asarray(arrays["scenario_id"])
+        self.arrays = {name: np.asarray(arrays[name]) for name in FIELDS if name in arrays}
+
+    @classmethod
+    def load(cls, path: str | Path) -> Outcomes:
+        with np.load(Path(path), allow_pickle=False) as z:
+            return cls({key: z[key] for key in z.files}, source=str(path))
+
+    @classmethod
+    def merge(cls, parts: Sequence[Outcomes]) -> Outcomes:
+        """Models of several files (same scenarios and H_steps) in one."""
+        first = parts[0]
+        arrays: dict[str, np.ndarray] = {"models": np.array([m for p in parts for m in p.models], dtype=str),
+                                         "h_steps": np.array(first.h_steps, dtype=str), "k": np.array(first.k),
+                                         "scenario_index": first.scenario_index, "scenario_id": first.scenario_id}
+        for p in parts[1:]:
+            if p.h_steps != first.h_steps or not np.array_equal(p.scenario_index, first.scenario_index):
+                raise ValueError(f"{p.source}: other scenarios or H_steps than {first.source}")
+        for name in first.arrays:
+            arrays[name] = np.concatenate([p.arrays[name] for p in parts])
+        return cls(arrays, source=first.source)
+
+    def groups(self) -> dict[str, list[str]]:
+        """``{group: [run names]}``: ``<group>/s<seed>`` runs grouped by ``<group>``; others alone."""
+        out: dict[str, list[str]] = {}
+        for m in self.models:
+            g = group_of(m)
+            out.setdefault(g, []).append(m)
+        return out
+
+    def names(self) -> list[str]:
+        """Models and groups of several seeds (a group of one seed is its run's name only)."""
+        extra = [g for g, runs in self.groups().items() if g not in self.models and len(runs) > 1]
+        return self.models + extra
+
+    def resolve(self, name: str) -> list[str]:
+        """The runs a model or group name stands for; ``KeyError`` with the available names."""
+        if name in self.models:
+            return [name]
+        runs = self.groups().get(name)
+        if runs and name not in self.models:
+            return runs
+        raise KeyError(name)
+
+    def get(self, name: str, h: str) -> dict[str, np.ndarray]:
+        """``{field: [S, N]}`` of a model (S = 1) or a group of seeds at ``H_step`` key ``h``."""
+        runs = self.resolve(name)
+        hi = self.h_steps.index(h)
+        rows = [self.models.index(r) for r in runs]
+        return {f: a[rows, hi] for f, a in self.arrays.items()}
+
+
+def group_of(name: str) -> str:
+    """``"CL@2/s1"`` → ``"CL@2"``; names without a ``/s<int>`` suffix are their own group."""
+    head, sep, tail = name.rpartition("/s")
+    return head if sep and tail.isdigit() and head else name
+
+
+def metrics_with_ci(outcomes: Outcomes, *, seed: int = 0, n_boot: int = stats.N_BOOT) -> dict[str, dict[str, dict]]:
+    """``metrics.json``'s layout ``{model: {h: metrics}}`` derived from loaded outcomes."""
+    return {m: {h: metrics_from_outcomes({f: v[0] for f, v in outcomes.get(m, h).items()}, outcomes.k,
+                                         seed=seed, n_boot=n_boot)
+                for h in outcomes.h_steps} for m in outcomes.models}
+
+
+__all__ = ["OUTCOMES_FILE", "Outcomes", "group_of", "metric_fields", "metrics_from_outcomes", "metrics_with_ci",
+           "outcomes_from_accumulators", "write_outcomes"]
