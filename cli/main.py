@@ -1,4 +1,4 @@
-"""The ``rectify`` command line: ``rectify prepare|show-scenario|train|eval|reproduce|audit``.
+"""The ``rectify`` command line: ``rectify prepare|show-scenario|train|eval|compare|reproduce|audit``.
 
 Each subcommand lives in its own module under :mod:`rectify.cli` exposing
 ``register(subparsers) -> argparse.ArgumentParser`` and ``run(args) -> int``. User errors
@@ -20,6 +20,7 @@ SUBCOMMANDS: dict[str, str] = {
     "show-scenario": "rectify.cli.show",
     "train": "rectify.cli.train",
     "eval": "rectify.cli.evaluate",
+    "compare": "rectify.cli.compare",
     "reproduce": "rectify.cli.reproduce",
     "audit": "rectify.cli.audit",
 }
