@@ -6,9 +6,12 @@ Conventions:
   the same scenarios in every row. A single run is ``S = 1``.
 * Intervals are percentile bootstraps (95%: the 2.5th and 97.5th percentiles of ``B``
   replicates), seeded and deterministic: the same inputs and ``seed`` give the same interval.
-  With several seeds the bootstrap has two levels: each replicate draws seeds with replacement,
-  then scenarios with replacement (one draw of scenarios shared by the drawn seeds, since they
-  were evaluated on the same test set).
+  With several seeds the bootstrap has two levels, seeds, then scenarios: a replicate adds the
+  deviation of a draw of seeds (with replacement) and that of a draw of scenarios (with
+  replacement, shared by all seeds: they were evaluated on the same test set). The seed-level
+  deviation is widened by :func:`seed_inflation` (Student's t for ``S − 1`` degrees of freedom
+  and the bootstrap's ``(S − 1) / S`` variance bias), since a handful of seeds cannot be
+  resampled into an honest spread.
 * A comparison of two groups is *paired*: a replicate draws the same scenarios for both (and, when
   both groups have the same number of seeds, the same seed positions, since ``CL/s0`` is
   fine-tuned from ``OL/s0``'s pre-training).
@@ -45,17 +48,54 @@ def _as_2d(values) -> np.ndarray:
     return a
 
 
-def _draws(rng: np.random.Generator, n_seeds: int, n: int, n_boot: int, *, resample_seeds: bool = True):
-    seeds = rng.integers(0, n_seeds, size=(n_boot, n_seeds)) if (n_seeds > 1 and resample_seeds) \
-        else np.tile(np.arange(n_seeds), (n_boot, 1))
+# two-sided 97.5% quantiles of Student's t by degrees of freedom (numpy has no t distribution)
+_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262,
+         10: 2.228, 12: 2.179, 15: 2.131, 20: 2.086, 30: 2.042}
+
+
+def seed_inflation(num_seeds: int, level: float = CI_LEVEL) -> float:
+    """Factor on the seed-level bootstrap deviations: ``t_{S−1} / z · √(S / (S − 1))``.
+
+    A bootstrap over ``S`` seeds underestimates their spread (variance by ``(S − 1) / S``) and uses
+    normal tails where ``S − 1`` degrees of freedom call for Student's t: with 3 seeds plain
+    resampling resolves pure seed noise far more often than 5% of the time. 1 for a single seed.
+    """
+    if num_seeds <= 1:
+        return 1.0
+    df = num_seeds - 1
+    if abs(level - 0.95) > 1e-12:
+        return math.sqrt(num_seeds / df)
+    t = _T975.get(df) or next((v for k, v in sorted(_T975.items()) if k >= df), 1.959964)
+    return t / 1.959964 * math.sqrt(num_seeds / df)
+
+
+def _group_replicates(groups: list[np.ndarray], n_boot: int, rng: np.random.Generator,
+                      level: float = CI_LEVEL) -> list[np.ndarray]:
+    """Two-level bootstrap replicates ``[B]`` of each group's mean (groups ``[S, N]``, same scenarios).
+
+    Level 1 draws seeds with replacement (all scenarios), level 2 draws scenarios with replacement
+    (all seeds, one draw shared by every group: the comparison is paired); a replicate is the
+    estimate plus both deviations, the seed one times :func:`seed_inflation`. Groups with the same
+    number of seeds share their seed draws (``CL/s0`` is fine-tuned from ``OL/s0``'s pre-training).
+    """
+    n = groups[0].shape[1]
     scen = rng.integers(0, n, size=(n_boot, n))
-    return seeds, scen
-
-
-def _replicate_means(a: np.ndarray, seeds: np.ndarray, scen: np.ndarray) -> np.ndarray:
-    """``[B]``: the mean over the drawn seeds and scenarios of ``a [S, N]``."""
-    per_seed = np.stack([a[:, idx].mean(1) for idx in scen])  # [B, S]: each seed's mean on the draw
-    return np.take_along_axis(per_seed, seeds, axis=1).mean(1)
+    seed_draws: dict[int, np.ndarray] = {}
+    out = []
+    for a in groups:
+        s = a.shape[0]
+        point = a.mean()
+        per_seed_scen = np.stack([a[:, idx].mean(1) for idx in scen])  # [B, S]
+        scen_dev = per_seed_scen.mean(1) - point
+        if s > 1:
+            if s not in seed_draws:
+                seed_draws[s] = rng.integers(0, s, size=(n_boot, s))
+            seed_dev = a.mean(1)[seed_draws[s]].mean(1) - point
+            rep = point + seed_inflation(s, level) * seed_dev + scen_dev
+        else:
+            rep = point + scen_dev
+        out.append(rep)
+    return out
 
 
 def _interval(replicates: np.ndarray, level: float = CI_LEVEL) -> tuple[float, float]:
@@ -70,8 +110,8 @@ def bootstrap_ci(values, *, scale: float = 1.0, n_boot: int = N_BOOT, seed: int 
                  level: float = CI_LEVEL) -> tuple[float, float]:
     """Percentile bootstrap interval of ``scale ·`` the mean of ``values`` (``[N]`` or ``[S, N]``)."""
     a = _as_2d(values)
-    seeds, scen = _draws(np.random.default_rng(seed), a.shape[0], a.shape[1], n_boot)
-    return _interval(scale * _replicate_means(a, seeds, scen), level)
+    (rep,) = _group_replicates([a], n_boot, np.random.default_rng(seed), level)
+    return _interval(scale * rep, level)
 
 
 def reduction_pct(baseline: float, model: float) -> float:
@@ -127,16 +167,7 @@ def paired_comparison(baseline, model, *, binary: bool | None = None, n_boot: in
     if a.shape[1] != b.shape[1]:
         raise ValueError(f"paired outcomes need the same scenarios: {a.shape[1]} vs {b.shape[1]}")
     n = a.shape[1]
-    rng = np.random.default_rng(seed)
-    scen = rng.integers(0, n, size=(n_boot, n))
-    if a.shape[0] == b.shape[0]:
-        sa = rng.integers(0, a.shape[0], size=(n_boot, a.shape[0])) if a.shape[0] > 1 \
-            else np.zeros((n_boot, 1), np.int64)
-        sb = sa
-    else:
-        sa = rng.integers(0, a.shape[0], size=(n_boot, a.shape[0]))
-        sb = rng.integers(0, b.shape[0], size=(n_boot, b.shape[0]))
-    ma, mb = _replicate_means(a, sa, scen), _replicate_means(b, sb, scen)
+    ma, mb = _group_replicates([a, b], n_boot, np.random.default_rng(seed), level)
     with np.errstate(divide="ignore", invalid="ignore"):
         red = np.where(ma != 0, 100.0 * (ma - mb) / ma, np.nan)
     base_mean, model_mean = float(a.mean()), float(b.mean())
@@ -225,12 +256,7 @@ def measured_mde_pct(baseline, model, *, n_boot: int = N_BOOT, seed: int = 0, al
     """Minimum detectable relative reduction (%) of this run: ``(z_{1−α/2} + z_{power})`` times the
     two-level bootstrap standard error of its measured relative reduction (seed and scenario variance)."""
     a, b = _as_2d(baseline), _as_2d(model)
-    rng = np.random.default_rng(seed)
-    n = a.shape[1]
-    scen = rng.integers(0, n, size=(n_boot, n))
-    sa = rng.integers(0, a.shape[0], size=(n_boot, a.shape[0]))
-    sb = sa if a.shape[0] == b.shape[0] else rng.integers(0, b.shape[0], size=(n_boot, b.shape[0]))
-    ma, mb = _replicate_means(a, sa, scen), _replicate_means(b, sb, scen)
+    ma, mb = _group_replicates([a, b], n_boot, np.random.default_rng(seed))
     with np.errstate(divide="ignore", invalid="ignore"):
         red = np.where(ma != 0, 100.0 * (ma - mb) / ma, np.nan)
     red = red[np.isfinite(red)]
