@@ -12,7 +12,7 @@ import torch
 from rectify.eval import collisions as C
 from rectify.scenarios.schema import Scenario
 
-from tests.factories import make_scenario
+from factories import make_scenario
 
 T_PRED = 12
 
