@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 import torch
 from rectify.eval.metrics import MetricAccumulator
-from rectify.eval.outcomes import Outcomes, group_of, metrics_from_outcomes, outcomes_from_accumulators, write_outcomes
+from rectify.eval.outcomes import (
+    Outcomes,
+    group_of,
+    metrics_from_outcomes,
+    outcomes_from_accumulators,
+    write_outcomes,
+)
 
 
 def _acc(seed: int, n: int = 10) -> MetricAccumulator:
