@@ -98,6 +98,18 @@ def _group_replicates(groups: list[np.ndarray], n_boot: int, rng: np.random.Gene
     return out
 
 
+def paired_replicates(groups, *, n_boot: int = N_BOOT, seed: int = 0, level: float = CI_LEVEL) -> list[np.ndarray]:
+    """Joint two-level bootstrap replicates ``[B]`` of the means of several groups (``[N]`` or
+    ``[S, N]`` on the same scenarios): one scenario draw per replicate for all, so any function of
+    the means (a difference of reductions at two ``H_step``s) gets a paired interval."""
+    return _group_replicates([_as_2d(g) for g in groups], n_boot, np.random.default_rng(seed), level)
+
+
+def interval(replicates, level: float = CI_LEVEL) -> tuple[float, float]:
+    """The percentile interval of bootstrap ``replicates`` (non-finite ones dropped)."""
+    return _interval(np.asarray(replicates, np.float64), level)
+
+
 def _interval(replicates: np.ndarray, level: float = CI_LEVEL) -> tuple[float, float]:
     r = replicates[np.isfinite(replicates)]
     if r.size == 0:
@@ -265,6 +277,6 @@ def measured_mde_pct(baseline, model, *, n_boot: int = N_BOOT, seed: int = 0, al
     return minimum_detectable_effect(float(red.std(ddof=1)), alpha=alpha, power=power)
 
 
-__all__ = ["CI_LEVEL", "N_BOOT", "bootstrap_ci", "connor_sample_size", "mcnemar_exact", "mde_paired_binary",
+__all__ = ["CI_LEVEL", "N_BOOT", "bootstrap_ci", "connor_sample_size", "interval", "paired_replicates", "seed_inflation", "mcnemar_exact", "mde_paired_binary",
            "mde_reduction_pct", "measured_mde_pct", "minimum_detectable_effect", "paired_comparison",
            "reduction_pct", "sign_flip_test", "verdict"]

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from rectify.horizons import EVAL_H_STEPS, h_step_key
 
@@ -56,6 +57,11 @@ class ReproduceConfig:
         table1: also train the full LMFormer (encoder layers) open-loop for Table I.
         table1_seeds: how many of ``seeds`` Table I trains for each model.
         eval_scenarios: evaluation scenarios (None: the whole evaluation split).
+        test_scenarios: synthetic data only: evaluate on this many held-out scenarios from another
+            generator seed (``test_seed``), prepared into ``OUT/test-data``, instead of the
+            ``test`` split (None: the ``test`` split). Presets that draw conclusions use ≥ 4,000.
+        test_seed: the generator seed of that held-out test set (the training data uses the
+            generator's default seed, 0).
         panels: qualitative panels (OL vs CL on the same scenario at H_step 6, 2, 0.5).
         device: ``cpu`` or ``cuda``.
         threads: torch CPU threads (0: torch's default).
@@ -75,6 +81,8 @@ class ReproduceConfig:
     table1: bool = True
     table1_seeds: int = 1
     eval_scenarios: int | None = None
+    test_scenarios: int | None = None
+    test_seed: int = 1
     panels: int = 2
     device: str = "cpu"
     threads: int = 0
@@ -88,6 +96,10 @@ class ReproduceConfig:
             raise ValueError("ReproduceConfig.pretrain_steps, finetune_steps and batch_size must be >= 1")
         if self.lambdas not in ("uniform", "linear-decay"):
             raise ValueError(f"ReproduceConfig.lambdas must be 'uniform' or 'linear-decay', got {self.lambdas!r}")
+        if self.test_scenarios is not None and self.test_scenarios < 1:
+            raise ValueError(f"ReproduceConfig.test_scenarios must be >= 1 or None, got {self.test_scenarios}")
+        if self.test_scenarios is not None and self.data != "synthetic":
+            raise ValueError("ReproduceConfig.test_scenarios draws a held-out synthetic test set: data must be 'synthetic'")
         if len(self.synthetic_sizes) != 3 or min(self.synthetic_sizes) < 1:
             raise ValueError(f"ReproduceConfig.synthetic_sizes must be (train, val, test) >= 1, got {self.synthetic_sizes}")
 
@@ -95,8 +107,19 @@ class ReproduceConfig:
 PRESETS: dict[str, ReproduceConfig] = {
     # ≤ 30 min on a 2-core CPU: training H_step 2 s, the tiny model, two seeds. One torch thread:
     # the tiny model's small ops gain little from a second thread and lose 10–40× when the two
-    # cores are shared with anything else.
+    # cores are shared with anything else. A demonstration, not a verdict (planned_mde_pct): 400
+    # test scenarios resolve a CL-vs-OL collision reduction of ≥ 31% relative at a 20% rate from
+    # the scenarios alone; with a 4-point seed-to-seed spread of the difference, two seeds resolve
+    # none (≈ 365%: a t interval with one degree of freedom). claims.md prints the measured figure.
     "quick": ReproduceConfig(threads=1),
+    # The CPU preset that draws conclusions (≈ 2 h on 2 cores with parallel trainings; not yet run
+    # end to end): three seeds, a fine-tuning budget where the answer settled in issue 12's
+    # learning curve (6,400 steps; 1,600 did not), 4,000 held-out test scenarios from another
+    # generator seed. planned_mde_pct: ≈ 10% relative from the scenarios alone at a 20% rate; a
+    # 4-point seed-to-seed spread of the difference lifts it to ≈ 88% with three seeds (≈ 55% with
+    # four): seeds, not scenarios, bound what it can resolve. claims.md prints the measured figure.
+    "cpu": ReproduceConfig(seeds=(0, 1, 2), finetune_steps=6400, table1=False, test_scenarios=4000, test_seed=1,
+                           threads=1),
     # The paper's setting, for a GPU (--device cuda): ~1.2M LMFormer-D, three training H_steps, three seeds.
     "paper": ReproduceConfig(synthetic_sizes=(20000, 2000, 2000), seeds=(0, 1, 2), train_h_steps=(3.0, 2.0, 1.5),
                              model="default", pretrain_steps=20000, finetune_steps=20000, batch_size=64, lr=1e-3,
@@ -141,6 +164,9 @@ class Reproduction:
 
         cfg = self.config
         fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("device", "threads", "panels")}
+        if cfg.test_scenarios is None:  # runs from before the held-out test set keep their fingerprint
+            fields.pop("test_scenarios")
+            fields.pop("test_seed")
         fp: dict[str, Any] = {"config": json.loads(json.dumps(fields)), "rectify_version": __version__}
         if cfg.data == "synthetic":
             from rectify.scenarios import synthetic_code_digest
@@ -248,14 +274,16 @@ class Reproduction:
     def evaluate_all(self, data: str, checkpoints: Mapping[str, Path]) -> dict[str, dict]:
         from rectify.eval.evaluate import (
             EvalConfig,
-            evaluate,
+            evaluate_accumulators,
             load_predictor_checkpoint,
             make_baseline,
         )
         from rectify.scenarios import load_scenarios
 
+        from rectify.eval.outcomes import Outcomes, metrics_with_ci, outcomes_from_accumulators, write_outcomes
+
         cfg = self.config
-        scenarios = load_scenarios(data)
+        scenarios = load_scenarios(self.prepare_test_data(data))
         eval_cfg = EvalConfig(eval_h_steps=tuple(cfg.eval_h_steps), k=5, device=cfg.device,
                               num_scenarios=cfg.eval_scenarios)
         cache = self.out / "eval"
@@ -263,19 +291,50 @@ class Reproduction:
         results: dict[str, dict] = {}
         models = {name: path for name, path in checkpoints.items()}
         models["constant-velocity"] = None
+        models["lane-following"] = None
+        parts = []
         for name, path in models.items():
             file = cache / (name.replace("/", "_").replace("@", "_h").replace("+", "") + ".json")
-            if file.is_file():
-                results[name] = json.loads(file.read_text())
-                continue
-            self.log(f"reproduce: evaluating {name}")
-            if path is None:
-                model = make_baseline(name, dt=scenarios.dt, num_modes=5)
-            else:
-                model, _ = load_predictor_checkpoint(path, device=cfg.device)
-            results[name] = evaluate(model, scenarios, eval_cfg, progress=True)
-            _write_json(file, results[name])
+            npz = file.with_suffix(".npz")
+            if not (file.is_file() and npz.is_file()):  # evaluations without outcomes are redone
+                self.log(f"reproduce: evaluating {name}")
+                if path is None:
+                    model = make_baseline(name, dt=scenarios.dt, num_modes=5)
+                else:
+                    model, _ = load_predictor_checkpoint(path, device=cfg.device)
+                accs = evaluate_accumulators(model, scenarios, eval_cfg, progress=True)
+                per = outcomes_from_accumulators({name: accs})
+                index = next(iter(per[name].values()))["index"]
+                write_outcomes(npz, per, k=eval_cfg.k, scenario_ids=[scenarios.meta(int(i)).scenario_id for i in index])
+                _write_json(file, metrics_with_ci(Outcomes.load(npz))[name])
+            results[name] = json.loads(file.read_text())
+            parts.append(Outcomes.load(npz))
+        self.outcomes = Outcomes.merge(parts)
         return results
+
+    def prepare_test_data(self, data: str) -> str:
+        """The evaluation data: ``data``, or the held-out synthetic test set of ``test_scenarios``
+        scenarios from generator seed ``test_seed`` (prepared once into ``OUT/test-data``)."""
+        cfg = self.config
+        if cfg.test_scenarios is None:
+            return data
+        from rectify.errors import DatasetError
+        from rectify.scenarios import synthetic_default_prepared
+        from rectify.scenarios.sources.synthetic import SyntheticConfig
+        from rectify.scenarios.storage import open_dataset, write_dataset
+
+        path = self.out / "test-data"
+        try:
+            open_dataset(path)
+            return str(path)
+        except DatasetError:
+            pass
+        self.log(f"reproduce: generating {cfg.test_scenarios} held-out test scenarios (generator seed "
+                 f"{cfg.test_seed}) → {path}")
+        prepared = synthetic_default_prepared({"test": cfg.test_scenarios}, SyntheticConfig(seed=cfg.test_seed),
+                                              workers=min(2, os.cpu_count() or 1))
+        write_dataset(path, prepared, progress=True, overwrite=True)
+        return str(path)
 
     # ------------------------------------------------------------------ report
     def report(self, data: str, checkpoints: Mapping[str, Path], results: Mapping[str, dict]) -> dict[str, Any]:
@@ -290,13 +349,14 @@ class Reproduction:
             groups[f"{DIFF}@{h:g}"] = [model_name(DIFF, s, h) for s in cfg.seeds]
         for group, names in groups.items():
             agg[group] = rep.aggregate_runs([results[n] for n in names if n in results])
+            agg[group]["ci95"] = _group_intervals(self.outcomes, group)
         tables = build_tables(cfg, agg, results, self._table1_cost() if cfg.table1 else None)
-        claims = assess_claims(cfg, agg, results)
+        claims = assess_claims(cfg, self.outcomes, results)
         (self.out / "tables.md").write_text(tables + "\n")
         (self.out / "claims.md").write_text(claims + "\n")
         _write_json(self.out / "results.json", {"config": dataclasses.asdict(cfg), "aggregated": agg,
                                                 "runs": results, "data": data})
-        self._plots(agg)
+        self._plots(agg, results)
         self._panels(data, checkpoints)
         return {"tables": str(self.out / "tables.md"), "claims": str(self.out / "claims.md")}
 
@@ -312,10 +372,15 @@ class Reproduction:
             out[label] = {"params": c["params"], "gflops": c["gflops"], "gmacs": c["gmacs"]}
         return out
 
-    def _plots(self, agg: Mapping[str, Mapping[str, Any]]) -> None:
-        from rectify.eval.report import plot_metric_vs_h_step
+    def _plots(self, agg: Mapping[str, Mapping[str, Any]], runs: Mapping[str, dict] | None = None) -> None:
+        """Collisions against eval H_step: group means with their 95% intervals (seeds, then
+        scenarios), constant velocity and lane following as reference lines."""
+        from rectify.eval.report import REFERENCE_MODELS, plot_metric_vs_h_step
 
-        means = {g: a["mean"] for g, a in agg.items()}
+        means = {g: {h: {**m, **a.get("ci95", {}).get(h, {})} for h, m in a["mean"].items()} for g, a in agg.items()}
+        for ref in REFERENCE_MODELS:
+            if runs and ref in runs:
+                means[ref] = runs[ref]
         plot_metric_vs_h_step(means, self.out / "collisions.png")
 
     def _panels(self, data: str, checkpoints: Mapping[str, Path]) -> None:
@@ -412,49 +477,169 @@ def build_tables(cfg: ReproduceConfig, agg: Mapping[str, Mapping], runs: Mapping
     return "\n".join(out)
 
 
-def assess_claims(cfg: ReproduceConfig, agg: Mapping[str, Mapping], runs: Mapping[str, dict]) -> str:
-    """The paper's claims, each marked *supported* or *not supported* by the measured means."""
-    lines = ["# The paper's claims against these measurements", ""]
+def _group_intervals(outcomes, group: str) -> dict[str, dict[str, list[float]]]:
+    """``{h: {"<metric>_ci95": [lo, hi]}}`` of a seed group (two-level bootstrap), ``{}`` if absent."""
+    from rectify.eval.outcomes import metrics_from_outcomes
+
+    if outcomes is None:
+        return {}
+    try:
+        outcomes.resolve(group)
+    except KeyError:
+        return {}
+    out = {}
+    for h in outcomes.h_steps:
+        m = metrics_from_outcomes(outcomes.get(group, h), outcomes.k)
+        out[h] = {k: v for k, v in m.items() if k.endswith("_ci95")}
+    return out
+
+
+def _combine(verdicts: Sequence[str]) -> str:
+    """A claim over several cells: *contradicted* if any cell is, *supported* if every cell is."""
+    if any(v == "contradicted" for v in verdicts):
+        return "contradicted"
+    if verdicts and all(v == "supported" for v in verdicts):
+        return "supported"
+    return "unresolved"
+
+
+def _fmt_ci(value: float, ci: Sequence[float], unit: str = "%") -> str:
+    lo, hi = ci
+    if not (math.isfinite(value) and math.isfinite(lo) and math.isfinite(hi)):
+        return "n/a"
+    return f"{value:+.1f}{unit} [{lo:+.1f}, {hi:+.1f}]"
+
+
+def assess_claims(cfg: ReproduceConfig, outcomes, runs: Mapping[str, dict] | None = None, *,
+                  n_boot: int = 2000, seed: int = 0) -> str:
+    """The paper's claims judged by paired 95% intervals (:mod:`rectify.eval.stats`).
+
+    Each claim is *supported* when its interval excludes 0 in the claimed direction,
+    *contradicted* when it excludes 0 in the other direction, *unresolved* otherwise; a claim over
+    several eval ``H_step``s (or metrics) combines its cells (:func:`_combine`). Groups are the
+    seeds of a model (``OL`` = ``OL/s0``, ``OL/s1``, …: two-level bootstrap, seeds then scenarios);
+    reductions are ``100 · (baseline − model) / baseline``. ``outcomes``: the run's merged
+    :class:`rectify.eval.outcomes.Outcomes`.
+    """
+    from rectify.eval import stats
+    from rectify.eval.outcomes import field_values
+
+    def get(name, h, field="collided", scale=100.0):
+        return scale * field_values(outcomes.get(name, h_step_key(h)), field)
+
+    def compare(base, model, h, field="collided", scale=100.0):
+        return stats.paired_comparison(get(base, h, field, scale), get(model, h, field, scale),
+                                       binary=field != "minADE_k" and field != "minFDE_k", n_boot=n_boot, seed=seed)
+
     hs = list(cfg.eval_h_steps)
     h_tr = 2.0 if 2.0 in cfg.train_h_steps else cfg.train_h_steps[0]
-    o, c = agg[OL], agg[f"{CL}@{h_tr:g}"]
-    red = {h: 100 * (_mean(o, h, "collision_pct") - _mean(c, h, "collision_pct")) / max(_mean(o, h, "collision_pct"), 1e-9)
-           for h in hs}
+    ol, cl = OL, f"{CL}@{h_tr:g}"
+    n = int(outcomes.scenario_index.size)
+    seeds = len(outcomes.resolve(ol))
+    lines = ["# The paper's claims against these measurements", "",
+             f"Each claim is *supported* when its paired 95% interval excludes 0 in the claimed direction, "
+             f"*contradicted* when it excludes 0 in the other direction, *unresolved* otherwise. Intervals: "
+             f"bootstrap over {seeds} seed(s), then {n} test scenarios (the same scenarios for both models); "
+             f"reductions 100 · (baseline − model) / baseline.", ""]
+    # 1. CL collides less than OL at eval H_step <= train H_step
+    red = {h: compare(ol, cl, h) for h in hs}
     fine = [h for h in hs if h <= h_tr]
-    ok1 = all(red[h] > 0 for h in fine)
-    lines.append(f"1. *CL collides less than OL at eval H_step ≤ train H_step ({h_tr:g} s)*: "
-                 f"{'supported' if ok1 else 'not supported'} — reductions "
-                 + ", ".join(f"{h:g} s: {red[h]:+.1f}%" for h in hs) + ".")
+    v1 = _combine([stats.verdict(red[h]["ci95"]) for h in fine])
+    lines.append(f"1. *CL collides less than OL at eval H_step ≤ train H_step ({h_tr:g} s)*: **{v1}** — CL vs OL "
+                 "collision reduction " + ", ".join(
+                     f"{h:g} s: {_fmt_ci(red[h]['reduction_pct'], red[h]['ci95'])}" for h in hs) + ".")
+    # 2. the advantage grows with the replanning frequency
     ordered = sorted(hs, reverse=True)
-    grows = red[ordered[-1]] > red[ordered[0]]
-    lines.append(f"2. *CL's advantage grows with the replanning frequency*: {'supported' if grows else 'not supported'} "
-                 f"— {red[ordered[0]]:+.1f}% at {ordered[0]:g} s vs {red[ordered[-1]]:+.1f}% at {ordered[-1]:g} s.")
+    h_hi, h_lo = ordered[0], ordered[-1]
+    if h_hi != h_lo:
+        a_hi, b_hi, a_lo, b_lo = stats.paired_replicates(
+            [get(ol, h_hi), get(cl, h_hi), get(ol, h_lo), get(cl, h_lo)], n_boot=n_boot, seed=seed)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            grow = 100 * (a_lo - b_lo) / a_lo - 100 * (a_hi - b_hi) / a_hi
+        point = red[h_lo]["reduction_pct"] - red[h_hi]["reduction_pct"]
+        ci = stats.interval(grow)
+        lines.append(f"2. *CL's advantage grows with the replanning frequency*: **{stats.verdict(ci)}** — reduction at "
+                     f"{h_lo:g} s minus at {h_hi:g} s: {_fmt_ci(point, ci, ' points')}.")
+    # 3. CL+Diff degrades below its training H_step while CL stays stable
     for h_t in cfg.train_h_steps:
-        d, cl = agg[f"{DIFF}@{h_t:g}"], agg[f"{CL}@{h_t:g}"]
+        d, c = f"{DIFF}@{h_t:g}", f"{CL}@{h_t:g}"
         below = [h for h in hs if h < h_t]
-        if not below:
+        if not below or h_t not in hs:
             continue
-        d_rise = _mean(d, min(below), "collision_pct") - _mean(d, h_t, "collision_pct")
-        c_rise = _mean(cl, min(below), "collision_pct") - _mean(cl, h_t, "collision_pct")
-        better = all(_mean(cl, h, "collision_pct") < _mean(d, h, "collision_pct") for h in below)
+        lo = min(below)
+        reps = stats.paired_replicates([get(d, h_t), get(d, lo), get(c, h_t), get(c, lo)], n_boot=n_boot, seed=seed)
+        rise = (reps[1] - reps[0]) - (reps[3] - reps[2])
+        point = (get(d, lo).mean() - get(d, h_t).mean()) - (get(c, lo).mean() - get(c, h_t).mean())
+        ci_rise = stats.interval(rise)
+        vs = {h: compare(d, c, h) for h in below}
+        v3 = _combine([stats.verdict(ci_rise)] + [stats.verdict(vs[h]["ci95"]) for h in below])
         lines.append(f"3. *CL+Diff (train {h_t:g} s) degrades below its training H_step while CL stays stable*: "
-                     f"{'supported' if (d_rise > c_rise and better) else 'not supported'} — from {h_t:g} s to {min(below):g} s "
-                     f"CL+Diff changes by {d_rise:+.2f} points, CL by {c_rise:+.2f}; CL below CL+Diff at every H_step < {h_t:g} s: {better}.")
+                     f"**{v3}** — from {h_t:g} s to {lo:g} s CL+Diff's collisions rise by "
+                     f"{_fmt_ci(point, ci_rise, ' points')} more than CL's; CL vs CL+Diff reduction "
+                     + ", ".join(f"{h:g} s: {_fmt_ci(vs[h]['reduction_pct'], vs[h]['ci95'])}" for h in below) + ".")
+    # 4. multi-modal metrics, 5. off-road
     mm = [h for h in hs if h <= 3.0]
-    mm_ok = all(_mean(c, h, m) < _mean(o, h, m) for h in mm for m in ("minADE_5", "minFDE_5", "MR_5"))
-    lines.append(f"4. *At eval H_step ≤ 3 s CL has lower minADE_5 / minFDE_5 / MR_5 than OL*: {'supported' if mm_ok else 'not supported'} — "
-                 + "; ".join(f"{h:g} s: minADE_5 {_mean(c, h, 'minADE_5'):.3f} vs {_mean(o, h, 'minADE_5'):.3f}" for h in mm) + ".")
-    off_ok = all(_mean(c, h, "offroad_rate") <= _mean(o, h, "offroad_rate") for h in mm)
-    lines.append(f"5. *…and lower OffRoad*: {'supported' if off_ok else 'not supported'} — "
-                 + "; ".join(f"{h:g} s: {_mean(c, h, 'offroad_rate'):.3f} vs {_mean(o, h, 'offroad_rate'):.3f}" for h in mm) + ".")
-    if "constant-velocity" in runs:
-        cv = runs["constant-velocity"][h_step_key(6.0)]["minADE_5"]
-        trained = {g: _mean(a, 6.0, "minADE_5") for g, a in agg.items()}
-        beat = all(v < cv for v in trained.values())
-        lines.append(f"\nSanity check — every trained model beats constant velocity on minADE_5 at H_step 6 s: "
+    k = outcomes.k
+    cells = {(m, h): compare(ol, cl, h, f, 1.0) for h in mm
+             for m, f in ((f"minADE_{k}", "minADE_k"), (f"minFDE_{k}", "minFDE_k"), (f"MR_{k}", "miss_k"))}
+    v4 = _combine([stats.verdict(r["ci95"]) for r in cells.values()])
+    lines.append(f"4. *At eval H_step ≤ 3 s CL has lower minADE_{k} / minFDE_{k} / MR_{k} than OL*: **{v4}** — CL vs OL "
+                 "reduction " + "; ".join(f"{m} {h:g} s: {_fmt_ci(r['reduction_pct'], r['ci95'])}"
+                                          for (m, h), r in cells.items()) + ".")
+    off = {h: compare(ol, cl, h, "offroad", 1.0) for h in mm}
+    v5 = _combine([stats.verdict(r["ci95"]) for r in off.values()])
+    lines.append(f"5. *…and lower OffRoad*: **{v5}** — " + "; ".join(
+        f"{h:g} s: {r['model']:.3f} vs {r['baseline']:.3f}, {_fmt_ci(r['reduction_pct'], r['ci95'])}"
+        for h, r in off.items()) + ".")
+    # power
+    lines += ["", "## Power", ""]
+    for h in hs:
+        mde = stats.measured_mde_pct(get(ol, h), get(cl, h), n_boot=n_boot, seed=seed)
+        lines.append(f"- this run can resolve a CL-vs-OL collision reduction of ≥ {mde:.0f}% at eval H_step {h:g} s "
+                     f"(80% power, α = 0.05 two-sided; {seeds} seed(s) × {n} scenarios, measured seed and scenario "
+                     "variance).")
+    lines.append(f"- planned for this configuration (20% collision rate, discordance 0.2, 4-point seed spread): "
+                 f"≥ {planned_mde_pct(cfg, n):.0f}%; from the scenarios alone ≥ "
+                 f"{planned_mde_pct(cfg, n, seed_sd=0.0):.0f}%.")
+    # at-fault share
+    lines += ["", "## At-fault collisions (nuPlan's rule, rectify.eval.collisions)", ""]
+    from rectify.eval.collisions import AT_FAULT_TYPES, COLLISION_TYPES
+
+    for name in (ol, cl):
+        for h in (hs[0], hs[-1]):
+            types = outcomes.get(name, h_step_key(h))["collision_type"]
+            total = int((types != 0).sum())
+            faulty = int(np.isin(types, AT_FAULT_TYPES).sum())
+            share = 100 * faulty / total if total else math.nan
+            counts = ", ".join(f"{COLLISION_TYPES[c]} {int((types == c).sum())}" for c in range(1, len(COLLISION_TYPES)))
+            lines.append(f"- {name} at {h:g} s: {share:.0f}% of {total} collisions at fault ({counts}).")
+    if runs and "constant-velocity" in runs:
+        trained = [OL] + [f"{kind}@{h:g}" for h in cfg.train_h_steps for kind in (CL, DIFF)]
+        trained = [g for g in trained if g in outcomes.groups()]
+        cv = float(get("constant-velocity", 6.0, "minADE_k", 1.0).mean())
+        vals = {g: float(get(g, 6.0, "minADE_k", 1.0).mean()) for g in trained}
+        beat = all(v < cv for v in vals.values())
+        lines.append(f"\nSanity check — every trained model beats constant velocity on minADE_{k} at H_step 6 s: "
                      f"{'yes' if beat else 'NO (training is broken)'} (CV {cv:.3f}; "
-                     + ", ".join(f"{g} {v:.3f}" for g, v in trained.items()) + ").")
+                     + ", ".join(f"{g} {v:.3f}" for g, v in vals.items()) + ").")
     return "\n".join(lines)
+
+
+def planned_mde_pct(cfg: ReproduceConfig, num_scenarios: int | None = None, *, baseline_rate: float = 0.2,
+                    discordance: float = 0.2, seed_sd: float = 0.04) -> float:
+    """A-priori minimum detectable CL-vs-OL collision reduction (%) of a configuration: 80% power,
+    α = 0.05 two-sided, its test-set size and seeds (with the Student-t widening of few seeds),
+    assumed collision rate, discordance (share of scenarios where the two models differ) and
+    seed-to-seed spread of the per-seed difference (issue 12 measured 4–7 points)."""
+    from rectify.eval import stats
+
+    if num_scenarios is None:
+        num_scenarios = cfg.test_scenarios or cfg.synthetic_sizes[2]
+        if cfg.eval_scenarios:
+            num_scenarios = min(num_scenarios, cfg.eval_scenarios)
+    s = len(cfg.seeds)
+    se = math.sqrt(discordance / num_scenarios + (stats.seed_inflation(s) * seed_sd) ** 2 / s)
+    return 100 * stats.minimum_detectable_effect(se) / baseline_rate
 
 
 def _differing_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
@@ -474,4 +659,5 @@ def _write_json(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
-__all__: Sequence[str] = ("PRESETS", "ReproduceConfig", "Reproduction", "assess_claims", "build_tables")
+__all__: Sequence[str] = ("PRESETS", "ReproduceConfig", "Reproduction", "assess_claims", "build_tables",
+                          "planned_mde_pct")

@@ -33,12 +33,15 @@ def test_writes_tables_claims_metrics_and_plots(toy_run):
     assert "CL+Diff vs CL" in tables and "OL vs CL" in tables and "Multi-modal" in tables
     assert tables.count("| 2 s | CL+Diff |") == 1 and "Col. reduction" in tables
     metrics = json.loads((out / "metrics.json").read_text())
-    assert set(metrics) == {"OL/s0", "OL/s1", "CL@2/s0", "CL@2/s1", "CL+Diff@2/s0", "CL+Diff@2/s1", "constant-velocity"}
+    assert set(metrics) == {"OL/s0", "OL/s1", "CL@2/s0", "CL@2/s1", "CL+Diff@2/s0", "CL+Diff@2/s1", "constant-velocity",
+                            "lane-following"}
+    assert "collision_pct_ci95" in metrics["OL/s0"]["0.5"]
     assert set(metrics["OL/s0"]) == {"6.0", "2.0", "0.5"} and metrics["OL/s0"]["6.0"]["num_scenarios"] == 8
     agg = json.loads((out / "results.json").read_text())["aggregated"]
-    assert set(agg["OL"]) == {"mean", "std"}
+    assert set(agg["OL"]) == {"mean", "std", "ci95"}
     claims = (out / "claims.md").read_text()
-    assert claims.count("supported") >= 5  # each claim is marked supported / not supported
+    assert sum(claims.count(f"**{v}**") for v in ("supported", "contradicted", "unresolved")) >= 5
+    assert (out / "eval" / "OL_s0.npz").is_file()
 
 
 def test_a_second_run_reuses_every_stage(toy_run):
@@ -48,7 +51,52 @@ def test_a_second_run_reuses_every_stage(toy_run):
     assert not any("training" in line or "evaluating" in line or "generating" in line for line in logs), logs
 
 
-def test_claims_follow_the_numbers():
+def _synthetic_outcomes(collision_rates: dict[str, tuple[float, ...]], hs=("6.0", "2.0", "0.5"), n=4000, seeds=(0, 1, 2)):
+    """Outcomes of groups with the given collision rate per H_step (shared scenario difficulty)."""
+    import numpy as np
+    from rectify.eval.outcomes import Outcomes
+
+    rng = np.random.default_rng(0)
+    difficulty = rng.random((len(hs), n))
+    models, fields = [], {f: [] for f in ("collided", "collision_type", "offroad", "ADE_1", "FDE_1", "miss_1",
+                                          "minADE_k", "minFDE_k", "miss_k")}
+    for group, rates in collision_rates.items():
+        for s in seeds:
+            models.append(f"{group}/s{s}")
+            u = np.where(rng.random((len(hs), n)) < 0.7, difficulty, rng.random((len(hs), n)))
+            col = u < np.asarray(rates)[:, None]
+            fields["collided"].append(col)
+            fields["collision_type"].append(np.where(col, 4, 0).astype(np.int8))
+            fields["offroad"].append(rng.random((len(hs), n)) < 0.02)
+            for f in ("ADE_1", "FDE_1", "minADE_k", "minFDE_k"):
+                fields[f].append(1.0 + difficulty + 0.1 * rng.random((len(hs), n)))
+            for f in ("miss_1", "miss_k"):
+                fields[f].append(rng.random((len(hs), n)) < 0.3)
+    arrays = {"models": np.array(models), "h_steps": np.array(hs), "k": np.array(5),
+              "scenario_index": np.arange(n), "scenario_id": np.array([str(i) for i in range(n)])}
+    arrays.update({f: np.stack(v) for f, v in fields.items()})
+    return Outcomes(arrays)
+
+
+def test_claims_follow_the_intervals():
+    cfg = ReproduceConfig(seeds=(0, 1, 2), eval_h_steps=(6.0, 2.0, 0.5), train_h_steps=(2.0,))
+    o = _synthetic_outcomes({"OL": (0.20, 0.20, 0.25), "CL@2": (0.20, 0.12, 0.12), "CL+Diff@2": (0.20, 0.12, 0.22)})
+    text = assess_claims(cfg, o, n_boot=300)
+    assert "1. *CL collides less than OL at eval H_step ≤ train H_step (2 s)*: **supported**" in text
+    assert "2. *CL's advantage grows with the replanning frequency*: **supported**" in text
+    assert "degrades below its training H_step while CL stays stable*: **supported**" in text
+    assert "4. *At eval H_step ≤ 3 s CL has lower minADE_5" in text and "**unresolved**" in text
+    assert "this run can resolve a CL-vs-OL collision reduction of ≥" in text
+    assert "% of" in text and "collisions at fault" in text
+    o = _synthetic_outcomes({"OL": (0.20, 0.12, 0.12), "CL@2": (0.20, 0.20, 0.25), "CL+Diff@2": (0.2, 0.2, 0.2)})
+    text = assess_claims(cfg, o, n_boot=300)
+    assert "1. *CL collides less than OL at eval H_step ≤ train H_step (2 s)*: **contradicted**" in text
+    o = _synthetic_outcomes({"OL": (0.2,) * 3, "CL@2": (0.2,) * 3, "CL+Diff@2": (0.2,) * 3}, n=400)
+    text = assess_claims(cfg, o, n_boot=300)
+    assert "1. *CL collides less than OL at eval H_step ≤ train H_step (2 s)*: **unresolved**" in text
+
+
+def test_build_tables_reductions():
     cfg = ReproduceConfig(seeds=(0,), eval_h_steps=(6.0, 2.0, 0.5), train_h_steps=(2.0,))
 
     def res(col, ade):
@@ -56,15 +104,8 @@ def test_claims_follow_the_numbers():
                              "offroad_rate": 0.01} for k, c, a in zip(("6.0", "2.0", "0.5"), col, ade)},
                 "std": {k: {} for k in ("6.0", "2.0", "0.5")}}
 
-    agg = {"OL": res((3.0, 3.0, 4.0), (1.2, 1.2, 1.5)), "CL@2": res((3.0, 2.5, 2.6), (1.2, 1.1, 1.2)),
+    agg = {"OL": res((3.0, 3.0, 4.0), (1.2, 1.2, 1.5)), "CL@2": res((3.0, 3.5, 4.5), (1.3, 1.3, 1.6)),
            "CL+Diff@2": res((3.0, 2.4, 3.9), (1.2, 1.1, 1.4))}
-    text = assess_claims(cfg, agg, {})
-    assert "1. *CL collides less than OL at eval H_step ≤ train H_step (2 s)*: supported" in text
-    assert "2. *CL's advantage grows with the replanning frequency*: supported" in text
-    assert "degrades below its training H_step while CL stays stable*: supported" in text
-    agg["CL@2"] = res((3.0, 3.5, 4.5), (1.3, 1.3, 1.6))
-    text = assess_claims(cfg, agg, {})
-    assert "1. *CL collides less than OL at eval H_step ≤ train H_step (2 s)*: not supported" in text
     table = build_tables(cfg, agg, {}, None)
     assert "| Col. reduction | 0.00% | -16.67% | -12.50% |" in table  # 100·(3−3.5)/3, 100·(4−4.5)/4
 
@@ -72,6 +113,11 @@ def test_claims_follow_the_numbers():
 def test_presets_are_valid_and_the_quick_one_is_cpu_sized():
     assert PRESETS["quick"].device == "cpu" and PRESETS["quick"].model == "tiny"
     assert PRESETS["paper"].train_h_steps == (3.0, 2.0, 1.5) and len(PRESETS["paper"].seeds) == 3
+    cpu = PRESETS["cpu"]
+    assert cpu.test_scenarios >= 4000 and len(cpu.seeds) >= 3 and cpu.finetune_steps >= 6400
+    assert cpu.test_seed != 0  # held out: another generator seed than the training data
+    with pytest.raises(ValueError, match="test_scenarios"):
+        ReproduceConfig(data="somewhere", test_scenarios=10)
     with pytest.raises(ValueError, match="seeds"):
         ReproduceConfig(seeds=())
     with pytest.raises(ValueError, match="lambdas"):
