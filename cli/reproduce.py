@@ -3,6 +3,7 @@
 Examples::
 
     rectify reproduce --preset quick --out results/quick            # ≤ 30 min on a 2-core CPU
+    rectify reproduce --preset cpu --out results/cpu                # ≈ 2 h on 2 cores: intervals that can resolve
     rectify reproduce --preset paper --device cuda --out results/paper
     rectify reproduce --preset quick --data DIR --seeds 0,1,2 --out results/mine
 
@@ -20,7 +21,8 @@ from rectify.cli.args import add_list_option, flatten, float_list, int_list
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("reproduce", help="the paper's experiment in one command", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=("quick", "paper"), default="quick", help="sizes and budgets (default: quick)")
+    p.add_argument("--preset", choices=("quick", "cpu", "paper"), default="quick",
+                   help="sizes and budgets (default: quick; cpu: 3 seeds, 6,400 fine-tuning steps, 4,000 held-out test scenarios)")
     p.add_argument("--data", default=None, help="'synthetic' (default) or a prepared dataset folder")
     add_list_option(p, "--seeds", int_list, help="training seeds, e.g. 0,1,2 (default: the preset's)")
     add_list_option(p, "--train-h-steps", float_list, help="training H_steps in s (default: the preset's)")
@@ -32,6 +34,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--lambdas", choices=("uniform", "linear-decay"), default=None,
                    help="λ_s schedule of the closed-loop models (default: uniform, as the paper)")
     p.add_argument("--eval-scenarios", type=int, default=None, help="evaluation scenarios (default: the whole split)")
+    p.add_argument("--test-scenarios", type=int, default=None, metavar="N",
+                   help="evaluate on N held-out synthetic scenarios from generator seed --test-seed (default: the preset's)")
+    p.add_argument("--test-seed", type=int, default=None, help="generator seed of the held-out test set (default: 1)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: the preset's)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     p.add_argument("--no-table1", action="store_true", help="skip training the full LMFormer for Table I")
@@ -50,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
         "finetune_steps": args.finetune_steps, "batch_size": args.batch_size, "lambdas": args.lambdas,
         "device": args.device,
         "eval_scenarios": args.eval_scenarios, "threads": args.threads,
+        "test_scenarios": args.test_scenarios, "test_seed": args.test_seed,
         "seeds": tuple(flatten(args.seeds)) if args.seeds else None,
         "train_h_steps": tuple(flatten(args.train_h_steps)) if args.train_h_steps else None,
         "eval_h_steps": tuple(flatten(args.eval_h_steps)) if args.eval_h_steps else None,
