@@ -3,7 +3,7 @@
 Examples::
 
     rectify reproduce --preset quick --out results/quick            # ≤ 30 min on a 2-core CPU
-    rectify reproduce --preset cpu --out results/cpu                # ≈ 2 h on 2 cores: intervals that can resolve
+    rectify reproduce --preset cpu --out results/cpu                # 3 seeds × 4,000 held-out scenarios (aimed at ≈ 2 h, 2 cores)
     rectify reproduce --preset paper --device cuda --out results/paper
     rectify reproduce --preset quick --data DIR --seeds 0,1,2 --out results/mine
 
