@@ -595,6 +595,10 @@ def assess_claims(cfg: ReproduceConfig, outcomes, runs: Mapping[str, dict] | Non
     lines += ["", "## Power", ""]
     for h in hs:
         mde = stats.measured_mde_pct(get(ol, h), get(cl, h), n_boot=n_boot, seed=seed)
+        if not (math.isfinite(mde) and mde > 0):
+            lines.append(f"- at eval H_step {h:g} s the minimum detectable effect cannot be measured: OL's and CL's "
+                         "outcomes do not vary between the draws (or OL never collides).")
+            continue
         lines.append(f"- this run can resolve a CL-vs-OL collision reduction of ≥ {mde:.0f}% at eval H_step {h:g} s "
                      f"(80% power, α = 0.05 two-sided; {seeds} seed(s) × {n} scenarios, measured seed and scenario "
                      "variance).")
