@@ -35,6 +35,9 @@ _METRICS_1 = {"collision_pct": ("collided", 100.0), "at_fault_collision_pct": ("
               "MR_1": ("miss_1", 1.0)}
 
 
+_BINARY = ("collided", "at_fault", "offroad", "miss_1", "miss_k")
+
+
 def metric_fields(k: int) -> dict[str, tuple[str, float]]:
     """``{metric: (outcome field, scale)}`` of the metrics derived from outcomes."""
     out = dict(_METRICS_1)
@@ -61,7 +64,7 @@ def metrics_from_outcomes(per: Mapping[str, np.ndarray], k: int, *, ci: bool = T
         if name not in per and name != "at_fault":
             continue
         v = field_values(per, name)
-        if name in ("collided", "offroad", "miss_1", "miss_k", "at_fault"):
+        if name in _BINARY:
             # exactly MetricAccumulator.compute: count / n (times 100 for collisions)
             value = scale * (float(v.sum()) / v.size) if v.size else float("nan")
         else:
@@ -74,7 +77,9 @@ def metrics_from_outcomes(per: Mapping[str, np.ndarray], k: int, *, ci: bool = T
                 with_ci[metric] = out[metric]
                 lo, hi = stats.bootstrap_ci(field_values(per, name).reshape(-1, n), scale=scale, seed=seed,
                                             n_boot=n_boot)
-                with_ci[f"{metric}_ci95"] = [lo, hi]
+                # the seed level's small-sample widening may step past the metric's range: clip to it
+                top = scale if name in _BINARY else float("inf")
+                with_ci[f"{metric}_ci95"] = [min(max(lo, 0.0), top), min(max(hi, 0.0), top)]
         out = with_ci
     types = np.asarray(per["collision_type"]).ravel()
     out["collision_types"] = {name: int((types == code).sum()) for code, name in enumerate(COLLISION_TYPES)

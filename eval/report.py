@@ -153,7 +153,8 @@ def plot_metric_vs_h_step(results: Mapping[str, Mapping[str, Mapping[str, Any]]]
         x = [pos[h] for h in hs]
         y = [float(per_model[h][metric]) for h in hs]
         if model in REFERENCE_MODELS:  # a reference line, not a contender
-            ax.plot(x, y, color="0.35", ls="--", lw=1.2, label=f"{model} (reference)", zorder=1)
+            ls = ("--", ":")[REFERENCE_MODELS.index(model) % 2]
+            ax.plot(x, y, color="0.3", ls=ls, lw=1.3, label=f"{model} (reference)", zorder=1)
             continue
         line, = ax.plot(x, y, marker="o", label=model)
         ci = [per_model[h].get(f"{metric}_ci95") for h in hs]
