@@ -80,12 +80,14 @@ def _group_replicates(groups: list[np.ndarray], n_boot: int, rng: np.random.Gene
     """
     n = groups[0].shape[1]
     scen = rng.integers(0, n, size=(n_boot, n))
+    flat = (scen + np.arange(n_boot)[:, None] * n).ravel()
+    weights = np.bincount(flat, minlength=n_boot * n).reshape(n_boot, n).astype(np.float64)  # [B, N] draw counts
     seed_draws: dict[int, np.ndarray] = {}
     out = []
     for a in groups:
         s = a.shape[0]
         point = a.mean()
-        per_seed_scen = np.stack([a[:, idx].mean(1) for idx in scen])  # [B, S]
+        per_seed_scen = weights @ a.T / n  # [B, S]: each seed's mean on each scenario draw
         scen_dev = per_seed_scen.mean(1) - point
         if s > 1:
             if s not in seed_draws:
