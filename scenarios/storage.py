@@ -6,10 +6,12 @@ Layout of a prepared dataset ``DIR`` (format v2)::
     DIR/<split>/meta.jsonl     # one line per scenario: ScenarioMeta fields + dt
     DIR/<split>/sizes.npy      # int64 [N, 8]: each scenario's own size of A, T, L, P, G, V, H, Wb
     DIR/<split>/index.npy      # int64 [N, F + 1]: byte offsets of each record's F field chunks in data.bin
-    DIR/<split>/data.bin       # the records, back to back: per scenario one zlib chunk per tensor field
+    DIR/<split>/data.bin       # the records, back to back: per scenario one chunk per tensor field
 
 A record holds the exact bytes of each tensor field of :class:`~rectify.scenarios.schema.Scenario`
-at the scenario's own (unpadded) shape, zlib-compressed field by field: lossless, so
+at the scenario's own (unpadded) shape, field by field: zlib-compressed, or for the float tracks
+and lane points, which barely compress and dominate decoding time, raw with a CRC-32
+(:data:`CODECS`). Lossless, so
 :meth:`ScenarioSet.__getitem__` returns bit-identical tensors with exactly the shapes written, and
 :meth:`ScenarioSet.batch` pads only to the batch's largest sizes (with :meth:`Scenario.stack`'s
 padding). Format v1 (one padded memmap per field: 130-200 KB per synthetic scenario, mostly the
@@ -19,7 +21,7 @@ padded raster) is refused with a hint to re-run ``rectify prepare``.
 
     {"format_version": 2, "schema_version": 1, "source": "synthetic", "eval_split": "test",
      "splits": {"train": 512, ...},
-     "split_info": {"train": {"max_sizes": {...}, "dt": 0.5, "codec": "zlib", "fields": [...],
+     "split_info": {"train": {"max_sizes": {...}, "dt": 0.5, "codecs": {"xy": "raw", ...}, "fields": [...],
                               "field_bytes": {"xy": ..., ...}}},
      "config": {...}, "created": "2026-...Z", "rectify_version": "0.1.0",
      "files": {"train/meta.jsonl": {"size": 1234, "sha256": "..."}, ...}}
@@ -38,7 +40,7 @@ files; ``open_dataset(path, verify="full")`` (``--verify full`` on the command l
 file. A split reads only files the manifest lists, and its record index must tile ``data.bin``
 exactly. The record file is opened read-only and read with ``pread`` (no memory map: a file that
 shrinks later gives an error, never SIGBUS or a zero-filled extension); each chunk's zlib
-checksum and decoded length are checked on every read.
+checksum (or CRC-32) and decoded length are checked on every read.
 """
 
 from __future__ import annotations
@@ -74,7 +76,11 @@ MANIFEST = "manifest.json"
 SIZE_DIMS: tuple[str, ...] = ("A", "T", "L", "P", "G", "V", "H", "Wb")
 SMALL_FILE_BYTES = 8 << 20  # files up to this size are hashed on every open
 CHUNK_SIZE = 256  # kept for API compatibility: records stream straight to disk
-CODEC = "zlib"
+# How each field's chunk is stored: "zlib" (zlib stream, its own checksum) or "raw" (the bytes
+# plus a 4-byte little-endian CRC-32). Float tracks and lane points barely compress (~80 %) and
+# dominate decoding time, so they stay raw; masks, graphs and the raster shrink 10-50x.
+RAW_FIELDS = frozenset({"xy", "vel", "lanes"})
+CODECS: dict[str, str] = {name: "raw" if name in RAW_FIELDS else "zlib" for name in TENSOR_FIELDS}
 ZLIB_LEVEL = 6
 SPLIT_FILES = ("meta.jsonl", "sizes.npy", "index.npy", "data.bin")
 WRITER_MARK = ".writer.json"  # inside a DIR.tmp-* folder while it is written: pid, start time, host
@@ -85,7 +91,7 @@ _NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64, torch.int64:
 # per tensor field, in record order: name, numpy dtype, item size, dims as indices into a sizes
 # row (SIZE_DIMS order) extended by the literal 2 at index -1
 _LAYOUT = tuple((name, _NP_DTYPES[dtype], np.dtype(_NP_DTYPES[dtype]).itemsize,
-                 tuple(-1 if d == "2" else SIZE_DIMS.index(d) for d in dims))
+                 tuple(-1 if d == "2" else SIZE_DIMS.index(d) for d in dims), CODECS[name] == "raw")
                 for name, (dtype, dims) in _FIELDS.items())
 
 
@@ -312,8 +318,13 @@ def _shape(name: str, dims: Mapping[str, int]) -> tuple[int, ...]:
 
 
 def _encode(s: Scenario) -> list[bytes]:
-    """One zlib chunk per tensor field (exact bytes of the scenario's own, unpadded tensors)."""
-    return [zlib.compress(getattr(s, name).contiguous().numpy().tobytes(), ZLIB_LEVEL) for name in TENSOR_FIELDS]
+    """One chunk per tensor field (exact bytes of the scenario's own, unpadded tensors), see :data:`CODECS`."""
+    out = []
+    for name in TENSOR_FIELDS:
+        raw = getattr(s, name).contiguous().numpy().tobytes()
+        out.append(raw + zlib.crc32(raw).to_bytes(4, "little") if CODECS[name] == "raw"
+                   else zlib.compress(raw, ZLIB_LEVEL))
+    return out
 
 
 def _write_split(folder: Path, split: str, scenarios: Iterable[Scenario], *, progress: bool) -> dict:
@@ -350,7 +361,7 @@ def _write_split(folder: Path, split: str, scenarios: Iterable[Scenario], *, pro
             allow_pickle=False)
     max_sizes = dict(zip(SIZE_DIMS, sizes.max(0).tolist())) if count else dict.fromkeys(SIZE_DIMS, 0)
     uniform_dt = dts[0] if dts and max(dts) - min(dts) < 1e-9 else None
-    return {"count": count, "max_sizes": max_sizes, "dt": uniform_dt, "codec": CODEC,
+    return {"count": count, "max_sizes": max_sizes, "dt": uniform_dt, "codecs": dict(CODECS),
             "fields": list(TENSOR_FIELDS), "field_bytes": field_bytes}
 
 
@@ -474,13 +485,20 @@ class ScenarioSet:
         dims = (*self._size_rows[i], 2)  # index -1: the literal dimension "2"
         view = memoryview(blob)
         out = []
-        for k, (name, np_dtype, itemsize, dim_idx) in enumerate(_LAYOUT):
+        for k, (name, np_dtype, itemsize, dim_idx, is_raw) in enumerate(_LAYOUT):
             shape = tuple(dims[d] for d in dim_idx)
-            try:
-                raw = zlib.decompress(view[row[k] - start:row[k + 1] - start])
-            except zlib.error as e:
-                raise DatasetError(f"{self.path / 'data.bin'}: record {i} field {name} is corrupted ({e}): "
-                                   f"re-run rectify prepare") from e
+            chunk = view[row[k] - start:row[k + 1] - start]
+            if is_raw:
+                raw = chunk[:-4]
+                if len(chunk) < 4 or zlib.crc32(raw) != int.from_bytes(chunk[-4:], "little"):
+                    raise DatasetError(f"{self.path / 'data.bin'}: record {i} field {name} is corrupted "
+                                       f"(CRC-32 mismatch): re-run rectify prepare")
+            else:
+                try:
+                    raw = zlib.decompress(chunk)
+                except zlib.error as e:
+                    raise DatasetError(f"{self.path / 'data.bin'}: record {i} field {name} is corrupted ({e}): "
+                                       f"re-run rectify prepare") from e
             n = math.prod(shape)
             if len(raw) != itemsize * n:
                 raise DatasetError(f"{self.path / 'data.bin'}: record {i} field {name} holds {len(raw)} bytes, "
@@ -509,7 +527,7 @@ class ScenarioSet:
         self._check_dt(rows)
         dims = (*(max(col) for col in zip(*(self._size_rows[i] for i in rows))), 2)
         arrays = [np.full((len(rows), *(dims[d] for d in dim_idx)), _PAD_VALUE.get(name, 0), dtype=np_dtype)
-                  for name, np_dtype, _, dim_idx in _LAYOUT]
+                  for name, np_dtype, _, dim_idx, _ in _LAYOUT]
         for b, i in enumerate(rows):
             for out, a in zip(arrays, self._record(i)):
                 out[(b, *map(slice, a.shape))] = a
@@ -677,9 +695,9 @@ def _check_manifest(mpath: Path, manifest) -> None:
         si = info.get(name, {})
         if not isinstance(si, dict):
             raise DatasetError(f"{mpath}: manifest field 'split_info.{name}' must be an object: {hint}")
-        if si.get("codec", CODEC) != CODEC or si.get("fields", list(TENSOR_FIELDS)) != list(TENSOR_FIELDS):
-            raise DatasetError(f"{mpath}: split {name!r} was written with codec {si.get('codec')!r} and fields "
-                               f"{si.get('fields')}; this rectify reads {CODEC!r} records of "
+        if si.get("codecs", CODECS) != CODECS or si.get("fields", list(TENSOR_FIELDS)) != list(TENSOR_FIELDS):
+            raise DatasetError(f"{mpath}: split {name!r} was written with codecs {si.get('codecs')!r} and fields "
+                               f"{si.get('fields')}; this rectify reads {CODECS} records of "
                                f"{list(TENSOR_FIELDS)}: {hint}")
 
 

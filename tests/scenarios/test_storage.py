@@ -391,8 +391,23 @@ def test_a_corrupted_record_is_caught_on_read_and_by_full_verification(tmp_path,
     with pytest.raises(DatasetError, match=r"data\.bin: corrupted \(checksum mismatch\)"):
         open_dataset(out, verify="full")
     train = open_dataset(out, verify="size").split("train")  # sizes agree
-    with pytest.raises(DatasetError, match=r"record 0 field xy is corrupted"):
+    with pytest.raises(DatasetError, match=r"record 0 field xy is corrupted \(CRC-32 mismatch\)"):
         train[0]
+    # a flipped byte inside a zlib chunk (the raster) is caught by zlib's own checksum
+    from rectify.scenarios.schema import TENSOR_FIELDS as fields
+
+    good = write_dataset(tmp_path / "good", _prepared(_variety(3), []), progress=False)
+    import numpy as np
+
+    idx = np.load(good / "train" / "index.npy")
+    k = fields.index("drivable_bits")
+    data = bytearray((good / "train" / "data.bin").read_bytes())
+    data[(idx[1, k] + idx[1, k + 1]) // 2] ^= 0x10
+    (good / "train" / "data.bin").write_bytes(bytes(data))
+    train = open_dataset(good).split("train")
+    train[0]
+    with pytest.raises(DatasetError, match=r"record 1 field drivable_bits is corrupted"):
+        train.batch([0, 1])
 
 
 def test_split_names_must_be_plain_names_inside_the_dataset(tmp_path):
@@ -420,7 +435,7 @@ def test_split_names_must_be_plain_names_inside_the_dataset(tmp_path):
     (lambda m: m["files"]["train/meta.jsonl"].pop("sha256"), r"files\.train/meta\.jsonl\.sha256"),
     (lambda m: m.update(eval_split=["test"]), r"eval_split"),
     (lambda m: m.update(split_info=[]), r"'split_info' must be an object"),
-    (lambda m: m["split_info"]["train"].update(codec="lz4"), r"codec 'lz4'"),
+    (lambda m: m["split_info"]["train"]["codecs"].update(xy="lz4"), r"codecs \{'xy': 'lz4'"),
 ])
 def test_malformed_manifest_gives_one_line_error_naming_the_field(tmp_path, edit, field):
     # traceback before (KeyError, AttributeError, TypeError from the manifest walk)
