@@ -301,7 +301,7 @@ def section_storage(level: str) -> dict:
     values, _ = _repeat(lambda: bench_storage.run(num, repeats=pick(level, 5, 20, 50)), repeats, extract)
     figures = _figures(values, units)
     ratios = {"v1_vs_v2_bytes": ratio(figures, "v1_padded_bytes_per_scenario", "bytes_per_scenario",
-                                      note="format v1 padded memmaps / v2 zlib records, same scenarios")}
+                                      note="format v1 padded memmaps / v2 records, same scenarios")}
     return {"figures": figures, "ratios": ratios, "config": config}
 
 
