@@ -98,11 +98,19 @@ def synthetic_default_dataset(*, progress: bool | None = None) -> Path:
                       "format": FORMAT_VERSION}, sort_keys=True, default=str)
     digest = hashlib.sha256((key + synthetic_code_digest()).encode()).hexdigest()[:12]
     path = cache_dir() / f"synthetic-v{SCHEMA_VERSION}-{digest}"
-    if not (path / MANIFEST).is_file():
+    stale = False
+    if (path / MANIFEST).is_file():
+        from rectify.scenarios.storage import open_dataset
+
+        try:
+            open_dataset(path)
+        except DatasetError:  # written by another build of rectify: a cache, so rebuild it
+            stale = True
+    if stale or not (path / MANIFEST).is_file():
         try:
             if progress is None:
                 progress = sys.stderr.isatty()
-            write_dataset(path, synthetic_default_prepared(workers=_workers()), progress=progress)
+            write_dataset(path, synthetic_default_prepared(workers=_workers()), progress=progress, overwrite=stale)
         except DatasetError:
             if not (path / MANIFEST).is_file():  # not just another process finishing first
                 raise

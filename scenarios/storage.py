@@ -695,7 +695,7 @@ def _check_manifest(mpath: Path, manifest) -> None:
         si = info.get(name, {})
         if not isinstance(si, dict):
             raise DatasetError(f"{mpath}: manifest field 'split_info.{name}' must be an object: {hint}")
-        if si.get("codecs", CODECS) != CODECS or si.get("fields", list(TENSOR_FIELDS)) != list(TENSOR_FIELDS):
+        if si.get("codecs") != CODECS or si.get("fields") != list(TENSOR_FIELDS):
             raise DatasetError(f"{mpath}: split {name!r} was written with codecs {si.get('codecs')!r} and fields "
                                f"{si.get('fields')}; this rectify reads {CODECS} records of "
                                f"{list(TENSOR_FIELDS)}: {hint}")

@@ -308,6 +308,12 @@ def test_load_scenarios_synthetic_generates_once_into_the_cache(tmp_path, monkey
 
     monkeypatch.setattr(storage, "write_dataset", no_write)
     assert len(load_scenarios("synthetic", "train")) == 2
+    # a cache folder this rectify cannot read (another build's format) is rebuilt, not an error
+    monkeypatch.undo()
+    monkeypatch.setenv("RECTIFY_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(sources, "SYNTHETIC_DEFAULT_SPLITS", {"train": 2, "val": 1, "test": 2})
+    _edit_manifest(folder, lambda m: m["split_info"]["test"].update(codecs={}))
+    _assert_same(load_scenarios("synthetic")[0], generate_scenario(SyntheticConfig(), 2 * GROUP_SIZE))
 
 
 # ------------------------------------------------------------------ reading never writes (issue 16.1)
@@ -436,6 +442,7 @@ def test_split_names_must_be_plain_names_inside_the_dataset(tmp_path):
     (lambda m: m.update(eval_split=["test"]), r"eval_split"),
     (lambda m: m.update(split_info=[]), r"'split_info' must be an object"),
     (lambda m: m["split_info"]["train"]["codecs"].update(xy="lz4"), r"codecs \{'xy': 'lz4'"),
+    (lambda m: m["split_info"]["train"].pop("codecs"), r"written with codecs None"),
 ])
 def test_malformed_manifest_gives_one_line_error_naming_the_field(tmp_path, edit, field):
     # traceback before (KeyError, AttributeError, TypeError from the manifest walk)
