@@ -5,6 +5,7 @@ Examples::
     rectify reproduce --preset quick --out results/quick            # ≤ 30 min on a 2-core CPU
     rectify reproduce --preset paper --device cuda --out results/paper
     rectify reproduce --preset quick --data DIR --seeds 0,1,2 --out results/mine
+    rectify reproduce --preset quick --jobs 2 --threads-per-job 1 --out results/quick   # 2 trainings at once
 
 A run that is interrupted resumes where it stopped when started again with the same --out; a
 different setup (config, rectify version, generator code or dataset) in that --out is refused.
@@ -33,7 +34,11 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="λ_s schedule of the closed-loop models (default: uniform, as the paper)")
     p.add_argument("--eval-scenarios", type=int, default=None, help="evaluation scenarios (default: the whole split)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: the preset's)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads of this process: data, evaluation (default: the preset's)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="trainings in parallel worker processes (default 0: one per physical core; 1: serial)")
+    p.add_argument("--threads-per-job", type=int, default=None, help="torch CPU threads per training (default: 1)")
     p.add_argument("--no-table1", action="store_true", help="skip training the full LMFormer for Table I")
     p.add_argument("--out", default="results/reproduce", help="results folder (default: results/reproduce)")
     return p
@@ -49,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
         "data": args.data, "model": args.model, "pretrain_steps": args.pretrain_steps,
         "finetune_steps": args.finetune_steps, "batch_size": args.batch_size, "lambdas": args.lambdas,
         "device": args.device,
-        "eval_scenarios": args.eval_scenarios, "threads": args.threads,
+        "eval_scenarios": args.eval_scenarios, "threads": args.threads, "jobs": args.jobs,
+        "threads_per_job": args.threads_per_job,
         "seeds": tuple(flatten(args.seeds)) if args.seeds else None,
         "train_h_steps": tuple(flatten(args.train_h_steps)) if args.train_h_steps else None,
         "eval_h_steps": tuple(flatten(args.eval_h_steps)) if args.eval_h_steps else None,

@@ -36,7 +36,10 @@ import torch
 from rectify.horizons import EVAL_H_STEPS, h_step_key
 
 OL, CL, DIFF = "OL", "CL", "CL+Diff"
+PRETRAIN = "OL-pretrain"
 RUN_FILE = "run.json"  # the fingerprint of the run in OUT (see Reproduction.check_fingerprint)
+# how a run is executed, not what it computes: changing them resumes the same run
+_NOT_FINGERPRINTED = ("device", "threads", "jobs", "threads_per_job", "panels")
 
 
 @dataclass(frozen=True)
@@ -58,7 +61,11 @@ class ReproduceConfig:
         eval_scenarios: evaluation scenarios (None: the whole evaluation split).
         panels: qualitative panels (OL vs CL on the same scenario at H_step 6, 2, 0.5).
         device: ``cpu`` or ``cuda``.
-        threads: torch CPU threads (0: torch's default).
+        threads: torch CPU threads of this process: data, evaluation, report (0: torch's default).
+        jobs: trainings run in parallel worker processes (0: one per physical core on a CPU, 1 on
+            a GPU; 1: one after another in this process). A seed's fine-tunings wait for its
+            pre-training; the models are bit-identical to serial training with the same threads.
+        threads_per_job: torch CPU threads of each training (serial or in a worker).
     """
 
     data: str = "synthetic"
@@ -78,6 +85,8 @@ class ReproduceConfig:
     panels: int = 2
     device: str = "cpu"
     threads: int = 0
+    jobs: int = 0
+    threads_per_job: int = 1
 
     def __post_init__(self) -> None:
         if not self.seeds:
@@ -88,6 +97,9 @@ class ReproduceConfig:
             raise ValueError("ReproduceConfig.pretrain_steps, finetune_steps and batch_size must be >= 1")
         if self.lambdas not in ("uniform", "linear-decay"):
             raise ValueError(f"ReproduceConfig.lambdas must be 'uniform' or 'linear-decay', got {self.lambdas!r}")
+        if self.jobs < 0 or self.threads_per_job < 1:
+            raise ValueError(f"ReproduceConfig.jobs must be >= 0 (0: one per physical core) and threads_per_job >= 1, "
+                             f"got {self.jobs} and {self.threads_per_job}")
         if len(self.synthetic_sizes) != 3 or min(self.synthetic_sizes) < 1:
             raise ValueError(f"ReproduceConfig.synthetic_sizes must be (train, val, test) >= 1, got {self.synthetic_sizes}")
 
@@ -133,14 +145,14 @@ class Reproduction:
         return summary
 
     def fingerprint(self) -> dict[str, Any]:
-        """What the cached stages depend on: the config (less device, threads and panels), the
+        """What the cached stages depend on: the config (less device, threads, jobs and panels), the
         rectify version and the data (the synthetic generator's code, or the dataset manifest)."""
         import hashlib
 
         from rectify import __version__
 
         cfg = self.config
-        fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("device", "threads", "panels")}
+        fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_FINGERPRINTED}
         fp: dict[str, Any] = {"config": json.loads(json.dumps(fields)), "rectify_version": __version__}
         if cfg.data == "synthetic":
             from rectify.scenarios import synthetic_code_digest
@@ -204,46 +216,56 @@ class Reproduction:
         write_dataset(path, prepared, progress=True, overwrite=True)
         return str(path)
 
-    def _train(self, data: str, name: str, run_dir: Path, **overrides) -> Path:
-        from rectify.policies.checkpoint import load_checkpoint
-        from rectify.training.trainer import TrainConfig, Trainer
+    def jobs(self) -> int:
+        """Worker processes of the training stages (``config.jobs``, 0: one per physical core)."""
+        from rectify.experiments.schedule import default_jobs
+
+        return self.config.jobs or default_jobs(self.config.device)
+
+    def _stage(self, data: str, name: str, run_dir: Path, after: str | None = None, **overrides):
+        from rectify.experiments.schedule import Stage
+        from rectify.training.trainer import TrainConfig
 
         cfg = self.config
         settings = dict(data=data, model=cfg.model, batch_size=cfg.batch_size, lr=cfg.lr, device=cfg.device,
                         out=str(run_dir), name=name, val_scenarios=64, tensorboard=False, resume=True,
-                        progress=True)
-        train_cfg = TrainConfig(**{**settings, **overrides})
-        final = run_dir / "last.pt"
-        if final.is_file() and int(load_checkpoint(final)["step"]) >= train_cfg.steps:
-            return final
-        self.log(f"reproduce: training {name} ({train_cfg.mode}, {train_cfg.steps} steps)")
-        trainer = Trainer(train_cfg)
-        trainer.fit()
-        return final
+                        progress=self.jobs() == 1)  # parallel jobs: one line per finished stage instead of bars
+        return Stage(name, TrainConfig(**{**settings, **overrides}), after)
 
-    def train_all(self, data: str) -> dict[str, Path]:
+    def plan(self, data: str) -> list:
+        """The training stages in order (a :class:`~rectify.experiments.schedule.Stage` each): per seed
+        the OL pre-training, then its fine-tunings (``after`` it); Table I's LMFormer independently."""
         cfg = self.config
         runs = self.out / "runs"
-        ckpts: dict[str, Path] = {}
+        stages = []
         common = dict(checkpoint_every=max(50, cfg.finetune_steps // 4), val_every=max(50, cfg.finetune_steps // 2))
         for i, seed in enumerate(cfg.seeds):
-            pre = self._train(data, f"OL-pretrain/s{seed}", runs / f"pretrain-s{seed}", mode="ol",
+            pre = self._stage(data, model_name(PRETRAIN, seed), runs / f"pretrain-s{seed}", mode="ol",
                               steps=cfg.pretrain_steps, seed=seed, **common)
-            ft = dict(init=str(pre), steps=cfg.finetune_steps, seed=seed, warmup_steps=10, lr=cfg.lr / 2, **common)
-            ckpts[model_name(OL, seed)] = self._train(data, model_name(OL, seed), runs / f"ol-s{seed}", mode="ol", **ft)
+            stages.append(pre)
+            ft = dict(after=pre.name, init=str(pre.checkpoint), steps=cfg.finetune_steps, seed=seed, warmup_steps=10,
+                      lr=cfg.lr / 2, **common)
+            stages.append(self._stage(data, model_name(OL, seed), runs / f"ol-s{seed}", mode="ol", **ft))
             for h in cfg.train_h_steps:
-                ckpts[model_name(CL, seed, h)] = self._train(
-                    data, model_name(CL, seed, h), runs / f"cl-h{h:g}-s{seed}", mode="cl", train_h_step=h,
-                    lambdas=cfg.lambdas, **ft)
-                ckpts[model_name(DIFF, seed, h)] = self._train(
-                    data, model_name(DIFF, seed, h), runs / f"cldiff-h{h:g}-s{seed}", mode="cl-diff", train_h_step=h,
-                    lambdas=cfg.lambdas, **ft)
+                stages.append(self._stage(data, model_name(CL, seed, h), runs / f"cl-h{h:g}-s{seed}", mode="cl",
+                                          train_h_step=h, lambdas=cfg.lambdas, **ft))
+                stages.append(self._stage(data, model_name(DIFF, seed, h), runs / f"cldiff-h{h:g}-s{seed}",
+                                          mode="cl-diff", train_h_step=h, lambdas=cfg.lambdas, **ft))
             if cfg.table1 and i < cfg.table1_seeds:
-                ckpts[model_name("LMFormer", seed)] = self._train(
+                stages.append(self._stage(
                     data, model_name("LMFormer", seed), runs / f"lmformer-s{seed}", mode="ol",
                     model="lmformer" if cfg.model == "default" else f"{cfg.model}-lmformer",
-                    steps=cfg.pretrain_steps + cfg.finetune_steps, seed=seed, **common)
-        return ckpts
+                    steps=cfg.pretrain_steps + cfg.finetune_steps, seed=seed, **common))
+        return stages
+
+    def train_all(self, data: str) -> dict[str, Path]:
+        """Train every stage of :meth:`plan` not yet done (``jobs`` at a time, ``threads_per_job``
+        torch threads each); returns the checkpoints of the models to evaluate."""
+        from rectify.experiments.schedule import run_stages
+
+        stages = self.plan(data)
+        ckpts = run_stages(stages, jobs=self.jobs(), threads=self.config.threads_per_job, log=self.log)
+        return {name: path for name, path in ckpts.items() if not name.startswith(PRETRAIN + "/")}
 
     def evaluate_all(self, data: str, checkpoints: Mapping[str, Path]) -> dict[str, dict]:
         from rectify.eval.evaluate import (

@@ -78,14 +78,11 @@ def test_presets_are_valid_and_the_quick_one_is_cpu_sized():
         ReproduceConfig(lambdas="exponential")
 
 
-def test_the_lambda_schedule_reaches_the_closed_loop_trainings(tmp_path, monkeypatch):
-    calls = []
-    monkeypatch.setattr(Reproduction, "_train",
-                        lambda self, data, name, run_dir, **kw: calls.append((name, kw)) or run_dir / "last.pt")
-    Reproduction(ReproduceConfig(seeds=(0,), lambdas="linear-decay", table1=False), tmp_path).train_all("data")
-    by_mode = {kw["mode"]: kw for _, kw in calls if "init" in kw}
-    assert by_mode["cl"]["lambdas"] == "linear-decay" and by_mode["cl-diff"]["lambdas"] == "linear-decay"
-    assert "lambdas" not in by_mode["ol"]  # one sample per rollout: λ has no effect
+def test_the_lambda_schedule_reaches_the_closed_loop_trainings(tmp_path):
+    stages = Reproduction(ReproduceConfig(seeds=(0,), lambdas="linear-decay", table1=False), tmp_path).plan("data")
+    by_mode = {s.config.mode: s.config for s in stages if s.config.init is not None}
+    assert by_mode["cl"].lambdas == "linear-decay" and by_mode["cl-diff"].lambdas == "linear-decay"
+    assert by_mode["ol"].lambdas == "uniform"  # one sample per rollout: λ has no effect
 
 
 def test_a_changed_setup_is_refused_not_resumed(toy_run, tmp_path):

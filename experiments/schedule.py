@@ -1,0 +1,253 @@
+"""Independent trainings in parallel worker processes, in dependency order (issue 13.3).
+
+A :class:`Stage` is one training (a picklable :class:`~rectify.training.trainer.TrainConfig`) and
+the stage it starts from (``after``: a fine-tuning waits for its seed's pre-training). :func:`run_stages`
+trains the stages whose checkpoint is missing or short, either in this process one after another
+(``jobs == 1``) or in a pool of ``jobs`` worker processes (spawn context: torchrl switches
+multiprocessing to spawn anyway, and a forked torch is unsafe), each with ``threads`` torch threads
+set before any work. Every random draw of a training derives from ``(seed, stream, step)``
+(:mod:`rectify.seeding`), so a model trained in a worker is bit-identical to the same stage trained
+serially with the same thread count.
+
+Progress stays readable with any number of jobs: the workers train without progress bars and
+the parent prints one line per finished stage (``i/N``, its time, elapsed, an ETA weighted by the
+stages' steps × samples per step).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import multiprocessing
+import os
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One training of a schedule.
+
+    Attributes:
+        name: unique within the schedule (e.g. ``CL@2/s0``).
+        config: the run; its ``out/last.pt`` is the stage's result.
+        after: the stage whose checkpoint this one starts from (``None``: independent).
+    """
+
+    name: str
+    config: object  # TrainConfig (typed loosely so importing this module stays cheap)
+    after: str | None = None
+
+    @property
+    def checkpoint(self) -> Path:
+        return Path(self.config.out) / "last.pt"
+
+    @property
+    def weight(self) -> float:
+        """Relative cost for the ETA: steps × samples per step (S = H_pred / H_step in closed loop)."""
+        cfg = self.config
+        per_step = 1.0 if cfg.mode == "ol" else max(1.0, cfg.h_pred / cfg.train_h_step)
+        return float(cfg.steps) * per_step
+
+    def is_done(self) -> bool:
+        """True when the checkpoint exists and has reached ``config.steps``."""
+        if not self.checkpoint.is_file():
+            return False
+        from rectify.policies.checkpoint import load_checkpoint
+
+        return int(load_checkpoint(self.checkpoint)["step"]) >= self.config.steps
+
+
+def physical_cores() -> int:
+    """Physical CPU cores this process may run on (SMT siblings counted once).
+
+    Linux: the (package, core) pairs of the CPUs in the affinity mask, from sysfs topology, else
+    from ``/proc/cpuinfo``; capped by a cgroup v2 CPU quota. Elsewhere, or when neither source
+    answers: ``os.cpu_count() // 2`` (assuming two hardware threads per core), at least 1.
+    """
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = list(range(os.cpu_count() or 1))
+    cores = _sysfs_cores(cpus) or _cpuinfo_cores(cpus)
+    n = len(cores) if cores else max(1, (os.cpu_count() or 1) // 2)
+    quota = _cgroup_cpu_quota()
+    return max(1, min(n, math.ceil(quota)) if quota else n)
+
+
+def _sysfs_cores(cpus: Sequence[int]) -> set[tuple[str, str]] | None:
+    cores = set()
+    for cpu in cpus:
+        topo = Path(f"/sys/devices/system/cpu/cpu{cpu}/topology")
+        try:
+            cores.add(((topo / "physical_package_id").read_text().strip(), (topo / "core_id").read_text().strip()))
+        except OSError:
+            return None
+    return cores or None
+
+
+def _cpuinfo_cores(cpus: Sequence[int]) -> set[tuple[str, str]] | None:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+    wanted, cores = set(cpus), set()
+    for block in text.strip().split("\n\n"):
+        fields = dict((k.strip(), v.strip()) for k, _, v in (line.partition(":") for line in block.splitlines()))
+        if "processor" not in fields or "core id" not in fields:
+            return None
+        if int(fields["processor"]) in wanted:
+            cores.add((fields.get("physical id", "0"), fields["core id"]))
+    return cores or None
+
+
+def _cgroup_cpu_quota() -> float | None:
+    """CPUs allowed by a cgroup v2 ``cpu.max`` quota (``None``: no quota or not readable)."""
+    try:
+        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()[:2]
+        return None if quota == "max" else max(float(quota) / float(period), 1.0)
+    except (OSError, ValueError):
+        return None
+
+
+def default_jobs(device: str = "cpu") -> int:
+    """One job per physical core on a CPU; one on a GPU (the trainings would share it)."""
+    return 1 if str(device).startswith("cuda") else physical_cores()
+
+
+# ----------------------------------------------------------------------------- the worker
+def _init_worker(threads: int) -> None:
+    """Pool initializer: the thread count is fixed before the worker does any torch work."""
+    torch.set_num_threads(int(threads))
+
+
+def train_stage(config, threads: int) -> str:
+    """Train one stage to ``config.steps`` (resuming from its ``last.pt``); returns that path.
+
+    Module-level with picklable arguments, so a spawned worker can run it.
+    """
+    from rectify.training.trainer import Trainer
+
+    torch.set_num_threads(int(threads))
+    Trainer(config).fit()
+    return str(Path(config.out) / "last.pt")
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    old = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+# ----------------------------------------------------------------------------- the schedule
+def check_schedule(stages: Sequence[Stage]) -> None:
+    """Names are unique and every ``after`` names an earlier stage (so the schedule has no cycle)."""
+    seen: set[str] = set()
+    for s in stages:
+        if s.name in seen:
+            raise ValueError(f"stage {s.name!r} appears twice")
+        if s.after is not None and s.after not in seen:
+            raise ValueError(f"stage {s.name!r} runs after {s.after!r}, which is not an earlier stage")
+        seen.add(s.name)
+
+
+class _Progress:
+    """One line per finished stage: ``i/N``, the stage's time, elapsed and an estimated remainder."""
+
+    def __init__(self, stages: Sequence[Stage], done: set[str], log: Callable[[str], None]) -> None:
+        self.total, self.count, self.log = len(stages), len(done), log
+        self.todo = sum(s.weight for s in stages if s.name not in done)
+        self.finished = 0.0
+        self.t0 = time.perf_counter()
+
+    def started(self, stage: Stage) -> None:
+        cfg = stage.config
+        self.log(f"reproduce: training {stage.name} ({cfg.mode}, {cfg.steps} steps)")
+
+    def finished_stage(self, stage: Stage, seconds: float) -> None:
+        self.count += 1
+        self.finished += stage.weight
+        elapsed = time.perf_counter() - self.t0
+        left = elapsed * (self.todo - self.finished) / self.finished if self.finished else math.nan
+        self.log(f"reproduce: trained {stage.name} [{self.count}/{self.total} stages] in {seconds / 60:.1f} min; "
+                 f"elapsed {elapsed / 60:.1f} min, ETA {left / 60:.1f} min")
+
+
+def run_stages(stages: Sequence[Stage], *, jobs: int = 1, threads: int = 1,
+               log: Callable[[str], None] = print) -> dict[str, Path]:
+    """Train every stage that is not done, in dependency order; returns ``{name: checkpoint}``.
+
+    Args:
+        stages: the schedule (``after`` must name an earlier stage).
+        jobs: worker processes (1: train in this process, one stage after another).
+        threads: torch threads of each training (set in this process for the serial path and
+            restored after; in each worker before it starts).
+        log: where the progress lines go.
+
+    Raises:
+        ValueError: a malformed schedule or ``jobs``/``threads`` < 1.
+        Exception: the first failing stage's error, after the running stages have finished
+            (their checkpoints are kept, so a rerun resumes); pending stages are not started.
+    """
+    check_schedule(stages)
+    if jobs < 1 or threads < 1:
+        raise ValueError(f"jobs and threads must be >= 1, got jobs={jobs}, threads={threads}")
+    done = {s.name for s in stages if s.is_done()}
+    pending = [s for s in stages if s.name not in done]
+    progress = _Progress(stages, done, log)
+    result = {s.name: s.checkpoint for s in stages}
+    if not pending:
+        return result
+    if jobs == 1 or len(pending) == 1:
+        with _torch_threads(threads):
+            for stage in pending:
+                progress.started(stage)
+                t0 = time.perf_counter()
+                train_stage(stage.config, threads)
+                progress.finished_stage(stage, time.perf_counter() - t0)
+        return result
+
+    # unlocking stages first (a pre-training frees its fine-tunings), then the longest
+    unlocks = {s.after for s in stages if s.after is not None}
+    pending.sort(key=lambda s: (s.name not in unlocks, -s.weight))
+    workers = min(jobs, len(pending))
+    context = multiprocessing.get_context("spawn")
+    running: dict[Future, tuple[Stage, float]] = {}
+    failure: BaseException | None = None
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
+                             initargs=(threads,)) as pool:
+        while (pending and failure is None) or running:
+            if failure is None:
+                for stage in [s for s in pending if s.after is None or s.after in done][: workers - len(running)]:
+                    pending.remove(stage)
+                    progress.started(stage)
+                    running[pool.submit(train_stage, stage.config, threads)] = (stage, time.perf_counter())
+            if not running:  # unreachable with a checked schedule; guards against a silent hang
+                raise RuntimeError(f"no stage can start: {[s.name for s in pending]}")
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                stage, t0 = running.pop(future)
+                error = future.exception()
+                if error is not None:
+                    if failure is None:
+                        failure = error
+                        log(f"reproduce: {stage.name} failed ({type(error).__name__}: {error}); "
+                            f"waiting for {len(running)} running stage(s), starting no more")
+                    continue
+                done.add(stage.name)
+                progress.finished_stage(stage, time.perf_counter() - t0)
+    if failure is not None:
+        raise failure
+    return result
+
+
+__all__ = ["Stage", "check_schedule", "default_jobs", "physical_cores", "run_stages", "train_stage"]
