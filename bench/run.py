@@ -4,7 +4,8 @@ Sections (issue 8's items): ``machine`` (1: matmul peak, memory bandwidth), ``co
 and observe), ``geometry`` (3: obb_overlap vs shapely), ``policy`` (4: LMFormer-D forward vs the
 peak of ``machine``), ``training`` (5: samples/s per mode, CL vs S × OL), ``collector`` (6:
 collector vs raw inference; 9: memmap replay-buffer memory), ``env`` (gym / torchrl env steps),
-``eval`` (7: rollouts/s at H_step 0.5 s), ``synthetic`` (8: generation rate).
+``eval`` (7: rollouts/s at H_step 0.5 s), ``synthetic`` (8: generation rate), ``reproduce``
+(issue 13.3: ``reproduce`` wall time serial vs ``--jobs 2`` on a tiny budget).
 
 Each section's script exposes ``run(quick) -> dict``; this driver calls it ``repeats`` times (1 in
 ``--smoke``, 2 in ``--quick``, 3 by default) under explicit torch thread counts and turns every
@@ -40,7 +41,7 @@ sys.path.insert(0, str(BENCH))
 import torch  # noqa: E402
 from common import FULL, QUICK, SMOKE, figure, machine_info, num_threads, pick, ratio, thread_counts  # noqa: E402
 
-SECTIONS = ("machine", "core", "geometry", "policy", "training", "collector", "env", "eval", "synthetic")
+SECTIONS = ("machine", "core", "geometry", "policy", "training", "collector", "env", "eval", "synthetic", "reproduce")
 SCHEMA_VERSION = 1
 
 
@@ -114,6 +115,12 @@ def section_collector(level: str) -> dict:
     import bench_collector
 
     return bench_collector.run(level=level)
+
+
+def section_reproduce(level: str) -> dict:
+    import bench_reproduce
+
+    return bench_reproduce.run(level=level, jobs=2)
 
 
 def section_core(level: str) -> dict:
@@ -384,6 +391,10 @@ def summary(results: dict) -> str:
          f"{v('collector/buffer_bytes_per_sample')} bytes/sample, {v('collector/buffer_disk_mb')} MiB on disk; peak RSS "
          f"{v('collector/buffer_peak_rss_mb')} MiB (growth {v('collector/buffer_rss_growth_mb')} MiB, file-backed; anonymous "
          f"{v('collector/buffer_anon_rss_growth_mb', '{:.1f}')} MiB)", "–"),
+        ("13.3 reproduce wall time, serial / --jobs 2 (tiny budget; training stages alone in brackets)",
+         f"{v('reproduce/wall_s_j1', '{:.1f}')} s / {v('reproduce/wall_s_j2', '{:.1f}')} s = "
+         f"{r('reproduce/speedup_j2')}x ({v('reproduce/train_s_j1', '{:.1f}')} s / {v('reproduce/train_s_j2', '{:.1f}')} s "
+         f"= {r('reproduce/train_speedup_j2')}x)", "-> 2x on 2 idle cores"),
     ]
     cap = results["sections"].get("collector", {}).get("config", {}).get("buffer", {}).get("capacity")
     lines = ["| item | figure (median, min–max over repeats; 1 thread) | aim |", "|---|---|---|"]
@@ -408,7 +419,7 @@ def run_sections(level: str, only: list[str] | None = None, profile: str | None 
                      "machine": machine_info(), "torch_threads": torch.get_num_threads(), "sections": {}}
     for name in only or SECTIONS:
         print(f"[bench] {name} ...", file=sys.stderr, flush=True)
-        if name in ("training", "collector"):  # keep torchrl's INFO lines out of the printed table
+        if name in ("training", "collector", "reproduce"):  # keep torchrl's INFO lines out of the printed table
             with contextlib.suppress(ImportError):
                 import torchrl  # noqa: F401
 

@@ -16,10 +16,12 @@ stages' steps × samples per step).
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import math
 import multiprocessing
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -122,8 +124,22 @@ def default_jobs(device: str = "cpu") -> int:
 
 # ----------------------------------------------------------------------------- the worker
 def _init_worker(threads: int) -> None:
-    """Pool initializer: the thread count is fixed before the worker does any torch work."""
+    """Pool initializer: the thread count is fixed before the worker does any torch work.
+
+    The worker also skips the interpreter's teardown when the pool shuts it down (its results and
+    checkpoints are written by then): freeing torch's and torchrl's modules took 3–5 s per worker
+    on the loaded dev machine, after the last stage, with the parent waiting.
+    """
     torch.set_num_threads(int(threads))
+    # atexit is LIFO: handlers registered later (torchrl's) still run, then this one ends the
+    # process, skipping the earlier ones (torch's, multiprocessing's: nothing a worker needs)
+    atexit.register(_exit_now)
+
+
+def _exit_now() -> None:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def train_stage(config, threads: int) -> str:

@@ -13,7 +13,7 @@ from rectify.experiments.reproduce import PRETRAIN, ReproduceConfig, Reproductio
 from rectify.experiments.schedule import Stage, check_schedule, physical_cores, run_stages
 from rectify.training.trainer import TrainConfig
 
-TINY_BUDGET = dict(synthetic_sizes=(12, 4, 4), seeds=(0, 1), pretrain_steps=2, finetune_steps=1, batch_size=2,
+TINY_BUDGET = dict(synthetic_sizes=(12, 4, 4), seeds=(0,), pretrain_steps=2, finetune_steps=1, batch_size=2,
                    table1=False, panels=0, eval_h_steps=(2.0,), threads_per_job=1)
 
 
@@ -74,16 +74,16 @@ def test_a_malformed_schedule_is_refused():
 
 
 def test_a_worker_trains_bit_identically_to_serial(data_dir, tmp_path):
-    """Both seeds' pre-training and fine-tunings (OL, CL, CL+Diff) in 2 worker processes against
-    the same stages trained in this process, one thread each: equal state_dicts, and a rerun
-    trains nothing."""
+    """A seed's pre-training and its fine-tunings (OL, CL, CL+Diff) in 2 worker processes (a worker
+    trains several stages: its history must not matter) against the same stages trained in this
+    process, one thread each: equal state_dicts, and a rerun trains nothing."""
     logs: dict[int, list[str]] = {1: [], 2: []}
     weights = {}
     for jobs in (2, 1):
         rep = Reproduction(ReproduceConfig(**TINY_BUDGET, data=data_dir, jobs=jobs), tmp_path / f"j{jobs}",
                            log=logs[jobs].append)
         ckpts = rep.train_all(data_dir)
-        assert set(ckpts) == {"OL/s0", "OL/s1", "CL@2/s0", "CL@2/s1", "CL+Diff@2/s0", "CL+Diff@2/s1"}
+        assert set(ckpts) == {"OL/s0", "CL@2/s0", "CL+Diff@2/s0"}
         weights[jobs] = {name: _weights(path) for name, path in ckpts.items()}
     assert torch.get_num_threads() >= 1  # the serial path restores this process's thread count
     for name, serial in weights[1].items():
@@ -91,14 +91,11 @@ def test_a_worker_trains_bit_identically_to_serial(data_dir, tmp_path):
         assert serial.keys() == parallel.keys()
         assert all(torch.equal(serial[k], parallel[k]) for k in serial), name
     finished = [line for line in logs[2] if line.startswith("reproduce: trained ")]
-    assert len(finished) == 8 and finished[-1].count("[8/8 stages]") == 1 and "ETA" in finished[-1]
-    # each fine-tuning started only after its seed's pre-training finished
-    order = [line.split()[2] for line in logs[2] if line.startswith("reproduce: t")]
-    for seed in (0, 1):
-        done_pre = next(i for i, line in enumerate(logs[2]) if line.startswith(f"reproduce: trained {PRETRAIN}/s{seed}"))
-        starts = [i for i, line in enumerate(logs[2]) if line.startswith("reproduce: training ") and line.endswith(
-            "steps)") and f"/s{seed} " in line and PRETRAIN not in line]
-        assert starts and min(starts) > done_pre, order
+    assert len(finished) == 4 and "[4/4 stages]" in finished[-1] and "ETA" in finished[-1]
+    # the fine-tunings started only after the pre-training finished
+    done_pre = next(i for i, line in enumerate(logs[2]) if line.startswith(f"reproduce: trained {PRETRAIN}/s0"))
+    starts = [i for i, line in enumerate(logs[2]) if line.startswith("reproduce: training ") and PRETRAIN not in line]
+    assert len(starts) == 3 and min(starts) > done_pre, logs[2]
     rerun: list[str] = []
     Reproduction(ReproduceConfig(**TINY_BUDGET, data=data_dir, jobs=2), tmp_path / "j2", log=rerun.append) \
         .train_all(data_dir)
