@@ -38,7 +38,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="torch CPU threads of this process: data, evaluation (default: the preset's)")
     p.add_argument("--jobs", type=int, default=None,
                    help="trainings in parallel worker processes (default 0: one per physical core; 1: serial)")
-    p.add_argument("--threads-per-job", type=int, default=None, help="torch CPU threads per training (default: 1)")
+    p.add_argument("--threads-per-job", type=int, default=None, help="torch CPU threads per training (default 0: 1 with parallel jobs, --threads when serial)")
     p.add_argument("--no-table1", action="store_true", help="skip training the full LMFormer for Table I")
     p.add_argument("--out", default="results/reproduce", help="results folder (default: results/reproduce)")
     return p

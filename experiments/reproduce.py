@@ -65,7 +65,8 @@ class ReproduceConfig:
         jobs: trainings run in parallel worker processes (0: one per physical core on a CPU, 1 on
             a GPU; 1: one after another in this process). A seed's fine-tunings wait for its
             pre-training; the models are bit-identical to serial training with the same threads.
-        threads_per_job: torch CPU threads of each training (serial or in a worker).
+        threads_per_job: torch CPU threads of each training, serial or in a worker (0: one per
+            job when ``jobs > 1``; ``threads`` when serial, as before parallel trainings existed).
     """
 
     data: str = "synthetic"
@@ -86,7 +87,7 @@ class ReproduceConfig:
     device: str = "cpu"
     threads: int = 0
     jobs: int = 0
-    threads_per_job: int = 1
+    threads_per_job: int = 0
 
     def __post_init__(self) -> None:
         if not self.seeds:
@@ -97,8 +98,8 @@ class ReproduceConfig:
             raise ValueError("ReproduceConfig.pretrain_steps, finetune_steps and batch_size must be >= 1")
         if self.lambdas not in ("uniform", "linear-decay"):
             raise ValueError(f"ReproduceConfig.lambdas must be 'uniform' or 'linear-decay', got {self.lambdas!r}")
-        if self.jobs < 0 or self.threads_per_job < 1:
-            raise ValueError(f"ReproduceConfig.jobs must be >= 0 (0: one per physical core) and threads_per_job >= 1, "
+        if self.jobs < 0 or self.threads_per_job < 0:
+            raise ValueError(f"ReproduceConfig.jobs and threads_per_job must be >= 0 (0: automatic), "
                              f"got {self.jobs} and {self.threads_per_job}")
         if len(self.synthetic_sizes) != 3 or min(self.synthetic_sizes) < 1:
             raise ValueError(f"ReproduceConfig.synthetic_sizes must be (train, val, test) >= 1, got {self.synthetic_sizes}")
@@ -222,6 +223,14 @@ class Reproduction:
 
         return self.config.jobs or default_jobs(self.config.device)
 
+    def threads_per_job(self) -> int:
+        """Torch threads of each training (``config.threads_per_job``, 0: 1 per parallel job, else
+        ``config.threads`` or torch's default)."""
+        cfg = self.config
+        if cfg.threads_per_job:
+            return cfg.threads_per_job
+        return 1 if self.jobs() > 1 else (cfg.threads or torch.get_num_threads())
+
     def _stage(self, data: str, name: str, run_dir: Path, after: str | None = None, **overrides):
         from rectify.experiments.schedule import Stage
         from rectify.training.trainer import TrainConfig
@@ -259,12 +268,12 @@ class Reproduction:
         return stages
 
     def train_all(self, data: str) -> dict[str, Path]:
-        """Train every stage of :meth:`plan` not yet done (``jobs`` at a time, ``threads_per_job``
-        torch threads each); returns the checkpoints of the models to evaluate."""
+        """Train every stage of :meth:`plan` not yet done (:meth:`jobs` at a time,
+        :meth:`threads_per_job` torch threads each); returns the checkpoints of the models to evaluate."""
         from rectify.experiments.schedule import run_stages
 
         stages = self.plan(data)
-        ckpts = run_stages(stages, jobs=self.jobs(), threads=self.config.threads_per_job, log=self.log)
+        ckpts = run_stages(stages, jobs=self.jobs(), threads=self.threads_per_job(), log=self.log)
         return {name: path for name, path in ckpts.items() if not name.startswith(PRETRAIN + "/")}
 
     def evaluate_all(self, data: str, checkpoints: Mapping[str, Path]) -> dict[str, dict]:

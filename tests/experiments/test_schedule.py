@@ -61,6 +61,10 @@ def test_the_plan_runs_fine_tunings_after_their_seeds_pre_training(tmp_path):
         == Reproduction(cfg, tmp_path).fingerprint()
     with pytest.raises(ValueError, match="jobs"):
         ReproduceConfig(jobs=-1)
+    # one thread per parallel job; a serial run keeps --threads
+    assert Reproduction(dataclasses.replace(cfg, jobs=2), tmp_path).threads_per_job() == 1
+    assert Reproduction(dataclasses.replace(cfg, jobs=1, threads=3), tmp_path).threads_per_job() == 3
+    assert Reproduction(dataclasses.replace(cfg, jobs=2, threads_per_job=2), tmp_path).threads_per_job() == 2
 
 
 def test_a_malformed_schedule_is_refused():
