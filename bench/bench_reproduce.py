@@ -4,8 +4,10 @@ The same tiny-budget reproduction (two seeds, one in ``--smoke``: pre-training, 
 CL+Diff fine-tunings each; evaluation and report) run twice back to back on one prepared synthetic dataset (prepared
 once, outside the timings): once with every training in this process, once with the trainings in
 ``N`` spawned worker processes, one torch thread per training in both. Figures: the training
-stages' wall time and the whole run's (training + evaluation + report), in seconds; ratio
-``speedup_jN`` = serial / parallel wall time. Tiny budgets include each worker's start (a fresh
+stages' wall time and the whole run's (training + evaluation + report), in seconds, and the
+trainings' CPU time (workers included); ratios ``speedup_jN`` = serial / parallel wall time and
+``train_cpu_overhead_jN``: the extra CPU time the workers cost (their start-up), which does not
+depend on the load the way wall time does. Tiny budgets include each worker's start (a fresh
 interpreter importing torch, a few seconds) — the speed-up grows with the budget. The dev
 machine's 2 cores are shared, so the load average before and after is recorded alongside.
 
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -33,19 +36,26 @@ def _budget(level: str) -> dict:
                 eval_scenarios=pick(level, 4, 8, 16), threads=1, threads_per_job=1)
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and its reaped children (the pool's workers, once shut down)."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def measure(data: str, out: Path, jobs: int, budget: dict) -> dict:
-    """Train and evaluate the tiny reproduction into ``out`` with ``jobs``; seconds of each part."""
+    """Train and evaluate the tiny reproduction into ``out`` with ``jobs``; wall seconds of each
+    part and the CPU seconds of the trainings (workers included)."""
     from rectify.experiments.reproduce import ReproduceConfig, Reproduction
 
     rep = Reproduction(ReproduceConfig(**budget, data=data, jobs=jobs), out, log=lambda msg: None)
     out.mkdir(parents=True)
-    t0 = time.perf_counter()
+    c0, t0 = _cpu_s(), time.perf_counter()
     rep.check_fingerprint()
     rep.train_all(data)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), _cpu_s()
     rep.run()  # the trainings are cached now: evaluation and report
     t2 = time.perf_counter()
-    return {"train_s": t1 - t0, "wall_s": t2 - t0, "stages": len(rep.plan(data))}
+    return {"train_s": t1 - t0, "wall_s": t2 - t0, "train_cpu_s": c1 - c0, "stages": len(rep.plan(data))}
 
 
 def run(quick: bool = False, *, level: str | None = None, jobs: int = 2) -> dict:
@@ -67,10 +77,14 @@ def run(quick: bool = False, *, level: str | None = None, jobs: int = 2) -> dict
     for j, m in got.items():
         figures[f"train_s_j{j}"] = figure([m["train_s"]], "s", 1, jobs=j, stages=m["stages"])
         figures[f"wall_s_j{j}"] = figure([m["wall_s"]], "s", 1, jobs=j, stages=m["stages"])
+        figures[f"train_cpu_s_j{j}"] = figure([m["train_cpu_s"]], "CPU-s", 1, jobs=j, stages=m["stages"])
     ratios = {f"speedup_j{jobs}": ratio(figures, "wall_s_j1", f"wall_s_j{jobs}", aim=f"-> {jobs} on {jobs} idle cores",
                                         note=f"reproduce wall time, serial / --jobs {jobs} (tiny budget)"),
               f"train_speedup_j{jobs}": ratio(figures, "train_s_j1", f"train_s_j{jobs}",
-                                              note=f"training stages, serial / --jobs {jobs}")}
+                                              note=f"training stages, serial / --jobs {jobs}"),
+              f"train_cpu_overhead_j{jobs}": ratio(figures, f"train_cpu_s_j{jobs}", "train_cpu_s_j1", minus_one=True,
+                                                   note=f"extra CPU time of the trainings with --jobs {jobs} "
+                                                        "(worker start-up): a load-independent cost")}
     return {"figures": figures, "ratios": ratios,
             "config": {**{k: v for k, v in budget.items() if k != "synthetic_sizes"},
                        "synthetic_sizes": list(budget["synthetic_sizes"]), "jobs": jobs,
