@@ -114,3 +114,18 @@ def test_a_failing_stage_raises_after_the_running_ones(tmp_path):
         run_stages([Stage("bad", bad), Stage("after-bad", dataclasses.replace(bad, out=str(tmp_path / "b2")),
                                              after="bad")], jobs=2, log=logs.append)
     assert any("bad failed" in line for line in logs) and not any("after-bad" in line for line in logs)
+
+
+def test_the_cli_passes_jobs_and_threads_per_job(monkeypatch, tmp_path):
+    from rectify.cli.main import main
+
+    seen = {}
+
+    def fake_run(self):
+        seen["config"] = self.config
+        raise SystemExit(0)
+
+    monkeypatch.setattr(Reproduction, "run", fake_run)
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--jobs", "3", "--threads-per-job", "2", "--out", str(tmp_path)])
+    assert seen["config"].jobs == 3 and seen["config"].threads_per_job == 2
