@@ -93,11 +93,13 @@ def _sysfs_cores(cpus: Sequence[int]) -> set[tuple[str, str]] | None:
     return cores or None
 
 
-def _cpuinfo_cores(cpus: Sequence[int]) -> set[tuple[str, str]] | None:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return None
+def _cpuinfo_cores(cpus: Sequence[int], text: str | None = None) -> set[tuple[str, str]] | None:
+    """(physical id, core id) of ``cpus`` from ``/proc/cpuinfo`` (or ``text``); None without core ids."""
+    if text is None:
+        try:
+            text = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return None
     wanted, cores = set(cpus), set()
     for block in text.strip().split("\n\n"):
         fields = dict((k.strip(), v.strip()) for k, _, v in (line.partition(":") for line in block.splitlines()))

@@ -44,6 +44,13 @@ def test_physical_cores_is_sane_and_falls_back(monkeypatch):
     assert schedule.default_jobs("cuda") == 1
 
 
+def test_cpuinfo_counts_hyperthreads_once():
+    smt = "\n\n".join(f"processor\t: {cpu}\nphysical id\t: 0\ncore id\t\t: {cpu % 2}" for cpu in range(4))
+    assert schedule._cpuinfo_cores(range(4), smt) == {("0", "0"), ("0", "1")}
+    assert schedule._cpuinfo_cores([0, 2], smt) == {("0", "0")}  # the affinity mask: one core's two threads
+    assert schedule._cpuinfo_cores(range(2), "processor\t: 0\nmodel name\t: x") is None  # no core ids
+
+
 def test_the_plan_runs_fine_tunings_after_their_seeds_pre_training(tmp_path):
     cfg = ReproduceConfig(seeds=(0, 1), train_h_steps=(2.0, 1.0), table1=True, table1_seeds=1)
     stages = Reproduction(cfg, tmp_path).plan("data")
