@@ -1,2 +1,3 @@
 """The paper's experiment: :mod:`.reproduce` trains OL / CL / CL+Diff models per seed, evaluates
-them across eval H_steps and writes the tables, figures and claims (``rectify reproduce``)."""
+them across eval H_steps and writes the tables, figures and claims (``rectify reproduce``);
+:mod:`.schedule` runs its independent trainings in parallel worker processes."""
