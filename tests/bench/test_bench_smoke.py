@@ -37,6 +37,7 @@ EXPECTED = {  # section -> figures every run must contain (the issue's items)
     "synthetic": ("scenarios_per_s_w1",),
     "storage": ("bytes_per_scenario", "bytes_per_scenario_drivable_bits", "v1_padded_bytes_per_scenario",
                 "batch32_ms_t1"),
+    "reproduce": ("train_s_j1", "train_s_j2", "wall_s_j1", "wall_s_j2"),
 }
 
 
@@ -45,7 +46,7 @@ def results(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("bench") / "results.json"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, str(BENCH / "run.py"), "--smoke", "--out", str(out)], cwd=REPO,
-                          capture_output=True, text=True, timeout=300, env=env)
+                          capture_output=True, text=True, timeout=420, env=env)  # reproduce: +2 worker starts
     assert proc.returncode == 0, f"bench/run.py --smoke failed:\n{proc.stderr[-3000:]}"
     assert "| section | figure |" in proc.stdout  # the markdown table is printed
     return json.loads(out.read_text())
