@@ -28,6 +28,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from rectify import idm
+from rectify.idm import MAX_DECEL
 from rectify.scenarios.sources.synthetic.maps import SimMap
 
 SIM_DT = 0.1  # seconds per simulation step (10 Hz)
@@ -35,7 +38,6 @@ YIELD_GAP = 4.5  # s: a higher-priority vehicle closer than this blocks a yieldi
 LC_GAIN = 0.25  # m/s²: acceleration advantage that triggers a discretionary lane change
 LC_SAFE = 3.0  # m/s²: the new follower may have to brake at most this hard
 DEAD_END_MARGIN = 8.0  # m: vehicles stop this far before the end of a lane that ends
-MAX_DECEL = 7.5  # m/s²: below the 8 m/s² plausibility bound, leaving room for lane-change geometry
 TURN_WEIGHT = 3.0  # relative odds of turning vs going straight at a junction
 NEAR_AHEAD = 10.0  # m: reach of the geometric safety-net leader check
 INFLOW = 0.22  # vehicles per second per entry lane at density 1
@@ -283,18 +285,12 @@ class Traffic:
 
     # ------------------------------------------------------------------ dynamics
     def _idm(self, idx, v, gap, v_lead, v0):
-        a, b = self.amax[idx], self.bcomf[idx]
-        s_star = self.s0[idx] + np.maximum(0.0, v * self.thw[idx] + v * (v - v_lead) / (2 * np.sqrt(a * b)))
-        inter = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.05)) ** 2, 0.0)
-        free = 1.0 - (v / np.maximum(v0, 0.1)) ** 4
-        return a * (free - inter)
+        return idm.acceleration(v, gap, v_lead, v0, self.amax[idx], self.bcomf[idx], self.s0[idx], self.thw[idx])
 
     def _idm1(self, i: int, v: float, gap: float, v_lead: float, v0: float) -> float:
-        """Scalar IDM (python floats: faster than numpy for one vehicle)."""
-        a, b = float(self.amax[i]), float(self.bcomf[i])
-        s_star = float(self.s0[i]) + max(0.0, v * float(self.thw[i]) + v * (v - v_lead) / (2 * (a * b) ** 0.5))
-        inter = (s_star / max(gap, 0.05)) ** 2 if gap != np.inf else 0.0
-        return a * (1.0 - (v / max(v0, 0.1)) ** 4 - inter)
+        """IDM for one vehicle (float64 scalars)."""
+        return float(idm.acceleration(np.float64(v), np.float64(gap), np.float64(v_lead), np.float64(v0),
+                                      self.amax[i], self.bcomf[i], self.s0[i], self.thw[i]))
 
     def _entries(self):
         """Lane occupancies of the live vehicles: primary, then the old lane of lane changers."""
