@@ -47,6 +47,8 @@ import numbers
 from dataclasses import dataclass, field
 
 import torch
+from rectify.envs.agents import AgentSim, init_agents, reactive_step, with_agents
+from rectify.envs.agents import check_mode as check_agents_mode
 from rectify.envs.observation import ObservationConfig, build_observation
 from rectify.errors import ActionError, EpisodeFinishedError, HorizonError
 from rectify.geometry.boxes import obb_overlap
@@ -80,6 +82,9 @@ class SimConfig:
             (default; ``(p_t − p_{t−1}) / dt``, the convention ``execute_prediction`` uses for
             simulated steps, so logged and simulated history steps look alike) or ``"log"`` (the
             dataset's velocity).
+        agents: ``"log"`` (default: every other agent replays its log) or ``"reactive"``
+            (non-target vehicles follow their logged paths and brake for deviations ahead —
+            :mod:`rectify.envs.agents`).
     """
 
     h_step: float = 2.0
@@ -90,6 +95,7 @@ class SimConfig:
     speed_threshold: float = DEFAULT_SPEED_THRESHOLD
     collision_kinds: tuple[AgentKind, ...] = (AgentKind.VEHICLE, AgentKind.PEDESTRIAN, AgentKind.CYCLIST)
     target_velocity: str = "finite_difference"
+    agents: str = "log"
 
     def __post_init__(self) -> None:
         for name in ("h_step", "h_pred"):
@@ -114,6 +120,7 @@ class SimConfig:
         except (TypeError, ValueError) as e:
             raise ValueError(f"SimConfig.collision_kinds must hold AgentKind values, got {self.collision_kinds!r}") from e
         object.__setattr__(self, "collision_kinds", kinds)
+        check_agents_mode(self.agents)
 
     def horizons(self, dt: float) -> Horizons:
         """The step counts at ``dt``; raises :class:`HorizonError` (a ``ValueError``) if invalid."""
@@ -134,6 +141,7 @@ class SimState:
         sample_index: the index ``s`` of the next prediction (``0 … S``; ``S`` = done).
         log_xy: [B, T, 2] the target's *logged* track (a cache of ``scenario.target_track()``;
             filled by :func:`reset`, recomputed when None).
+        agents: the simulated surrounding agents (``agents="reactive"``; None: they replay the log).
     """
 
     scenario: Scenario
@@ -143,6 +151,7 @@ class SimState:
     time_index: Tensor
     sample_index: int = 0
     log_xy: Tensor | None = None
+    agents: AgentSim | None = None
 
     @property
     def batch_size(self) -> int:
@@ -158,6 +167,10 @@ class SimState:
     def logged_xy(self) -> Tensor:
         """[B, T, 2] the target's logged positions, scenario-local."""
         return self.log_xy if self.log_xy is not None else self.scenario.target_track()[0]
+
+    def world(self) -> Scenario:
+        """The scenario with the agents' tracks as simulated (the log with ``agents="log"``)."""
+        return with_agents(self.scenario, self.agents)
 
 
 @dataclass(frozen=True)
@@ -211,7 +224,9 @@ def reset(scenario: Scenario, config: SimConfig) -> SimState:
         # part of the target's track the same convention keeps a policy from telling logged from
         # simulated history steps by the velocity feature alone.
         vel = torch.cat((vel[:, :1], (xy[:, 1:] - xy[:, :-1]) / scenario.dt), dim=1)
-    return SimState(scenario, xy.clone(), yaw.clone(), vel.clone(), scenario.current.clone(), 0, log_xy=xy)
+    agents = init_agents(scenario) if config.agents == "reactive" else None
+    return SimState(scenario, xy.clone(), yaw.clone(), vel.clone(), scenario.current.clone(), 0, log_xy=xy,
+                    agents=agents)
 
 
 def is_done(state: SimState, config: SimConfig) -> bool:
@@ -227,7 +242,7 @@ def frame(state: SimState) -> tuple[Tensor, Tensor]:
 
 def observe(state: SimState, config: SimConfig) -> tuple[dict[str, Tensor], tuple[Tensor, Tensor]]:
     """The observation ``[B, …]`` (layout in :mod:`rectify.envs.observation`) and its frame."""
-    return build_observation(state.scenario, state.target_xy, state.target_yaw, state.target_vel,
+    return build_observation(state.world(), state.target_xy, state.target_yaw, state.target_vel,
                              state.time_index, config.observation)
 
 
@@ -356,6 +371,16 @@ def execute_prediction(state: SimState, trajectories: Tensor, scores: Tensor, co
     planned_ok = steps[:, -1] < scenario.current + hz.pred_steps
     new_yaw = _headings(pos, yaw, planned_ok, config.speed_threshold, dt)
     new_vel = (executed - pos[:, 1:k + 1]) / dt
+    agents = state.agents
+    if agents is not None:  # reactive agents: step by step against the target's executed poses
+        log_xy = state.logged_xy()
+        for j in range(k):
+            t = steps[:, j] - 1
+            log_next, log_now = log_xy[ar, t + 1], log_xy[ar, t]
+            agents = reactive_step(agents, scenario, t, (executed[:, j], new_yaw[:, j], new_vel[:, j]),
+                                   (log_next, (log_next - log_now) / dt))
+        if config.detach:
+            agents = agents.detach()
 
     # ---- metrics (no grad)
     with torch.no_grad():
@@ -365,7 +390,7 @@ def execute_prediction(state: SimState, trajectories: Tensor, scores: Tensor, co
         displacement = torch.linalg.vector_norm(ex - logged, dim=-1)
         on_road = drivable_lookup(scenario.drivable_bits, scenario.raster_origin, scenario.raster_resolution,
                                   scenario.raster_shape, ex)
-        collision = _collisions(scenario, ex, new_yaw.detach(), steps, config)
+        collision = _collisions(with_agents(scenario, agents), ex, new_yaw.detach(), steps, config)
 
     new_state = state.replace(
         target_xy=state.target_xy.scatter(1, steps[..., None].expand(-1, -1, 2), executed),
@@ -373,6 +398,7 @@ def execute_prediction(state: SimState, trajectories: Tensor, scores: Tensor, co
         target_vel=state.target_vel.scatter(1, steps[..., None].expand(-1, -1, 2), new_vel),
         time_index=state.time_index + k,
         sample_index=state.sample_index + 1,
+        agents=agents,
     )
     result = StepResult(mode=mode, executed_xy=executed, executed_yaw=new_yaw, logged_xy=logged,
                         displacement=displacement, collision=collision, offroad=~on_road, time_index=steps)
