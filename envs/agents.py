@@ -243,7 +243,9 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     # foot point on routes that bend less than ~90° between agent and obstacle
     with torch.no_grad():
         ego_xy = torch.stack((p_sim, p_log), 2)[:, :, :, None].expand(-1, -1, -1, k, -1)
-        dd = torch.linalg.vector_norm(c_xy.detach() - ego_xy.reshape(bsz, a_n, 2 * k, 2).detach(), dim=-1)
+        rel_c = c_xy.detach() - ego_xy.reshape(bsz, a_n, 2 * k, 2).detach()
+        dd = torch.linalg.vector_norm(rel_c, dim=-1)
+        in_front = (rel_c * head_sim.detach()[:, :, None]).sum(-1) > 0  # centre ahead of the agent's
         node = torch.searchsorted(agents.route_s.reshape(bsz * a_n, -1),
                                   (ego_s.detach() + dd).reshape(bsz * a_n, -1)).reshape(bsz, a_n, 2 * k)
         first = (node - 2).clamp(0, t_len - SEARCH_SEGMENTS)  # segments up to (T − 1, T)
@@ -282,7 +284,7 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     lat_ext = sth * c_size[..., 0] / 2 + cth * c_size[..., 1] / 2
     reach = scenario.size[..., 1:2] / 2 + lat_ext + LATERAL_MARGIN
     on_route = best_d2 <= reach * reach
-    ahead = on_route & (best_sigma > ego_s) & cand_ok.repeat(1, 1, 2)
+    ahead = on_route & in_front & (best_sigma > ego_s) & cand_ok.repeat(1, 1, 2)
     gap = torch.where(ahead, best_sigma - ego_s - scenario.size[..., 0:1] / 2 - long_ext, torch.inf)
     v_lead = c_vel[..., 0] * best_ex + c_vel[..., 1] * best_ey
     s_star = idm.desired_gap(ego_v, v_lead, params.a, params.b, params.s0, params.thw)
