@@ -202,6 +202,7 @@ class TargetReplayEnv(gym.Env):
     | ``render_size`` | (480, 480) | frame ``(W, H)`` pixels |
     | ``scenarios`` | ``None`` | a ``ScenarioSet`` / ``Scenario`` / list, instead of ``data`` |
     | ``device`` | ``"cpu"`` | where the core computes (observations come back as numpy) |
+    | ``agents`` | ``"log"`` | ``"log"`` (other agents replay their logs) or ``"reactive"`` (non-target vehicles brake for deviations ahead, :mod:`rectify.envs.agents`) |
 
     ```python
     import gymnasium as gym, rectify
@@ -221,11 +222,11 @@ class TargetReplayEnv(gym.Env):
                  detach: bool = True, observation: ObservationConfig | Mapping | None = None,
                  collision_penalty: float = 10.0, offroad_penalty: float = 0.0,
                  render_mode: str | None = None, render_size: Sequence[int] = (480, 480),
-                 scenarios: Any = None, device: str | torch.device = "cpu") -> None:
+                 scenarios: Any = None, device: str | torch.device = "cpu", agents: str = "log") -> None:
         check_env_arguments(num_modes, mode_selection, collision_penalty, offroad_penalty)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-        self.config = make_sim_config(h_step, h_pred, mode_selection, detach, observation)
+        self.config = make_sim_config(h_step, h_pred, mode_selection, detach, observation, agents=agents)
         self.scenarios = load_source(data, split, scenarios)
         self.horizons = self.config.horizons(self.scenarios.dt)  # raises HorizonError (ValueError)
         self.num_modes = num_modes
@@ -308,6 +309,9 @@ class TargetReplayEnv(gym.Env):
         if self._last_prediction is not None:
             kwargs = {"predictions": self._last_prediction, "scores": self._last_scores}
         executed = xy[current:now + 1].numpy() if now > current else None
+        if state.agents is not None:  # reactive agents: their simulated tracks against their logs
+            kwargs["agent_tracks"] = (state.agents.xy[0].detach().cpu().numpy(),
+                                      state.agents.yaw[0].detach().cpu().numpy())
         return render_frame(scenario.to("cpu"), size=self.render_size, time_index=now,
                             executed=executed, target_track=(xy.numpy(), state.target_yaw[0].detach().cpu().numpy()),
                             show_future=True, **kwargs)

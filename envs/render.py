@@ -39,6 +39,8 @@ EXECUTED_COLOR = "#ff7f0e"
 DRIVABLE_COLOR = "#e6e6e6"
 BACKGROUND_COLOR = "#ffffff"
 LANE_COLOR = "#a0a0a0"
+LOG_AGENT_COLOR = "#7f7f7f"  # reactive agents: where their log would have them (dashed)
+REACTIVE_COLOR = "#17becf"  # reactive agents: their simulated path
 MIN_HALF_EXTENT = 20.0  # metres: the smallest auto-zoom half-width
 MAX_HALF_EXTENT = 150.0
 MARGIN = 8.0  # metres around the target's track, predictions and executed path
@@ -110,7 +112,7 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
                   scores=None, executed=None, target_track=None, show_future: bool = True,
                   show_history: bool = True, show_agent_history: bool = True, show_lanes: bool = True,
                   window: tuple[float, float, float] | None = None, batch_index: int = 0,
-                  title: str | None = None) -> None:
+                  title: str | None = None, agent_tracks=None) -> None:
     """Draw one scenario top-down into ``ax`` (scenario-local frame, metres).
 
     Args:
@@ -121,6 +123,9 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
         executed: ``[k, 2]`` the executed path, scenario-local frame.
         target_track: ``(xy [T, 2], yaw [T])`` the simulated target track to draw instead of
             the logged one (history and box); the logged future is still drawn from the log.
+        agent_tracks: ``(xy [A, T, 2], yaw [A, T])`` the simulated agents (reactive agents) to
+            draw instead of the logged ones; an agent off its log also gets its logged box at
+            ``time_index`` (dashed outline) and its logged path (dashed) beside the simulated one.
         show_future: draw the target's logged future after ``time_index``.
         window: ``(cx, cy, half_extent)``; default :func:`view_window`.
     """
@@ -154,6 +159,11 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
 
     xy, yaw, valid = _np(s.xy), _np(s.yaw), _np(s.valid)
     size, kind = _np(s.size), _np(s.kind)
+    log_xy, log_yaw = xy, yaw
+    if agent_tracks is not None:
+        xy = _np(agent_tracks[0]).copy()
+        yaw = _np(agent_tracks[1]).copy()
+        xy[tgt], yaw[tgt] = log_xy[tgt], log_yaw[tgt]
     if target_track is not None:
         xy = xy.copy()
         yaw = yaw.copy()
@@ -166,6 +176,18 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
         trails = [tr for tr in trails if len(tr) >= 2]
         if trails:
             ax.add_collection(LineCollection(trails, colors="#9db4d6", linewidths=0.8, alpha=0.7, zorder=2), autolim=False)
+    if agent_tracks is not None:  # agents off their logs: logged box and path, dashed
+        dev = np.linalg.norm(xy[:, : t + 1] - log_xy[:, : t + 1], axis=-1) * valid[:, : t + 1]
+        off = [a for a in np.nonzero(dev.max(-1) > 0.05)[0] if a != tgt and valid[a, t]]
+        if off:
+            corners = box_corners(log_xy[off, t], log_yaw[off, t], size[off])
+            ax.add_collection(PolyCollection(corners, facecolors="none", edgecolors=LOG_AGENT_COLOR,
+                                             linewidths=0.8, linestyles="--", zorder=3.9), autolim=False)
+            ax.add_collection(LineCollection([log_xy[a, : t + 1][valid[a, : t + 1]] for a in off],
+                                             colors=LOG_AGENT_COLOR, linewidths=0.8, linestyles="--",
+                                             zorder=2.1), autolim=False)
+            ax.add_collection(LineCollection([xy[a, : t + 1][valid[a, : t + 1]] for a in off],
+                                             colors=REACTIVE_COLOR, linewidths=1.2, zorder=2.2), autolim=False)
     shown = np.nonzero(valid[:, t])[0]
     if len(shown):
         corners = box_corners(xy[shown, t], yaw[shown, t], size[shown])

@@ -55,7 +55,7 @@ class TargetReplayTorchEnv(EnvBase):
     Args:
         batch_size: ``[B]`` (an int is accepted).
         data, split, h_step, h_pred, num_modes, mode_selection, detach, observation,
-        collision_penalty, offroad_penalty, scenarios: as for ``TargetReplayEnv``.
+        collision_penalty, offroad_penalty, scenarios, agents: as for ``TargetReplayEnv``.
         device: where the simulation runs and the TensorDicts live.
         seed: initial seed of the scenario generator (``set_seed`` changes it).
     """
@@ -65,13 +65,13 @@ class TargetReplayTorchEnv(EnvBase):
                  mode_selection: str | int = "most_likely", detach: bool = True,
                  observation: ObservationConfig | Mapping | None = None, collision_penalty: float = 10.0,
                  offroad_penalty: float = 0.0, scenarios: Any = None, device: str | torch.device = "cpu",
-                 seed: int = 0) -> None:
+                 seed: int = 0, agents: str = "log") -> None:
         bs = [batch_size] if isinstance(batch_size, int) else list(batch_size)
         if len(bs) != 1 or not isinstance(bs[0], int) or bs[0] < 1:
             raise ValueError(f"batch_size must be [B] with B >= 1, got {batch_size!r}")
         check_env_arguments(num_modes, mode_selection, collision_penalty, offroad_penalty)
         super().__init__(device=torch.device(device), batch_size=torch.Size(bs))
-        self.config = make_sim_config(h_step, h_pred, mode_selection, detach, observation)
+        self.config = make_sim_config(h_step, h_pred, mode_selection, detach, observation, agents=agents)
         self.scenarios = load_source(data, split, scenarios)
         self.horizons = self.config.horizons(self.scenarios.dt)
         self.num_modes = num_modes
