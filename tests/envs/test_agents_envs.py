@@ -10,7 +10,7 @@ import pytest
 import rectify  # noqa: F401  (registers TargetReplay-v0)
 import torch
 from gymnasium.utils.env_checker import check_env
-from test_agents import follower_scene
+from reactive_scenes import follower_scene
 
 
 def _scenes():
