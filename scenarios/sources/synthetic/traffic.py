@@ -28,7 +28,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from rectify import idm
 from rectify.idm import MAX_DECEL
 from rectify.scenarios.sources.synthetic.maps import SimMap
