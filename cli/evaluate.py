@@ -3,7 +3,8 @@
     rectify eval (--checkpoint C [C ...] | --predictor constant-velocity|lane-following|log-replay [...])
                  [--data synthetic|DIR] [--split S] [--eval-h-steps 6,3,2,1.5,1,0.5] [--k 5]
                  --out DIR [--name N ...] [--num-scenarios N] [--device cpu] [--batch-size 64]
-                 [--mode-matching slot|nearest] [--panels 2] [--drift H] [--no-progress]
+                 [--mode-matching slot|nearest] [--panels 2] [--drift H] [--agents log,reactive]
+                 [--no-progress]
 
 Checkpoints and built-in predictors may be mixed; all models are evaluated on the same scenarios
 and reported side by side. ``DIR`` receives ``metrics.json`` (contract schema), ``metrics.md``,
@@ -11,7 +12,11 @@ and reported side by side. ``DIR`` receives ``metrics.json`` (contract schema), 
 ``H_step`` 6 / 2 / 0.5 s) of the scenarios on which the models disagree most. ``--drift H``
 also writes ``drift.md`` and ``drift.png``: per model and closed-loop sample of training
 ``H_step = H``, the drift from the log and how far the sample's first label lies from the
-current motion (:func:`rectify.eval.closed_loop_drift`).
+current motion (:func:`rectify.eval.closed_loop_drift`). ``--agents log,reactive`` evaluates
+every model with the surrounding agents replaying their logs (``log``, the default: the files
+above) and reacting (``reactive``: IDM braking for deviations ahead, :mod:`rectify.envs.agents`),
+whose results go to ``metrics_reactive.json`` / ``.md`` / ``.csv`` in the same layout; panels
+and drift use the first mode listed.
 """
 
 from __future__ import annotations
@@ -56,6 +61,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--panels", type=int, default=2, help="qualitative panel figures to draw (default: 2; 0: none)")
     p.add_argument("--drift", type=float, default=None, metavar="H",
                    help="also measure the closed-loop training drift at training H_step H s (drift.md, drift.png)")
+    add_list_option(p, "--agents", str_list, default=None, metavar="MODE",
+                    help="surrounding agents: log (replay, default), reactive, or both: log,reactive "
+                         "(reactive results in metrics_reactive.json)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     return p
 
@@ -89,6 +97,17 @@ def _models(args: argparse.Namespace, dt: float, k: int) -> list[tuple[str, obje
     return unique
 
 
+def _write_mode(report, results, out: Path, mode: str, data: str) -> dict[str, Path]:
+    """``metrics_<mode>.json`` / ``.md`` / ``.csv``: the layout of ``metrics.json`` for agents=mode."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {f"json_{mode}": report.write_metrics_json(results, out / f"metrics_{mode}.json"),
+             f"csv_{mode}": report.write_csv(results, out / f"metrics_{mode}.csv")}
+    paths[f"markdown_{mode}"] = out / f"metrics_{mode}.md"
+    paths[f"markdown_{mode}"].write_text(report.markdown_table(results, title=f"Closed-loop evaluation on {data}, "
+                                                                               f"{mode} surrounding agents"))
+    return paths
+
+
 def run(args: argparse.Namespace) -> int:
 
     from rectify.eval import report
@@ -97,9 +116,12 @@ def run(args: argparse.Namespace) -> int:
     from rectify.scenarios import load_scenarios
 
     h_steps = tuple(flatten(args.eval_h_steps) or EVAL_H_STEPS)
+    agent_modes = list(dict.fromkeys(flatten(getattr(args, "agents", None)) or ["log"]))
     try:
-        config = EvalConfig(eval_h_steps=h_steps, k=args.k, batch_size=args.batch_size, device=args.device,
-                            mode_matching=args.mode_matching, num_scenarios=args.num_scenarios)
+        configs = {mode: EvalConfig(eval_h_steps=h_steps, k=args.k, batch_size=args.batch_size, device=args.device,
+                                    mode_matching=args.mode_matching, num_scenarios=args.num_scenarios,
+                                    agents=mode) for mode in agent_modes}
+        config = configs[agent_modes[0]]
     except ValueError as e:
         raise EvalUsageError(str(e)) from e
     if args.panels < 0:
@@ -116,9 +138,17 @@ def run(args: argparse.Namespace) -> int:
           f"[{getattr(scenarios, 'name', args.split)}] × H_step {', '.join(f'{h:g}' for h in h_steps)} s, k={config.k}",
           file=sys.stderr)
 
-    results = {name: evaluate(model, scenarios, config, progress=args.progress) for name, model in models}
     out = Path(args.out)
-    paths = report.write_report(results, out, title=f"Closed-loop evaluation on {args.data}")
+    paths = {}
+    for mode, cfg in configs.items():
+        res = {name: evaluate(model, scenarios, cfg, progress=args.progress) for name, model in models}
+        if mode == "log":
+            results = res
+            paths.update(report.write_report(res, out, title=f"Closed-loop evaluation on {args.data}"))
+        else:
+            paths.update(_write_mode(report, res, out, mode, args.data))
+            if mode == agent_modes[0]:
+                results = res
 
     if args.panels:
         paths.update(report.write_qualitative_panels(models, scenarios, config, out, args.panels))

@@ -53,6 +53,7 @@ class CollectorConfig:
         scratch_dir: where a memmap storage lives (a temporary folder when None).
         device: where the env and policy run.
         observation: observation sizes (must match the policy's).
+        agents: the surrounding agents, ``"log"`` or ``"reactive"`` (``SimConfig.agents``).
     """
 
     rollouts_per_iteration: int = 32
@@ -66,6 +67,7 @@ class CollectorConfig:
     scratch_dir: str | None = None
     device: str = "cpu"
     observation: ObservationConfig = field(default_factory=ObservationConfig)
+    agents: str = "log"
 
     def __post_init__(self) -> None:
         if self.rollouts_per_iteration < 1:
@@ -86,7 +88,8 @@ def make_env(scenarios: Any, batch_size: int, config: CollectorConfig, seed: int
     return TargetReplayTorchEnv(batch_size=[batch_size], scenarios=scenarios, h_step=config.h_step,
                                 h_pred=config.h_pred, num_modes=config.num_modes,
                                 mode_selection="ground_truth", detach=True,
-                                observation=config.observation, device=config.device, seed=seed)
+                                observation=config.observation, device=config.device, seed=seed,
+                                agents=config.agents)
 
 
 def make_replay_buffer(capacity: int, storage: str = "memory", scratch_dir: str | Path | None = None):

@@ -59,6 +59,7 @@ class EvalConfig:
         h_pred: prediction / rollout horizon in seconds.
         miss_threshold: metres; a path misses when its largest pointwise error is ``≥`` this.
         num_scenarios: evaluate only the first N scenarios (``None``: all).
+        agents: surrounding agents, ``"log"`` (replay) or ``"reactive"`` (``SimConfig.agents``).
     """
 
     eval_h_steps: tuple[float, ...] = EVAL_H_STEPS
@@ -70,6 +71,7 @@ class EvalConfig:
     h_pred: float = H_PRED_DEFAULT
     miss_threshold: float = MISS_THRESHOLD_M
     num_scenarios: int | None = None
+    agents: Literal["log", "reactive"] = "log"
 
     def __post_init__(self) -> None:
         if not self.eval_h_steps:
@@ -84,6 +86,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.k must be a non-negative int, got {self.k!r}")
         if not isinstance(self.batch_size, int) or self.batch_size < 1:
             raise ValueError(f"EvalConfig.batch_size must be a positive int, got {self.batch_size!r}")
+        if self.agents not in ("log", "reactive"):
+            raise ValueError(f"EvalConfig.agents must be 'log' or 'reactive', got {self.agents!r}")
         if self.mode_matching not in ("slot", "nearest"):
             raise ValueError(f"EvalConfig.mode_matching must be 'slot' or 'nearest', got {self.mode_matching!r}")
         kinds = tuple(int(k) for k in self.collision_kinds)
@@ -223,7 +227,7 @@ def _sim_config(h_step: float, config: EvalConfig):
     from rectify.envs.core import SimConfig
 
     return SimConfig(h_step=h_step, h_pred=config.h_pred, mode_selection="most_likely", detach=True,
-                     collision_kinds=tuple(AgentKind(k) for k in config.collision_kinds))
+                     collision_kinds=tuple(AgentKind(k) for k in config.collision_kinds), agents=config.agents)
 
 
 def _from_frame(xy: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:

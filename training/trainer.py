@@ -77,6 +77,8 @@ class TrainConfig:
         lambdas: λ_s schedule of the loss (``uniform`` or ``linear-decay``).
         classification: the loss's mode-classification term.
         cl_engine: ``collector`` (torchrl Collector + replay buffer) or ``unroll`` (in-graph).
+        agents: surrounding agents in the closed-loop rollouts: ``log`` (replay, the paper) or
+            ``reactive`` (IDM braking for deviations ahead, :mod:`rectify.envs.agents`).
         collector_workers: 0 = in-process; ≥ 2 = multi-process collection.
         storage: replay-buffer storage (``memory`` or ``memmap``).
         reuse: passes over each collected batch (1 = on-policy; > 1 reuses samples: off-policy).
@@ -110,6 +112,7 @@ class TrainConfig:
     lambdas: str = "uniform"
     classification: Literal["cross_entropy", "mixture"] = "cross_entropy"
     cl_engine: Literal["collector", "unroll"] = "collector"
+    agents: Literal["log", "reactive"] = "log"
     collector_workers: int = 0
     storage: Literal["memory", "memmap"] = "memory"
     reuse: int = 1
@@ -135,6 +138,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if self.cl_engine not in ("collector", "unroll"):
             raise ValueError(f"TrainConfig.cl_engine must be 'collector' or 'unroll', got {self.cl_engine!r}")
+        if self.agents not in ("log", "reactive"):
+            raise ValueError(f"TrainConfig.agents must be 'log' or 'reactive', got {self.agents!r}")
         if self.val_scenarios < 0 or self.warmup_steps < 0 or self.grad_clip <= 0:
             raise ValueError("TrainConfig.val_scenarios/warmup_steps must be >= 0 and grad_clip > 0")
 
@@ -222,7 +227,8 @@ class Trainer:
         dt = _dt(self.train_set)
         self.horizons = Horizons.create(config.train_h_step, dt, config.h_pred)
         self.sim_config = core.SimConfig(h_step=config.train_h_step, h_pred=config.h_pred,
-                                         mode_selection="ground_truth", detach=config.mode != "cl-diff")
+                                         mode_selection="ground_truth", detach=config.mode != "cl-diff",
+                                         agents=config.agents)
         if predictor is None:
             # one observation of the data sizes the model (history length, agent/lane slots)
             probe = core.reset(self.train_set.batch([0]), self.sim_config)
@@ -361,7 +367,8 @@ class Trainer:
                 CollectorConfig(rollouts_per_iteration=per_rank, h_step=self.config.train_h_step,
                                 h_pred=self.config.h_pred, num_modes=self.num_modes,
                                 workers=self.config.collector_workers, storage=self.config.storage,
-                                device=self.config.device, observation=self.sim_config.observation),
+                                device=self.config.device, observation=self.sim_config.observation,
+                                agents=self.config.agents),
                 seed=self.config.seed * 7_717 + self.rank)
 
     def _replay(self) -> dict[str, torch.Tensor]:
@@ -388,7 +395,8 @@ class Trainer:
             detached = dataclasses.replace(self.sim_config, detach=True)
             val_loss = float(self.loss_fn(unroll(self.model, scenario, detached))["loss"])
             metrics = evaluate(self.model, self.val_set, EvalConfig(eval_h_steps=(cfg.train_h_step,), k=self.num_modes,
-                                                                    batch_size=n, device=cfg.device, num_scenarios=n),
+                                                                    batch_size=n, device=cfg.device, num_scenarios=n,
+                                                                    agents=cfg.agents),
                                progress=False)
         finally:
             self.model.train(was_training)
