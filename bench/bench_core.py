@@ -2,6 +2,9 @@
 
 ``step``: one :func:`rectify.envs.core.execute_prediction` of ``H_step = dt`` (k = 1 executed step)
 with mode selection, collision (32 agents, SAT) and off-road checks, in scenario-steps/s.
+``step_reactive``: the same step with ``agents="reactive"`` (the surrounding vehicles follow their
+routes and brake for deviations ahead, :mod:`rectify.envs.agents`), measured side by side with
+``step`` (issue 15's aim: at B = 64 at least half the log-replay step's throughput).
 ``observe``: one :func:`rectify.envs.core.observe` (called once per replan), in scenarios/s.
 Measured at B = 1, 64, 1024 with 1 and 2 torch threads (figures printed, never asserted).
 
@@ -52,7 +55,8 @@ def run(quick: bool = False) -> dict:
     min_time = 0.2 if quick else 1.0
     cfg_step = core.SimConfig(h_step=0.5, mode_selection="most_likely")
     cfg_gt = core.SimConfig(h_step=0.5, mode_selection="ground_truth")
-    out: dict = {"step": {}, "step_ground_truth": {}, "observe": {}, "num_agents": 32}
+    cfg_re = core.SimConfig(h_step=0.5, mode_selection="most_likely", agents="reactive")
+    out: dict = {"step": {}, "step_ground_truth": {}, "step_reactive": {}, "observe": {}, "num_agents": 32}
     old = torch.get_num_threads()
     try:
         for nt in threads:
@@ -63,6 +67,7 @@ def run(quick: bool = False) -> dict:
             for bsz in sizes:
                 sc = _scenario_batch(bsz)
                 state = core.reset(sc, cfg_step)
+                state_re = core.reset(sc, cfg_re)
                 g = torch.Generator().manual_seed(0)
                 traj = torch.randn(bsz, 5, 12, 2, generator=g)
                 scores = torch.softmax(torch.randn(bsz, 5, generator=g), -1)
@@ -70,6 +75,7 @@ def run(quick: bool = False) -> dict:
                     for key, fn in (
                         ("step", functools.partial(core.execute_prediction, state, traj, scores, cfg_step)),
                         ("step_ground_truth", functools.partial(core.execute_prediction, state, traj, scores, cfg_gt)),
+                        ("step_reactive", functools.partial(core.execute_prediction, state_re, traj, scores, cfg_re)),
                         ("observe", functools.partial(core.observe, state, cfg_step)),
                     ):
                         out[key][nt][bsz] = bsz / _time(fn, min_time)
@@ -88,7 +94,7 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(res, indent=2))
         return
     for key, unit in (("step", "scenario-steps/s (most_likely)"), ("step_ground_truth", "scenario-steps/s (ground_truth)"),
-                      ("observe", "observations/s")):
+                      ("step_reactive", "scenario-steps/s (reactive agents)"), ("observe", "observations/s")):
         for nt, row in res[key].items():
             cells = "  ".join(f"B={b}: {v:>10,.0f}" for b, v in row.items())
             print(f"{key:<18} threads={nt}  {cells}   {unit}")

@@ -123,7 +123,7 @@ def section_core(level: str) -> dict:
 
     def extract(raw: dict, values: dict) -> None:
         for key, unit in (("step", "scenario-steps/s"), ("step_ground_truth", "scenario-steps/s"),
-                          ("observe", "scenarios/s")):
+                          ("step_reactive", "scenario-steps/s"), ("observe", "scenarios/s")):
             for nt, row in raw.get(key, {}).items():
                 for bsz, v in row.items():
                     name = f"{key}_B{bsz}_t{nt}"
@@ -134,8 +134,11 @@ def section_core(level: str) -> dict:
     with ctx:
         values, raw = _repeat(lambda: bench_core.run(level != FULL), pick(level, 1, 2, 3), extract)
     figures = _figures(values, units)
+    ratios = {f"reactive_vs_log_step_B{b}_t{t}": ratio(figures, f"step_reactive_B{b}_t{t}", f"step_B{b}_t{t}",
+                                                       aim=">= 0.50 at B = 64 (issue 15)")
+              for b in (1, 64, 1024) for t in (1, 2) if f"step_reactive_B{b}_t{t}" in figures and f"step_B{b}_t{t}" in figures}
     # Waymax's jitted step on this CPU (issue 8): an external reference, so not a ratio of this run.
-    return {"figures": figures, "ratios": {},
+    return {"figures": figures, "ratios": ratios,
             "config": {"num_agents": raw.get("num_agents"), "repeats": pick(level, 1, 2, 3), "h_step": 0.5,
                        "aim": ">= 7,000 scenario-steps/s at B >= 64",
                        "reference_waymax_scenario_steps_per_s": {"no_metrics": 7100, "overlap_offroad_metrics": [10, 200]}}}
@@ -353,6 +356,9 @@ def summary(results: dict) -> str:
         ("2. sim step, 32 agents, collision + off-road, B = 1 / 64 / 1024",
          " / ".join(v(f"core/step_B{b}_t1") for b in (1, 64, 1024)) + " scenario-steps/s; 2 threads B = 64: "
          + v("core/step_B64_t2"), ">= 7,000 at B >= 64"),
+        ("2. sim step with reactive agents (issue 15), B = 64",
+         f"{v('core/step_reactive_B64_t1')} scenario-steps/s = {r('core/reactive_vs_log_step_B64_t1', '{:.0%}')} of the "
+         "log-replay step", ">= 50%"),
         ("2. observation build, B = 64 / 1024", f"{v('core/observe_B64_t1')} / {v('core/observe_B1024_t1')} scenarios/s", "–"),
         ("3. obb_overlap vs shapely intersects (f32 / f64)",
          f"{v('geometry/obb_overlap_f32_t1')} vs {v('geometry/shapely_intersects_t1')} pairs/s: "
