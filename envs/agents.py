@@ -78,33 +78,40 @@ class AgentSim:
     """The simulated surrounding agents of a batch ``[B, A]`` (T = the log's steps).
 
     Attributes:
-        xy: [B, A, T, 2] simulated tracks (the log where not simulated or replayed); yaw: [B, A, T];
-            vel: [B, A, T, 2] (the logged velocity where an agent is on its log, else speed × heading).
+        track: [B, A, T, 5] simulated ``(x, y, yaw, vx, vy)`` (the log where not simulated or
+            replayed; the velocity is the logged one less the speed deficit along the heading);
+            :attr:`xy`, :attr:`yaw`, :attr:`vel` are views of it.
         lag: [B, A] metres behind the logged arc length at the state's time step.
         deficit: [B, A] m/s below the logged speed over the last step.
-        route_xy: [B, A, T + 1, 2] route nodes (last: the end of the straight extension);
-            route_s: [B, A, T + 1] their cumulative arc length; route_yaw: [B, A, T] logged heading.
-        log_speed: [B, A, T] ``u_t`` over ``(t, t+1]`` (0 at the last step).
+        route: [B, A, T + 1, 3] route nodes ``(x, y, arc length)`` (the last: the end of the
+            straight extension); :attr:`route_xy`, :attr:`route_s` are views of it.
+        arc: [B, A, T + 1] the route's arc lengths again, contiguous (the searches' boundaries).
+        log: [B, A, T, 8] per step ``(valid, u_t, L_t, x, y, yaw, vx, vy)`` of the log: ``u_t`` the
+            logged speed over ``(t, t+1]`` (0 at the last step), ``L_t`` the logged arc length,
+            the pose the route's (invalid steps filled).
         reactive: [B, A] bool: the agent may react (non-target vehicle with a valid step).
     """
 
-    xy: Tensor
-    yaw: Tensor
-    vel: Tensor
+    track: Tensor
     lag: Tensor
     deficit: Tensor
-    route_xy: Tensor
-    route_s: Tensor
-    route_yaw: Tensor
-    log_speed: Tensor
+    route: Tensor
+    arc: Tensor
+    log: Tensor
     reactive: Tensor
+
+    xy = property(lambda self: self.track[..., 0:2])
+    yaw = property(lambda self: self.track[..., 2])
+    vel = property(lambda self: self.track[..., 3:5])
+    route_xy = property(lambda self: self.route[..., 0:2])
+    route_s = property(lambda self: self.route[..., 2])
+    log_speed = property(lambda self: self.log[..., 1])
 
     def replace(self, **changes) -> AgentSim:
         return dataclasses.replace(self, **changes)
 
     def detach(self) -> AgentSim:
-        return self.replace(xy=self.xy.detach(), yaw=self.yaw.detach(), vel=self.vel.detach(),
-                            lag=self.lag.detach(), deficit=self.deficit.detach())
+        return self.replace(track=self.track.detach(), lag=self.lag.detach(), deficit=self.deficit.detach())
 
     def progress(self, time_index: Tensor) -> Tensor:
         """[B, A] arc length along the route at ``time_index [B]``."""
@@ -156,8 +163,12 @@ def init_agents(scenario: Scenario) -> AgentSim:
     reactive = (scenario.kind == int(AgentKind.VEHICLE)) & valid.any(-1)
     reactive[torch.arange(bsz, device=dev), scenario.target] = False
     zeros = xy.new_zeros(bsz, a)
-    return AgentSim(xy=xy.clone(), yaw=yaw.clone(), vel=scenario.vel.clone(), lag=zeros, deficit=zeros.clone(),
-                    route_xy=route_xy, route_s=route_s, route_yaw=r_yaw, log_speed=log_speed, reactive=reactive)
+    log = torch.cat((valid[..., None].to(xy.dtype), log_speed[..., None], route_s[:, :, :t_len, None],
+                     route_xy[:, :, :t_len], r_yaw[..., None], scenario.vel), -1)
+    track = torch.cat((xy, yaw[..., None], scenario.vel), -1)
+    return AgentSim(track=track, lag=zeros, deficit=zeros.clone(),
+                    route=torch.cat((route_xy, route_s[..., None]), -1).contiguous(), arc=route_s.contiguous(), log=log,
+                    reactive=reactive)
 
 
 def with_agents(scenario: Scenario, agents: AgentSim | None) -> Scenario:
@@ -183,142 +194,130 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
             in the same convention as ``target_next``'s (a backward difference).
     """
     dt = scenario.dt
-    valid = scenario.valid
-    bsz, a_n, t_len = valid.shape
-    dev, dtype = agents.xy.device, agents.xy.dtype
-    ar_b = torch.arange(bsz, device=dev)
+    bsz, a_n, t_len = scenario.valid.shape
+    dev = agents.track.device
+    n_f = agents.log.shape[-1]
     t1 = t + 1
-    v_t, v_t1 = _at(valid, t), _at(valid, t1)
-    v_prev = _at(valid, (t - 1).clamp_min(0)) & (t >= 1)[:, None]
+    t3 = torch.stack(((t - 1).clamp_min(0), t, t1), 1)  # [B, 3]
+    g = agents.log.gather(2, t3[:, None, :, None].expand(bsz, a_n, 3, n_f))  # [B, A, 3, 8]: t−1, t, t+1
+    now = agents.track.gather(2, t[:, None, None, None].expand(bsz, a_n, 1, 5)).squeeze(2)  # [B, A, 5]
+    v_t, v_t1 = g[:, :, 1, 0] > 0, g[:, :, 2, 0] > 0
+    v_prev = (g[:, :, 0, 0] > 0) & (t >= 1)[:, None]
     active = agents.reactive & v_t & v_t1  # [B, A]
-    u_now = _at(agents.log_speed, t)
-    u_prev = torch.where(v_prev, _at(agents.log_speed, (t - 1).clamp_min(0)), u_now)
-    lag = torch.where(v_t, agents.lag, torch.zeros_like(agents.lag))
-    deficit = torch.where(v_t, agents.deficit, torch.zeros_like(agents.deficit))
+    u_now = g[:, :, 1, 1]
+    u_prev = torch.where(v_prev, g[:, :, 0, 1], u_now)
+    lag = agents.lag * v_t
+    deficit = agents.deficit * v_t
     w = u_prev - deficit  # simulated speed now
-    s_log = _at(agents.route_s, t)  # logged arc length now
+    s_log = g[:, :, 1, 2]  # logged arc length now
     s_sim = s_log - lag
+    hx, hy = torch.cos(now[..., 2]), torch.sin(now[..., 2])
+    head = torch.stack((hx, hy), -1)
 
-    # ---- obstacles [B, A + 1]: the agents at t (simulated / logged), the target at t + 1
-    p_sim = _at(agents.xy, t)
-    yaw_sim = _at(agents.yaw, t)
-    p_log = _at(scenario.xy, t)
-    o_xy = torch.cat((p_sim, target_next[0][:, None]), 1)
-    o_xy_log = torch.cat((p_log, target_log_next[0][:, None]), 1)
-    o_yaw = torch.cat((yaw_sim, target_next[1][:, None]), 1)
-    head_sim = torch.stack((torch.cos(yaw_sim), torch.sin(yaw_sim)), -1)
-    # agents' velocities as route speeds (simulated w, logged u) along the simulated heading
-    o_vel = torch.cat((w[..., None] * head_sim, target_next[2][:, None]), 1)
-    o_vel_log = torch.cat((u_prev[..., None] * head_sim, target_log_next[1][:, None]), 1)
-    o_size = torch.cat((scenario.size, scenario.size[ar_b, scenario.target][:, None]), 1)
+    # ---- obstacles [B, A + 1, 11]: (x, y | logged x, y | yaw | v | logged v | length, width); the
+    # agents at t (route speeds along the simulated heading), the target at t + 1
+    size_t = scenario.size[torch.arange(bsz, device=dev), scenario.target]
+    obst = torch.cat((
+        torch.cat((now[..., 0:2], g[:, :, 1, 3:5], now[..., 2:3], w[..., None] * head, u_prev[..., None] * head,
+                   scenario.size), -1),
+        torch.cat((target_next[0], target_log_next[0], target_next[1][:, None], target_next[2], target_log_next[1],
+                   size_t), -1)[:, None]), 1)
     o_ok = torch.cat((v_t, torch.ones(bsz, 1, dtype=torch.bool, device=dev)), 1)
-    o_ok[ar_b, scenario.target] = False  # the target's logged row: the simulated target stands in
-    n_o = a_n + 1
-    s_nodes = agents.route_s[:, :, :t_len].contiguous()
+    o_ok = o_ok & ~torch.nn.functional.one_hot(scenario.target, a_n + 1).bool()  # the simulated target stands in
+    k = min(NUM_CANDIDATES, a_n + 1)
 
     # ---- candidates: the nearest valid obstacles in front of each agent (no grad)
     with torch.no_grad():
-        rel = o_xy.detach()[:, None] - p_sim.detach()[:, :, None]  # [B, A, A + 1, 2]
-        fwd = (rel * head_sim.detach()[:, :, None]).sum(-1)
-        d2 = (rel * rel).sum(-1)
-        ok = o_ok[:, None] & (fwd > -scenario.size[..., 0:1] / 2) & (d2 < LOOKAHEAD ** 2)
-        ok = ok & ~torch.eye(a_n, n_o, dtype=torch.bool, device=dev)[None]
-        k = min(NUM_CANDIDATES, n_o)
-        score, cand = torch.where(ok, d2, torch.inf).topk(k, -1, largest=False)  # [B, A, K]
-        cand_ok = torch.isfinite(score) & active[..., None]
-
-    def pick(x: Tensor) -> Tensor:  # [B, A + 1, ...] -> [B, A, K, ...]
-        idx = cand.reshape(bsz, a_n * k, *([1] * (x.dim() - 2))).expand(bsz, a_n * k, *x.shape[2:])
-        return x.gather(1, idx).reshape(bsz, a_n, k, *x.shape[2:])
-
-    c_xy = torch.cat((pick(o_xy), pick(o_xy_log)), 2)  # [B, A, 2K, 2]: simulated, then logged
-    c_vel = torch.cat((pick(o_vel), pick(o_vel_log)), 2)
-    c_yaw = pick(o_yaw).repeat(1, 1, 2)  # the simulated heading for both (same extents)
-    c_size = pick(o_size).repeat(1, 1, 2, 1)
-    ego_s = torch.cat((s_sim[..., None].expand(-1, -1, k), s_log[..., None].expand(-1, -1, k)), -1)
-    ego_v = torch.cat((w[..., None].expand(-1, -1, k), u_prev[..., None].expand(-1, -1, k)), -1)
+        ox, oy = obst[:, None, :, 0].detach(), obst[:, None, :, 1].detach()
+        dx, dy = ox - now[..., 0:1].detach(), oy - now[..., 1:2].detach()  # [B, A, A + 1]
+        fwd = dx * hx[..., None].detach() + dy * hy[..., None].detach()
+        ok = o_ok[:, None] & (fwd > -scenario.size[..., 0:1] / 2) & ~_eye(a_n, dev)
+        score = torch.where(ok, dx * dx + dy * dy, torch.inf)
+        score, cand = score.topk(k, -1, largest=False)  # [B, A, K]
+        cand_ok = (score < LOOKAHEAD ** 2) & active[..., None]
+    c = obst.gather(1, cand.reshape(bsz, a_n * k, 1).expand(-1, -1, obst.shape[-1])).reshape(bsz, a_n, k, -1)
+    # world axis 2: 0 = simulated, 1 = logged
+    c_xy = torch.stack((c[..., 0:2], c[..., 2:4]), 2)  # [B, A, 2, K, 2]
+    c_v = torch.stack((c[..., 5:7], c[..., 7:9]), 2)
+    ego_s = torch.stack((s_sim, s_log), -1)[..., None]  # [B, A, 2, 1]
+    ego_v = torch.stack((w, u_prev), -1)[..., None]
 
     # ---- project onto the route near each candidate: its along-route distance is at least the
     # straight one, so the segments around arc length ``s + |Δ|`` (one before, two after) hold its
     # foot point on routes that bend less than ~90° between agent and obstacle
+    ego_xy = torch.stack((now[..., 0:2], g[:, :, 1, 3:5]), 2)[:, :, :, None]  # [B, A, 2, 1, 2]
     with torch.no_grad():
-        ego_xy = torch.stack((p_sim, p_log), 2)[:, :, :, None].expand(-1, -1, -1, k, -1)
-        rel_c = c_xy.detach() - ego_xy.reshape(bsz, a_n, 2 * k, 2).detach()
-        dd = torch.linalg.vector_norm(rel_c, dim=-1)
-        in_front = (rel_c * head_sim.detach()[:, :, None]).sum(-1) > 0  # centre ahead of the agent's
-        node = torch.searchsorted(agents.route_s.reshape(bsz * a_n, -1),
-                                  (ego_s.detach() + dd).reshape(bsz * a_n, -1)).reshape(bsz, a_n, 2 * k)
+        rel_c = c_xy.detach() - ego_xy.detach()
+        in_front = (rel_c[..., 0] * hx[..., None, None] + rel_c[..., 1] * hy[..., None, None]) > 0
+        dd = torch.linalg.vector_norm(rel_c, dim=-1)  # [B, A, 2, K]
+        node = torch.searchsorted(agents.arc.reshape(bsz * a_n, -1),
+                                  (ego_s.detach() + dd).reshape(bsz * a_n, 2 * k))
         first = (node - 2).clamp(0, t_len - SEARCH_SEGMENTS)  # segments up to (T − 1, T)
-    cx, cy = c_xy[..., 0], c_xy[..., 1]
-    best_d2 = best_sigma = best_ex = best_ey = None
-    for j in range(SEARCH_SEGMENTS):  # a few segments per candidate, no loop over agents
-        n0 = first + j
-        ax_, ay_ = agents.route_xy[..., 0].gather(2, n0), agents.route_xy[..., 1].gather(2, n0)
-        bx_, by_ = agents.route_xy[..., 0].gather(2, n0 + 1), agents.route_xy[..., 1].gather(2, n0 + 1)
-        s0_ = agents.route_s.gather(2, n0)
-        abx, aby = bx_ - ax_, by_ - ay_
-        len2 = abx * abx + aby * aby
-        inv = 1.0 / len2.clamp_min(1e-12)
-        rx, ry = cx - ax_, cy - ay_
-        tt = ((rx * abx + ry * aby) * inv).clamp(0.0, 1.0)
-        ox, oy = rx - tt * abx, ry - tt * aby
-        d2 = ox * ox + oy * oy
-        seg_len = agents.route_s.gather(2, n0 + 1) - s0_
-        sig = s0_ + tt * seg_len
-        deg = len2 <= 1e-12
-        inv_len = inv.sqrt()
-        ex = torch.where(deg, head_sim[..., 0:1], abx * inv_len)
-        ey = torch.where(deg, head_sim[..., 1:2], aby * inv_len)
-        if best_d2 is None:
-            best_d2, best_sigma, best_ex, best_ey = d2, sig, ex, ey
-        else:
-            better = d2 < best_d2
-            best_d2 = torch.where(better, d2, best_d2)
-            best_sigma = torch.where(better, sig, best_sigma)
-            best_ex = torch.where(better, ex, best_ex)
-            best_ey = torch.where(better, ey, best_ey)
-    hx, hy = torch.cos(c_yaw), torch.sin(c_yaw)
-    cth = (best_ex * hx + best_ey * hy).abs()
-    sth = (best_ex * hy - best_ey * hx).abs()
-    long_ext = cth * c_size[..., 0] / 2 + sth * c_size[..., 1] / 2
-    lat_ext = sth * c_size[..., 0] / 2 + cth * c_size[..., 1] / 2
-    reach = scenario.size[..., 1:2] / 2 + lat_ext + LATERAL_MARGIN
-    on_route = best_d2 <= reach * reach
-    ahead = on_route & in_front & (best_sigma > ego_s) & cand_ok.repeat(1, 1, 2)
-    gap = torch.where(ahead, best_sigma - ego_s - scenario.size[..., 0:1] / 2 - long_ext, torch.inf)
-    v_lead = c_vel[..., 0] * best_ex + c_vel[..., 1] * best_ey
-    s_star = idm.desired_gap(ego_v, v_lead, params.a, params.b, params.s0, params.thw)
-    inter = idm.interaction(gap, s_star)
-    excess = (inter[..., :k] - inter[..., k:]).clamp_min(0.0).amax(-1)  # [B, A]
+        nidx = (first[..., None] + torch.arange(SEARCH_SEGMENTS + 1, device=dev)).reshape(bsz, a_n, -1)
+    nodes = agents.route.gather(2, nidx[..., None].expand(-1, -1, -1, 3)).reshape(bsz, a_n, 2, k, SEARCH_SEGMENTS + 1, 3)
+    seg_a = nodes[..., :-1, :]
+    ab = nodes[..., 1:, :] - seg_a  # [B, A, 2, K, S, 3]: (dx, dy, arc length)
+    abx, aby = ab[..., 0], ab[..., 1]
+    len2 = abx * abx + aby * aby
+    inv = 1.0 / len2.clamp_min(1e-12)
+    rx = c_xy[..., 0:1] - seg_a[..., 0]
+    ry = c_xy[..., 1:2] - seg_a[..., 1]
+    tt = ((rx * abx + ry * aby) * inv).clamp(0.0, 1.0)
+    ex_, ey_ = rx - tt * abx, ry - tt * aby
+    d2 = ex_ * ex_ + ey_ * ey_
+    sig = seg_a[..., 2] + tt * ab[..., 2]
+    j = d2.detach().argmin(-1, keepdim=True)
+    pack = torch.stack((d2, sig, abx, aby, inv), -1).gather(-2, j[..., None].expand(*j.shape, 5)).squeeze(-2)
+    d2, sig = pack[..., 0], pack[..., 1]
+    deg = pack[..., 4] >= 1e12  # a zero-length segment: the agent's heading stands in
+    il = pack[..., 4].sqrt()
+    ex = torch.where(deg, hx[..., None, None], pack[..., 2] * il)
+    ey = torch.where(deg, hy[..., None, None], pack[..., 3] * il)
+    yaw_o = c[..., 4][:, :, None]  # the simulated heading for both worlds (same extents)
+    hxo, hyo = torch.cos(yaw_o), torch.sin(yaw_o)
+    cth = (ex * hxo + ey * hyo).abs()
+    sth = (ex * hyo - ey * hxo).abs()
+    half_l, half_w = c[..., 9][:, :, None] / 2, c[..., 10][:, :, None] / 2
+    reach = scenario.size[..., 1, None, None] / 2 + sth * half_l + cth * half_w + LATERAL_MARGIN
+    ahead = (d2 <= reach * reach) & in_front & (sig > ego_s) & cand_ok[:, :, None]
+    gap = torch.where(ahead, sig - ego_s - scenario.size[..., 0, None, None] / 2 - (cth * half_l + sth * half_w),
+                      torch.inf)
+    v_lead = c_v[..., 0] * ex + c_v[..., 1] * ey
+    inter = idm.interaction(gap, idm.desired_gap(ego_v, v_lead, params.a, params.b, params.s0, params.thw))
+    excess = (inter[:, :, 0] - inter[:, :, 1]).clamp_min(0.0).amax(-1)  # [B, A]
 
     # ---- speed and progress
     recover = params.a * idm.free_term(w, u_prev, params.delta).clamp_min(0.0)
     d_new = (deficit + dt * (params.a * excess - recover)).clamp_min(0.0)
-    w_new = u_now - d_new
-    w_new = torch.maximum(w_new, torch.minimum(u_now, w - idm.MAX_DECEL * dt)).clamp_min(0.0)
-    d_new = torch.where(active, u_now - w_new, torch.zeros_like(w_new))
-    lag_new = torch.where(active, lag + d_new * dt, torch.zeros_like(lag))
+    w_new = torch.maximum(u_now - d_new, torch.minimum(u_now, w - idm.MAX_DECEL * dt)).clamp_min(0.0)
+    d_new = (u_now - w_new) * active
+    lag_new = (lag + d_new * dt) * active
 
-    # ---- pose at t + 1 on the route
-    s_new = _at(agents.route_s, t1) - lag_new
-    mm = torch.searchsorted(s_nodes, s_new[..., None].contiguous(), right=True).squeeze(-1) - 1
-    mm = torch.minimum(mm.clamp_min(0), t[:, None].expand(-1, a_n))  # the last node <= s_new up to t
-    s_m = s_nodes.gather(2, mm[..., None]).squeeze(-1)
-    s_m1 = s_nodes.gather(2, (mm + 1)[..., None]).squeeze(-1)
-    frac = ((s_new - s_m) / (s_m1 - s_m).clamp_min(1e-9)).clamp(0.0, 1.0)
-    r0 = agents.route_xy.gather(2, mm[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
-    r1 = agents.route_xy.gather(2, (mm + 1)[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
-    y0 = agents.route_yaw.gather(2, mm[..., None]).squeeze(-1)
-    y1 = agents.route_yaw.gather(2, (mm + 1)[..., None]).squeeze(-1)
-    on_log = lag_new <= 0
-    xy_new = torch.where(on_log[..., None], _at(scenario.xy, t1), r0 + frac[..., None] * (r1 - r0))
-    yaw_new = torch.where(on_log, _at(scenario.yaw, t1), _wrap(y0 + frac * _wrap(y1 - y0)))
+    # ---- pose at t + 1 on the route: between the last node at or before it and the next
+    s_new = g[:, :, 2, 2] - lag_new
+    mm = torch.searchsorted(agents.arc, s_new[..., None].contiguous(), right=True) - 1  # [B, A, 1]
+    mm = torch.minimum(mm.clamp_min(0), t[:, None, None])
+    pair = agents.log.gather(2, torch.cat((mm, mm + 1), -1)[..., None].expand(-1, -1, -1, n_f))  # [B, A, 2, 8]
+    p0, p1 = pair[:, :, 0], pair[:, :, 1]
+    frac = ((s_new - p0[..., 2]) / (p1[..., 2] - p0[..., 2]).clamp_min(1e-9)).clamp(0.0, 1.0)[..., None]
+    xy_r = p0[..., 3:5] + frac * (p1[..., 3:5] - p0[..., 3:5])
+    yaw_r = _wrap(p0[..., 5:6] + frac * _wrap(p1[..., 5:6] - p0[..., 5:6]))
+    on_log = (lag_new <= 0)[..., None]
+    logged = g[:, :, 2, 3:8]  # (x, y, yaw, vx, vy) at t + 1
+    pose = torch.where(on_log, logged[..., 0:3], torch.cat((xy_r, yaw_r), -1))
     # the logged velocity less the speed deficit along the heading (the log's exactly when D = 0)
-    vel_new = _at(scenario.vel, t1) - d_new[..., None] * torch.stack((torch.cos(yaw_new), torch.sin(yaw_new)), -1)
+    vel = logged[..., 3:5] - d_new[..., None] * torch.cat((torch.cos(pose[..., 2:3]), torch.sin(pose[..., 2:3])), -1)
+    new = torch.cat((pose, vel), -1).to(agents.track.dtype)
+    track = agents.track.scatter(2, t1[:, None, None, None].expand(bsz, a_n, 1, 5), new[:, :, None])
+    return agents.replace(track=track, lag=lag_new, deficit=d_new)
 
-    tidx = t1.reshape(bsz, 1, 1).expand(bsz, a_n, 1)
-    return agents.replace(
-        xy=agents.xy.scatter(2, tidx[..., None].expand(-1, -1, -1, 2), xy_new[:, :, None].to(dtype)),
-        yaw=agents.yaw.scatter(2, tidx, yaw_new[:, :, None].to(dtype)),
-        vel=agents.vel.scatter(2, tidx[..., None].expand(-1, -1, -1, 2), vel_new[:, :, None].to(dtype)),
-        lag=lag_new, deficit=d_new)
+
+_EYES: dict = {}
+
+
+def _eye(a_n: int, dev: torch.device) -> Tensor:
+    """[A, A + 1] bool: agent i is obstacle i (cached per size and device)."""
+    key = (a_n, str(dev))
+    if key not in _EYES:
+        _EYES[key] = torch.eye(a_n, a_n + 1, dtype=torch.bool, device=dev)
+    return _EYES[key]
