@@ -68,7 +68,7 @@ Tensor = torch.Tensor
 AGENT_MODES = ("log", "reactive")
 ROUTE_EXTENSION = 100.0  # m: straight continuation of a route after the agent's last valid step
 LOOKAHEAD = 80.0  # m: obstacles farther than this (centre distance) are not candidates
-NUM_CANDIDATES = 6  # nearest obstacles in front considered per agent
+NUM_CANDIDATES = 4  # nearest obstacles in front considered per agent
 SEARCH_SEGMENTS = 3  # route segments searched per candidate
 LATERAL_MARGIN = 0.2  # m: extra lateral reach of the agent's swept box along its route
 
@@ -185,6 +185,9 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
                   target_log_next: tuple[Tensor, Tensor], params: idm.IDMParams = idm.REACTIVE) -> AgentSim:
     """Advance every reactive agent from step ``t [B]`` to ``t + 1``.
 
+    The agents that can move this step (reactive, valid at ``t`` and ``t + 1``) are gathered into
+    rows ``[N]`` first (one ``nonzero``), so pedestrians, static objects and padding cost nothing.
+
     Args:
         agents: the agents' state at ``t``.
         scenario: the batched logs.
@@ -199,64 +202,86 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     n_f = agents.log.shape[-1]
     t1 = t + 1
     t3 = torch.stack(((t - 1).clamp_min(0), t, t1), 1)  # [B, 3]
-    g = agents.log.gather(2, t3[:, None, :, None].expand(bsz, a_n, 3, n_f))  # [B, A, 3, 8]: t−1, t, t+1
-    now = agents.track.gather(2, t[:, None, None, None].expand(bsz, a_n, 1, 5)).squeeze(2)  # [B, A, 5]
+    # row gathers from flat tables (index_select of whole rows: far cheaper than gather)
+    base = torch.arange(bsz * a_n, device=dev).reshape(bsz, a_n, 1)  # agent rows
+    log_rows = agents.log.reshape(-1, n_f)
+    g = log_rows.index_select(0, (base * t_len + t3[:, None]).reshape(-1)).reshape(bsz, a_n, 3, n_f)  # t−1, t, t+1
+    track_rows = agents.track.reshape(-1, 5)
+    now = track_rows.index_select(0, (base[..., 0] * t_len + t[:, None]).reshape(-1)).reshape(bsz, a_n, 5)
     v_t, v_t1 = g[:, :, 1, 0] > 0, g[:, :, 2, 0] > 0
     v_prev = (g[:, :, 0, 0] > 0) & (t >= 1)[:, None]
     active = agents.reactive & v_t & v_t1  # [B, A]
-    u_now = g[:, :, 1, 1]
-    u_prev = torch.where(v_prev, g[:, :, 0, 1], u_now)
-    lag = agents.lag * v_t
-    deficit = agents.deficit * v_t
-    w = u_prev - deficit  # simulated speed now
-    s_log = g[:, :, 1, 2]  # logged arc length now
-    s_sim = s_log - lag
-    hx, hy = torch.cos(now[..., 2]), torch.sin(now[..., 2])
-    head = torch.stack((hx, hy), -1)
+    u_prev_all = torch.where(v_prev, g[:, :, 0, 1], g[:, :, 1, 1])
+    w_all = u_prev_all - agents.deficit * v_t  # simulated speed now (the log's where not simulated)
+    hx_all, hy_all = torch.cos(now[..., 2]), torch.sin(now[..., 2])
+    head = torch.stack((hx_all, hy_all), -1)
 
     # ---- obstacles [B, A + 1, 11]: (x, y | logged x, y | yaw | v | logged v | length, width); the
     # agents at t (route speeds along the simulated heading), the target at t + 1
     size_t = scenario.size[torch.arange(bsz, device=dev), scenario.target]
     obst = torch.cat((
-        torch.cat((now[..., 0:2], g[:, :, 1, 3:5], now[..., 2:3], w[..., None] * head, u_prev[..., None] * head,
-                   scenario.size), -1),
+        torch.cat((now[..., 0:2], g[:, :, 1, 3:5], now[..., 2:3], w_all[..., None] * head,
+                   u_prev_all[..., None] * head, scenario.size), -1),
         torch.cat((target_next[0], target_log_next[0], target_next[1][:, None], target_next[2], target_log_next[1],
                    size_t), -1)[:, None]), 1)
     o_ok = torch.cat((v_t, torch.ones(bsz, 1, dtype=torch.bool, device=dev)), 1)
     o_ok = o_ok & ~torch.nn.functional.one_hot(scenario.target, a_n + 1).bool()  # the simulated target stands in
+
+    zeros = agents.lag.new_zeros(bsz * a_n)
+    rows = active.reshape(-1).nonzero().squeeze(1)  # [N] agent rows b·A + a
+    n_r = rows.numel()
+    if n_r == 0:
+        return agents.replace(lag=zeros.reshape(bsz, a_n), deficit=zeros.reshape(bsz, a_n))
+    b_r = rows // a_n
+    a_r = rows - b_r * a_n
+    t_r = t.index_select(0, b_r)
+
+    def row(x: Tensor) -> Tensor:  # [B, A, ...] -> [N, ...]
+        return x.reshape(bsz * a_n, *x.shape[2:]).index_select(0, rows)
+
+    lag, d_prev = row(agents.lag), row(agents.deficit)
+    u_prev, w = row(u_prev_all), row(w_all)
+    gr = row(g)  # [N, 3, 8]
+    u_now, s_log = gr[:, 1, 1], gr[:, 1, 2]
+    s_sim = s_log - lag
+    nr = row(now)
+    hx, hy = row(hx_all), row(hy_all)
+    size_i = row(scenario.size)  # [N, 2]
     k = min(NUM_CANDIDATES, a_n + 1)
 
     # ---- candidates: the nearest valid obstacles in front of each agent (no grad)
     with torch.no_grad():
-        ox, oy = obst[:, None, :, 0].detach(), obst[:, None, :, 1].detach()
-        dx, dy = ox - now[..., 0:1].detach(), oy - now[..., 1:2].detach()  # [B, A, A + 1]
-        fwd = dx * hx[..., None].detach() + dy * hy[..., None].detach()
-        ok = o_ok[:, None] & (fwd > -scenario.size[..., 0:1] / 2) & ~_eye(a_n, dev)
+        o_xy = obst[..., 0:2].detach().index_select(0, b_r)  # [N, A + 1, 2]
+        dx, dy = o_xy[..., 0] - nr[:, 0:1].detach(), o_xy[..., 1] - nr[:, 1:2].detach()
+        fwd = dx * hx[:, None].detach() + dy * hy[:, None].detach()
+        ok = o_ok.index_select(0, b_r) & (fwd > -size_i[:, 0:1] / 2) \
+            & (torch.arange(a_n + 1, device=dev) != a_r[:, None])
         score = torch.where(ok, dx * dx + dy * dy, torch.inf)
-        score, cand = score.topk(k, -1, largest=False)  # [B, A, K]
-        cand_ok = (score < LOOKAHEAD ** 2) & active[..., None]
-    c = obst.gather(1, cand.reshape(bsz, a_n * k, 1).expand(-1, -1, obst.shape[-1])).reshape(bsz, a_n, k, -1)
-    # world axis 2: 0 = simulated, 1 = logged
-    c_xy = torch.stack((c[..., 0:2], c[..., 2:4]), 2)  # [B, A, 2, K, 2]
-    c_v = torch.stack((c[..., 5:7], c[..., 7:9]), 2)
-    ego_s = torch.stack((s_sim, s_log), -1)[..., None]  # [B, A, 2, 1]
+        score, cand = score.topk(k, -1, largest=False)  # [N, K]
+        cand_ok = score < LOOKAHEAD ** 2
+    c = obst.reshape(-1, obst.shape[-1]).index_select(0, (b_r[:, None] * (a_n + 1) + cand).reshape(-1))
+    c = c.reshape(n_r, k, -1)
+    # world axis 1: 0 = simulated, 1 = logged
+    c_xy = torch.stack((c[..., 0:2], c[..., 2:4]), 1)  # [N, 2, K, 2]
+    c_v = torch.stack((c[..., 5:7], c[..., 7:9]), 1)
+    ego_s = torch.stack((s_sim, s_log), -1)[..., None]  # [N, 2, 1]
     ego_v = torch.stack((w, u_prev), -1)[..., None]
 
     # ---- project onto the route near each candidate: its along-route distance is at least the
     # straight one, so the segments around arc length ``s + |Δ|`` (one before, two after) hold its
     # foot point on routes that bend less than ~90° between agent and obstacle
-    ego_xy = torch.stack((now[..., 0:2], g[:, :, 1, 3:5]), 2)[:, :, :, None]  # [B, A, 2, 1, 2]
+    ego_xy = torch.stack((nr[:, 0:2], gr[:, 1, 3:5]), 1)[:, :, None]  # [N, 2, 1, 2]
     with torch.no_grad():
         rel_c = c_xy.detach() - ego_xy.detach()
-        in_front = (rel_c[..., 0] * hx[..., None, None] + rel_c[..., 1] * hy[..., None, None]) > 0
-        dd = torch.linalg.vector_norm(rel_c, dim=-1)  # [B, A, 2, K]
-        node = torch.searchsorted(agents.arc.reshape(bsz * a_n, -1),
-                                  (ego_s.detach() + dd).reshape(bsz * a_n, 2 * k))
+        in_front = (rel_c[..., 0] * hx[:, None, None] + rel_c[..., 1] * hy[:, None, None]) > 0
+        dd = torch.linalg.vector_norm(rel_c, dim=-1)  # [N, 2, K]
+        arc = agents.arc.reshape(bsz * a_n, -1).index_select(0, rows)  # [N, T + 1]
+        node = torch.searchsorted(arc, (ego_s.detach() + dd).reshape(n_r, 2 * k))
         first = (node - 2).clamp(0, t_len - SEARCH_SEGMENTS)  # segments up to (T − 1, T)
-        nidx = (first[..., None] + torch.arange(SEARCH_SEGMENTS + 1, device=dev)).reshape(bsz, a_n, -1)
-    nodes = agents.route.gather(2, nidx[..., None].expand(-1, -1, -1, 3)).reshape(bsz, a_n, 2, k, SEARCH_SEGMENTS + 1, 3)
+        nidx = (first + rows[:, None] * (t_len + 1))[..., None] + torch.arange(SEARCH_SEGMENTS + 1, device=dev)
+    nodes = agents.route.reshape(-1, 3).index_select(0, nidx.reshape(-1)).reshape(n_r, 2, k, SEARCH_SEGMENTS + 1, 3)
     seg_a = nodes[..., :-1, :]
-    ab = nodes[..., 1:, :] - seg_a  # [B, A, 2, K, S, 3]: (dx, dy, arc length)
+    ab = nodes[..., 1:, :] - seg_a  # [N, 2, K, S, 3]: (dx, dy, arc length)
     abx, aby = ab[..., 0], ab[..., 1]
     len2 = abx * abx + aby * aby
     inv = 1.0 / len2.clamp_min(1e-12)
@@ -266,58 +291,50 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     ex_, ey_ = rx - tt * abx, ry - tt * aby
     d2 = ex_ * ex_ + ey_ * ey_
     sig = seg_a[..., 2] + tt * ab[..., 2]
-    j = d2.detach().argmin(-1, keepdim=True)
-    pack = torch.stack((d2, sig, abx, aby, inv), -1).gather(-2, j[..., None].expand(*j.shape, 5)).squeeze(-2)
-    d2, sig = pack[..., 0], pack[..., 1]
-    deg = pack[..., 4] >= 1e12  # a zero-length segment: the agent's heading stands in
-    il = pack[..., 4].sqrt()
-    ex = torch.where(deg, hx[..., None, None], pack[..., 2] * il)
-    ey = torch.where(deg, hy[..., None, None], pack[..., 3] * il)
-    yaw_o = c[..., 4][:, :, None]  # the simulated heading for both worlds (same extents)
+    # the segment nearest the candidate (first of ties): a where-chain over the few segments
+    q = [d2[..., 0], sig[..., 0], abx[..., 0], aby[..., 0], inv[..., 0]]
+    for i in range(1, SEARCH_SEGMENTS):
+        better = d2[..., i].detach() < q[0].detach()
+        q = [torch.where(better, x[..., i], y) for x, y in zip((d2, sig, abx, aby, inv), q)]
+    d2, sig = q[0], q[1]
+    deg = q[4] >= 1e12  # a zero-length segment: the agent's heading stands in
+    il = q[4].sqrt()
+    ex = torch.where(deg, hx[:, None, None], q[2] * il)
+    ey = torch.where(deg, hy[:, None, None], q[3] * il)
+    yaw_o = c[..., 4][:, None]  # the simulated heading for both worlds (same extents)
     hxo, hyo = torch.cos(yaw_o), torch.sin(yaw_o)
     cth = (ex * hxo + ey * hyo).abs()
     sth = (ex * hyo - ey * hxo).abs()
-    half_l, half_w = c[..., 9][:, :, None] / 2, c[..., 10][:, :, None] / 2
-    reach = scenario.size[..., 1, None, None] / 2 + sth * half_l + cth * half_w + LATERAL_MARGIN
-    ahead = (d2 <= reach * reach) & in_front & (sig > ego_s) & cand_ok[:, :, None]
-    gap = torch.where(ahead, sig - ego_s - scenario.size[..., 0, None, None] / 2 - (cth * half_l + sth * half_w),
-                      torch.inf)
+    half_l, half_w = c[..., 9][:, None] / 2, c[..., 10][:, None] / 2
+    reach = size_i[:, 1, None, None] / 2 + sth * half_l + cth * half_w + LATERAL_MARGIN
+    ahead = (d2 <= reach * reach) & in_front & (sig > ego_s) & cand_ok[:, None]
+    gap = torch.where(ahead, sig - ego_s - size_i[:, 0, None, None] / 2 - (cth * half_l + sth * half_w), torch.inf)
     v_lead = c_v[..., 0] * ex + c_v[..., 1] * ey
     inter = idm.interaction(gap, idm.desired_gap(ego_v, v_lead, params.a, params.b, params.s0, params.thw))
-    excess = (inter[:, :, 0] - inter[:, :, 1]).clamp_min(0.0).amax(-1)  # [B, A]
+    excess = (inter[:, 0] - inter[:, 1]).clamp_min(0.0).amax(-1)  # [N]
 
     # ---- speed and progress
     recover = params.a * idm.free_term(w, u_prev, params.delta).clamp_min(0.0)
-    d_new = (deficit + dt * (params.a * excess - recover)).clamp_min(0.0)
+    d_new = (d_prev + dt * (params.a * excess - recover)).clamp_min(0.0)
     w_new = torch.maximum(u_now - d_new, torch.minimum(u_now, w - idm.MAX_DECEL * dt)).clamp_min(0.0)
-    d_new = (u_now - w_new) * active
-    lag_new = (lag + d_new * dt) * active
+    d_new = u_now - w_new
+    lag_new = lag + d_new * dt
 
     # ---- pose at t + 1 on the route: between the last node at or before it and the next
-    s_new = g[:, :, 2, 2] - lag_new
-    mm = torch.searchsorted(agents.arc, s_new[..., None].contiguous(), right=True) - 1  # [B, A, 1]
-    mm = torch.minimum(mm.clamp_min(0), t[:, None, None])
-    pair = agents.log.gather(2, torch.cat((mm, mm + 1), -1)[..., None].expand(-1, -1, -1, n_f))  # [B, A, 2, 8]
-    p0, p1 = pair[:, :, 0], pair[:, :, 1]
-    frac = ((s_new - p0[..., 2]) / (p1[..., 2] - p0[..., 2]).clamp_min(1e-9)).clamp(0.0, 1.0)[..., None]
-    xy_r = p0[..., 3:5] + frac * (p1[..., 3:5] - p0[..., 3:5])
-    yaw_r = _wrap(p0[..., 5:6] + frac * _wrap(p1[..., 5:6] - p0[..., 5:6]))
-    on_log = (lag_new <= 0)[..., None]
-    logged = g[:, :, 2, 3:8]  # (x, y, yaw, vx, vy) at t + 1
-    pose = torch.where(on_log, logged[..., 0:3], torch.cat((xy_r, yaw_r), -1))
+    s_new = gr[:, 2, 2] - lag_new
+    mm = torch.searchsorted(arc, s_new[:, None].contiguous(), right=True).squeeze(1) - 1  # [N]
+    mm = torch.minimum(mm.clamp_min(0), t_r)
+    r0 = rows * t_len + mm
+    p0, p1 = log_rows.index_select(0, r0), log_rows.index_select(0, r0 + 1)
+    frac = ((s_new - p0[:, 2]) / (p1[:, 2] - p0[:, 2]).clamp_min(1e-9)).clamp(0.0, 1.0)[:, None]
+    xy_r = p0[:, 3:5] + frac * (p1[:, 3:5] - p0[:, 3:5])
+    yaw_r = _wrap(p0[:, 5:6] + frac * _wrap(p1[:, 5:6] - p0[:, 5:6]))
+    on_log = (lag_new <= 0)[:, None]
+    logged = gr[:, 2, 3:8]  # (x, y, yaw, vx, vy) at t + 1
+    pose = torch.where(on_log, logged[:, 0:3], torch.cat((xy_r, yaw_r), -1))
     # the logged velocity less the speed deficit along the heading (the log's exactly when D = 0)
-    vel = logged[..., 3:5] - d_new[..., None] * torch.cat((torch.cos(pose[..., 2:3]), torch.sin(pose[..., 2:3])), -1)
+    vel = logged[:, 3:5] - d_new[:, None] * torch.cat((torch.cos(pose[:, 2:3]), torch.sin(pose[:, 2:3])), -1)
     new = torch.cat((pose, vel), -1).to(agents.track.dtype)
-    track = agents.track.scatter(2, t1[:, None, None, None].expand(bsz, a_n, 1, 5), new[:, :, None])
-    return agents.replace(track=track, lag=lag_new, deficit=d_new)
-
-
-_EYES: dict = {}
-
-
-def _eye(a_n: int, dev: torch.device) -> Tensor:
-    """[A, A + 1] bool: agent i is obstacle i (cached per size and device)."""
-    key = (a_n, str(dev))
-    if key not in _EYES:
-        _EYES[key] = torch.eye(a_n, a_n + 1, dtype=torch.bool, device=dev)
-    return _EYES[key]
+    track = track_rows.index_copy(0, rows * t_len + t_r + 1, new).reshape(agents.track.shape)
+    return agents.replace(track=track, lag=zeros.index_copy(0, rows, lag_new).reshape(bsz, a_n),
+                          deficit=zeros.index_copy(0, rows, d_new).reshape(bsz, a_n))
