@@ -185,8 +185,10 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
                   target_log_next: tuple[Tensor, Tensor], params: idm.IDMParams = idm.REACTIVE) -> AgentSim:
     """Advance every reactive agent from step ``t [B]`` to ``t + 1``.
 
-    The agents that can move this step (reactive, valid at ``t`` and ``t + 1``) are gathered into
-    rows ``[N]`` first (one ``nonzero``), so pedestrians, static objects and padding cost nothing.
+    The agents that can move this step (reactive, valid at ``t`` and ``t + 1``) and can see a
+    deviation (they lag, are within ``LOOKAHEAD + 20`` m of the target, or share the scene with a
+    lagging agent) are gathered into rows ``[N]`` first (one ``nonzero``): pedestrians, static
+    objects, padding and undisturbed traffic cost nothing, exactly (they stay on their logs).
 
     Args:
         agents: the agents' state at ``t``.
@@ -228,7 +230,16 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     o_ok = o_ok & ~torch.nn.functional.one_hot(scenario.target, a_n + 1).bool()  # the simulated target stands in
 
     zeros = agents.lag.new_zeros(bsz * a_n)
-    rows = active.reshape(-1).nonzero().squeeze(1)  # [N] agent rows b·A + a
+    # Exact skip: an agent on its log whose surroundings are all on their logs sees identical
+    # simulated and logged worlds (excess 0) and stays on its log. Only the target and lagging
+    # agents deviate, so an agent needs the search when it lags, is near the target, or shares
+    # its scene with a lagging agent.
+    with torch.no_grad():
+        lagging = agents.lag > 0
+        near = ((now[..., 0:2] - target_next[0][:, None]).detach().square().sum(-1) < (LOOKAHEAD + 20.0) ** 2) \
+            | ((g[:, :, 1, 3:5] - target_log_next[0][:, None]).square().sum(-1) < (LOOKAHEAD + 20.0) ** 2)
+        needs = active & (lagging | near | lagging.any(1, keepdim=True))
+    rows = needs.reshape(-1).nonzero().squeeze(1)  # [N] agent rows b·A + a
     n_r = rows.numel()
     if n_r == 0:
         return agents.replace(lag=zeros.reshape(bsz, a_n), deficit=zeros.reshape(bsz, a_n))
