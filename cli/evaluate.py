@@ -3,7 +3,8 @@
     rectify eval (--checkpoint C [C ...] | --predictor constant-velocity|lane-following|log-replay [...])
                  [--data synthetic|DIR] [--split S] [--eval-h-steps 6,3,2,1.5,1,0.5] [--k 5]
                  --out DIR [--name N ...] [--num-scenarios N] [--device cpu] [--batch-size 64]
-                 [--mode-matching slot|nearest] [--panels 2] [--drift H] [--no-progress]
+                 [--mode-matching slot|nearest] [--panels 2] [--drift H] [--agents log,reactive]
+                 [--no-progress]
 
 Checkpoints and built-in predictors may be mixed; all models are evaluated on the same scenarios
 and reported side by side. ``DIR`` receives ``metrics.json`` (contract schema), ``metrics.md``,
@@ -15,7 +16,11 @@ interval ``<metric>_ci95`` and ``at_fault_collision_pct`` / ``collision_types`` 
 ``collision_pct``. ``--drift H``
 also writes ``drift.md`` and ``drift.png``: per model and closed-loop sample of training
 ``H_step = H``, the drift from the log and how far the sample's first label lies from the
-current motion (:func:`rectify.eval.closed_loop_drift`).
+current motion (:func:`rectify.eval.closed_loop_drift`). ``--agents log,reactive`` evaluates
+every model with the surrounding agents replaying their logs (``log``, the default: the files
+above) and reacting (``reactive``: IDM braking for deviations ahead, :mod:`rectify.envs.agents`),
+whose results go to ``metrics_reactive.json`` / ``.md`` / ``.csv`` in the same layout; panels
+and drift use the first mode listed.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from pathlib import Path
 
 from rectify.cli.args import add_list_option, flatten, float_list, str_list
 from rectify.errors import RectifyError
+from rectify.io import atomic_write_text
 
 
 class EvalUsageError(RectifyError, ValueError):
@@ -62,6 +68,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--panels", type=int, default=2, help="qualitative panel figures to draw (default: 2; 0: none)")
     p.add_argument("--drift", type=float, default=None, metavar="H",
                    help="also measure the closed-loop training drift at training H_step H s (drift.md, drift.png)")
+    add_list_option(p, "--agents", str_list, default=None, metavar="MODE",
+                    help="surrounding agents: log (replay, default), reactive, or both: log,reactive "
+                         "(reactive results in metrics_reactive.json)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     return p
 
@@ -96,9 +105,10 @@ def _models(args: argparse.Namespace, dt: float, k: int) -> list[tuple[str, obje
     return unique
 
 
-def _write_outcomes(accumulators, scenarios, config, out: Path) -> dict:
-    """Write ``outcomes.npz`` (per model × H_step × scenario) and return the results derived
-    from it (the metrics with their ``_ci95`` intervals, collision types) for ``metrics.json``."""
+def _write_outcomes(accumulators, scenarios, config, out: Path, name: str | None = None) -> dict:
+    """Write ``outcomes.npz`` (per model × H_step × scenario; ``name`` overrides the file name) and
+    return the results derived from it (the metrics with their ``_ci95`` intervals, collision
+    types) for ``metrics.json``."""
     from rectify.eval.outcomes import (
         OUTCOMES_FILE,
         Outcomes,
@@ -110,7 +120,7 @@ def _write_outcomes(accumulators, scenarios, config, out: Path) -> dict:
     per = outcomes_from_accumulators(accumulators)
     first = next(iter(next(iter(per.values())).values()))
     ids = _scenario_ids(scenarios, first["index"])
-    path = write_outcomes(out / OUTCOMES_FILE, per, k=config.k, scenario_ids=ids)
+    path = write_outcomes(out / (name or OUTCOMES_FILE), per, k=config.k, scenario_ids=ids)
     return metrics_with_ci(Outcomes.load(path))
 
 
@@ -125,6 +135,17 @@ def _scenario_ids(scenarios, index) -> list[str]:
     return ids
 
 
+def _write_mode(report, results, out: Path, mode: str, data: str) -> dict[str, Path]:
+    """``metrics_<mode>.json`` / ``.md`` / ``.csv``: the layout of ``metrics.json`` for agents=mode."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {f"json_{mode}": report.write_metrics_json(results, out / f"metrics_{mode}.json"),
+             f"csv_{mode}": report.write_csv(results, out / f"metrics_{mode}.csv")}
+    paths[f"markdown_{mode}"] = out / f"metrics_{mode}.md"
+    atomic_write_text(paths[f"markdown_{mode}"], report.markdown_table(
+        results, title=f"Closed-loop evaluation on {data}, {mode} surrounding agents"))
+    return paths
+
+
 def run(args: argparse.Namespace) -> int:
 
     from rectify.eval import report
@@ -134,9 +155,12 @@ def run(args: argparse.Namespace) -> int:
     from rectify.scenarios import load_scenarios
 
     h_steps = tuple(flatten(args.eval_h_steps) or EVAL_H_STEPS)
+    agent_modes = list(dict.fromkeys(flatten(getattr(args, "agents", None)) or ["log"]))
     try:
-        config = EvalConfig(eval_h_steps=h_steps, k=args.k, batch_size=args.batch_size, device=args.device,
-                            mode_matching=args.mode_matching, num_scenarios=args.num_scenarios)
+        configs = {mode: EvalConfig(eval_h_steps=h_steps, k=args.k, batch_size=args.batch_size, device=args.device,
+                                    mode_matching=args.mode_matching, num_scenarios=args.num_scenarios,
+                                    agents=mode) for mode in agent_modes}
+        config = configs[agent_modes[0]]
     except ValueError as e:
         raise EvalUsageError(str(e)) from e
     if args.panels < 0:
@@ -153,13 +177,23 @@ def run(args: argparse.Namespace) -> int:
           f"[{getattr(scenarios, 'name', args.split)}] × H_step {', '.join(f'{h:g}' for h in h_steps)} s, k={config.k}",
           file=sys.stderr)
 
-    accumulators = {name: evaluate_accumulators(model, scenarios, config, progress=args.progress)
-                    for name, model in models}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    results = _write_outcomes(accumulators, scenarios, config, out)
-    paths = report.write_report(results, out, title=f"Closed-loop evaluation on {args.data}")
-    paths["outcomes"] = out / OUTCOMES_FILE
+    paths = {}
+    for mode, cfg in configs.items():
+        accumulators = {name: evaluate_accumulators(model, scenarios, cfg, progress=args.progress)
+                        for name, model in models}
+        if mode == "log":  # today's layout: outcomes.npz, metrics.json
+            res = _write_outcomes(accumulators, scenarios, cfg, out)
+            paths.update(report.write_report(res, out, title=f"Closed-loop evaluation on {args.data}"))
+            paths["outcomes"] = out / OUTCOMES_FILE
+            results = res
+        else:  # outcomes_<mode>.npz, metrics_<mode>.json in the same layout
+            res = _write_outcomes(accumulators, scenarios, cfg, out, name=f"outcomes_{mode}.npz")
+            paths.update(_write_mode(report, res, out, mode, args.data))
+            paths[f"outcomes_{mode}"] = out / f"outcomes_{mode}.npz"
+            if mode == agent_modes[0]:
+                results = res
 
     if args.panels:
         paths.update(report.write_qualitative_panels(models, scenarios, config, out, args.panels))

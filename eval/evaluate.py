@@ -63,6 +63,7 @@ class EvalConfig:
         h_pred: prediction / rollout horizon in seconds.
         miss_threshold: metres; a path misses when its largest pointwise error is ``≥`` this.
         num_scenarios: evaluate only the first N scenarios (``None``: all).
+        agents: surrounding agents, ``"log"`` (replay) or ``"reactive"`` (``SimConfig.agents``).
     """
 
     eval_h_steps: tuple[float, ...] = EVAL_H_STEPS
@@ -74,6 +75,7 @@ class EvalConfig:
     h_pred: float = H_PRED_DEFAULT
     miss_threshold: float = MISS_THRESHOLD_M
     num_scenarios: int | None = None
+    agents: Literal["log", "reactive"] = "log"
 
     def __post_init__(self) -> None:
         if not self.eval_h_steps:
@@ -88,6 +90,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.k must be a non-negative int, got {self.k!r}")
         if not isinstance(self.batch_size, int) or self.batch_size < 1:
             raise ValueError(f"EvalConfig.batch_size must be a positive int, got {self.batch_size!r}")
+        if self.agents not in ("log", "reactive"):
+            raise ValueError(f"EvalConfig.agents must be 'log' or 'reactive', got {self.agents!r}")
         if self.mode_matching not in ("slot", "nearest"):
             raise ValueError(f"EvalConfig.mode_matching must be 'slot' or 'nearest', got {self.mode_matching!r}")
         kinds = tuple(int(k) for k in self.collision_kinds)
@@ -181,7 +185,8 @@ def make_baseline(name: str, *, dt: float, num_modes: int, h_pred: float = H_PRE
 # ---------------------------------------------------------------------------- the rollout
 def _sim_config(h_step: float, config: EvalConfig) -> SimConfig:
     return SimConfig.for_evaluation(h_step, h_pred=config.h_pred,
-                                    collision_kinds=tuple(AgentKind(k) for k in config.collision_kinds))
+                                    collision_kinds=tuple(AgentKind(k) for k in config.collision_kinds),
+                                    agents=config.agents)
 
 
 def _from_frame(xy: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
