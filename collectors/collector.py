@@ -30,7 +30,10 @@ from rectify.envs.observation import ObservationConfig
 from rectify.envs.torch_env import TargetReplayTorchEnv
 from rectify.policies.adapters import as_tensordict_module
 from rectify.policies.lmformer import OBSERVATION_KEYS
+from rectify.progress import quiet_torchrl_logging
 from tensordict import TensorDict, TensorDictBase
+
+quiet_torchrl_logging()  # torchrl's colour-coded INFO lines would fill piped logs
 
 LABEL_KEYS = (("labels", "gt_future"), ("labels", "gt_mask"), ("labels", "sample_index"))
 STORED_KEYS = (*OBSERVATION_KEYS, *LABEL_KEYS, "scenario_index", "rollout_id", "iteration")

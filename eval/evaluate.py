@@ -379,9 +379,9 @@ def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfi
     num_batches = math.ceil(len(indices) / config.batch_size)
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from rectify.progress import Progress
 
-        bar = tqdm(total=num_batches * len(config.eval_h_steps), desc="eval", unit="batch", leave=False)
+        bar = Progress(num_batches * len(config.eval_h_steps), "eval", "batch", leave=False)
     with EvalMode(predictor):
         for batch in iter_batches(scenarios, indices, config.batch_size):
             first = _first_prediction(predictor, batch, config)

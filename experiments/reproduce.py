@@ -115,6 +115,46 @@ class Reproduction:
         self.config = config
         self.out = Path(out)
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+        self._stage_i = 0
+        self._stage_s: list[float] = []  # wall time of every stage that did work (not cached)
+        self._stage_t0: float | None = None
+
+    # ------------------------------------------------------------------ stage counter
+    def num_stages(self) -> int:
+        """Data + every training run + every evaluation (models and constant velocity) + report."""
+        cfg = self.config
+        per_seed = 2 + 2 * len(cfg.train_h_steps)  # pre-training, OL, CL and CL+Diff per H_step
+        table1 = min(cfg.table1_seeds, len(cfg.seeds)) if cfg.table1 else 0
+        trained = len(cfg.seeds) * per_seed + table1
+        evaluated = trained - len(cfg.seeds) + 1  # not the pre-training runs; plus constant velocity
+        return 1 + trained + evaluated + 1
+
+    def _stage(self, what: str, *, cached: bool = False) -> None:
+        """Log ``stage i/N: what`` with an ETA from the mean time of the stages that did work."""
+        now = time.perf_counter()
+        if self._stage_t0 is not None:
+            self._stage_s.append(now - self._stage_t0)
+        self._stage_t0 = None if cached else now
+        self._stage_i += 1
+        n = self.num_stages()
+        eta = ""
+        if self._stage_s:
+            from rectify.progress import format_duration
+
+            left = n - self._stage_i + (0 if cached else 1)
+            eta = f" (ETA {format_duration(left * sum(self._stage_s) / len(self._stage_s))})"
+        self.log(f"stage {self._stage_i}/{n}: {what}{' (cached)' if cached else ''}{eta}")
+
+    def written_files(self) -> list[str]:
+        """The outputs in ``out``: every top-level file, and each folder with its file count."""
+        lines = []
+        for p in sorted(self.out.iterdir()):
+            if p.is_file():
+                lines.append(str(p))
+            elif p.is_dir():
+                n = sum(1 for f in p.rglob("*") if f.is_file())
+                lines.append(f"{p}/ ({n} files)")
+        return lines
 
     # ------------------------------------------------------------------ stages
     def run(self) -> dict[str, Any]:
@@ -129,7 +169,9 @@ class Reproduction:
         results = self.evaluate_all(data, checkpoints)
         summary = self.report(data, checkpoints, results)
         summary["wall_s"] = time.perf_counter() - t0
-        self.log(f"reproduce: done in {summary['wall_s'] / 60:.1f} min → {self.out}")
+        self.log(f"reproduce: done in {summary['wall_s'] / 60:.1f} min → {self.out}; it holds:")
+        for line in self.written_files():
+            self.log(f"  {line}")
         return summary
 
     def fingerprint(self) -> dict[str, Any]:
@@ -186,19 +228,21 @@ class Reproduction:
     def prepare_data(self) -> str:
         cfg = self.config
         if cfg.data != "synthetic":
+            self._stage(f"data: {cfg.data}", cached=True)
             return cfg.data
         from rectify.errors import DatasetError
         from rectify.scenarios import synthetic_default_prepared
         from rectify.scenarios.storage import open_dataset, write_dataset
 
         path = self.out / "data"
+        train, val, test = cfg.synthetic_sizes
         try:
             open_dataset(path)
+            self._stage(f"data: {train}/{val}/{test} synthetic scenarios in {path}", cached=True)
             return str(path)
         except DatasetError:
             pass
-        train, val, test = cfg.synthetic_sizes
-        self.log(f"reproduce: generating {train}/{val}/{test} synthetic scenarios → {path}")
+        self._stage(f"data: generating {train}/{val}/{test} synthetic scenarios → {path}")
         prepared = synthetic_default_prepared({"train": train, "val": val, "test": test},
                                               workers=min(2, os.cpu_count() or 1))
         write_dataset(path, prepared, progress=True, overwrite=True)
@@ -215,8 +259,9 @@ class Reproduction:
         train_cfg = TrainConfig(**{**settings, **overrides})
         final = run_dir / "last.pt"
         if final.is_file() and int(load_checkpoint(final)["step"]) >= train_cfg.steps:
+            self._stage(f"training {name} ({train_cfg.mode}, {train_cfg.steps} steps)", cached=True)
             return final
-        self.log(f"reproduce: training {name} ({train_cfg.mode}, {train_cfg.steps} steps)")
+        self._stage(f"training {name} ({train_cfg.mode}, {train_cfg.steps} steps)")
         trainer = Trainer(train_cfg)
         trainer.fit()
         return final
@@ -267,8 +312,9 @@ class Reproduction:
             file = cache / (name.replace("/", "_").replace("@", "_h").replace("+", "") + ".json")
             if file.is_file():
                 results[name] = json.loads(file.read_text())
+                self._stage(f"evaluating {name}", cached=True)
                 continue
-            self.log(f"reproduce: evaluating {name}")
+            self._stage(f"evaluating {name}")
             if path is None:
                 model = make_baseline(name, dt=scenarios.dt, num_modes=5)
             else:
@@ -282,6 +328,7 @@ class Reproduction:
         from rectify.eval import report as rep
 
         cfg = self.config
+        self._stage("report: tables, claims, plots and panels")
         rep.write_metrics_json(results, self.out / "metrics.json")
         agg = {}
         groups = {OL: [model_name(OL, s) for s in cfg.seeds]}

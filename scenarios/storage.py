@@ -262,10 +262,10 @@ def _singles(scenarios: Iterable[Scenario], split: str) -> Iterator[Scenario]:
 def _progress(enabled: bool, split: str, total: int | None):
     if not enabled:
         return None
-    from tqdm.auto import tqdm
+    from rectify.progress import Progress
 
-    # disable=None: no bar when stderr is not a terminal (CI logs)
-    return tqdm(desc=f"writing {split}", total=total, unit="scn", leave=False, disable=None)
+    # a bar on a terminal, periodic plain lines in logs (rectify.progress)
+    return Progress(total, f"writing {split}", "scn", leave=False)
 
 
 def _pad_stack(parts: list[torch.Tensor], value: int | float) -> torch.Tensor:

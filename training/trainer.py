@@ -263,10 +263,11 @@ class Trainer:
         cfg = self.config
         history: list[dict] = []
         bar = None
+        last_val = ""
         if cfg.progress and self.rank == 0:
-            from tqdm.auto import tqdm
+            from rectify.progress import Progress
 
-            bar = tqdm(total=cfg.steps, initial=self.step, desc=f"train {cfg.run_name}", unit="step")
+            bar = Progress(cfg.steps, f"train {cfg.run_name}", "step", initial=self.step)
         writer = self._tensorboard()
         self.model.train()
         try:
@@ -291,7 +292,9 @@ class Trainer:
                 history.append(row)
                 if bar is not None:
                     bar.update(1)
-                    bar.set_postfix(loss=f"{row['loss']:.3f}")
+                    if "val_loss" in row:  # the bar keeps showing the latest validation metrics
+                        last_val = (f" · val {self.val_step_label(row)}")
+                    bar.set_postfix_str(f"loss={float(row['loss']):.3f}{last_val}")
         finally:
             if bar is not None:
                 bar.close()
@@ -371,6 +374,15 @@ class Trainer:
         return frames_as_loss_input(frames.to(self.device), self.ddp or self.model)
 
     # ------------------------------------------------------------------ validation
+    def val_step_label(self, row: dict) -> str:
+        """``"@step 100: loss 1.234, collisions 12.5%, minADE_5 2.10 m"`` (the bar's postfix)."""
+        parts = [f"loss {row['val_loss']:.3f}"]
+        if row.get("val_collision_pct") is not None:
+            parts.append(f"collisions {row['val_collision_pct']:.1f}%")
+        if row.get("val_minADE_5") is not None:
+            parts.append(f"minADE_{self.num_modes} {row['val_minADE_5']:.2f} m")
+        return f"@{row.get('step', self.step)}: " + ", ".join(parts)
+
     @torch.no_grad()
     def validate(self) -> dict:
         """Validation loss (detached closed-loop rollout at the training H_step, all S samples)

@@ -45,7 +45,22 @@ def test_a_second_run_reuses_every_stage(toy_run):
     cfg, out, _, _ = toy_run
     logs: list[str] = []
     Reproduction(cfg, out, log=logs.append).run()
-    assert not any("training" in line or "evaluating" in line or "generating" in line for line in logs), logs
+    stages = [line for line in logs if line.startswith("stage ")]
+    assert stages and all(line.endswith("(cached)") for line in stages if "report" not in line), logs
+    assert not any("generating" in line for line in logs), logs
+
+
+def test_stages_are_counted_with_an_eta_and_the_outputs_listed(toy_run):
+    cfg, out, _, logs = toy_run
+    stages = [line for line in logs if line.startswith("stage ")]
+    n = Reproduction(cfg, out).num_stages()
+    # data, 2 seeds x (pre-train, OL, CL, CL+Diff), 2 x 3 evaluations + constant velocity, report
+    assert n == 1 + 8 + 7 + 1 and len(stages) == n, stages
+    assert [line.split(":")[0] for line in stages] == [f"stage {i}/{n}" for i in range(1, n + 1)]
+    assert "ETA" in stages[-1] and "ETA" not in stages[0]
+    listed = logs[logs.index(next(line for line in logs if line.startswith("reproduce: done"))) + 1:]
+    assert any(line.strip() == str(out / "tables.md") for line in listed), listed
+    assert any(line.strip().startswith(str(out / "runs") + "/ (") for line in listed), listed
 
 
 def test_claims_follow_the_numbers():

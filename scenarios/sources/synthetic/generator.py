@@ -446,9 +446,9 @@ def generate(config: SyntheticConfig, num: int, *, start: int = 0, workers: int 
         jobs[-1][1].append(i)
     bar = None
     if progress:
-        from tqdm import tqdm
+        from rectify.progress import Progress
 
-        bar = tqdm(total=num, desc="synthetic", unit="scn")
+        bar = Progress(num, "synthetic", "scn")
     try:
         if workers == 1 or len(jobs) < 2:
             results = map(_worker, jobs)
