@@ -4,7 +4,8 @@ Sections (issue 8's items): ``machine`` (1: matmul peak, memory bandwidth), ``co
 and observe), ``geometry`` (3: obb_overlap vs shapely), ``policy`` (4: LMFormer-D forward vs the
 peak of ``machine``), ``training`` (5: samples/s per mode, CL vs S × OL), ``collector`` (6:
 collector vs raw inference; 9: memmap replay-buffer memory), ``env`` (gym / torchrl env steps),
-``eval`` (7: rollouts/s at H_step 0.5 s), ``synthetic`` (8: generation rate).
+``eval`` (7: rollouts/s at H_step 0.5 s), ``synthetic`` (8: generation rate), ``cli`` (``--help``
+latency of every command, issue 17).
 
 Each section's script exposes ``run(quick) -> dict``; this driver calls it ``repeats`` times (1 in
 ``--smoke``, 2 in ``--quick``, 3 by default) under explicit torch thread counts and turns every
@@ -40,7 +41,7 @@ sys.path.insert(0, str(BENCH))
 import torch  # noqa: E402
 from common import FULL, QUICK, SMOKE, figure, machine_info, num_threads, pick, ratio, thread_counts  # noqa: E402
 
-SECTIONS = ("machine", "core", "geometry", "policy", "training", "collector", "env", "eval", "synthetic")
+SECTIONS = ("machine", "core", "geometry", "policy", "training", "collector", "env", "eval", "synthetic", "cli")
 SCHEMA_VERSION = 1
 
 
@@ -274,6 +275,17 @@ def section_synthetic(level: str) -> dict:
 
     values, _ = _repeat(lambda: bench_synthetic.run(level != FULL, num=num, workers=workers), repeats, extract)
     return {"figures": _figures(values, units), "ratios": {}, "config": {**config, "workers": list(workers)}}
+
+
+def section_cli(level: str) -> dict:
+    import bench_cli
+
+    raw = bench_cli.run(level != FULL, repeats=pick(level, 1, 3, 5))
+    figures = {name: figure([v], "s", None, note="median wall time of a fresh process")
+               for name, v in raw.items() if name.startswith(("help_", "python_", "import_"))}
+    return {"figures": figures, "ratios": {}, "config": {"repeats": raw["repeats"],
+                                                          "load_average_1min": raw["load_average_1min"],
+                                                          "aim": "help_max_s < 1"}}
 
 
 RUNNERS: dict[str, Callable[[str], dict]] = {name: globals()[f"section_{name}"] for name in SECTIONS}

@@ -23,13 +23,15 @@ from pathlib import Path
 from rectify.cli.args import add_list_option, flatten, float_list, str_list
 from rectify.errors import RectifyError
 
+# the names of rectify.eval.evaluate.BASELINES (not imported here: it imports torch; a test keeps both equal)
+BASELINES = ("constant-velocity", "lane-following", "log-replay")
+
 
 class EvalUsageError(RectifyError, ValueError):
     """Inconsistent ``rectify eval`` options (kept local: a usage error of this command only)."""
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    from rectify.eval.evaluate import BASELINES
     from rectify.horizons import EVAL_H_STEPS
 
     p = subparsers.add_parser(

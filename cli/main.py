@@ -14,7 +14,9 @@ import sys
 from rectify import __version__
 from rectify.errors import RectifyError
 
-# subcommand name -> module (imported lazily so ``rectify --help`` stays fast)
+# subcommand name -> module. Registration imports nothing heavy (no torch, torchrl, tensordict or
+# matplotlib: each command imports those in run()), so ``rectify [CMD] --help`` answers at once;
+# tests/cli/test_help.py checks it.
 SUBCOMMANDS: dict[str, str] = {
     "prepare": "rectify.cli.prepare",
     "show-scenario": "rectify.cli.show",
@@ -26,6 +28,11 @@ SUBCOMMANDS: dict[str, str] = {
 
 
 class _Parser(argparse.ArgumentParser):
+    def format_help(self) -> str:  # descriptions are docstrings: no Sphinx markup in the output
+        from rectify.cli.args import plain
+
+        return plain(super().format_help())
+
     def error(self, message: str):  # one line, exit 2, like argparse but without the usage dump
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(2)

@@ -25,6 +25,65 @@ SOURCES: dict[str, str] = {
     "deepscenario": "rectify.scenarios.sources.deepscenario",
 }
 EXTRAS = {"nuscenes": "nuscenes", "av2": "av2", "deepscenario": "deepscenario"}
+# one-line help per source, so that `rectify prepare --help` imports no source module
+HELP = {
+    "synthetic": "built-in procedural scenarios (maps + rule-based traffic)",
+    "nuscenes": "nuScenes via nuscenes-devkit (prediction-challenge splits)",
+    "scenarionet": "ScenarioNet / MetaDrive scenario pickles (nuScenes, Waymo, nuPlan, AV2, Lyft)",
+    "av2": "Argoverse 2 motion-forecasting scenarios and sensor-dataset logs",
+    "deepscenario": "DeepScenario Open 3D Dataset recordings with an OpenDRIVE map",
+}
+# the folder each real-data source expects (docs/DATA.md has the details); (option, layout)
+LAYOUT = {
+    "nuscenes": ("dataroot", "DATAROOT/<version>/*.json (e.g. v1.0-mini/) and DATAROOT/maps/ with the map expansion"),
+    "scenarionet": ("dir", "DIR/**/*.pkl: ScenarioNet scenario pickles (e.g. sd_nuscenes_v1.0-mini_scene-0061.pkl)"),
+    "av2": ("dir", "DIR/**/scenario_<id>.parquet + log_map_archive_<id>.json (motion forecasting) or "
+                   "DIR/**/<log>/annotations*.feather + city_SE3_egovehicle.feather + map/ (sensor logs)"),
+    "deepscenario": ("dir", "DIR/data_meta.json, DIR/annotations/<recording>/annotations.parquet, DIR/map/**/map.xodr"),
+}
+
+
+def _looks_like(source: str, folder: Path, args: argparse.Namespace) -> bool:
+    if source == "nuscenes":
+        return (folder / getattr(args, "version", "")).is_dir() and (folder / "maps").is_dir()
+    if source == "scenarionet":
+        return next(folder.rglob("*.pkl"), None) is not None
+    if source == "av2":
+        return any(next(folder.rglob(pattern), None) is not None
+                   for pattern in ("scenario_*.parquet", "annotations*.feather"))
+    if source == "deepscenario":
+        return (folder / "data_meta.json").is_file() and (folder / "annotations").is_dir()
+    return True
+
+
+def check_layout(args: argparse.Namespace) -> None:
+    """One line naming the expected layout when the input folder does not look like the source's."""
+    if args.source not in LAYOUT or not hasattr(args, LAYOUT[args.source][0]):
+        return
+    option, layout = LAYOUT[args.source]
+    folder = Path(getattr(args, option)).expanduser()
+    if not folder.is_dir():
+        problem = "not a directory"
+    elif not _looks_like(args.source, folder, args):
+        problem = f"does not look like a {args.source} folder"
+    else:
+        return
+    raise RectifyError(f"--{option} {folder}: {problem}; expected {layout} (see docs/DATA.md)")
+
+
+class _LazySubParsers(argparse._SubParsersAction):
+    """Sub-parsers whose options are added only when chosen: ``rectify prepare --help`` lists the
+    sources without importing them (each source's module imports torch, numpy, shapely)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.populate: dict[str, object] = {}
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        fill = self.populate.pop(values[0], None)
+        if fill is not None:
+            fill()
+        return super().__call__(parser, namespace, values, option_string)
 
 
 def _import_source(name: str):
@@ -45,25 +104,31 @@ def register(subparsers) -> argparse.ArgumentParser:
         "prepare", help="convert a data source into a prepared dataset folder",
         description="Write a versioned dataset of memory-mapped tensors (one folder per split plus "
                     "manifest.json), atomically: an interrupted run leaves nothing that loads.")
-    sources = parser.add_subparsers(dest="source", metavar="SOURCE", parser_class=type(parser))
+    sources = parser.add_subparsers(dest="source", metavar="SOURCE", parser_class=type(parser),
+                                    action=_LazySubParsers)
     sources.required = True
     for name in SOURCES:
-        mod = _import_source(name)
-        if mod is None:
-            continue
-        doc = (getattr(mod, "__doc__", None) or "").strip().splitlines() if not isinstance(mod, Exception) else []
-        sp = sources.add_parser(name, help=doc[0] if doc else f"the {name} data source",
-                                description=(mod.__doc__ if not isinstance(mod, Exception) else None),
+        sp = sources.add_parser(name, help=HELP.get(name, f"the {name} data source"),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-        sp.add_argument("--out", type=Path, required=True, metavar="DIR", help="dataset folder to write")
-        sp.add_argument("--overwrite", action="store_true", help="replace DIR if it is a prepared dataset")
-        sp.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
-        if isinstance(mod, Exception):
-            sp.set_defaults(_prepare_error=mod)
-            sp.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-        else:
-            mod.add_prepare_arguments(sp)
+        sources.populate[name] = lambda name=name, sp=sp: _populate(name, sp)
     return parser
+
+
+def _populate(name: str, sp: argparse.ArgumentParser) -> None:
+    """Import source ``name`` and add its options to ``sp`` (when ``rectify prepare name`` runs)."""
+    mod = _import_source(name)
+    if mod is None:
+        sp.error(f"source {name!r} is not available in this version")
+    if not isinstance(mod, Exception):
+        sp.description = mod.__doc__
+    sp.add_argument("--out", type=Path, required=True, metavar="DIR", help="dataset folder to write")
+    sp.add_argument("--overwrite", action="store_true", help="replace DIR if it is a prepared dataset")
+    sp.add_argument("--no-progress", dest="progress", action="store_false", help="no progress output")
+    if isinstance(mod, Exception):
+        sp.set_defaults(_prepare_error=mod)
+        sp.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    else:
+        mod.add_prepare_arguments(sp)
 
 
 def _human(nbytes: int) -> str:
@@ -85,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out.expanduser()
     if out.exists() and not args.overwrite:  # fail before spending time on the source
         raise RectifyError(f"{out} already exists (pass --overwrite to replace it)")
+    check_layout(args)
     mod = importlib.import_module(SOURCES[args.source])
     try:
         prepared = mod.prepare_splits(args)

@@ -26,9 +26,11 @@ def register(subparsers) -> argparse.ArgumentParser:
     add_list_option(p, "--train-h-steps", float_list, help="training H_steps in s (default: the preset's)")
     add_list_option(p, "--eval-h-steps", float_list, help="evaluation H_steps in s (default: 6,3,2,1.5,1,0.5)")
     p.add_argument("--model", default=None, help="LMFormer-D preset (quick: tiny, paper: default)")
-    p.add_argument("--pretrain-steps", type=int, default=None)
-    p.add_argument("--finetune-steps", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--pretrain-steps", type=int, default=None,
+                   help="open-loop pre-training steps per seed (quick: 800, paper: 20000)")
+    p.add_argument("--finetune-steps", type=int, default=None,
+                   help="fine-tuning steps of each of OL, CL and CL+Diff (quick: 400, paper: 20000)")
+    p.add_argument("--batch-size", type=int, default=None, help="rollouts per training step (quick: 32, paper: 64)")
     p.add_argument("--lambdas", choices=("uniform", "linear-decay"), default=None,
                    help="λ_s schedule of the closed-loop models (default: uniform, as the paper)")
     p.add_argument("--eval-scenarios", type=int, default=None, help="evaluation scenarios (default: the whole split)")

@@ -17,7 +17,7 @@ from rectify.cli.args import add_dataclass_options, dataclass_from_args
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    from rectify.training.trainer import TrainConfig
+    from rectify.training.config import TrainConfig  # no torch: --help stays fast
 
     p = subparsers.add_parser("train", help="train a predictor (ol | cl | cl-diff)", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -37,9 +37,8 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from rectify.collectors.rollout import unroll
@@ -49,98 +48,10 @@ from rectify.horizons import Horizons
 from rectify.losses import ClosedLoopNLL
 from rectify.policies.checkpoint import load_checkpoint, save_checkpoint
 from rectify.seeding import derive_seed, rng_scope
+from rectify.training.config import MODES, TrainConfig
 
-MODES = ("ol", "cl", "cl-diff")
 CSV_FIELDS = ("step", "loss", "loss_regression", "loss_classification", "lr", "grad_norm", "samples",
               "samples_per_s", "val_loss", "val_collision_pct", "val_minADE_5")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything a training run needs; defaults run on the synthetic data on a CPU.
-
-    Attributes:
-        mode: ``ol`` (open-loop samples only), ``cl`` (open-loop + detached closed-loop samples,
-            the paper's method) or ``cl-diff`` (differentiable closed-loop rollout baseline).
-        train_h_step: the training ``H_step`` in seconds (paper: 3, 2, 1.5).
-        h_pred: prediction horizon (s).
-        data: ``"synthetic"`` or a prepared dataset folder.
-        split / val_split: dataset splits for training and validation.
-        model: LMFormer preset (``tiny``, ``default``, ``lmformer``) when ``predictor`` is None.
-        predictor: ``"package.module:Class"`` of another trainable predictor (see
-            :func:`load_predictor_class`).
-        init: a checkpoint to start from (e.g. closed-loop fine-tuning of an OL model).
-        batch_size: rollouts (scenarios) per optimisation step.
-        steps: optimisation steps.
-        lr / weight_decay / warmup_steps / grad_clip: AdamW, linear warm-up then cosine decay to
-            ``min_lr_ratio · lr``, gradient-norm clipping.
-        lambdas: λ_s schedule of the loss (``uniform`` or ``linear-decay``).
-        classification: the loss's mode-classification term.
-        cl_engine: ``collector`` (torchrl Collector + replay buffer) or ``unroll`` (in-graph).
-        collector_workers: 0 = in-process; ≥ 2 = multi-process collection.
-        storage: replay-buffer storage (``memory`` or ``memmap``).
-        reuse: passes over each collected batch (1 = on-policy; > 1 reuses samples: off-policy).
-        seed: every random draw of the run derives from it.
-        device: ``cpu`` or ``cuda``.
-        out: run folder (checkpoints, ``metrics.csv``, TensorBoard events).
-        name: model name written into checkpoints (default: ``<mode>-h<train_h_step>-s<seed>``).
-        checkpoint_every / val_every / val_scenarios: checkpoint and validation cadence, and how
-            many validation scenarios the quick closed-loop check uses.
-        resume: continue from ``out/last.pt`` when it exists.
-        progress: show a progress bar.
-        tensorboard: also write TensorBoard events (when tensorboard is installed).
-    """
-
-    mode: Literal["ol", "cl", "cl-diff"] = "cl"
-    train_h_step: float = 2.0
-    h_pred: float = 6.0
-    data: str = "synthetic"
-    split: str = "train"
-    val_split: str = "val"
-    model: str = "tiny"
-    predictor: str | None = None
-    init: str | None = None
-    batch_size: int = 32
-    steps: int = 300
-    lr: float = 1e-3
-    min_lr_ratio: float = 0.05
-    weight_decay: float = 1e-4
-    warmup_steps: int = 20
-    grad_clip: float = 5.0
-    lambdas: str = "uniform"
-    classification: Literal["cross_entropy", "mixture"] = "cross_entropy"
-    cl_engine: Literal["collector", "unroll"] = "collector"
-    collector_workers: int = 0
-    storage: Literal["memory", "memmap"] = "memory"
-    reuse: int = 1
-    seed: int = 0
-    device: str = "cpu"
-    out: str = "runs/train"
-    name: str | None = None
-    checkpoint_every: int = 100
-    val_every: int = 100
-    val_scenarios: int = 64
-    resume: bool = False
-    progress: bool = True
-    tensorboard: bool = True
-
-    def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"TrainConfig.mode must be one of {MODES}, got {self.mode!r}")
-        for name in ("batch_size", "steps", "checkpoint_every", "val_every", "reuse"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
-        for name in ("lr", "train_h_step", "h_pred"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        if self.cl_engine not in ("collector", "unroll"):
-            raise ValueError(f"TrainConfig.cl_engine must be 'collector' or 'unroll', got {self.cl_engine!r}")
-        if self.val_scenarios < 0 or self.warmup_steps < 0 or self.grad_clip <= 0:
-            raise ValueError("TrainConfig.val_scenarios/warmup_steps must be >= 0 and grad_clip > 0")
-
-    @property
-    def run_name(self) -> str:
-        return self.name or f"{self.mode}-h{self.train_h_step:g}-s{self.seed}"
 
 
 def load_predictor_class(spec: str) -> type:

@@ -302,7 +302,8 @@ class NuScenesSource:
 def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``rectify prepare nuscenes``."""
     parser.add_argument("--dataroot", required=True, help="nuScenes root (holds v1.0-*/ and maps/)")
-    parser.add_argument("--version", default="v1.0-trainval", choices=VERSIONS)
+    parser.add_argument("--version", default="v1.0-trainval", choices=VERSIONS,
+                        help="nuScenes release: the folder below DATAROOT (default: v1.0-trainval)")
     parser.add_argument("--split", action="append", choices=SPLITS,
                         help="prediction split(s) to prepare (repeatable; default: all of the version's splits)")
     add_window_arguments(parser, stride=False)

@@ -35,6 +35,7 @@ EXPECTED = {  # section -> figures every run must contain (the issue's items)
     "env": ("gym_steps_per_s_t1",),
     "eval": ("h0.5_rollouts_per_s_t1",),
     "synthetic": ("scenarios_per_s_w1",),
+    "cli": ("help_top", "help_train", "help_max_s"),
 }
 
 

@@ -1,0 +1,106 @@
+"""``rectify --help``: registration imports nothing heavy, every flag is described in plain text."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from rectify.cli import prepare as prepare_cmd
+from rectify.cli.args import field_docs, plain
+from rectify.cli.main import SUBCOMMANDS, build_parser
+
+ROOT = Path(__file__).resolve().parents[2]
+HEAVY = ("torch", "torchrl", "tensordict", "matplotlib")
+MARKUP = re.compile(r":(class|func|meth|mod|data|attr|obj):|``")
+
+
+def test_building_the_parser_and_asking_for_help_imports_nothing_heavy():
+    code = (
+        "import contextlib, io, json, sys\n"
+        "import rectify.cli.main as m\n"
+        "m.build_parser()\n"
+        "for argv in ([], *([c] for c in m.SUBCOMMANDS), ['prepare']):\n"
+        "    with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
+        "        m.build_parser().parse_args([*argv, '--help'])\n"
+        f"print(json.dumps([n for n in {HEAVY!r} if n in sys.modules]))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env={"PYTHONPATH": str(ROOT.parent), "PATH": "/usr/bin:/bin"})
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1]) == []
+
+
+def _parsers() -> dict[str, argparse.ArgumentParser]:
+    """Every command's parser (and every prepare source's, with its options filled in)."""
+    out = {}
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name, parser in sub.choices.items():
+        out[name] = parser
+        if name == "prepare":
+            sources = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+            for source, sp in sources.choices.items():
+                fill = sources.populate.pop(source, None)
+                if fill is not None:
+                    fill()
+                out[f"prepare {source}"] = sp
+    return out
+
+
+def test_every_help_is_plain_text_and_every_flag_is_described():
+    parsers = _parsers()
+    assert set(SUBCOMMANDS) <= set(parsers) and {f"prepare {s}" for s in prepare_cmd.SOURCES} <= set(parsers)
+    for name, parser in parsers.items():
+        text = parser.format_help()
+        assert not MARKUP.search(text), (name, MARKUP.search(text).group(0), text)
+        for action in parser._actions:
+            if isinstance(action, (argparse._HelpAction, argparse._SubParsersAction)) or not action.option_strings:
+                continue
+            if action.help == argparse.SUPPRESS:
+                continue
+            described = re.sub(r"\(default: [^)]*\)", "", action.help or "").strip()
+            assert described, f"rectify {name} {action.option_strings[0]} has no description"
+            assert "\n" not in (action.help or ""), (name, action.option_strings)
+
+
+def test_field_docs_parse_the_attributes_section():
+    class Config:
+        """Doc.
+
+        Attributes:
+            a: first, with ``markup`` and :func:`~x.y.f`
+                continued here.
+            b / c: shared.
+            d, e: also shared.
+
+        Raises:
+            nothing: not a field.
+        """
+
+    assert field_docs(Config) == {"a": "first, with markup and x.y.f continued here.", "b": "shared.",
+                                  "c": "shared.", "d": "also shared.", "e": "also shared."}
+    assert plain("Examples::\n\n  x") == "Examples:\n\n  x"
+
+
+def test_eval_cli_lists_the_evaluators_baselines():
+    from rectify.cli.evaluate import BASELINES
+    from rectify.eval.evaluate import BASELINES as EVAL_BASELINES
+
+    assert BASELINES == EVAL_BASELINES
+
+
+@pytest.mark.parametrize("source, option", [("scenarionet", "--dir"), ("av2", "--dir"), ("deepscenario", "--dir"),
+                                            ("nuscenes", "--dataroot")])
+def test_prepare_names_the_expected_layout_for_a_wrong_folder(tmp_path, capsys, source, option):
+    from rectify.cli.main import main
+
+    (tmp_path / "empty").mkdir()
+    assert main(["prepare", source, option, str(tmp_path / "empty"), "--out", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "does not look like" in err[0] and "expected" in err[0], err
+    assert main(["prepare", source, option, str(tmp_path / "missing"), "--out", str(tmp_path / "out")]) == 1
+    assert "not a directory" in capsys.readouterr().err
