@@ -101,6 +101,9 @@ def synthetic_default_dataset(*, progress: bool | None = None) -> Path:
         try:
             if progress is None:
                 progress = sys.stderr.isatty()
+            counts = "/".join(str(n) for n in SYNTHETIC_DEFAULT_SPLITS.values())
+            print(f"rectify: building the default synthetic dataset ({counts} train/val/test scenarios, "
+                  f"once, about 30 s) in {path} (set RECTIFY_CACHE to move it)", file=sys.stderr, flush=True)
             write_dataset(path, synthetic_default_prepared(workers=_workers()), progress=progress)
         except DatasetError:
             if not (path / MANIFEST).is_file():  # not just another process finishing first

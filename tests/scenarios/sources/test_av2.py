@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from rectify.errors import DatasetError
 from rectify.scenarios.schema import AgentKind
+from sample_data import missing_reason, sample_data
 
 pd = pytest.importorskip("pandas")
 pytest.importorskip("pyarrow")
@@ -20,7 +21,7 @@ from rectify.scenarios.sources import av2 as A  # noqa: E402
 
 pytestmark = pytest.mark.needs_extra
 
-SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "av2"
+SHARED = sample_data("av2")  # $RECTIFY_SAMPLE_DATA (tests/sample_data.py)
 MF_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 LOGS = ("3b3570b4-7b0b-3268-a571-b0889dbf40b6", "7fab2350-7eaf-3b7e-a39d-6937a4c1bede")
 
@@ -148,7 +149,7 @@ def test_sensor_log_target_off_the_map_is_skipped(tmp_path):
 def _copy(tmp_path: Path, *names: str) -> Path:
     src = SHARED / "sensor_logs" / LOGS[1]
     if not src.is_dir():
-        pytest.skip(f"shared data not found at {src}")
+        pytest.skip(missing_reason(src))
     dst = tmp_path / LOGS[1]
     shutil.copytree(src, dst)
     return dst
@@ -189,7 +190,7 @@ def test_missing_sensor_log_files(tmp_path):
 def _copy_mf(tmp_path: Path) -> tuple[Path, Path]:
     src = SHARED / "motion_forecasting" / MF_ID
     if not src.is_dir():
-        pytest.skip(f"shared data not found at {src}")
+        pytest.skip(missing_reason(src))
     dst = tmp_path / MF_ID
     shutil.copytree(src, dst)
     return dst / f"scenario_{MF_ID}.parquet", dst / f"log_map_archive_{MF_ID}.json"
@@ -254,7 +255,7 @@ def test_missing_root(tmp_path):
 @pytest.fixture(scope="module")
 def real():
     if not SHARED.is_dir():
-        pytest.skip(f"shared data not found at {SHARED}")
+        pytest.skip(missing_reason(SHARED))
     summary = A.PrepareSummary()
     scs = A.load_av2(SHARED, A.AV2Config(), summary)
     return scs, summary
@@ -309,7 +310,7 @@ def test_real_sensor_logs(real):
 @pytest.mark.shared_data
 def test_real_prepare_splits():
     if not SHARED.is_dir():
-        pytest.skip(f"shared data not found at {SHARED}")
+        pytest.skip(missing_reason(SHARED))
     pytest.importorskip("rectify.scenarios.storage")
     parser = argparse.ArgumentParser()
     A.add_prepare_arguments(parser)

@@ -14,13 +14,14 @@ import torch
 from rectify.errors import DatasetError
 from rectify.scenarios.schema import AgentKind
 from rectify.scenarios.sources.av2 import PrepareSummary
+from sample_data import missing_reason, sample_data
 
 pd = pytest.importorskip("pandas")
 pytest.importorskip("pyarrow")
 ds = pytest.importorskip("rectify.scenarios.sources.deepscenario")
 pytestmark = pytest.mark.needs_extra
 
-SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "deepscenario"
+SHARED = sample_data("deepscenario")  # $RECTIFY_SAMPLE_DATA (tests/sample_data.py)
 REC = "2000-12-31T23-59-59"
 
 _XODR = """<?xml version="1.0"?><OpenDRIVE><header revMajor="1" revMinor="7"/>
@@ -173,7 +174,7 @@ def test_config_validation():
 # ----------------------------------------------------------------------------------- real sample
 def _real():
     if not (SHARED / "data_meta.json").is_file():
-        pytest.skip(f"shared data not found at {SHARED}")
+        pytest.skip(missing_reason(SHARED))
     return SHARED
 
 

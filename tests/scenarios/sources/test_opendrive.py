@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sample_data import missing_reason, sample_data
 
 pytest.importorskip("scipy", reason="the OpenDRIVE parser needs scipy (extra: rectify[deepscenario])")
 
@@ -21,7 +22,7 @@ from rectify.scenarios.sources.opendrive import (  # noqa: E402
 )
 from scipy.integrate import quad  # noqa: E402
 
-SHARED_MAP = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "deepscenario" / "map" / "map.xodr"
+SHARED_MAP = sample_data("deepscenario", "map", "map.xodr")  # $RECTIFY_SAMPLE_DATA (tests/sample_data.py)
 
 
 # ----------------------------------------------------------------------------------- primitives
@@ -221,7 +222,7 @@ def test_malformed_fields_are_named(tmp_path, mutate, field):
 @pytest.mark.shared_data
 def test_real_deepscenario_map():
     if not SHARED_MAP.is_file():
-        pytest.skip(f"shared data not found at {SHARED_MAP}")
+        pytest.skip(missing_reason(SHARED_MAP))
     m = parse_opendrive(SHARED_MAP)
     assert len(m.lanes) == 4  # a dual carriageway, two lanes each way
     lengths = [np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in m.lanes.centerlines]

@@ -28,8 +28,9 @@ from rectify.scenarios.windows import (
     split_lanes,
     window_starts,
 )
+from sample_data import missing_reason, sample_data
 
-SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "scenarionet_nuscenes"
+SHARED = sample_data("scenarionet_nuscenes")  # $RECTIFY_SAMPLE_DATA (tests/sample_data.py)
 
 
 # ----------------------------------------------------------------------------------- fixtures
@@ -305,7 +306,7 @@ def test_scanline_raster_matches_shapely_oracle():
 @pytest.fixture(scope="module")
 def real_scenarios():
     if not SHARED.is_dir():
-        pytest.skip(f"shared data not found at {SHARED} (a user's clone has no ../shared/data)")
+        pytest.skip(missing_reason(SHARED))
     torch.set_num_threads(1)
     return list(sn.load_scenarios(SHARED))
 
