@@ -13,6 +13,8 @@ one figure per size so recording an episode costs one draw per frame (the Gymnas
 
 from __future__ import annotations
 
+import math
+import textwrap
 import warnings
 from collections.abc import Sequence
 
@@ -39,6 +41,8 @@ EXECUTED_COLOR = "#ff7f0e"
 DRIVABLE_COLOR = "#e6e6e6"
 BACKGROUND_COLOR = "#ffffff"
 LANE_COLOR = "#a0a0a0"
+INTERSECTION_LANE_COLOR = "#c8b27a"
+AGENT_TRAIL_COLOR = "#9db4d6"
 MIN_HALF_EXTENT = 20.0  # metres: the smallest auto-zoom half-width
 MAX_HALF_EXTENT = 150.0
 MARGIN = 8.0  # metres around the target's track, predictions and executed path
@@ -146,7 +150,7 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
         styles = [inter[i] for i in range(len(lanes)) if lmask[i].sum() >= 2]
         if segs:
             ax.add_collection(LineCollection(
-                segs, colors=[("#c8b27a" if st else LANE_COLOR) for st in styles], linewidths=0.7,
+                segs, colors=[(INTERSECTION_LANE_COLOR if st else LANE_COLOR) for st in styles], linewidths=0.7,
                 linestyles="--", zorder=1), autolim=False)
             # a small mark at each lane's end shows the driving direction
             ends = np.array([seg[-1] for seg in segs])
@@ -165,7 +169,8 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
         trails = [xy[a, : t + 1][valid[a, : t + 1]] for a in range(len(xy)) if a != tgt]
         trails = [tr for tr in trails if len(tr) >= 2]
         if trails:
-            ax.add_collection(LineCollection(trails, colors="#9db4d6", linewidths=0.8, alpha=0.7, zorder=2), autolim=False)
+            ax.add_collection(LineCollection(trails, colors=AGENT_TRAIL_COLOR, linewidths=0.8, alpha=0.7, zorder=2),
+                              autolim=False)
     shown = np.nonzero(valid[:, t])[0]
     if len(shown):
         corners = box_corners(xy[shown, t], yaw[shown, t], size[shown])
@@ -208,7 +213,46 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
     ax.set_ylim(cy - half, cy + half)
     ax.set_aspect("equal", adjustable="box")
     if title:
-        ax.set_title(title, fontsize=8)
+        fig_width = ax.figure.get_size_inches()[0] * ax.get_position().width
+        ax.set_title(wrap_title(title, fig_width, 8), fontsize=8)
+
+
+def wrap_title(text: str, width_in: float, fontsize: float = 8) -> str:
+    """``text`` broken into lines that fit ``width_in`` inches at ``fontsize`` points, preferring
+    breaks at `` · `` separators (long nuScenes ids and map names would be cut at both edges)."""
+    chars = max(20, int(width_in * 72 / (0.6 * fontsize)))
+    lines: list[str] = []
+    for line in text.split("\n"):
+        current = ""
+        for part in line.split(" · "):
+            candidate = f"{current} · {part}" if current else part
+            if len(candidate) <= chars:
+                current = candidate
+                continue
+            if current:
+                lines.append(current)
+            wrapped = textwrap.wrap(part, chars, break_long_words=True, break_on_hyphens=False) or [""]
+            lines.extend(wrapped[:-1])
+            current = wrapped[-1]
+        lines.append(current)
+    return "\n".join(lines)
+
+
+def add_scale_bar(ax, *, fontsize: float = 6, color: str = "#222222") -> float:
+    """A scale bar (1-2-5 metres, about a fifth of the view's width) in the lower-right corner of
+    ``ax`` (call after setting the limits); returns its length in metres."""
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    target = abs(x1 - x0) / 5
+    exp = 10 ** math.floor(math.log10(max(target, 1e-6)))
+    length = max(m * exp for m in (1, 2, 5) if m * exp <= target) if target >= exp else exp
+    pad_x, pad_y = 0.04 * abs(x1 - x0), 0.05 * abs(y1 - y0)
+    xe, ys = max(x0, x1) - pad_x, min(y0, y1) + pad_y
+    ax.plot([xe - length, xe], [ys, ys], color=color, linewidth=2.0, solid_capstyle="butt", zorder=20)
+    ax.text(xe - length / 2, ys + 0.015 * abs(y1 - y0), f"{length:g} m", ha="center", va="bottom",
+            fontsize=fontsize, color=color, zorder=20,
+            bbox={"facecolor": "white", "alpha": 0.6, "edgecolor": "none", "pad": 0.5})
+    return float(length)
 
 
 def _draw_raster(ax, s: Scenario) -> None:
@@ -271,16 +315,25 @@ def render_frame(scenario: Scenario, *, size: Sequence[int] = (480, 480), dpi: i
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
-def legend_handles(*, predictions: bool = False, executed: bool = False) -> list:
-    """Proxy artists naming the colours :func:`draw_scenario` uses."""
+def legend_handles(*, predictions: bool = False, executed: bool = False, target: bool = True,
+                   trajectories: bool = True, map_items: bool = True) -> list:
+    """Proxy artists naming every colour and glyph :func:`draw_scenario` uses."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    handles = [Patch(facecolor=TARGET_COLOR, edgecolor="#222222", label="target")]
+    handles = [Patch(facecolor=TARGET_COLOR, edgecolor="#222222", label="target")] if target else []
     handles += [Patch(facecolor=KIND_COLORS[int(k)], edgecolor="#222222", label=k.name.lower())
                 for k in AgentKind]
-    handles += [Line2D([], [], color=HISTORY_COLOR, marker="o", markersize=2, label="target history"),
-                Line2D([], [], color=FUTURE_COLOR, linestyle="--", label="logged future")]
+    if trajectories:
+        handles += [Line2D([], [], color=HISTORY_COLOR, marker="o", markersize=2, label="target history"),
+                    Line2D([], [], color=FUTURE_COLOR, linestyle="--", label="logged future")]
+    if map_items:
+        handles += [Line2D([], [], color=AGENT_TRAIL_COLOR, label="agents' recent paths"),
+                    Patch(facecolor=DRIVABLE_COLOR, edgecolor="#bdbdbd", label="drivable area"),
+                    Line2D([], [], color=LANE_COLOR, linestyle="--", marker="o", markersize=2, markevery=[1],
+                           label="lane centreline (dot: its end)"),
+                    Line2D([], [], color=INTERSECTION_LANE_COLOR, linestyle="--", label="lane in an intersection"),
+                    Line2D([], [], color="#222222", linewidth=0.8, label="box tick: heading")]
     if predictions:
         handles.append(Line2D([], [], color=PREDICTION_COLOR, label="predicted modes"))
     if executed:
@@ -295,9 +348,10 @@ def save_png(path, scenario: Scenario, *, size: Sequence[int] = (900, 900), dpi:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     draw_scenario(ax, scenario, title=title, **draw_kwargs)
+    add_scale_bar(ax)
     ax.legend(handles=legend_handles(predictions=draw_kwargs.get("predictions") is not None,
                                      executed=draw_kwargs.get("executed") is not None),
-              loc="upper center", bbox_to_anchor=(0.5, -0.07), ncol=5, fontsize=6, frameon=False)
+              loc="upper center", bbox_to_anchor=(0.5, -0.07), ncol=4, fontsize=6, frameon=False)
     ax.tick_params(labelsize=6)
     ax.set_xlabel("x (m, scenario-local)", fontsize=7)
     ax.set_ylabel("y (m)", fontsize=7)
