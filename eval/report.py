@@ -235,6 +235,46 @@ def _draw_collision(ax, scenario, executed: np.ndarray, heading: float, step: in
     ax.plot(*executed[step + 1], marker="x", color="k", ms=5, mew=1.2, alpha=0.8, zorder=10)
 
 
+def _wrap(text: str, width_in: float) -> str:
+    try:
+        from rectify.envs.render import wrap_title
+    except ImportError:
+        return text
+    return wrap_title(text, width_in, 8)
+
+
+def _scale_bar(ax) -> None:
+    try:
+        from rectify.envs.render import add_scale_bar
+    except ImportError:
+        return
+    add_scale_bar(ax)
+
+
+def qualitative_legend_handles(cmap) -> list:
+    """What every glyph of :func:`plot_qualitative` means (drawn once, below the panels)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [
+        Patch(facecolor="tab:green", edgecolor="k", label="target now (start)"),
+        Line2D([], [], color="k", ls="--", lw=1.2, label="logged future of the target"),
+        Line2D([], [], color="tab:red", lw=2.2, label="executed path (most likely mode, k=1)"),
+        Line2D([], [], color="tab:red", marker="o", markeredgecolor="k", ls="none", ms=4, label="replan point"),
+        Patch(facecolor="tab:red", alpha=0.5, edgecolor="k", label="target at the end (6 s)"),
+        Line2D([], [], color=cmap(0.0), lw=1.2, label="predicted modes, first replan (thick: most likely)"),
+        Line2D([], [], color=cmap(1.0), lw=1.2, label="predicted modes, last replan"),
+        Patch(facecolor="none", edgecolor="darkred", label="target at its first collision"),
+        Line2D([], [], color="k", marker="x", ls="none", ms=5, label="first collision point"),
+        Patch(facecolor="none", edgecolor="tab:orange", ls="--", label="agents hit then"),
+    ]
+    try:
+        from rectify.envs.render import legend_handles
+    except ImportError:
+        return handles
+    return handles + legend_handles(target=False, trajectories=False)
+
+
 def _draw_scene(ax, scenario, t: int, window: tuple[float, float, float]) -> None:
     """The scene at step ``t`` via :func:`rectify.envs.render.draw_scenario` (fallback: our own)."""
     try:
@@ -259,7 +299,9 @@ def plot_qualitative(scenario, traces: Mapping[str, Mapping[str, Any]], path: st
     target (black dashed), every replan's predicted modes (thin, one colour per replan, most likely
     mode thicker), the executed k = 1 path (thick red) and the target's final box; at the first
     collision a cross, the target's box there (dark red) and every agent at that time (orange,
-    dashed); a title with the model, ``H_step`` and whether it collided / left the road.
+    dashed); a title with the model, ``H_step`` and whether it collided / left the road, and a
+    scale bar. One legend below the panels names every glyph
+    (:func:`qualitative_legend_handles`).
     """
     plt = _pyplot()
     from matplotlib.patches import Polygon
@@ -318,11 +360,14 @@ def plot_qualitative(scenario, traces: Mapping[str, Mapping[str, Any]], path: st
             ax.set_aspect("equal")
             ax.set_xticks([])
             ax.set_yticks([])
-            ax.set_title(f"{model}, $H_{{step}}$={float(h):g} s\n{status}", fontsize=8)
-    axes[0][0].legend(loc="lower left", fontsize=6)
-    fig.suptitle(f"{scenario.meta[0].scenario_id}: executed path (red) and predicted modes per replan "
-                 "(early → late: purple → yellow)", fontsize=8)
-    fig.tight_layout()
+            _scale_bar(ax)
+            ax.set_title(_wrap(f"{model}, $H_{{step}}$={float(h):g} s", 4.0) + f"\n{status}", fontsize=8)
+    handles = qualitative_legend_handles(cmap)
+    fig.legend(handles=handles, loc="lower center", ncol=min(5, len(handles)), fontsize=7, frameon=False)
+    fig.suptitle(_wrap(f"{scenario.meta[0].scenario_id}: closed-loop rollouts from the same start, one row per "
+                       "model, one column per evaluation H_step", 4.0 * len(hs)), fontsize=8)
+    legend_rows = math.ceil(len(handles) / min(5, len(handles)))
+    fig.tight_layout(rect=(0, (legend_rows * 12 + 6) / (72 * fig.get_size_inches()[1]), 1, 1))  # room for the legend
     path = Path(path)
     fig.savefig(path)
     plt.close(fig)
