@@ -153,7 +153,8 @@ def run(args: argparse.Namespace) -> int:
     check_layout(args)
     mod = importlib.import_module(SOURCES[args.source])
     try:
-        prepared = mod.prepare_splits(args)
+        # the writer below shows the progress; a source's own bar would print a second one
+        prepared = mod.prepare_splits(argparse.Namespace(**{**vars(args), "progress": False}))
     except ValueError as e:  # config validation: a user error, one line
         if isinstance(e, RectifyError):
             raise

@@ -446,9 +446,9 @@ def generate(config: SyntheticConfig, num: int, *, start: int = 0, workers: int 
         jobs[-1][1].append(i)
     bar = None
     if progress:
-        from rectify.progress import Progress
+        from tqdm import tqdm
 
-        bar = Progress(num, "synthetic", "scn")
+        bar = tqdm(total=num, desc="synthetic", unit="scn")
     try:
         if workers == 1 or len(jobs) < 2:
             results = map(_worker, jobs)
