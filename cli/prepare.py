@@ -35,7 +35,7 @@ HELP = {
 }
 # the folder each real-data source expects (docs/DATA.md has the details); (option, layout)
 LAYOUT = {
-    "nuscenes": ("dataroot", "DATAROOT/<version>/*.json (e.g. v1.0-mini/) and DATAROOT/maps/ with the map expansion"),
+    "nuscenes": ("dataroot", "DATAROOT/<version>/*.json (the metadata tables) and DATAROOT/maps/ (with the map expansion)"),
     "scenarionet": ("dir", "DIR/**/*.pkl: ScenarioNet scenario pickles (e.g. sd_nuscenes_v1.0-mini_scene-0061.pkl)"),
     "av2": ("dir", "DIR/**/scenario_<id>.parquet + log_map_archive_<id>.json (motion forecasting) or "
                    "DIR/**/<log>/annotations*.feather + city_SE3_egovehicle.feather + map/ (sensor logs)"),
@@ -65,9 +65,10 @@ def check_layout(args: argparse.Namespace) -> None:
     if not folder.is_dir():
         problem = "not a directory"
     elif not _looks_like(args.source, folder, args):
-        problem = f"does not look like a {args.source} folder"
+        problem = f"does not look like {args.source} data"
     else:
         return
+    layout = layout.replace("<version>", str(getattr(args, "version", "<version>")))
     raise RectifyError(f"--{option} {folder}: {problem}; expected {layout} (see docs/DATA.md)")
 
 
