@@ -390,8 +390,8 @@ def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfi
                 accs[h_step_key(h)].update(r.displacement[:, 0], r.collision[:, 0], r.offroad[:, 0],
                                            r.displacement[:, 1:] if config.k else None)
                 if bar is not None:
-                    bar.update(1)
                     bar.set_postfix_str(f"H_step={h:g}")
+                    bar.update(1)
     if bar is not None:
         bar.close()
     return accs

@@ -202,10 +202,10 @@ class Trainer:
                         self.save(self.out / "last.pt")
                 history.append(row)
                 if bar is not None:
-                    bar.update(1)
                     if "val_loss" in row:  # the bar keeps showing the latest validation metrics
-                        last_val = (f" · val {self.val_step_label(row)}")
+                        last_val = f" · val {self.val_step_label(row)}"
                     bar.set_postfix_str(f"loss={float(row['loss']):.3f}{last_val}")
+                    bar.update(1)
         finally:
             if bar is not None:
                 bar.close()
