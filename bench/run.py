@@ -5,7 +5,8 @@ and observe), ``geometry`` (3: obb_overlap vs shapely), ``policy`` (4: LMFormer-
 peak of ``machine``), ``training`` (5: samples/s per mode, CL vs S × OL), ``collector`` (6:
 collector vs raw inference; 9: memmap replay-buffer memory), ``env`` (gym / torchrl env steps),
 ``eval`` (7: rollouts/s at H_step 0.5 s), ``synthetic`` (8: generation rate), ``reproduce``
-(issue 13.3: ``reproduce`` wall time serial vs ``--jobs 2`` on a tiny budget).
+(issue 13.3: ``reproduce`` wall time serial vs ``--jobs 2`` on a tiny budget), ``cli`` (``--help``
+latency of every command, issue 17).
 
 Each section's script exposes ``run(quick) -> dict``; this driver calls it ``repeats`` times (1 in
 ``--smoke``, 2 in ``--quick``, 3 by default) under explicit torch thread counts and turns every
@@ -44,7 +45,7 @@ from common import FULL, QUICK, SMOKE, figure, machine_info, num_threads, pick, 
 from rectify.io import atomic_write_text  # noqa: E402
 
 SECTIONS = ("machine", "core", "geometry", "policy", "training", "collector", "env", "eval", "synthetic", "storage",
-            "reproduce")
+            "reproduce", "cli")
 SCHEMA_VERSION = 1
 
 
@@ -315,6 +316,17 @@ def section_storage(level: str) -> dict:
     ratios = {"v1_vs_v2_bytes": ratio(figures, "v1_padded_bytes_per_scenario", "bytes_per_scenario",
                                       note="format v1 padded memmaps / v2 records, same scenarios")}
     return {"figures": figures, "ratios": ratios, "config": config}
+
+
+def section_cli(level: str) -> dict:
+    import bench_cli
+
+    raw = bench_cli.run(level != FULL, repeats=pick(level, 1, 3, 5))
+    figures = {name: figure([v], "s", None, note="median wall time of a fresh process")
+               for name, v in raw.items() if name.startswith(("help_", "python_", "import_"))}
+    return {"figures": figures, "ratios": {}, "config": {"repeats": raw["repeats"],
+                                                          "load_average_1min": raw["load_average_1min"],
+                                                          "aim": "help_max_s < 1"}}
 
 
 RUNNERS: dict[str, Callable[[str], dict]] = {name: globals()[f"section_{name}"] for name in SECTIONS}

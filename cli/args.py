@@ -4,9 +4,68 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
+import inspect
+import re
 import types
 import typing
 from collections.abc import Callable
+
+_ROLE = re.compile(r":[a-z]+(?::[a-z]+)?:`~?([^`<]*?)(?:\s*<[^>]*>)?`")  # :class:`~a.B` → a.B
+_LITERAL = re.compile(r"``(.+?)``")
+
+
+def plain(text: str) -> str:
+    """Sphinx/reST markup → plain text: ``:func:`~x.f``` → ``x.f``, double backticks dropped,
+    ``Examples::`` → ``Examples:``."""
+    text = _ROLE.sub(lambda m: m.group(1), text)
+    text = _LITERAL.sub(lambda m: m.group(1), text)
+    return re.sub(r"(\w)::(\s*\n)", r"\1:\2", text)
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """One plain line per field from the ``Attributes:`` section of a dataclass's docstring.
+
+    An entry ``a / b: text`` or ``a, b: text`` documents several fields; continuation lines
+    (indented deeper) are joined into the same line. Base classes' entries are inherited.
+    """
+    out: dict[str, str] = {}
+    for base in reversed(cls.__mro__[1:]):
+        if dataclasses.is_dataclass(base):
+            out.update(field_docs(base))
+    out.update(_own_field_docs(cls.__dict__.get("__doc__") or ""))
+    return out
+
+
+def _own_field_docs(doc: str) -> dict[str, str]:
+    doc = inspect.cleandoc(doc)
+    lines = doc.splitlines()
+    try:
+        start = next(i for i, line in enumerate(lines) if line.strip() == "Attributes:") + 1
+    except StopIteration:
+        return {}
+    entries: list[tuple[list[str], list[str]]] = []
+    indent = None
+    for line in lines[start:]:
+        if not line.strip():
+            continue
+        depth = len(line) - len(line.lstrip())
+        if indent is None:
+            indent = depth
+        if depth < indent:
+            break  # the next section
+        m = re.match(r"([A-Za-z_][\w ,/]*?):\s+(.*)$", line.strip()) if depth == indent else None
+        if m:
+            names = [n.strip() for n in re.split(r"[,/]", m.group(1)) if n.strip()]
+            entries.append((names, [m.group(2)]))
+        elif entries:
+            entries[-1][1].append(line.strip())
+    out: dict[str, str] = {}
+    for names, text in entries:
+        for name in names:
+            out[name] = plain(" ".join(text))
+    return out
 
 
 def float_list(text: str) -> list[float]:
@@ -44,13 +103,16 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix:
                           skip: tuple[str, ...] = ()) -> None:
     """Expose the fields of a config dataclass as ``--field-name`` options.
 
-    Defaults come from the dataclass; help text from ``field(metadata={"help": ...})``; a field
-    without a default is a required option. ``metadata`` may also give ``"flag"`` (the option's
-    name, e.g. ``"--split"``) and ``"choices"``. Booleans become ``--x/--no-x``
-    (``BooleanOptionalAction``), so ``--x False`` can't silently mean True. A field that is itself
-    a config dataclass (an adapter's options) adds its own fields, less its ``metadata["skip"]``.
+    Defaults come from the dataclass; help text from ``field(metadata={"help": ...})`` or else the
+    field's entry in the docstring's ``Attributes:`` section (:func:`field_docs`), Sphinx markup
+    stripped (:func:`plain`); a field without a default is a required option. ``metadata`` may
+    also give ``"flag"`` (the option's name, e.g. ``"--split"``) and ``"choices"``. Booleans become
+    ``--x/--no-x`` (``BooleanOptionalAction``), so ``--x False`` can't silently mean True. A field
+    that is itself a config dataclass (an adapter's options) adds its own fields, less its
+    ``metadata["skip"]``.
     """
     hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
     for f in dataclasses.fields(cls):
         if f.name in skip or f.name.startswith("_"):
             continue
@@ -66,12 +128,13 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix:
         required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
         default = None if required else (
             f.default if f.default is not dataclasses.MISSING else f.default_factory())
-        help_text = f.metadata.get("help", "")
+        help_text = plain(f.metadata.get("help") or docs.get(f.name, ""))
         choices = f.metadata.get("choices")
         if choices and typing.get_origin(typ) in (tuple, list):
             help_text = f"{help_text}; any of {', '.join(map(str, choices))}"
         if not required:
             help_text = f"{help_text} (default: {default})" if help_text else f"(default: {default})"
+        help_text = help_text.replace("%", "%%")  # argparse %-formats help
         dest = prefix.replace("-", "_") + f.name
         if typ is bool:
             parser.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=default, help=help_text)

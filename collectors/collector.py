@@ -31,7 +31,10 @@ from rectify.envs.schema import NESTED_LABEL_KEYS, OBSERVATION_KEYS, ROLLOUT_ID,
 from rectify.envs.torch_env import TargetReplayTorchEnv
 from rectify.horizons import Horizons
 from rectify.policies.adapters import as_tensordict_module
+from rectify.progress import quiet_torchrl_logging
 from tensordict import TensorDict, TensorDictBase
+
+quiet_torchrl_logging()  # torchrl's colour-coded INFO lines would fill piped logs
 
 ITERATION = "iteration"
 # what a frame keeps: the schema's observation and labels, and where it came from

@@ -42,8 +42,8 @@ from rectify.eval.metrics import MISS_THRESHOLD_M, MetricAccumulator, displaceme
 from rectify.geometry.frames import from_frame
 from rectify.horizons import EVAL_H_STEPS, H_PRED_DEFAULT, Horizons, h_step_key
 from rectify.policies.baselines import make_predictor
+from rectify.progress import Progress
 from rectify.scenarios.schema import AgentKind, Scenario
-from tqdm.auto import tqdm
 
 BASELINES = ("constant-velocity", "lane-following", "log-replay")
 DEFAULT_COLLISION_KINDS = (int(AgentKind.VEHICLE), int(AgentKind.PEDESTRIAN), int(AgentKind.CYCLIST))
@@ -351,7 +351,7 @@ def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfi
     num_batches = math.ceil(len(indices) / config.batch_size)
     bar = None
     if progress:
-        bar = tqdm(total=num_batches * len(config.eval_h_steps), desc="eval", unit="batch", leave=False)
+        bar = Progress(num_batches * len(config.eval_h_steps), "eval", "batch", leave=False)
     with EvalMode(predictor):
         for start, batch in zip(range(0, len(indices), config.batch_size),
                                 iter_batches(scenarios, indices, config.batch_size)):
@@ -362,8 +362,8 @@ def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfi
                                            r.displacement[:, 1:] if config.k else None,
                                            **_outcome_extras(batch, r, config, indices[start:start + len(batch)]))
                 if bar is not None:
-                    bar.update(1)
                     bar.set_postfix_str(f"H_step={h:g}")
+                    bar.update(1)
     if bar is not None:
         bar.close()
     return accs
@@ -381,7 +381,7 @@ def evaluate(predictor: Callable, scenarios: Any, config: EvalConfig = EvalConfi
         scenarios: a :class:`~rectify.scenarios.storage.ScenarioSet` (``len``, ``.batch(idx)``)
             or a batched :class:`Scenario`.
         config: :class:`EvalConfig`.
-        progress: show a tqdm bar.
+        progress: show progress (rectify.progress: a bar on a terminal, plain lines otherwise).
     """
     accs = evaluate_accumulators(predictor, scenarios, config, progress=progress)
     return {h: acc.compute() for h, acc in accs.items()}

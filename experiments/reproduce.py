@@ -62,10 +62,11 @@ from rectify.io import atomic_write_text
 from rectify.policies.flops import lmformer_cost
 from rectify.policies.lmformer import preset
 from rectify.policies.registry import load_predictor_checkpoint
+from rectify.progress import format_duration
 from rectify.scenarios import load_scenarios, synthetic_code_digest, synthetic_default_prepared
 from rectify.scenarios.sources.synthetic import SyntheticConfig
 from rectify.scenarios.storage import MANIFEST, open_dataset, write_dataset
-from rectify.training.trainer import TrainConfig
+from rectify.training.config import TrainConfig
 
 OL, CL, DIFF = "OL", "CL", "CL+Diff"
 PRETRAIN = "OL-pretrain"
@@ -175,6 +176,11 @@ def model_name(kind: str, seed: int, h_step: float | None = None) -> str:
     return f"{kind}/s{seed}" if h_step is None else f"{kind}@{h_step:g}/s{seed}"
 
 
+def _training(stage: Stage) -> str:
+    """A training stage's ``stage i/N`` label."""
+    return f"training {stage.name} ({stage.config.mode}, {stage.config.steps} steps)"
+
+
 class Reproduction:
     """Runs the stages into ``out``; each stage's result is cached on disk."""
 
@@ -182,6 +188,44 @@ class Reproduction:
         self.config = config
         self.out = Path(out)
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+        self._stage_i = 0
+        self._stage_s: list[float] = []  # wall time of every stage that did work (not cached)
+        self._stage_t0: float | None = None
+
+    # ------------------------------------------------------------------ stage counter
+    def num_stages(self) -> int:
+        """Data + every training run + every evaluation (models, constant velocity, lane following) + report."""
+        cfg = self.config
+        per_seed = 2 + 2 * len(cfg.train_h_steps)  # pre-training, OL, CL and CL+Diff per H_step
+        table1 = min(cfg.table1_seeds, len(cfg.seeds)) if cfg.table1 else 0
+        trained = len(cfg.seeds) * per_seed + table1
+        evaluated = trained - len(cfg.seeds) + 2  # not the pre-training runs; plus the two baselines
+        return 1 + trained + evaluated + 1
+
+    def _announce(self, what: str, *, cached: bool = False) -> None:
+        """Log ``stage i/N: what`` with an ETA from the mean time of the stages that did work."""
+        now = time.perf_counter()
+        if self._stage_t0 is not None:
+            self._stage_s.append(now - self._stage_t0)
+        self._stage_t0 = None if cached else now
+        self._stage_i += 1
+        n = self.num_stages()
+        eta = ""
+        if self._stage_s:
+            left = n - self._stage_i + (0 if cached else 1)
+            eta = f" (ETA {format_duration(left * sum(self._stage_s) / len(self._stage_s))})"
+        self.log(f"stage {self._stage_i}/{n}: {what}{' (cached)' if cached else ''}{eta}")
+
+    def written_files(self) -> list[str]:
+        """The outputs in ``out``: every top-level file, and each folder with its file count."""
+        lines = []
+        for p in sorted(self.out.iterdir()):
+            if p.is_file():
+                lines.append(str(p))
+            elif p.is_dir():
+                n = sum(1 for f in p.rglob("*") if f.is_file())
+                lines.append(f"{p}/ ({n} files)")
+        return lines
 
     # ------------------------------------------------------------------ stages
     def run(self) -> dict[str, Any]:
@@ -196,7 +240,9 @@ class Reproduction:
         results = self.evaluate_all(data, checkpoints)
         summary = self.report(data, checkpoints, results)
         summary["wall_s"] = time.perf_counter() - t0
-        self.log(f"reproduce: done in {summary['wall_s'] / 60:.1f} min → {self.out}")
+        self.log(f"reproduce: done in {summary['wall_s'] / 60:.1f} min → {self.out}; it holds:")
+        for line in self.written_files():
+            self.log(f"  {line}")
         return summary
 
     def fingerprint(self) -> dict[str, Any]:
@@ -248,16 +294,18 @@ class Reproduction:
     def prepare_data(self) -> str:
         cfg = self.config
         if cfg.data != "synthetic":
+            self._announce(f"data: {cfg.data}", cached=True)
             return cfg.data
 
         path = self.out / "data"
+        train, val, test = cfg.synthetic_sizes
         try:
             open_dataset(path)
+            self._announce(f"data: {train}/{val}/{test} synthetic scenarios in {path}", cached=True)
             return str(path)
         except DatasetError:
             pass
-        train, val, test = cfg.synthetic_sizes
-        self.log(f"reproduce: generating {train}/{val}/{test} synthetic scenarios → {path}")
+        self._announce(f"data: generating {train}/{val}/{test} synthetic scenarios → {path}")
         prepared = synthetic_default_prepared({"train": train, "val": val, "test": test},
                                               workers=min(2, os.cpu_count() or 1))
         write_dataset(path, prepared, progress=True, overwrite=True)
@@ -312,7 +360,11 @@ class Reproduction:
         """Train every stage of :meth:`plan` not yet done (:meth:`jobs` at a time,
         :meth:`threads_per_job` torch threads each); returns the checkpoints of the models to evaluate."""
         stages = self.plan(data)
-        ckpts = run_stages(stages, jobs=self.jobs(), threads=self.threads_per_job(), log=self.log)
+        for stage in stages:
+            if stage.is_done():
+                self._announce(_training(stage), cached=True)
+        ckpts = run_stages(stages, jobs=self.jobs(), threads=self.threads_per_job(), log=self.log,
+                           started=lambda stage: self._announce(_training(stage)))
         return {name: path for name, path in ckpts.items() if not name.startswith(PRETRAIN + "/")}
 
     def evaluate_all(self, data: str, checkpoints: Mapping[str, Path]) -> dict[str, dict]:
@@ -330,8 +382,10 @@ class Reproduction:
         for name, path in models.items():
             file = cache / (name.replace("/", "_").replace("@", "_h").replace("+", "") + ".json")
             npz = file.with_suffix(".npz")
-            if not (file.is_file() and npz.is_file()):  # evaluations without outcomes are redone
-                self.log(f"reproduce: evaluating {name}")
+            if file.is_file() and npz.is_file():
+                self._announce(f"evaluating {name}", cached=True)
+            else:  # evaluations without outcomes are redone
+                self._announce(f"evaluating {name}")
                 if path is None:
                     model = make_baseline(name, dt=scenarios.dt, num_modes=5)
                 else:
@@ -369,6 +423,7 @@ class Reproduction:
     # ------------------------------------------------------------------ report
     def report(self, data: str, checkpoints: Mapping[str, Path], results: Mapping[str, dict]) -> dict[str, Any]:
         cfg = self.config
+        self._announce("report: tables, claims, plots and panels")
         rep.write_metrics_json(results, self.out / "metrics.json")
         agg = {}
         groups = {OL: [model_name(OL, s) for s in cfg.seeds]}

@@ -181,13 +181,17 @@ def check_schedule(stages: Sequence[Stage]) -> None:
 class _Progress:
     """One line per finished stage: ``i/N``, the stage's time, elapsed and an estimated remainder."""
 
-    def __init__(self, stages: Sequence[Stage], done: set[str], log: Callable[[str], None]) -> None:
-        self.total, self.count, self.log = len(stages), len(done), log
+    def __init__(self, stages: Sequence[Stage], done: set[str], log: Callable[[str], None],
+                 started: Callable[[Stage], None] | None = None) -> None:
+        self.total, self.count, self.log, self.on_start = len(stages), len(done), log, started
         self.todo = sum(s.weight for s in stages if s.name not in done)
         self.finished = 0.0
         self.t0 = time.perf_counter()
 
     def started(self, stage: Stage) -> None:
+        if self.on_start is not None:
+            self.on_start(stage)
+            return
         cfg = stage.config
         self.log(f"reproduce: training {stage.name} ({cfg.mode}, {cfg.steps} steps)")
 
@@ -201,7 +205,8 @@ class _Progress:
 
 
 def run_stages(stages: Sequence[Stage], *, jobs: int = 1, threads: int = 1,
-               log: Callable[[str], None] = print) -> dict[str, Path]:
+               log: Callable[[str], None] = print,
+               started: Callable[[Stage], None] | None = None) -> dict[str, Path]:
     """Train every stage that is not done, in dependency order; returns ``{name: checkpoint}``.
 
     Args:
@@ -210,6 +215,8 @@ def run_stages(stages: Sequence[Stage], *, jobs: int = 1, threads: int = 1,
         threads: torch threads of each training (set in this process for the serial path and
             restored after; in each worker before it starts).
         log: where the progress lines go.
+        started: called with each stage as it starts (instead of logging ``reproduce: training ...``;
+            ``rectify reproduce`` numbers its stages with it).
 
     Raises:
         ValueError: a malformed schedule or ``jobs``/``threads`` < 1.
@@ -221,7 +228,7 @@ def run_stages(stages: Sequence[Stage], *, jobs: int = 1, threads: int = 1,
         raise ValueError(f"jobs and threads must be >= 1, got jobs={jobs}, threads={threads}")
     done = {s.name for s in stages if s.is_done()}
     pending = [s for s in stages if s.name not in done]
-    progress = _Progress(stages, done, log)
+    progress = _Progress(stages, done, log, started)
     result = {s.name: s.checkpoint for s in stages}
     if not pending:
         return result

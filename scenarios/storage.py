@@ -65,6 +65,7 @@ import torch
 from rectify import __version__
 from rectify.errors import DatasetError
 from rectify.io import atomic_dir, atomic_write_json
+from rectify.progress import Progress
 from rectify.scenarios.schema import (
     _FIELDS,
     _PAD_VALUE,
@@ -73,7 +74,6 @@ from rectify.scenarios.schema import (
     Scenario,
     ScenarioMeta,
 )
-from tqdm.auto import tqdm
 
 FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
@@ -353,8 +353,8 @@ def _progress(enabled: bool, split: str, total: int | None):
     if not enabled:
         return None
 
-    # disable=None: no bar when stderr is not a terminal (CI logs)
-    return tqdm(desc=f"writing {split}", total=total, unit="scn", leave=False, disable=None)
+    # a bar on a terminal, periodic plain lines in logs (rectify.progress)
+    return Progress(total, f"writing {split}", "scn", leave=False)
 
 
 def _sha256(path: Path) -> str:

@@ -297,7 +297,8 @@ class NuScenesPrepareConfig:
     (one window per prediction token: no stride)."""
 
     dataroot: str = field(metadata={"help": "nuScenes root (holds v1.0-*/ and maps/)"})
-    version: str = field(default="v1.0-trainval", metadata={"help": "dataset version", "choices": VERSIONS})
+    version: str = field(default="v1.0-trainval", metadata={
+        "help": "nuScenes release: the folder below DATAROOT", "choices": VERSIONS})
     split: tuple[str, ...] = field(default=(), metadata={
         "help": "prediction split(s) to prepare (repeatable; default: all of the version's splits)",
         "choices": SPLITS, "flag": "--split"})

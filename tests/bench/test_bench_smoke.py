@@ -38,6 +38,7 @@ EXPECTED = {  # section -> figures every run must contain (the issue's items)
     "storage": ("bytes_per_scenario", "bytes_per_scenario_drivable_bits", "v1_padded_bytes_per_scenario",
                 "batch32_ms_t1"),
     "reproduce": ("train_s_j1", "train_s_j2", "wall_s_j1", "wall_s_j2"),
+    "cli": ("help_top", "help_train", "help_max_s"),
 }
 
 

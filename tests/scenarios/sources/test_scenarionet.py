@@ -20,8 +20,9 @@ from rectify.scenarios.quality import collision_free_share, drivable_share
 from rectify.scenarios.schema import AgentKind, Scenario
 from rectify.scenarios.sources import scenarionet as sn
 from rectify.scenarios.windows import WindowConfig, window_starts
+from sample_data import missing_reason, sample_data
 
-SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "scenarionet_nuscenes"
+SHARED = sample_data("scenarionet_nuscenes")  # $RECTIFY_SAMPLE_DATA (tests/sample_data.py)
 
 
 # ----------------------------------------------------------------------------------- fixtures
@@ -390,7 +391,7 @@ def test_scanline_raster_matches_shapely_oracle():
 @pytest.fixture(scope="module")
 def real_scenarios():
     if not SHARED.is_dir():
-        pytest.skip(f"shared data not found at {SHARED} (a user's clone has no ../shared/data)")
+        pytest.skip(missing_reason(SHARED))
     torch.set_num_threads(1)
     return list(sn.load_scenarios(SHARED))
 
@@ -428,7 +429,7 @@ def test_real_nuscenes_mini_scenes(real_scenarios):
 @pytest.mark.parametrize("variant", ["protocol-2", "protocol-5", "ordereddict", "defaultdict"])
 def test_real_scene_repickled_gives_the_same_scenarios(tmp_path, variant):
     if not SHARED.is_dir():
-        pytest.skip(f"shared data not found at {SHARED} (a user's clone has no ../shared/data)")
+        pytest.skip(missing_reason(SHARED))
     src = SHARED / "sd_nuscenes_v1.0-mini_scene-0655.pkl"
     rewrite, protocol = _VARIANTS[variant]
     ref = list(sn.scenarios_from_file(src))
