@@ -19,6 +19,8 @@ import sys
 import time
 from typing import IO, Any
 
+from tqdm.auto import tqdm
+
 __all__ = ["Progress", "format_duration", "progress", "quiet_torchrl_logging", "style"]
 
 
@@ -79,8 +81,6 @@ class Progress:
         if total:
             self._next_fraction = (int(10 * initial / total) + 1) / 10
         if self.style == "bar":
-            from tqdm.auto import tqdm
-
             self._bar = tqdm(total=total, initial=initial, desc=desc, unit=unit, leave=leave,
                              file=stream if stream is not None else sys.stderr, dynamic_ncols=True)
 

@@ -33,7 +33,7 @@ class CompareError(RectifyError, ValueError):
 
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
-        "compare", help="paired comparison of two evaluated models (reduction, 95% CI, p-value)",
+        "compare", help="paired comparison of two evaluated models (reduction, 95%% CI, p-value)",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("eval_dir", type=Path, metavar="EVAL_DIR", help="an output folder of rectify eval")
     p.add_argument("--baseline", required=True, metavar="NAME", help="the reference model or seed group")
