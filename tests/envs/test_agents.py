@@ -8,8 +8,6 @@ geometry, and autograd for the detach contract.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import hypothesis.strategies as st
 import pytest
 import torch
@@ -22,8 +20,9 @@ from rectify.envs import core
 from rectify.geometry.boxes import obb_overlap
 from rectify.policies.baselines import LogReplay
 from rectify.scenarios.schema import Scenario
+from sample_data import missing_reason, sample_data
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "scenarionet_nuscenes"
+SHARED = sample_data("scenarionet_nuscenes")  # $RECTIFY_SAMPLE_DATA (tests/sample_data.py)
 TOL = 1e-4  # m
 
 
@@ -89,7 +88,7 @@ def test_log_replay_target_leaves_synthetic_agents_on_their_logs(h_step):
 @pytest.mark.shared_data
 def test_log_replay_target_leaves_real_nuscenes_agents_on_their_logs():
     if not SHARED.is_dir():
-        pytest.skip(f"shared data not found at {SHARED} (a user's clone has no ../shared/data)")
+        pytest.skip(missing_reason(SHARED))
     from rectify.scenarios.sources import scenarionet as sn
 
     scenarios = list(sn.load_scenarios(SHARED))

@@ -105,12 +105,13 @@ def test_a_worker_trains_bit_identically_to_serial(data_dir, tmp_path):
     assert len(finished) == 4 and "[4/4 stages]" in finished[-1] and "ETA" in finished[-1]
     # the fine-tunings started only after the pre-training finished
     done_pre = next(i for i, line in enumerate(logs[2]) if line.startswith(f"reproduce: trained {PRETRAIN}/s0"))
-    starts = [i for i, line in enumerate(logs[2]) if line.startswith("reproduce: training ") and PRETRAIN not in line]
+    starts = [i for i, line in enumerate(logs[2])  # reproduce numbers the stages: "stage i/N: training ..."
+              if line.startswith("stage ") and ": training " in line and PRETRAIN not in line]
     assert len(starts) == 3 and min(starts) > done_pre, logs[2]
     rerun: list[str] = []
     Reproduction(ReproduceConfig(**TINY_BUDGET, data=data_dir, jobs=2), tmp_path / "j2", log=rerun.append) \
         .train_all(data_dir)
-    assert rerun == []
+    assert len(rerun) == 4 and all(line.endswith("(cached)") for line in rerun), rerun  # nothing trained
 
 
 def test_a_failing_stage_raises_after_the_running_ones(tmp_path):
