@@ -188,7 +188,7 @@ def load_predictor_checkpoint(path: str | Path, *, device: str | torch.device = 
     Returns ``(model in eval mode on device, name)``; the name is the checkpoint's ``name`` entry or
     the file stem. Raises :class:`CheckpointError` on a missing, corrupt or mismatching file.
     """
-    from rectify.policies.checkpoint import load_checkpoint
+    from rectify.policies.checkpoint import check_state_dict_dtypes, load_checkpoint
     from rectify.policies.lmformer import LMFormerConfig, LMFormerD
 
     path = Path(path)
@@ -203,7 +203,10 @@ def load_predictor_checkpoint(path: str | Path, *, device: str | torch.device = 
     try:
         config = LMFormerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
         model = LMFormerD(config)
+        check_state_dict_dtypes(model, ckpt["model"], path)
         missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
+    except CheckpointError:
+        raise
     except (TypeError, ValueError, RuntimeError) as e:  # bad config values, shape mismatches
         text = " ".join(str(e).split())
         raise CheckpointError(f"checkpoint {path} does not match LMFormerD: {text[:300]}") from e
