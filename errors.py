@@ -41,6 +41,15 @@ class RunMismatchError(RectifyError, ValueError):
     """A results folder holds a run of another setup, which a resume would reuse as if current."""
 
 
+class ConfigError(RectifyError, ValueError):
+    """A configuration value is invalid (a non-finite or out-of-range hyperparameter, an unknown
+    name, a device this machine does not have). Names the field or option."""
+
+
+class TrainingDivergedError(RectifyError, RuntimeError):
+    """The loss, the gradients or the weights became NaN or inf; training stopped before saving them."""
+
+
 class UnsafePickleError(DatasetError):
     """A pickle asked to construct something other than numpy arrays and builtin containers."""
 

@@ -35,6 +35,7 @@ import importlib
 import inspect
 import math
 import os
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,13 +45,20 @@ from typing import Any, Literal
 import torch
 from rectify.collectors.rollout import unroll
 from rectify.envs import core
-from rectify.errors import CheckpointError, RectifyError
+from rectify.devices import check_device
+from rectify.errors import CheckpointError, ConfigError, DatasetError, RectifyError, RunMismatchError, TrainingDivergedError
 from rectify.horizons import Horizons
 from rectify.losses import ClosedLoopNLL
-from rectify.policies.checkpoint import load_checkpoint, save_checkpoint
+from rectify.policies.checkpoint import check_finite_weights, check_state_dict_dtypes, load_checkpoint, save_checkpoint
 from rectify.seeding import derive_seed, rng_scope
 
 MODES = ("ol", "cl", "cl-diff")
+LAMBDAS = ("uniform", "linear-decay")
+#: TrainConfig fields a resumed run may change: they do not change what the run computes.
+RESUME_MAY_CHANGE = frozenset({"steps", "device", "progress", "tensorboard", "checkpoint_every", "val_every",
+                               "out", "resume", "overwrite"})
+#: What a run folder holds; ``overwrite`` removes these and refuses to delete anything else.
+RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "metrics.csv.tmp", "tensorboard")
 CSV_FIELDS = ("step", "loss", "loss_regression", "loss_classification", "lr", "grad_norm", "samples",
               "samples_per_s", "val_loss", "val_collision_pct", "val_minADE_5")
 
@@ -86,7 +94,11 @@ class TrainConfig:
         name: model name written into checkpoints (default: ``<mode>-h<train_h_step>-s<seed>``).
         checkpoint_every / val_every / val_scenarios: checkpoint and validation cadence, and how
             many validation scenarios the quick closed-loop check uses.
-        resume: continue from ``out/last.pt`` when it exists.
+        resume: continue from ``out/last.pt`` when it exists; the checkpoint's ``train_config`` must
+            match this one except for :data:`RESUME_MAY_CHANGE` (steps, device, progress, logging,
+            checkpoint and validation cadence), else :class:`RunMismatchError` names the fields.
+        overwrite: replace the run already in ``out`` (without ``resume`` or ``overwrite``, a
+            non-empty ``out`` is refused: two runs never mix in one folder).
         progress: show a progress bar.
         tensorboard: also write TensorBoard events (when tensorboard is installed).
     """
@@ -121,22 +133,63 @@ class TrainConfig:
     val_every: int = 100
     val_scenarios: int = 64
     resume: bool = False
+    overwrite: bool = False
     progress: bool = True
     tensorboard: bool = True
 
     def __post_init__(self) -> None:
+        """Refuse every invalid value before anything runs (:class:`ConfigError` naming the field)."""
+        def bad(name: str, why: str):
+            return ConfigError(f"TrainConfig.{name} (--{name.replace('_', '-')}) {why}, got {getattr(self, name)!r}")
+
         if self.mode not in MODES:
-            raise ValueError(f"TrainConfig.mode must be one of {MODES}, got {self.mode!r}")
+            raise bad("mode", f"must be one of {MODES}")
+        for name in ("batch_size", "steps", "checkpoint_every", "val_every", "reuse", "warmup_steps",
+                     "val_scenarios", "collector_workers", "seed"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise bad(name, "must be an int")
         for name in ("batch_size", "steps", "checkpoint_every", "val_every", "reuse"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
-        for name in ("lr", "train_h_step", "h_pred"):
+            if getattr(self, name) < 1:
+                raise bad(name, "must be >= 1")
+        for name in ("warmup_steps", "val_scenarios", "seed"):
+            if getattr(self, name) < 0:
+                raise bad(name, "must be >= 0")
+        for name in ("lr", "train_h_step", "h_pred", "grad_clip", "min_lr_ratio", "weight_decay"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise bad(name, "must be a finite number")
+        for name in ("lr", "train_h_step", "h_pred", "grad_clip"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)!r}")
+                raise bad(name, "must be > 0")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise bad("min_lr_ratio", "must lie in [0, 1] (the cosine decays to min_lr_ratio * lr)")
+        if self.weight_decay < 0:
+            raise bad("weight_decay", "must be >= 0")
+        if self.collector_workers == 1 or self.collector_workers < 0:
+            raise bad("collector_workers", "must be 0 (in-process) or >= 2 (worker processes)")
         if self.cl_engine not in ("collector", "unroll"):
-            raise ValueError(f"TrainConfig.cl_engine must be 'collector' or 'unroll', got {self.cl_engine!r}")
-        if self.val_scenarios < 0 or self.warmup_steps < 0 or self.grad_clip <= 0:
-            raise ValueError("TrainConfig.val_scenarios/warmup_steps must be >= 0 and grad_clip > 0")
+            raise bad("cl_engine", "must be 'collector' or 'unroll'")
+        if self.classification not in ("cross_entropy", "mixture"):
+            raise bad("classification", "must be 'cross_entropy' or 'mixture'")
+        if self.storage not in ("memory", "memmap"):
+            raise bad("storage", "must be 'memory' or 'memmap'")
+        if self.lambdas not in LAMBDAS:
+            raise bad("lambdas", f"must be one of {LAMBDAS}")
+        if self.predictor is None:
+            from rectify.policies.lmformer import PRESETS
+
+            if self.model not in PRESETS:
+                raise bad("model", f"must be an LMFormer preset, one of {sorted(PRESETS)}")
+        elif not isinstance(self.predictor, str) or ":" not in self.predictor:
+            raise bad("predictor", "must look like 'package.module:Class'")
+        for name in ("data", "split", "val_split", "out"):
+            if not isinstance(getattr(self, name), str) or not getattr(self, name):
+                raise bad(name, "must be a non-empty string")
+        if self.resume and self.overwrite:
+            raise ConfigError("TrainConfig.resume and overwrite exclude each other: --resume continues the run "
+                              "in --out, --overwrite replaces it")
+        check_device(self.device, name="TrainConfig.device (--device)")
 
     @property
     def run_name(self) -> str:
@@ -168,12 +221,24 @@ def build_predictor(config: TrainConfig, *, pred_steps: int, dt: float, num_mode
     history length and observation slots (``LMFormerConfig.matching``)."""
     if config.predictor:
         cls = load_predictor_class(config.predictor)
-        accepted = inspect.signature(cls).parameters
+        if not callable(cls):
+            raise RectifyError(f"--predictor {config.predictor} is a {type(cls).__name__}, not a class")
+        try:
+            accepted = inspect.signature(cls).parameters
+        except (TypeError, ValueError):
+            accepted = {}
         kwargs = {k: v for k, v in {"pred_steps": pred_steps, "dt": dt, "num_modes": num_modes}.items()
                   if k in accepted}
-        model = cls(**kwargs)
+        try:
+            model = cls(**kwargs)
+        except Exception as e:  # any failure of user code to build: one line naming the class
+            reason = " ".join(str(e).split())[:200] or type(e).__name__
+            raise RectifyError(f"--predictor {config.predictor} cannot be built with {kwargs or 'no arguments'}: "
+                               f"{type(e).__name__}: {reason}") from None
         if not isinstance(model, torch.nn.Module):
             raise RectifyError(f"{config.predictor} must be a torch.nn.Module to be trained")
+        if not any(p.requires_grad for p in model.parameters()):
+            raise RectifyError(f"--predictor {config.predictor} has no trainable parameters: nothing to train")
         return model, {"predictor": config.predictor, **kwargs}
     from rectify.policies.lmformer import LMFormerD, preset
 
@@ -211,8 +276,13 @@ class Trainer:
         from rectify.scenarios import load_scenarios
 
         self.config = config
-        self.device = torch.device(config.device)
+        self.device = check_device(config.device, name="TrainConfig.device (--device)")
+        self.out = Path(config.out)
+        # the run folder is checked (and a resumed run's setup compared) before any data is loaded
+        resume_from = self._prepare_run_folder()
         self.train_set = train_scenarios if train_scenarios is not None else load_scenarios(config.data, config.split)
+        if len(self.train_set) == 0:
+            raise DatasetError(f"the training split {config.split!r} of {config.data} has no scenarios")
         self.val_set = val_scenarios
         if self.val_set is None and config.val_scenarios > 0:
             try:
@@ -244,7 +314,6 @@ class Trainer:
             self.optimizer, _lr_lambda(config.warmup_steps, config.steps, config.min_lr_ratio))
         self.step = 0
         self.best_val = math.inf
-        self.out = Path(config.out)
         self.rank, self.world = _dist_rank_world()
         self.ddp = None
         if self.world > 1:
@@ -254,8 +323,58 @@ class Trainer:
         self._collector = None
         if config.init:
             self._load_weights(config.init)
-        if config.resume and (self.out / "last.pt").is_file():
-            self._resume(self.out / "last.pt")
+        if resume_from is not None:
+            self._resume(self.out / "last.pt", resume_from)
+        elif config.resume:
+            self._truncate_csv(0)  # a run stopped before its first checkpoint starts again from step 0
+
+    def _prepare_run_folder(self) -> dict | None:
+        """Refuse an ``out`` under a file or holding another run; with ``resume``, load ``last.pt`` and
+        check its setup; with ``overwrite``, remove the old run's files. Returns the checkpoint to resume."""
+        cfg, out = self.config, self.out
+        for parent in (out, *out.parents):
+            if parent.exists() and not parent.is_dir():
+                raise RectifyError(f"--out {out}: {parent} is a file, not a folder")
+        entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+        if not entries:
+            return None
+        if cfg.resume:
+            last = out / "last.pt"
+            if not last.is_file():
+                return None
+            ckpt = load_checkpoint(last, map_location="cpu")
+            self._check_resume_config(last, ckpt)
+            return ckpt
+        if not cfg.overwrite:
+            raise RunMismatchError(f"--out {out} is not empty (holds {', '.join(entries[:4])}"
+                                   f"{' …' if len(entries) > 4 else ''}); pass --resume to continue that run or "
+                                   f"--overwrite to replace it")
+        foreign = [e for e in entries if e not in RUN_FILES and not (e.startswith(".") and e.endswith(".tmp"))]
+        if foreign:
+            raise RunMismatchError(f"--overwrite: {out} is not a run folder (it holds {foreign[0]!r}, which "
+                                   f"rectify train never writes); not deleting it")
+        if os.environ.get("RANK", "0") == "0":
+            for e in entries:
+                path = out / e
+                shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+        return None
+
+    def _check_resume_config(self, path: Path, ckpt: dict) -> None:
+        """The stored ``train_config`` must equal this one apart from :data:`RESUME_MAY_CHANGE`."""
+        if "step" not in ckpt:
+            raise CheckpointError(f"cannot resume from {path}: it has no 'step' entry (not written by rectify train)")
+        stored = ckpt.get("train_config")
+        if not isinstance(stored, dict):
+            raise RunMismatchError(f"cannot resume from {path}: it records no train_config, so its setup cannot be "
+                                   f"checked; use another --out or --overwrite")
+        current = dataclasses.asdict(self.config)
+        differ = [k for k in current if k in stored and k not in RESUME_MAY_CHANGE
+                  and _plain(stored[k]) != _plain(current[k])]
+        if differ:
+            detail = ", ".join(f"{k} {stored[k]!r} → {current[k]!r}" for k in differ[:6])
+            raise RunMismatchError(f"cannot resume {path}: it was trained with another setup ({detail}); only "
+                                   f"{', '.join(sorted(RESUME_MAY_CHANGE - {'out', 'resume', 'overwrite'}))} may "
+                                   f"change on --resume (use another --out or --overwrite)")
 
     # ------------------------------------------------------------------ the loop
     def fit(self) -> list[dict]:
@@ -277,6 +396,7 @@ class Trainer:
                 # continues exactly as the uninterrupted one would have
                 with rng_scope(derive_seed(cfg.seed, "step", self.step), self.device):
                     row = self.train_step()
+                self._check_finite(row)  # before anything is logged or saved: last.pt stays the last good one
                 row["samples_per_s"] = row["samples"] / max(time.perf_counter() - t0, 1e-9)
                 if self.step % cfg.val_every == 0 or self.step == cfg.steps:
                     with rng_scope(derive_seed(cfg.seed, "validate", self.step), self.device):
@@ -301,6 +421,22 @@ class Trainer:
                 self._collector.shutdown()
                 self._collector = None
         return history
+
+    def _check_finite(self, row: dict) -> None:
+        """Stop with :class:`TrainingDivergedError` when the loss, the gradient norm or a weight is NaN/inf."""
+        what = next((k for k in ("loss", "grad_norm") if not math.isfinite(row.get(k, 0.0))), None)
+        if what is None:
+            bad = [n for n, p in self.model.named_parameters() if not bool(torch.isfinite(p).all())]
+            if bad:
+                what = f"weight {bad[0]!r}"
+        if what is None:
+            return
+        last = self.out / "last.pt"
+        kept = (f"the last good checkpoint {last} (step {int(load_checkpoint(last)['step'])}) is kept"
+                if self.rank == 0 and last.is_file() else "no checkpoint was written")
+        raise TrainingDivergedError(
+            f"training diverged at step {row.get('step', self.step)}: {what} is not finite (lr {self.config.lr:g}, "
+            f"grad_clip {self.config.grad_clip:g}); {kept}")
 
     def batch_indices(self, step: int) -> list[int]:
         """The training scenarios of ``step`` (this rank's shard): a pure function of (seed, step)."""
@@ -406,13 +542,17 @@ class Trainer:
 
     def _load_weights(self, path: str | Path) -> None:
         ckpt = load_checkpoint(path, map_location=self.device)
+        check_state_dict_dtypes(self.model, ckpt["model"], path)
+        check_finite_weights(ckpt["model"], path)
         try:
             self.model.load_state_dict(ckpt["model"])
         except RuntimeError as e:
-            raise CheckpointError(f"--init {path}: weights do not fit this model ({str(e).splitlines()[0]})") from e
+            raise CheckpointError(f"--init {path}: weights do not fit this model ({str(e).splitlines()[0]})") from None
 
-    def _resume(self, path: Path) -> None:
-        ckpt = load_checkpoint(path, map_location=self.device)
+    def _resume(self, path: Path, ckpt: dict) -> None:
+        ckpt = {**ckpt, "model": {k: v.to(self.device) for k, v in ckpt["model"].items()}}
+        check_state_dict_dtypes(self.model, ckpt["model"], path)
+        check_finite_weights(ckpt["model"], path)
         try:
             self.model.load_state_dict(ckpt["model"])
             self.optimizer.load_state_dict(ckpt["optimizer"])
@@ -420,6 +560,8 @@ class Trainer:
         except (RuntimeError, KeyError, ValueError) as e:
             raise CheckpointError(f"cannot resume from {path}: {str(e).splitlines()[0]}") from e
         self.step = int(ckpt["step"])
+        if not 0 <= self.step:
+            raise CheckpointError(f"cannot resume from {path}: step {self.step} is negative")
         self.best_val = float(ckpt.get("best_val", math.inf))
         # no RNG state to restore: every step's draws derive from (seed, step) (rectify.seeding)
         self._truncate_csv(self.step)
@@ -460,6 +602,11 @@ class Trainer:
         except ImportError:
             return None
         return SummaryWriter(str(self.out / "tensorboard"))
+
+
+def _plain(value: Any) -> Any:
+    """Lists and tuples compare equal (a checkpoint stores config tuples as lists)."""
+    return [_plain(v) for v in value] if isinstance(value, (list, tuple)) else value
 
 
 def _dt(scenarios: Any) -> float:
