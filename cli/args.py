@@ -4,27 +4,60 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import typing
 from collections.abc import Callable
+from pathlib import Path
+
+
+def _items(text: str, what: str) -> list[str]:
+    """Split ``"6,2 0.5"`` into items; an empty list or an empty item (``"6,,2"``, ``"6,"``) is refused."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"expected {what} separated by commas or spaces, got an empty value")
+    pieces = text.split(",")
+    if any(not p.strip() for p in pieces):
+        raise argparse.ArgumentTypeError(f"empty item in {text!r}: expected {what} separated by commas or spaces")
+    return [x for p in pieces for x in p.split()]
 
 
 def float_list(text: str) -> list[float]:
-    """``"6,2,0.5"`` → ``[6.0, 2.0, 0.5]`` (use with ``nargs="+"`` so ``6 2 0.5`` works too)."""
+    """``"6,2,0.5"`` → ``[6.0, 2.0, 0.5]`` (use with ``nargs="+"`` so ``6 2 0.5`` works too).
+
+    Empty items and non-finite numbers (``nan``, ``inf``) are refused."""
+    items = _items(text, "numbers")
     try:
-        return [float(x) for x in text.replace(",", " ").split()]
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected numbers separated by commas or spaces, got {text!r}") from e
+        values = [float(x) for x in items]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers separated by commas or spaces, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
+    return values
 
 
 def int_list(text: str) -> list[int]:
+    items = _items(text, "integers")
     try:
-        return [int(x) for x in text.replace(",", " ").split()]
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected integers separated by commas or spaces, got {text!r}") from e
+        return [int(x) for x in items]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected integers separated by commas or spaces, got {text!r}") from None
 
 
 def str_list(text: str) -> list[str]:
-    return [x for x in text.replace(",", " ").split() if x]
+    return _items(text, "names")
+
+
+def check_output_path(path: str | Path, flag: str = "--out", *, folder: bool = True) -> Path:
+    """Refuse (one line, before any work) an output path under an existing file, or a folder
+    output that is an existing file. Returns the path."""
+    from rectify.errors import RectifyError
+
+    path = Path(path).expanduser()
+    if folder and path.exists() and not path.is_dir():
+        raise RectifyError(f"{flag} {path} is a file, not a folder")
+    for parent in path.parents:
+        if parent.exists() and not parent.is_dir():
+            raise RectifyError(f"{flag} {path}: {parent} is a file, not a folder")
+    return path
 
 
 def flatten(values: list[list] | None) -> list | None:

@@ -26,19 +26,25 @@ def run(args: argparse.Namespace) -> int:
 
     from rectify.errors import RectifyError
     from rectify.horizons import Horizons
+    from rectify.policies.lmformer import PRESETS
     from rectify.scenarios import load_scenarios
     from rectify.training.audit import audit, format_table
 
     if args.num_scenarios < 1:
         raise RectifyError("--num-scenarios must be >= 1")
+    if args.checkpoint is None and args.model not in PRESETS:
+        raise RectifyError(f"--model {args.model!r} is not an LMFormer preset; choose one of {', '.join(sorted(PRESETS))}")
     scenarios = load_scenarios(args.data, args.split)
+    if len(scenarios) == 0:
+        raise RectifyError(f"{args.data} split {getattr(scenarios, 'name', args.split)!r} has no scenarios")
     n = min(args.num_scenarios, len(scenarios))
     batch = scenarios.batch(list(range(n)))
     pred_steps = Horizons.create(args.h_step, batch.dt).pred_steps
     if args.checkpoint:
-        from rectify.eval.evaluate import load_predictor_checkpoint
+        from rectify.eval.evaluate import check_predictor_fits, load_predictor_checkpoint
 
         model, _ = load_predictor_checkpoint(args.checkpoint)
+        check_predictor_fits(model, scenarios, name=f"checkpoint {args.checkpoint}")
     else:
         from rectify.policies.lmformer import LMFormerD, preset
         from rectify.seeding import derive_seed, rng_scope

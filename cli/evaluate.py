@@ -20,7 +20,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from rectify.cli.args import add_list_option, flatten, float_list, str_list
+from rectify.cli.args import add_list_option, check_output_path, flatten, float_list, str_list
 from rectify.errors import RectifyError
 
 
@@ -46,6 +46,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                     help=f"evaluation H_step values in seconds (default: {','.join(f'{h:g}' for h in EVAL_H_STEPS)})")
     p.add_argument("--k", type=int, default=5, help="per-mode rollouts for minADE_k/minFDE_k/MR_k (default: 5)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the evaluation already in DIR (without it, a DIR holding metrics.json is refused)")
     add_list_option(p, "--name", str_list, default=None, metavar="N",
                     help="display names, one per model (checkpoints first, then predictors)")
     p.add_argument("--num-scenarios", type=int, default=None, metavar="N", help="evaluate the first N scenarios")
@@ -89,13 +91,38 @@ def _models(args: argparse.Namespace, dt: float, k: int) -> list[tuple[str, obje
     return unique
 
 
+#: What ``rectify eval`` writes into ``--out`` (globs); ``--overwrite`` removes these first.
+EVAL_FILES = ("metrics.json", "metrics.md", "metrics.csv", "collisions.png", "qualitative_*.png", "drift.md",
+              "drift.png")
+
+
+def check_eval_out(out: Path, overwrite: bool) -> Path:
+    """``--out`` must not lie under a file nor hold another evaluation (unless ``overwrite``)."""
+    out = check_output_path(out)
+    old = sorted({p.name for pattern in EVAL_FILES for p in out.glob(pattern)}) if out.is_dir() else []
+    if old and not overwrite:
+        raise EvalUsageError(f"--out {out} already holds an evaluation ({', '.join(old[:3])}{' …' if len(old) > 3 else ''}); "
+                             f"pass --overwrite to replace it or choose another folder")
+    return out
+
+
+def _remove_old_evaluation(out: Path) -> None:
+    for pattern in EVAL_FILES:
+        for p in out.glob(pattern):
+            if p.is_file():
+                p.unlink()
+
+
 def run(args: argparse.Namespace) -> int:
 
+    from rectify.devices import check_device
     from rectify.eval import report
-    from rectify.eval.evaluate import EvalConfig, evaluate
+    from rectify.eval.evaluate import EvalConfig, check_predictor_fits, evaluate
     from rectify.horizons import EVAL_H_STEPS, Horizons
     from rectify.scenarios import load_scenarios
 
+    out = check_eval_out(args.out, args.overwrite)  # before any work
+    check_device(args.device, name="--device")
     h_steps = tuple(flatten(args.eval_h_steps) or EVAL_H_STEPS)
     try:
         config = EvalConfig(eval_h_steps=h_steps, k=args.k, batch_size=args.batch_size, device=args.device,
@@ -111,13 +138,16 @@ def run(args: argparse.Namespace) -> int:
     for h in (*h_steps, *(() if args.drift is None else (args.drift,))):
         Horizons.create(h, dt, config.h_pred)  # HorizonError (one line) before any work
     models = _models(args, dt, config.k)
+    for name, model in models:
+        check_predictor_fits(model, scenarios, h_pred=config.h_pred, name=name)
     n = min(len(scenarios), config.num_scenarios or len(scenarios))
     print(f"rectify eval: {len(models)} model(s) × {n} scenarios of {args.data} "
           f"[{getattr(scenarios, 'name', args.split)}] × H_step {', '.join(f'{h:g}' for h in h_steps)} s, k={config.k}",
           file=sys.stderr)
 
     results = {name: evaluate(model, scenarios, config, progress=args.progress) for name, model in models}
-    out = Path(args.out)
+    if args.overwrite:
+        _remove_old_evaluation(out)
     paths = report.write_report(results, out, title=f"Closed-loop evaluation on {args.data}")
 
     if args.panels:

@@ -14,6 +14,7 @@ import importlib
 import sys
 from pathlib import Path
 
+from rectify.cli.args import check_output_path
 from rectify.errors import DependencyNotInstalled, RectifyError
 
 # source name -> module exposing add_prepare_arguments(parser) and prepare_splits(args)
@@ -82,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         extra = EXTRAS.get(args.source)
         hint = f" (install the extra: pip install 'rectify[{extra}]')" if extra else ""
         raise DependencyNotInstalled(f"source {args.source!r} cannot be loaded: {err}{hint}")
-    out = args.out.expanduser()
+    out = check_output_path(args.out)
     if out.exists() and not args.overwrite:  # fail before spending time on the source
         raise RectifyError(f"{out} already exists (pass --overwrite to replace it)")
     mod = importlib.import_module(SOURCES[args.source])

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import argparse
 
-from rectify.cli.args import add_list_option, flatten, float_list, int_list
+from rectify.cli.args import add_list_option, check_output_path, flatten, float_list, int_list
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -42,6 +42,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
+    from rectify.devices import check_device
     from rectify.errors import RectifyError
     from rectify.experiments.reproduce import PRESETS, Reproduction
 
@@ -56,10 +57,12 @@ def run(args: argparse.Namespace) -> int:
     }.items() if v is not None}
     if args.no_table1:
         overrides["table1"] = False
+    check_output_path(args.out)  # before any work
     try:
         config = dataclasses.replace(PRESETS[args.preset], **overrides)
     except ValueError as e:
         raise RectifyError(str(e)) from e
+    check_device(config.device, name="--device")
     summary = Reproduction(config, args.out).run()
     print(open(summary["tables"]).read())
     print(open(summary["claims"]).read())

@@ -10,7 +10,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rectify.errors import DatasetError
+from rectify.cli.args import check_output_path
+from rectify.errors import ConfigError, DatasetError
+
+MAX_SIZE = 8192  # pixels per side
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -24,7 +27,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                         help="time step whose boxes are drawn (default: the scenario's current step)")
     parser.add_argument("--size", type=int, nargs=2, default=(900, 900), metavar=("W", "H"),
                         help="image size in pixels (default: 900 900)")
-    parser.add_argument("--out", type=Path, default=Path("scene.png"), help="PNG to write (default: scene.png)")
+    parser.add_argument("--out", type=Path, default=Path("scene.png"),
+                        help="PNG to write, or an existing folder to write scene.png into (default: scene.png)")
     return parser
 
 
@@ -32,6 +36,15 @@ def run(args: argparse.Namespace) -> int:
     from rectify.envs.render import save_png
     from rectify.scenarios import load_scenarios
 
+    w, h = args.size
+    if not (0 < w <= MAX_SIZE and 0 < h <= MAX_SIZE):
+        raise ConfigError(f"--size {w} {h}: width and height must lie in 1…{MAX_SIZE} pixels")
+    out = args.out.expanduser()
+    if out.is_dir():
+        out = out / "scene.png"  # the file actually written, and reported
+    check_output_path(out, folder=False)
+    if out.exists() and not out.is_file():
+        raise ConfigError(f"--out {out} exists and is not a file")
     scenarios = load_scenarios(args.data, args.split)
     n = len(scenarios)
     if not -n <= args.index < n:
@@ -44,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
     m = scenario.meta[0]
     title = (f"{m.source} {m.scenario_id} ({m.map_name}) · split {scenarios.name} #{args.index} · "
              f"t = {t * scenario.dt:.1f} s of {(scenario.num_steps - 1) * scenario.dt:.1f} s")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    save_png(args.out, scenario, size=args.size, time_index=t, title=title)
-    print(f"wrote {args.out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with out.open("wb") as f:  # a file object: matplotlib writes PNG here and never renames (no ".png" added)
+        save_png(f, scenario, size=(w, h), time_index=t, title=title)
+    print(f"wrote {out}")
     return 0

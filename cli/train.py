@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-from rectify.cli.args import add_dataclass_options, dataclass_from_args
+from rectify.cli.args import add_dataclass_options, check_output_path, dataclass_from_args
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -36,10 +36,17 @@ def run(args: argparse.Namespace) -> int:
         from rectify.errors import RectifyError
 
         raise RectifyError(str(e)) from e
+    check_output_path(config.out)
     trainer = Trainer(config)
     history = trainer.fit()
     last = history[-1] if history else {}
     summary = {"run": config.run_name, "out": config.out, "step": trainer.step,
-               "loss": last.get("loss"), "best_val_loss": trainer.best_val if trainer.best_val != float("inf") else None}
-    print(json.dumps(summary))
+               "loss": _finite_or_none(last.get("loss")), "best_val_loss": _finite_or_none(trainer.best_val)}
+    print(json.dumps(summary, allow_nan=False))  # NaN/Infinity are not JSON: they print as null
     return 0
+
+
+def _finite_or_none(value):
+    import math
+
+    return value if isinstance(value, (int, float)) and math.isfinite(value) else None

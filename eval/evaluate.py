@@ -221,6 +221,26 @@ def load_predictor_checkpoint(path: str | Path, *, device: str | torch.device = 
     return model.to(device).eval(), name
 
 
+def check_predictor_fits(model: Any, scenarios: Any, *, h_pred: float = H_PRED_DEFAULT, name: str = "model") -> None:
+    """Refuse (:class:`CheckpointError`, one line) a model whose config was built for another
+    history length or prediction length than ``scenarios`` give (another ``dt`` or observation)."""
+    from rectify.envs.core import SimConfig, observe, reset
+
+    cfg = getattr(model, "config", None)
+    want_h, want_p = getattr(cfg, "history_steps", None), getattr(cfg, "pred_steps", None)
+    if want_h is None and want_p is None:
+        return
+    dt = float(scenarios.dt) if hasattr(scenarios, "dt") else float(scenarios[0].dt)
+    pred_steps = Horizons.create(h_pred, dt, h_pred).pred_steps
+    obs, _ = observe(reset(scenarios.batch([0]) if hasattr(scenarios, "batch") else scenarios[0],
+                           SimConfig(h_step=h_pred, h_pred=h_pred)), SimConfig(h_step=h_pred, h_pred=h_pred))
+    history = int(obs["target_history"].shape[-2])
+    if (want_h is not None and want_h != history) or (want_p is not None and want_p != pred_steps):
+        raise CheckpointError(f"{name} was built for {want_h} history steps and {want_p} predicted steps, but this "
+                              f"data (dt {dt:g} s) gives {history} and {pred_steps}: it was trained at another dt "
+                              f"or history length")
+
+
 # ---------------------------------------------------------------------------- the rollout
 def _sim_config(h_step: float, config: EvalConfig):
     from rectify.envs.core import SimConfig

@@ -88,6 +88,13 @@ class ReproduceConfig:
             raise ValueError("ReproduceConfig.pretrain_steps, finetune_steps and batch_size must be >= 1")
         if self.lambdas not in ("uniform", "linear-decay"):
             raise ValueError(f"ReproduceConfig.lambdas must be 'uniform' or 'linear-decay', got {self.lambdas!r}")
+        from rectify.policies.lmformer import PRESETS as MODEL_PRESETS
+
+        if self.model not in MODEL_PRESETS:
+            raise ValueError(f"ReproduceConfig.model (--model) must be an LMFormer preset, one of "
+                             f"{sorted(MODEL_PRESETS)}, got {self.model!r}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"ReproduceConfig.lr must be a finite number > 0, got {self.lr!r}")
         if len(self.synthetic_sizes) != 3 or min(self.synthetic_sizes) < 1:
             raise ValueError(f"ReproduceConfig.synthetic_sizes must be (train, val, test) >= 1, got {self.synthetic_sizes}")
 

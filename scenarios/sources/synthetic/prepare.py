@@ -16,6 +16,9 @@ from rectify.cli.args import add_dataclass_options, dataclass_from_args
 from rectify.scenarios.sources.synthetic.generator import GROUP_SIZE, SyntheticConfig, generate
 
 
+MAX_NUM = 100_000_000  # scenario indices are seeds of int64 generators; 1e8 scenarios are ~TBs already
+
+
 def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
     """``--num``, ``--workers`` and every :class:`SyntheticConfig` knob (``--seed``, ``--dt``, ...)."""
     parser.add_argument("--num", type=int, default=1000, help="total number of scenarios (default: 1000)")
@@ -27,6 +30,8 @@ def split_ranges(num: int) -> dict[str, range]:
     """Generator index ranges of the train / val / test splits for ``num`` scenarios in total."""
     if num < 3:
         raise ValueError(f"--num must be at least 3 (one scenario per split), got {num}")
+    if num > MAX_NUM:
+        raise ValueError(f"--num {num} is more than this generator writes ({MAX_NUM:,} scenarios at most)")
     n_val = max(1, round(0.1 * num))
     n_test = max(1, round(0.1 * num))
     n_train = num - n_val - n_test
