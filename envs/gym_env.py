@@ -13,12 +13,14 @@ import torch
 from gymnasium import spaces
 from rectify.envs import core
 from rectify.envs.observation import ObservationConfig, observation_bounds
-from rectify.errors import ActionError, EpisodeFinishedError
+from rectify.devices import check_device
+from rectify.errors import ActionError, ConfigError, EpisodeFinishedError
 from rectify.scenarios.schema import Scenario
 
 ACTION_BOUND = 1000.0  # metres: the action space's waypoint bound (6 s at 60 m/s is 360 m)
 ACTION_KEYS = ("trajectories", "scores")
 LABEL_KEYS = ("gt_future", "gt_mask", "sample_index")
+RESET_OPTIONS = ("scenario",)  # the keys reset(options=...) accepts
 
 
 def observation_space(config: ObservationConfig, dt: float) -> spaces.Dict:
@@ -49,10 +51,14 @@ class _Scenarios:
     def __init__(self, source: Any) -> None:
         if isinstance(source, Scenario):
             source = source.unstack() if source.is_batched else [source]
-        if not (hasattr(source, "__len__") and hasattr(source, "__getitem__")):
-            raise ValueError(f"scenarios must be a Scenario, a ScenarioSet or a sequence of Scenario, got {type(source).__name__}")
+        if (isinstance(source, (str, bytes, Mapping)) or not (hasattr(source, "__len__") and hasattr(source, "__getitem__"))):
+            raise ConfigError(f"scenarios must be a Scenario, a ScenarioSet or a sequence of Scenario, got "
+                              f"{type(source).__name__} (pass a dataset folder as data=..., not scenarios=...)")
         if len(source) == 0:
-            raise ValueError("scenarios is empty: the env needs at least one scenario")
+            raise ConfigError("scenarios is empty: the env needs at least one scenario")
+        if isinstance(source, Sequence) and not all(isinstance(x, Scenario) for x in source):
+            bad = next(x for x in source if not isinstance(x, Scenario))
+            raise ConfigError(f"scenarios must hold Scenario objects, got a {type(bad).__name__}")
         self.source = source
         dt = getattr(source, "dt", None)
         if dt is None:
@@ -83,16 +89,46 @@ def load_source(data: str | Path, split: str | None, scenarios: Any) -> _Scenari
     return _Scenarios(scenarios)
 
 
+def _is_int(v: Any) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
 def check_env_arguments(num_modes: int, mode_selection: str | int, collision_penalty: float,
-                        offroad_penalty: float) -> None:
-    """Validate the keyword arguments both env shells share (``ValueError`` naming the argument)."""
-    if not isinstance(num_modes, int) or isinstance(num_modes, bool) or num_modes < 1:
-        raise ValueError(f"num_modes must be an int >= 1, got {num_modes!r}")
-    if isinstance(mode_selection, int) and not isinstance(mode_selection, bool) and mode_selection >= num_modes:
-        raise ValueError(f"mode_selection={mode_selection} is not a slot of num_modes={num_modes}")
+                        offroad_penalty: float, *, h_step: Any = 2.0, h_pred: Any = 6.0, data: Any = "synthetic",
+                        split: Any = None, device: Any = "cpu") -> None:
+    """Validate the keyword arguments both env shells share (:class:`ConfigError`, a ``ValueError``,
+    naming the argument)."""
+    for name, v in (("h_step", h_step), ("h_pred", h_pred)):
+        if not _is_number(v) or not math.isfinite(float(v)) or not float(v) > 0:
+            raise ConfigError(f"{name} must be a positive finite number of seconds, got {v!r}")
+    if not isinstance(data, (str, Path)):
+        raise ConfigError(f"data must be 'synthetic' or a dataset folder (str or Path), got {type(data).__name__}")
+    if split is not None and not isinstance(split, str):
+        raise ConfigError(f"split must be a split name (str) or None, got {split!r}")
+    if not isinstance(device, (str, torch.device)):
+        raise ConfigError(f"device must be a str or torch.device, got {device!r}")
+    if not _is_int(num_modes) or num_modes < 1:
+        raise ConfigError(f"num_modes must be an int >= 1, got {num_modes!r}")
+    if _is_int(mode_selection):
+        if not 0 <= mode_selection < num_modes:
+            raise ConfigError(f"mode_selection={mode_selection} is not a slot of num_modes={num_modes}")
+    elif mode_selection not in core.MODE_SELECTIONS:
+        raise ConfigError(f"mode_selection must be one of {core.MODE_SELECTIONS} or a mode slot, got {mode_selection!r}")
     for name, v in (("collision_penalty", collision_penalty), ("offroad_penalty", offroad_penalty)):
-        if not (isinstance(v, (int, float)) and math.isfinite(v)):
-            raise ValueError(f"{name} must be a finite number, got {v!r}")
+        if not (_is_number(v) and math.isfinite(v)):
+            raise ConfigError(f"{name} must be a finite number, got {v!r}")
+
+
+def check_render_size(render_size: Any) -> tuple[int, int]:
+    """``(W, H)`` positive ints (:class:`ConfigError` naming ``render_size`` otherwise)."""
+    if (isinstance(render_size, (str, bytes)) or not isinstance(render_size, Sequence) or len(render_size) != 2
+            or not all(_is_int(v) and 0 < v <= 8192 for v in render_size)):
+        raise ConfigError(f"render_size must be (W, H): two ints in 1…8192 pixels, got {render_size!r}")
+    return int(render_size[0]), int(render_size[1])
 
 
 def make_sim_config(h_step: float, h_pred: float, mode_selection: str | int, detach: bool,
@@ -101,7 +137,13 @@ def make_sim_config(h_step: float, h_pred: float, mode_selection: str | int, det
     if observation is None:
         observation = ObservationConfig()
     elif isinstance(observation, Mapping):
-        observation = ObservationConfig(**observation)
+        try:
+            observation = ObservationConfig(**observation)
+        except TypeError as e:  # an unknown field
+            raise ConfigError(f"observation: {e}") from None
+    elif not isinstance(observation, ObservationConfig):
+        raise ConfigError(f"observation must be an ObservationConfig, a dict of its fields or None, got "
+                          f"{type(observation).__name__}")
     return core.SimConfig(h_step=float(h_step), h_pred=float(h_pred), mode_selection=mode_selection,
                           detach=detach, observation=observation, **extra)
 
@@ -203,6 +245,12 @@ class TargetReplayEnv(gym.Env):
     | ``scenarios`` | ``None`` | a ``ScenarioSet`` / ``Scenario`` / list, instead of ``data`` |
     | ``device`` | ``"cpu"`` | where the core computes (observations come back as numpy) |
 
+    An invalid argument raises :class:`rectify.errors.ConfigError` (a ``ValueError``) naming it —
+    in the constructor, and in ``reset`` for a ``seed`` that is not an int >= 0, ``options`` that
+    are not a dict, an unknown option key (the allowed keys: ``"scenario"``) or a scenario index
+    that is not an int in range; an ``H_step`` that does not fit ``dt`` raises
+    :class:`rectify.errors.HorizonError`.
+
     ```python
     import gymnasium as gym, rectify
     env = gym.make("TargetReplay-v0", h_step=2.0)
@@ -222,9 +270,13 @@ class TargetReplayEnv(gym.Env):
                  collision_penalty: float = 10.0, offroad_penalty: float = 0.0,
                  render_mode: str | None = None, render_size: Sequence[int] = (480, 480),
                  scenarios: Any = None, device: str | torch.device = "cpu") -> None:
-        check_env_arguments(num_modes, mode_selection, collision_penalty, offroad_penalty)
+        check_env_arguments(num_modes, mode_selection, collision_penalty, offroad_penalty, h_step=h_step,
+                            h_pred=h_pred, data=data, split=split, device=device)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+            raise ConfigError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        render_size = check_render_size(render_size)
+        if not isinstance(detach, bool):
+            raise ConfigError(f"detach must be a bool, got {detach!r}")
         self.config = make_sim_config(h_step, h_pred, mode_selection, detach, observation)
         self.scenarios = load_source(data, split, scenarios)
         self.horizons = self.config.horizons(self.scenarios.dt)  # raises HorizonError (ValueError)
@@ -232,8 +284,8 @@ class TargetReplayEnv(gym.Env):
         self.collision_penalty = float(collision_penalty)
         self.offroad_penalty = float(offroad_penalty)
         self.render_mode = render_mode
-        self.render_size = tuple(int(v) for v in render_size)
-        self.device = torch.device(device)
+        self.render_size = render_size
+        self.device = check_device(device, name="device")
         self.observation_space = observation_space(self.config.observation, self.scenarios.dt)
         self.action_space = action_space(num_modes, self.horizons.pred_steps)
         self._state: core.SimState | None = None
@@ -244,12 +296,19 @@ class TargetReplayEnv(gym.Env):
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None and (not _is_int(seed) or seed < 0):
+            raise ConfigError(f"seed must be None or an int >= 0, got {seed!r}")
+        if options is not None and not isinstance(options, Mapping):
+            raise ConfigError(f"options must be a dict such as {{'scenario': 3}} or None, got {type(options).__name__}")
+        options = dict(options or {})
+        unknown = sorted(map(repr, set(options) - set(RESET_OPTIONS)))
+        if unknown:
+            raise ConfigError(f"unknown reset option(s) {', '.join(unknown)}; allowed keys: {', '.join(RESET_OPTIONS)}")
         super().reset(seed=seed)
-        options = options or {}
         if "scenario" in options:
             index = options["scenario"]
-            if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < len(self.scenarios):
-                raise ValueError(f"options['scenario'] must be an int in [0, {len(self.scenarios)}), got {index!r}")
+            if not _is_int(index) or not 0 <= index < len(self.scenarios):
+                raise ConfigError(f"options['scenario'] must be an int in [0, {len(self.scenarios)}), got {index!r}")
             index = int(index)
         else:
             index = int(self.np_random.integers(len(self.scenarios)))
@@ -347,7 +406,10 @@ class TargetReplayEnv(gym.Env):
             value = action[key]
             if torch.is_tensor(value):
                 value = value.detach().cpu().numpy()
-            value = np.asarray(value)
+            try:
+                value = np.asarray(value)
+            except (ValueError, TypeError) as e:  # ragged nested lists and the like
+                raise ActionError(f"action[{key!r}] is not a rectangular array ({' '.join(str(e).split())[:120]})") from None
             expected = self.action_space[key].shape
             if value.dtype.kind != "f":
                 raise ActionError(f"action[{key!r}] must be floating point (float32), got dtype {value.dtype}")
@@ -355,7 +417,13 @@ class TargetReplayEnv(gym.Env):
                 raise ActionError(f"action[{key!r}] must have shape {expected}, got {value.shape}")
             if not np.isfinite(value).all():
                 raise ActionError(f"action[{key!r}] holds NaN or inf; the state was not changed")
-            out.append(value.astype(np.float32, copy=False))
+            if key == "trajectories":  # executed as documented: waypoints beyond ±1e6 m are clamped
+                value = np.clip(value, -core.WAYPOINT_BOUND, core.WAYPOINT_BOUND)
+            elif np.abs(value).max(initial=0.0) > np.finfo(np.float32).max:
+                raise ActionError(f"action[{key!r}] holds finite values beyond the float32 range (|x| ≤ "
+                                  f"{np.finfo(np.float32).max:.3g}); the state was not changed")
+            # a contiguous float32 copy: negative-stride views (scores[::-1]) are valid actions
+            out.append(np.ascontiguousarray(value, dtype=np.float32))
         return out[0], out[1]
 
 

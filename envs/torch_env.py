@@ -13,14 +13,22 @@ from typing import Any
 
 import torch
 from rectify.envs import core
-from rectify.envs.gym_env import ACTION_BOUND, check_env_arguments, load_source, make_sim_config
+from rectify.devices import check_device
+from rectify.envs.gym_env import ACTION_BOUND, _is_int, check_env_arguments, load_source, make_sim_config
 from rectify.envs.observation import ObservationConfig, observation_bounds
-from rectify.errors import ActionError, EpisodeFinishedError
+from rectify.errors import ActionError, ConfigError, EpisodeFinishedError
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 LABELS = "labels"
+
+
+def _check_seed(seed) -> int:
+    """A seed for ``torch.Generator``: an int in [0, 2**63) (:class:`ConfigError` naming ``seed``)."""
+    if not _is_int(seed) or not 0 <= seed < 2**63:
+        raise ConfigError(f"seed must be an int in [0, 2**63), got {seed!r}")
+    return int(seed)
 
 
 class TargetReplayTorchEnv(EnvBase):
@@ -52,6 +60,11 @@ class TargetReplayTorchEnv(EnvBase):
     reset input picks them instead. Bad actions raise :class:`rectify.errors.ActionError`
     (wrong shape/dtype, NaN/inf), ``step`` after the end :class:`EpisodeFinishedError`.
 
+    Invalid arguments raise :class:`rectify.errors.ConfigError` (a ``ValueError``) naming the
+    argument: in the constructor (``batch_size``, ``seed``, the shared env arguments), in
+    ``set_seed``, and in ``reset`` for a ``"scenario_index"`` that is not an integer tensor of
+    shape ``[B]`` with values in range. The returned ``("labels", ...)`` entries are copies.
+
     Args:
         batch_size: ``[B]`` (an int is accepted).
         data, split, h_step, h_pred, num_modes, mode_selection, detach, observation,
@@ -66,10 +79,17 @@ class TargetReplayTorchEnv(EnvBase):
                  observation: ObservationConfig | Mapping | None = None, collision_penalty: float = 10.0,
                  offroad_penalty: float = 0.0, scenarios: Any = None, device: str | torch.device = "cpu",
                  seed: int = 0) -> None:
-        bs = [batch_size] if isinstance(batch_size, int) else list(batch_size)
-        if len(bs) != 1 or not isinstance(bs[0], int) or bs[0] < 1:
-            raise ValueError(f"batch_size must be [B] with B >= 1, got {batch_size!r}")
-        check_env_arguments(num_modes, mode_selection, collision_penalty, offroad_penalty)
+        bs = [batch_size] if _is_int(batch_size) else (
+            list(batch_size) if isinstance(batch_size, (Sequence, torch.Size)) and not isinstance(batch_size, str) else None)
+        if bs is None or len(bs) != 1 or not _is_int(bs[0]) or bs[0] < 1:
+            raise ConfigError(f"batch_size must be an int B >= 1 or [B], got {batch_size!r}")
+        bs = [int(bs[0])]
+        check_env_arguments(num_modes, mode_selection, collision_penalty, offroad_penalty, h_step=h_step,
+                            h_pred=h_pred, data=data, split=split, device=device)
+        if not isinstance(detach, bool):
+            raise ConfigError(f"detach must be a bool, got {detach!r}")
+        seed = _check_seed(seed)
+        device = check_device(device, name="device")
         super().__init__(device=torch.device(device), batch_size=torch.Size(bs))
         self.config = make_sim_config(h_step, h_pred, mode_selection, detach, observation)
         self.scenarios = load_source(data, split, scenarios)
@@ -118,7 +138,7 @@ class TargetReplayTorchEnv(EnvBase):
 
     # ------------------------------------------------------------------ EnvBase hooks
     def _set_seed(self, seed: int | None) -> None:
-        self._generator = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
+        self._generator = torch.Generator().manual_seed(_check_seed(seed) if seed is not None else 0)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         bsz = self.batch_size[0]
@@ -128,9 +148,15 @@ class TargetReplayTorchEnv(EnvBase):
                 raise ValueError("TargetReplayTorchEnv resets all B rollouts together (they share S steps); "
                                  "a partial '_reset' while some rollouts are running is not supported")
         if tensordict is not None and "scenario_index" in tensordict.keys():
-            index = tensordict.get("scenario_index").reshape(bsz).to("cpu", torch.int64)
+            index = tensordict.get("scenario_index")
+            if not torch.is_tensor(index) or tuple(index.shape) not in ((bsz,), (bsz, 1)):
+                shape = list(index.shape) if torch.is_tensor(index) else type(index).__name__
+                raise ConfigError(f"scenario_index must have shape [B={bsz}], got {shape}")
+            if index.dtype.is_floating_point or index.dtype.is_complex or index.dtype == torch.bool:
+                raise ConfigError(f"scenario_index must be an integer tensor (int64), got {index.dtype}")
+            index = index.reshape(bsz).to("cpu", torch.int64)
             if bool((index < 0).any()) or bool((index >= len(self.scenarios)).any()):
-                raise ValueError(f"scenario_index must lie in [0, {len(self.scenarios)}), got {index.tolist()}")
+                raise ConfigError(f"scenario_index must lie in [0, {len(self.scenarios)}), got {index.tolist()}")
         else:
             index = torch.randint(len(self.scenarios), (bsz,), generator=self._generator)
         scenario = self.scenarios.batch(index.tolist()).to(self.device)
@@ -175,7 +201,8 @@ class TargetReplayTorchEnv(EnvBase):
                    "sample_index": torch.full((bsz,), hz.num_samples, dtype=torch.int64, device=dev)}
         else:
             self._labels = core.labels(sim, self.config)
-            lab = dict(self._labels)
+            # copies: a caller editing the returned labels in place must not change the env's state
+            lab = {k: v.clone() for k, v in self._labels.items()}
         # detach=False keeps obs/labels in the graph of earlier actions; TensorDict carries them.
         obs = {k: obs[k] for k in self.observation_spec.keys() if isinstance(k, str) and k in obs}
         return TensorDict({**obs, LABELS: TensorDict(lab, batch_size=[bsz], device=dev),

@@ -239,6 +239,8 @@ def build_predictor(config: TrainConfig, *, pred_steps: int, dt: float, num_mode
             raise RectifyError(f"{config.predictor} must be a torch.nn.Module to be trained")
         if not any(p.requires_grad for p in model.parameters()):
             raise RectifyError(f"--predictor {config.predictor} has no trainable parameters: nothing to train")
+        if observation is not None:
+            _probe_predictor(model, observation, config.predictor)
         return model, {"predictor": config.predictor, **kwargs}
     from rectify.policies.lmformer import LMFormerD, preset
 
@@ -248,6 +250,21 @@ def build_predictor(config: TrainConfig, *, pred_steps: int, dt: float, num_mode
     else:
         model_config = dataclasses.replace(model_config, pred_steps=pred_steps)
     return LMFormerD(model_config), model_config.to_dict()
+
+
+def _probe_predictor(model: torch.nn.Module, observation: dict, spec: str) -> None:
+    """Call a user's predictor once on a real observation: a failure or a missing output is a
+    one-line :class:`RectifyError` before training starts, not a traceback from inside the loop."""
+    try:
+        with torch.no_grad():
+            out = model(observation)
+    except Exception as e:
+        reason = " ".join(str(e).split())[:200] or type(e).__name__
+        raise RectifyError(f"--predictor {spec} fails on an observation: {type(e).__name__}: {reason}") from None
+    missing = [k for k in ("loc", "scale", "logits") if not (isinstance(out, dict) and k in out)]
+    if missing:
+        raise RectifyError(f"--predictor {spec} must return a dict with 'loc', 'scale' and 'logits' (the training "
+                           f"contract); it lacks {missing}")
 
 
 def _lr_lambda(warmup: int, total: int, min_ratio: float) -> Callable[[int], float]:
