@@ -121,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
     from rectify.horizons import EVAL_H_STEPS, Horizons
     from rectify.scenarios import load_scenarios
 
-    out = check_eval_out(args.out, args.overwrite)  # before any work
+    out = check_output_path(args.out)  # before any work
     check_device(args.device, name="--device")
     h_steps = tuple(flatten(args.eval_h_steps) or EVAL_H_STEPS)
     try:
@@ -140,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
     models = _models(args, dt, config.k)
     for name, model in models:
         check_predictor_fits(model, scenarios, h_pred=config.h_pred, name=name)
+    check_eval_out(out, args.overwrite)  # after the usage checks, before the evaluation runs
     n = min(len(scenarios), config.num_scenarios or len(scenarios))
     print(f"rectify eval: {len(models)} model(s) × {n} scenarios of {args.data} "
           f"[{getattr(scenarios, 'name', args.split)}] × H_step {', '.join(f'{h:g}' for h in h_steps)} s, k={config.k}",
