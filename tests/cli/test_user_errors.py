@@ -232,3 +232,28 @@ def test_eval_refuses_a_folder_holding_another_evaluation_unless_overwrite(tiny_
     assert (out / "metrics.json").read_bytes() == first
     assert main(base[:1] + ["--predictor", "log-replay"] + base[3:] + ["--overwrite"]) == 0
     assert list(json.loads((out / "metrics.json").read_text())) == ["log-replay"]
+
+
+def test_a_diverging_run_is_one_line_and_never_prints_nan(tmp_path, tiny_dataset_path, monkeypatch, capsys):
+    from rectify.training.trainer import Trainer
+
+    original = Trainer.train_step
+
+    def nan_at_step_2(self):
+        row = original(self)
+        if self.step == 2:
+            row["loss"] = float("nan")
+        return row
+
+    monkeypatch.setattr(Trainer, "train_step", nan_at_step_2)
+    out = tmp_path / "run"
+    rc, line = _run(_train(out, tiny_dataset_path, "--steps", "3", "--checkpoint-every", "1"), capsys)
+    assert rc == 1 and "diverged at step 2" in line and "step 1" in line
+    assert torch.load(out / "last.pt", weights_only=True)["step"] == 1
+
+
+def test_the_train_summary_is_valid_json_without_a_validation_loss(tmp_path, tiny_dataset_path, capsys):
+    assert main([str(a) for a in _train(tmp_path / "run", tiny_dataset_path)]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    summary = json.loads(line, parse_constant=lambda c: pytest.fail(f"{c} in {line}"))
+    assert summary["best_val_loss"] is None and isinstance(summary["loss"], float)
