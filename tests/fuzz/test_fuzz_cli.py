@@ -144,3 +144,36 @@ def test_reading_commands_change_no_input_file(tmp_path, tiny_dataset_path):
                   "--out", str(tmp_path / "eval")])[0] == 0
     assert _main(["audit", "--checkpoint", str(ckpt), "--data", str(data), "--num-scenarios", "1"])[0] == 0
     assert _hashes(data, ckpt) == before  # same files (none added or removed), same bytes
+
+
+# --------------------------------------------------------------------------- corrupted datasets, CLI level
+def _corrupt_dataset_property(tmp_path, source, pick, how, where, value):
+    data = tmp_path / "corrupt"
+    if data.exists():
+        shutil.rmtree(data)
+    shutil.copytree(source, data)
+    files = sorted(p for p in data.rglob("*") if p.is_file())
+    target = files[int(pick * len(files))]
+    raw = bytearray(target.read_bytes())
+    if how == "flip" and raw:
+        raw[int(where * len(raw))] ^= value or 1
+    elif how == "truncate":
+        raw = raw[: int(where * len(raw))]
+    elif how == "garbage":
+        raw = bytearray(b"{not json" * (value % 4))
+    if how == "delete":
+        target.unlink()
+    else:
+        target.write_bytes(bytes(raw))
+    rc, err = _main(["show-scenario", str(data), "--size", "100", "100", "--out", str(tmp_path / "s.png")])
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 0 or (len(lines) == 1 and lines[0].startswith("rectify")), (target.name, how, err[-2000:])
+
+
+@pytest.mark.slow
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(pick=st.floats(0, 1, exclude_max=True), how=st.sampled_from(["flip", "truncate", "garbage", "delete"]),
+       where=st.floats(0, 1, exclude_max=True), value=st.integers(0, 255))
+def test_corrupted_datasets_give_no_traceback(tmp_path, tiny_dataset_path, pick, how, where, value):
+    _corrupt_dataset_property(tmp_path, tiny_dataset_path, pick, how, where, value)
