@@ -56,7 +56,7 @@ class _Scenarios:
                               f"{type(source).__name__} (pass a dataset folder as data=..., not scenarios=...)")
         if len(source) == 0:
             raise ConfigError("scenarios is empty: the env needs at least one scenario")
-        if isinstance(source, Sequence) and not all(isinstance(x, Scenario) for x in source):
+        if isinstance(source, (list, tuple)) and not all(isinstance(x, Scenario) for x in source):
             bad = next(x for x in source if not isinstance(x, Scenario))
             raise ConfigError(f"scenarios must hold Scenario objects, got a {type(bad).__name__}")
         self.source = source
