@@ -11,9 +11,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
+from rectify.devices import check_device
 from rectify.envs import core
 from rectify.envs.observation import ObservationConfig, observation_bounds
-from rectify.devices import check_device
 from rectify.errors import ActionError, ConfigError, EpisodeFinishedError
 from rectify.scenarios.schema import Scenario
 

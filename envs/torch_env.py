@@ -12,9 +12,15 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from rectify.envs import core
 from rectify.devices import check_device
-from rectify.envs.gym_env import ACTION_BOUND, _is_int, check_env_arguments, load_source, make_sim_config
+from rectify.envs import core
+from rectify.envs.gym_env import (
+    ACTION_BOUND,
+    _is_int,
+    check_env_arguments,
+    load_source,
+    make_sim_config,
+)
 from rectify.envs.observation import ObservationConfig, observation_bounds
 from rectify.errors import ActionError, ConfigError, EpisodeFinishedError
 from tensordict import TensorDict, TensorDictBase

@@ -44,12 +44,24 @@ from typing import Any, Literal
 
 import torch
 from rectify.collectors.rollout import unroll
-from rectify.envs import core
 from rectify.devices import check_device
-from rectify.errors import CheckpointError, ConfigError, DatasetError, RectifyError, RunMismatchError, TrainingDivergedError
+from rectify.envs import core
+from rectify.errors import (
+    CheckpointError,
+    ConfigError,
+    DatasetError,
+    RectifyError,
+    RunMismatchError,
+    TrainingDivergedError,
+)
 from rectify.horizons import Horizons
 from rectify.losses import ClosedLoopNLL
-from rectify.policies.checkpoint import check_finite_weights, check_state_dict_dtypes, load_checkpoint, save_checkpoint
+from rectify.policies.checkpoint import (
+    check_finite_weights,
+    check_state_dict_dtypes,
+    load_checkpoint,
+    save_checkpoint,
+)
 from rectify.seeding import derive_seed, rng_scope
 
 MODES = ("ol", "cl", "cl-diff")

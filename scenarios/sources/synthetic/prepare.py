@@ -15,7 +15,6 @@ import math
 from rectify.cli.args import add_dataclass_options, dataclass_from_args
 from rectify.scenarios.sources.synthetic.generator import GROUP_SIZE, SyntheticConfig, generate
 
-
 MAX_NUM = 100_000_000  # scenario indices are seeds of int64 generators; 1e8 scenarios are ~TBs already
 
 
