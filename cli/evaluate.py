@@ -29,7 +29,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from rectify.cli.args import add_list_option, flatten, float_list, str_list
+from rectify.cli.args import add_list_option, check_output_path, flatten, float_list, str_list
 from rectify.errors import RectifyError
 from rectify.io import atomic_write_text
 
@@ -58,6 +58,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                     help=f"evaluation H_step values in seconds (default: {','.join(f'{h:g}' for h in EVAL_H_STEPS)})")
     p.add_argument("--k", type=int, default=5, help="per-mode rollouts for minADE_k/minFDE_k/MR_k (default: 5)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the evaluation already in DIR (without it, a DIR holding metrics.json is refused)")
     add_list_option(p, "--name", str_list, default=None, metavar="N",
                     help="display names, one per model (checkpoints first, then predictors)")
     p.add_argument("--num-scenarios", type=int, default=None, metavar="N", help="evaluate the first N scenarios")
@@ -146,14 +148,39 @@ def _write_mode(report, results, out: Path, mode: str, data: str) -> dict[str, P
     return paths
 
 
+#: What ``rectify eval`` writes into ``--out`` (globs); ``--overwrite`` removes these first.
+EVAL_FILES = ("metrics.json", "metrics.md", "metrics.csv", "metrics_*.json", "metrics_*.md", "metrics_*.csv",
+              "outcomes.npz", "outcomes_*.npz", "collisions.png", "qualitative_*.png", "drift.md", "drift.png")
+
+
+def check_eval_out(out: Path, overwrite: bool) -> Path:
+    """``--out`` must not lie under a file nor hold another evaluation (unless ``overwrite``)."""
+    out = check_output_path(out)
+    old = sorted({p.name for pattern in EVAL_FILES for p in out.glob(pattern)}) if out.is_dir() else []
+    if old and not overwrite:
+        raise EvalUsageError(f"--out {out} already holds an evaluation ({', '.join(old[:3])}{' …' if len(old) > 3 else ''}); "
+                             f"pass --overwrite to replace it or choose another folder")
+    return out
+
+
+def _remove_old_evaluation(out: Path) -> None:
+    for pattern in EVAL_FILES:
+        for p in out.glob(pattern):
+            if p.is_file():
+                p.unlink()
+
+
 def run(args: argparse.Namespace) -> int:
 
+    from rectify.devices import check_device
     from rectify.eval import report
-    from rectify.eval.evaluate import EvalConfig, evaluate_accumulators
+    from rectify.eval.evaluate import EvalConfig, check_predictor_fits, evaluate_accumulators
     from rectify.eval.outcomes import OUTCOMES_FILE
     from rectify.horizons import EVAL_H_STEPS, Horizons
     from rectify.scenarios import load_scenarios
 
+    out = check_output_path(args.out)  # before any work
+    check_device(args.device, name="--device")
     h_steps = tuple(flatten(args.eval_h_steps) or EVAL_H_STEPS)
     agent_modes = list(dict.fromkeys(flatten(getattr(args, "agents", None)) or ["log"]))
     try:
@@ -172,17 +199,22 @@ def run(args: argparse.Namespace) -> int:
     for h in (*h_steps, *(() if args.drift is None else (args.drift,))):
         Horizons.create(h, dt, config.h_pred)  # HorizonError (one line) before any work
     models = _models(args, dt, config.k)
+    for name, model in models:
+        check_predictor_fits(model, scenarios, h_pred=config.h_pred, name=name)
+    check_eval_out(out, args.overwrite)  # after the usage checks, before the evaluation runs
     n = min(len(scenarios), config.num_scenarios or len(scenarios))
     print(f"rectify eval: {len(models)} model(s) × {n} scenarios of {args.data} "
           f"[{getattr(scenarios, 'name', args.split)}] × H_step {', '.join(f'{h:g}' for h in h_steps)} s, k={config.k}",
           file=sys.stderr)
 
-    out = Path(args.out)
+    accumulators_by_mode = {mode: {name: evaluate_accumulators(model, scenarios, cfg, progress=args.progress)
+                                   for name, model in models} for mode, cfg in configs.items()}
+    if args.overwrite:  # only once the evaluation has succeeded
+        _remove_old_evaluation(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = {}
     for mode, cfg in configs.items():
-        accumulators = {name: evaluate_accumulators(model, scenarios, cfg, progress=args.progress)
-                        for name, model in models}
+        accumulators = accumulators_by_mode[mode]
         if mode == "log":  # today's layout: outcomes.npz, metrics.json
             res = _write_outcomes(accumulators, scenarios, cfg, out)
             paths.update(report.write_report(res, out, title=f"Closed-loop evaluation on {args.data}"))

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from rectify.scenarios.sources.synthetic.generator import GROUP_SIZE, SyntheticConfig, generate
 from rectify.scenarios.storage import PreparedSplits
 
+MAX_NUM = 100_000_000  # scenario indices are seeds of int64 generators; 1e8 scenarios are ~TBs already
+
 
 @dataclass(frozen=True)
 class SyntheticPrepareConfig:
@@ -35,6 +37,8 @@ def split_ranges(num: int) -> dict[str, range]:
     """Generator index ranges of the train / val / test splits for ``num`` scenarios in total."""
     if num < 3:
         raise ValueError(f"--num must be at least 3 (one scenario per split), got {num}")
+    if num > MAX_NUM:
+        raise ValueError(f"--num {num} is more than this generator writes ({MAX_NUM:,} scenarios at most)")
     n_val = max(1, round(0.1 * num))
     n_test = max(1, round(0.1 * num))
     n_train = num - n_val - n_test
