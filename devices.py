@@ -6,13 +6,12 @@ bogus`` and ``--device cuda`` on a machine without CUDA give the same message ev
 
 from __future__ import annotations
 
+import torch
 from rectify.errors import ConfigError
 
 
 def check_device(device, *, name: str = "device"):
     """``device`` as a ``torch.device`` that exists here; :class:`ConfigError` naming ``name`` otherwise."""
-    import torch
-
     if isinstance(device, torch.device):
         dev = device
     elif isinstance(device, str):

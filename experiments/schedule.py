@@ -29,6 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from rectify.policies.checkpoint import load_checkpoint
+from rectify.training.trainer import Trainer
 
 
 @dataclass(frozen=True)
@@ -60,8 +62,6 @@ class Stage:
         """True when the checkpoint exists and has reached ``config.steps``."""
         if not self.checkpoint.is_file():
             return False
-        from rectify.policies.checkpoint import load_checkpoint
-
         return int(load_checkpoint(self.checkpoint)["step"]) >= self.config.steps
 
 
@@ -149,8 +149,6 @@ def train_stage(config, threads: int) -> str:
 
     Module-level with picklable arguments, so a spawned worker can run it.
     """
-    from rectify.training.trainer import Trainer
-
     torch.set_num_threads(int(threads))
     Trainer(config).fit()
     return str(Path(config.out) / "last.pt")

@@ -95,8 +95,6 @@ def synthetic_default_dataset(*, progress: bool | None = None) -> Path:
     path = cache_dir() / f"synthetic-v{SCHEMA_VERSION}-{digest}"
     stale = False
     if (path / MANIFEST).is_file():
-        from rectify.scenarios.storage import open_dataset
-
         try:
             open_dataset(path)
         except DatasetError:  # written by another build of rectify: a cache, so rebuild it
