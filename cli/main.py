@@ -31,6 +31,15 @@ class _Parser(argparse.ArgumentParser):
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(2)
 
+    def _get_values(self, action, arg_strings):
+        # ``--opt=--``: argparse drops the "--" and hands an option of one value an empty list;
+        # take "--" as the value instead, so the option's type refuses it in one line
+        if action.option_strings and action.nargs is None and arg_strings == ["--"]:
+            value = self._get_value(action, "--")
+            self._check_value(action, value)
+            return value
+        return super()._get_values(action, arg_strings)
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="rectify", description="Closed-loop training and evaluation of trajectory predictors.")
