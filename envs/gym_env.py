@@ -14,6 +14,7 @@ import torch
 from gymnasium import spaces
 from rectify.devices import check_device
 from rectify.envs import core, schema
+from rectify.envs.agents import AGENT_MODES
 from rectify.envs.observation import ObservationConfig, observation_bounds
 from rectify.envs.rollout import step as sim_step
 from rectify.envs.schema import ACTION_KEYS
@@ -102,7 +103,7 @@ def _is_number(v: Any) -> bool:
 
 def check_env_arguments(num_modes: int, mode_selection: str | int, collision_penalty: float,
                         offroad_penalty: float, *, h_step: Any = 2.0, h_pred: Any = 6.0, data: Any = "synthetic",
-                        split: Any = None, device: Any = "cpu") -> None:
+                        split: Any = None, device: Any = "cpu", agents: Any = "log") -> None:
     """Validate the keyword arguments both env shells share (:class:`ConfigError`, a ``ValueError``,
     naming the argument)."""
     for name, v in (("h_step", h_step), ("h_pred", h_pred)):
@@ -124,6 +125,8 @@ def check_env_arguments(num_modes: int, mode_selection: str | int, collision_pen
     for name, v in (("collision_penalty", collision_penalty), ("offroad_penalty", offroad_penalty)):
         if not (_is_number(v) and math.isfinite(v)):
             raise ConfigError(f"{name} must be a finite number, got {v!r}")
+    if not isinstance(agents, str) or agents not in AGENT_MODES:
+        raise ConfigError(f"agents must be one of {AGENT_MODES}, got {agents!r}")
 
 
 def check_render_size(render_size: Any) -> tuple[int, int]:
@@ -280,7 +283,7 @@ class TargetReplayEnv(gym.Env):
                  render_mode: str | None = None, render_size: Sequence[int] = (480, 480),
                  scenarios: Any = None, device: str | torch.device = "cpu", agents: str = "log") -> None:
         check_env_arguments(num_modes, mode_selection, collision_penalty, offroad_penalty, h_step=h_step,
-                            h_pred=h_pred, data=data, split=split, device=device)
+                            h_pred=h_pred, data=data, split=split, device=device, agents=agents)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ConfigError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         render_size = check_render_size(render_size)

@@ -93,7 +93,7 @@ class TargetReplayTorchEnv(EnvBase):
             raise ConfigError(f"batch_size must be an int B >= 1 or [B], got {batch_size!r}")
         bs = [int(bs[0])]
         check_env_arguments(num_modes, mode_selection, collision_penalty, offroad_penalty, h_step=h_step,
-                            h_pred=h_pred, data=data, split=split, device=device)
+                            h_pred=h_pred, data=data, split=split, device=device, agents=agents)
         if not isinstance(detach, bool):
             raise ConfigError(f"detach must be a bool, got {detach!r}")
         seed = _check_seed(seed)

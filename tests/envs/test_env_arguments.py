@@ -26,6 +26,8 @@ def scenarios():
     ({"detach": "yes"}, "detach"),
     ({"device": "bogus"}, "device"),
     ({"observation": {"bogus": 1}}, "observation"),
+    ({"agents": "bogus"}, "agents"),
+    ({"agents": None}, "agents"),
 ])
 def test_gym_constructor_names_the_bad_argument(scenarios, kwargs, name):
     kwargs = {"scenarios": scenarios, **kwargs}
