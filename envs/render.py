@@ -171,7 +171,7 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
         dev = np.linalg.norm(xy[:, : t + 1] - log_xy[:, : t + 1], axis=-1) * valid[:, : t + 1]
         off = [a for a in np.nonzero(dev.max(-1) > 0.05)[0] if a != tgt and valid[a, t]]
         if off:
-            corners = box_corners(log_xy[off, t], log_yaw[off, t], size[off])
+            corners = box_corners(np.concatenate([log_xy[off, t], size[off], log_yaw[off, t][:, None]], -1))
             ax.add_collection(PolyCollection(corners, facecolors="none", edgecolors=LOG_AGENT_COLOR,
                                              linewidths=0.8, linestyles="--", zorder=3.9), autolim=False)
             ax.add_collection(LineCollection([log_xy[a, : t + 1][valid[a, : t + 1]] for a in off],
