@@ -15,7 +15,7 @@ import importlib
 import sys
 from pathlib import Path
 
-from rectify.cli.args import add_dataclass_options, dataclass_from_args
+from rectify.cli.args import add_dataclass_options, check_output_path, dataclass_from_args
 from rectify.errors import DependencyNotInstalled, RectifyError
 
 # source name -> (module, name of its config dataclass); the module has prepare(config, progress=...)
@@ -145,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
         extra = EXTRAS.get(args.source)
         hint = f" (install the extra: pip install 'rectify[{extra}]')" if extra else ""
         raise DependencyNotInstalled(f"source {args.source!r} cannot be loaded: {err}{hint}")
-    out = args.out.expanduser()
+    out = check_output_path(args.out)
     if out.exists() and not args.overwrite:  # fail before spending time on the source
         raise RectifyError(f"{out} already exists (pass --overwrite to replace it)")
     check_layout(args)

@@ -60,6 +60,7 @@ from rectify.experiments.schedule import Stage, default_jobs, run_stages
 from rectify.horizons import EVAL_H_STEPS, h_step_key
 from rectify.io import atomic_write_text
 from rectify.policies.flops import lmformer_cost
+from rectify.policies.lmformer import PRESETS as MODEL_PRESETS
 from rectify.policies.lmformer import preset
 from rectify.policies.registry import load_predictor_checkpoint
 from rectify.progress import format_duration
@@ -145,6 +146,11 @@ class ReproduceConfig:
         if self.jobs < 0 or self.threads_per_job < 0:
             raise ValueError(f"ReproduceConfig.jobs and threads_per_job must be >= 0 (0: automatic), "
                              f"got {self.jobs} and {self.threads_per_job}")
+        if self.model not in MODEL_PRESETS:
+            raise ValueError(f"ReproduceConfig.model (--model) must be an LMFormer preset, one of "
+                             f"{sorted(MODEL_PRESETS)}, got {self.model!r}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"ReproduceConfig.lr must be a finite number > 0, got {self.lr!r}")
         if len(self.synthetic_sizes) != 3 or min(self.synthetic_sizes) < 1:
             raise ValueError(f"ReproduceConfig.synthetic_sizes must be (train, val, test) >= 1, got {self.synthetic_sizes}")
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 from rectify.errors import CheckpointError, RectifyError
-from rectify.policies.checkpoint import load_checkpoint
+from rectify.policies.checkpoint import check_state_dict_dtypes, load_checkpoint
 from rectify.policies.lmformer import LMFormerConfig, LMFormerD, preset
 
 
@@ -50,12 +50,26 @@ def build_predictor(model: str = "tiny", predictor: str | None = None, *, pred_s
     length and observation slots (``LMFormerConfig.matching``)."""
     if predictor:
         cls = load_predictor_class(predictor)
-        accepted = inspect.signature(cls).parameters
+        if not callable(cls):
+            raise RectifyError(f"--predictor {predictor} is a {type(cls).__name__}, not a class")
+        try:
+            accepted = inspect.signature(cls).parameters
+        except (TypeError, ValueError):
+            accepted = {}
         kwargs = {k: v for k, v in {"pred_steps": pred_steps, "dt": dt, "num_modes": num_modes}.items()
                   if k in accepted}
-        built = cls(**kwargs)
+        try:
+            built = cls(**kwargs)
+        except Exception as e:  # any failure of user code to build: one line naming the class
+            reason = " ".join(str(e).split())[:200] or type(e).__name__
+            raise RectifyError(f"--predictor {predictor} cannot be built with {kwargs or 'no arguments'}: "
+                               f"{type(e).__name__}: {reason}") from None
         if not isinstance(built, torch.nn.Module):
             raise RectifyError(f"{predictor} must be a torch.nn.Module to be trained")
+        if not any(p.requires_grad for p in built.parameters()):
+            raise RectifyError(f"--predictor {predictor} has no trainable parameters: nothing to train")
+        if observation is not None:
+            _probe_predictor(built, observation, predictor)
         return built, {"predictor": predictor, **kwargs}
     model_config = preset(model)
     if observation is not None:
@@ -63,6 +77,21 @@ def build_predictor(model: str = "tiny", predictor: str | None = None, *, pred_s
     else:
         model_config = dataclasses.replace(model_config, pred_steps=pred_steps)
     return LMFormerD(model_config), model_config.to_dict()
+
+
+def _probe_predictor(model: torch.nn.Module, observation: dict, spec: str) -> None:
+    """Call a user's predictor once on a real observation: a failure or a missing output is a
+    one-line :class:`RectifyError` before training starts, not a traceback from inside the loop."""
+    try:
+        with torch.no_grad():
+            out = model(observation)
+    except Exception as e:
+        reason = " ".join(str(e).split())[:200] or type(e).__name__
+        raise RectifyError(f"--predictor {spec} fails on an observation: {type(e).__name__}: {reason}") from None
+    missing = [k for k in ("loc", "scale", "logits") if not (isinstance(out, dict) and k in out)]
+    if missing:
+        raise RectifyError(f"--predictor {spec} must return a dict with 'loc', 'scale' and 'logits' (the training "
+                           f"contract); it lacks {missing}")
 
 
 def load_predictor_checkpoint(path: str | Path, *, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, str]:
@@ -83,7 +112,10 @@ def load_predictor_checkpoint(path: str | Path, *, device: str | torch.device = 
     try:
         config = LMFormerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
         model = LMFormerD(config)
+        check_state_dict_dtypes(model, ckpt["model"], path)
         missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
+    except CheckpointError:
+        raise
     except (TypeError, ValueError, RuntimeError) as e:  # bad config values, shape mismatches
         text = " ".join(str(e).split())
         raise CheckpointError(f"checkpoint {path} does not match LMFormerD: {text[:300]}") from e

@@ -1,12 +1,26 @@
-"""``TrainConfig``: everything a training run needs. Imports nothing heavy (no torch), so the
-command line can build ``rectify train --help`` from it in milliseconds."""
+"""``TrainConfig``: everything a training run needs. Imports nothing heavy at import time (no torch),
+so the command line can build ``rectify train --help`` from it in milliseconds; validation of the
+device (``rectify.devices``) loads torch only when a config is built."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
+from rectify.devices import check_device
+from rectify.errors import ConfigError
+
 MODES = ("ol", "cl", "cl-diff")
+#: the LMFormer presets by name (a copy of ``rectify.policies.lmformer.PRESETS``' keys, so that this
+#: module needs no torch; tests/training/test_config.py keeps them equal)
+MODEL_PRESETS = ("default", "tiny", "lmformer", "tiny-lmformer")
+LAMBDAS = ("uniform", "linear-decay")
+#: TrainConfig fields a resumed run may change: they do not change what the run computes.
+RESUME_MAY_CHANGE = frozenset({"steps", "device", "progress", "tensorboard", "checkpoint_every", "val_every",
+                               "out", "resume", "overwrite"})
+#: What a run folder holds; ``overwrite`` removes these and refuses to delete anything else.
+RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "metrics.csv.tmp", "tensorboard")
 
 
 @dataclass(frozen=True)
@@ -49,7 +63,11 @@ class TrainConfig:
         checkpoint_every: write ``last.pt`` every this many steps.
         val_every: validate every this many steps (and at the last step).
         val_scenarios: validation scenarios of the quick closed-loop check (0: no validation).
-        resume: continue from ``out/last.pt`` when it exists.
+        resume: continue from ``out/last.pt`` when it exists; the checkpoint's train config must
+            match this one except for the fields that do not change the result (steps, device,
+            progress, logging, checkpoint and validation cadence).
+        overwrite: replace the run already in out (without resume or overwrite, a non-empty out
+            is refused: two runs never mix in one folder).
         progress: show progress (a bar on a terminal, periodic lines in a log).
         tensorboard: also write TensorBoard events (when tensorboard is installed).
     """
@@ -85,24 +103,63 @@ class TrainConfig:
     val_every: int = 100
     val_scenarios: int = 64
     resume: bool = False
+    overwrite: bool = False
     progress: bool = True
     tensorboard: bool = True
 
     def __post_init__(self) -> None:
+        """Refuse every invalid value before anything runs (:class:`ConfigError` naming the field)."""
+        def bad(name: str, why: str):
+            return ConfigError(f"TrainConfig.{name} (--{name.replace('_', '-')}) {why}, got {getattr(self, name)!r}")
+
         if self.mode not in MODES:
-            raise ValueError(f"TrainConfig.mode must be one of {MODES}, got {self.mode!r}")
+            raise bad("mode", f"must be one of {MODES}")
+        for name in ("batch_size", "steps", "checkpoint_every", "val_every", "reuse", "warmup_steps",
+                     "val_scenarios", "collector_workers", "seed"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise bad(name, "must be an int")
         for name in ("batch_size", "steps", "checkpoint_every", "val_every", "reuse"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
-        for name in ("lr", "train_h_step", "h_pred"):
+            if getattr(self, name) < 1:
+                raise bad(name, "must be >= 1")
+        for name in ("warmup_steps", "val_scenarios", "seed"):
+            if getattr(self, name) < 0:
+                raise bad(name, "must be >= 0")
+        for name in ("lr", "train_h_step", "h_pred", "grad_clip", "min_lr_ratio", "weight_decay"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise bad(name, "must be a finite number")
+        for name in ("lr", "train_h_step", "h_pred", "grad_clip"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)!r}")
+                raise bad(name, "must be > 0")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise bad("min_lr_ratio", "must lie in [0, 1] (the cosine decays to min_lr_ratio * lr)")
+        if self.weight_decay < 0:
+            raise bad("weight_decay", "must be >= 0")
+        if self.collector_workers == 1 or self.collector_workers < 0:
+            raise bad("collector_workers", "must be 0 (in-process) or >= 2 (worker processes)")
         if self.cl_engine not in ("collector", "unroll"):
-            raise ValueError(f"TrainConfig.cl_engine must be 'collector' or 'unroll', got {self.cl_engine!r}")
+            raise bad("cl_engine", "must be 'collector' or 'unroll'")
+        if self.classification not in ("cross_entropy", "mixture"):
+            raise bad("classification", "must be 'cross_entropy' or 'mixture'")
+        if self.storage not in ("memory", "memmap"):
+            raise bad("storage", "must be 'memory' or 'memmap'")
+        if self.lambdas not in LAMBDAS:
+            raise bad("lambdas", f"must be one of {LAMBDAS}")
         if self.agents not in ("log", "reactive"):
-            raise ValueError(f"TrainConfig.agents must be 'log' or 'reactive', got {self.agents!r}")
-        if self.val_scenarios < 0 or self.warmup_steps < 0 or self.grad_clip <= 0:
-            raise ValueError("TrainConfig.val_scenarios/warmup_steps must be >= 0 and grad_clip > 0")
+            raise bad("agents", "must be 'log' or 'reactive'")
+        if self.predictor is None:
+            if self.model not in MODEL_PRESETS:
+                raise bad("model", f"must be an LMFormer preset, one of {sorted(MODEL_PRESETS)}")
+        elif not isinstance(self.predictor, str) or ":" not in self.predictor:
+            raise bad("predictor", "must look like 'package.module:Class'")
+        for name in ("data", "split", "val_split", "out"):
+            if not isinstance(getattr(self, name), str) or not getattr(self, name):
+                raise bad(name, "must be a non-empty string")
+        if self.resume and self.overwrite:
+            raise ConfigError("TrainConfig.resume and overwrite exclude each other: --resume continues the run "
+                              "in --out, --overwrite replaces it")
+        check_device(self.device, name="TrainConfig.device (--device)")
 
     @property
     def run_name(self) -> str:

@@ -34,6 +34,7 @@ import csv
 import dataclasses
 import math
 import os
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -42,17 +43,29 @@ from typing import Any
 import torch
 import torch.distributed as dist
 from rectify.collectors.rollout import unroll
+from rectify.devices import check_device
 from rectify.envs import core
-from rectify.errors import CheckpointError, RectifyError
+from rectify.errors import (
+    CheckpointError,
+    DatasetError,
+    RectifyError,
+    RunMismatchError,
+    TrainingDivergedError,
+)
 from rectify.eval.evaluate import EvalConfig, evaluate
 from rectify.io import atomic_write
 from rectify.losses import ClosedLoopNLL
-from rectify.policies.checkpoint import load_checkpoint, save_checkpoint
+from rectify.policies.checkpoint import (
+    check_finite_weights,
+    check_state_dict_dtypes,
+    load_checkpoint,
+    save_checkpoint,
+)
 from rectify.policies.registry import build_predictor
 from rectify.progress import Progress
 from rectify.scenarios import load_scenarios
 from rectify.seeding import derive_seed, rng_scope
-from rectify.training.config import MODES, TrainConfig
+from rectify.training.config import MODES, RESUME_MAY_CHANGE, RUN_FILES, TrainConfig
 from tensordict import TensorDict
 from torch.nn.parallel import DistributedDataParallel
 
@@ -84,8 +97,13 @@ class Trainer:
     def __init__(self, config: TrainConfig, *, predictor: torch.nn.Module | None = None,
                  train_scenarios: Any = None, val_scenarios: Any = None) -> None:
         self.config = config
-        self.device = torch.device(config.device)
+        self.device = check_device(config.device, name="TrainConfig.device (--device)")
+        self.out = Path(config.out)
+        # the run folder is checked (and a resumed run's setup compared) before any data is loaded
+        resume_from = self._prepare_run_folder()
         self.train_set = train_scenarios if train_scenarios is not None else load_scenarios(config.data, config.split)
+        if len(self.train_set) == 0:
+            raise DatasetError(f"the training split {config.split!r} of {config.data} has no scenarios")
         self.val_set = val_scenarios
         if self.val_set is None and config.val_scenarios > 0:
             try:
@@ -117,7 +135,6 @@ class Trainer:
             self.optimizer, _lr_lambda(config.warmup_steps, config.steps, config.min_lr_ratio))
         self.step = 0
         self.best_val = math.inf
-        self.out = Path(config.out)
         self.rank, self.world = _dist_rank_world()
         self.ddp = None
         if self.world > 1:
@@ -125,8 +142,58 @@ class Trainer:
         self._collector = None
         if config.init:
             self._load_weights(config.init)
-        if config.resume and (self.out / "last.pt").is_file():
-            self._resume(self.out / "last.pt")
+        if resume_from is not None:
+            self._resume(self.out / "last.pt", resume_from)
+        elif config.resume:
+            self._truncate_csv(0)  # a run stopped before its first checkpoint starts again from step 0
+
+    def _prepare_run_folder(self) -> dict | None:
+        """Refuse an ``out`` under a file or holding another run; with ``resume``, load ``last.pt`` and
+        check its setup; with ``overwrite``, remove the old run's files. Returns the checkpoint to resume."""
+        cfg, out = self.config, self.out
+        for parent in (out, *out.parents):
+            if parent.exists() and not parent.is_dir():
+                raise RectifyError(f"--out {out}: {parent} is a file, not a folder")
+        entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+        if not entries:
+            return None
+        if cfg.resume:
+            last = out / "last.pt"
+            if not last.is_file():
+                return None
+            ckpt = load_checkpoint(last, map_location="cpu")
+            self._check_resume_config(last, ckpt)
+            return ckpt
+        if not cfg.overwrite:
+            raise RunMismatchError(f"--out {out} is not empty (holds {', '.join(entries[:4])}"
+                                   f"{' …' if len(entries) > 4 else ''}); pass --resume to continue that run or "
+                                   f"--overwrite to replace it")
+        foreign = [e for e in entries if e not in RUN_FILES and not (e.startswith(".") and e.endswith(".tmp"))]
+        if foreign:
+            raise RunMismatchError(f"--overwrite: {out} is not a run folder (it holds {foreign[0]!r}, which "
+                                   f"rectify train never writes); not deleting it")
+        if os.environ.get("RANK", "0") == "0":
+            for e in entries:
+                path = out / e
+                shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+        return None
+
+    def _check_resume_config(self, path: Path, ckpt: dict) -> None:
+        """The stored ``train_config`` must equal this one apart from :data:`RESUME_MAY_CHANGE`."""
+        if "step" not in ckpt:
+            raise CheckpointError(f"cannot resume from {path}: it has no 'step' entry (not written by rectify train)")
+        stored = ckpt.get("train_config")
+        if not isinstance(stored, dict):
+            raise RunMismatchError(f"cannot resume from {path}: it records no train_config, so its setup cannot be "
+                                   f"checked; use another --out or --overwrite")
+        current = dataclasses.asdict(self.config)
+        differ = [k for k in current if k in stored and k not in RESUME_MAY_CHANGE
+                  and _plain(stored[k]) != _plain(current[k])]
+        if differ:
+            detail = ", ".join(f"{k} {stored[k]!r} → {current[k]!r}" for k in differ[:6])
+            raise RunMismatchError(f"cannot resume {path}: it was trained with another setup ({detail}); only "
+                                   f"{', '.join(sorted(RESUME_MAY_CHANGE - {'out', 'resume', 'overwrite'}))} may "
+                                   f"change on --resume (use another --out or --overwrite)")
 
     # ------------------------------------------------------------------ the loop
     def fit(self) -> list[dict]:
@@ -147,6 +214,7 @@ class Trainer:
                 # continues exactly as the uninterrupted one would have
                 with rng_scope(derive_seed(cfg.seed, "step", self.step), self.device):
                     row = self.train_step()
+                self._check_finite(row)  # before anything is logged or saved: last.pt stays the last good one
                 row["samples_per_s"] = row["samples"] / max(time.perf_counter() - t0, 1e-9)
                 if self.step % cfg.val_every == 0 or self.step == cfg.steps:
                     with rng_scope(derive_seed(cfg.seed, "validate", self.step), self.device):
@@ -173,6 +241,22 @@ class Trainer:
                 self._collector.shutdown()
                 self._collector = None
         return history
+
+    def _check_finite(self, row: dict) -> None:
+        """Stop with :class:`TrainingDivergedError` when the loss, the gradient norm or a weight is NaN/inf."""
+        what = next((k for k in ("loss", "grad_norm") if not math.isfinite(row.get(k, 0.0))), None)
+        if what is None:
+            bad = [n for n, p in self.model.named_parameters() if not bool(torch.isfinite(p).all())]
+            if bad:
+                what = f"weight {bad[0]!r}"
+        if what is None:
+            return
+        last = self.out / "last.pt"
+        kept = (f"the last good checkpoint {last} (step {int(load_checkpoint(last)['step'])}) is kept"
+                if self.rank == 0 and last.is_file() else "no checkpoint was written")
+        raise TrainingDivergedError(
+            f"training diverged at step {row.get('step', self.step)}: {what} is not finite (lr {self.config.lr:g}, "
+            f"grad_clip {self.config.grad_clip:g}); {kept}")
 
     def batch_indices(self, step: int) -> list[int]:
         """The training scenarios of ``step`` (this rank's shard): a pure function of (seed, step)."""
@@ -289,13 +373,17 @@ class Trainer:
 
     def _load_weights(self, path: str | Path) -> None:
         ckpt = load_checkpoint(path, map_location=self.device)
+        check_state_dict_dtypes(self.model, ckpt["model"], path)
+        check_finite_weights(ckpt["model"], path)
         try:
             self.model.load_state_dict(ckpt["model"])
         except RuntimeError as e:
-            raise CheckpointError(f"--init {path}: weights do not fit this model ({str(e).splitlines()[0]})") from e
+            raise CheckpointError(f"--init {path}: weights do not fit this model ({str(e).splitlines()[0]})") from None
 
-    def _resume(self, path: Path) -> None:
-        ckpt = load_checkpoint(path, map_location=self.device)
+    def _resume(self, path: Path, ckpt: dict) -> None:
+        ckpt = {**ckpt, "model": {k: v.to(self.device) for k, v in ckpt["model"].items()}}
+        check_state_dict_dtypes(self.model, ckpt["model"], path)
+        check_finite_weights(ckpt["model"], path)
         try:
             self.model.load_state_dict(ckpt["model"])
             self.optimizer.load_state_dict(ckpt["optimizer"])
@@ -303,6 +391,8 @@ class Trainer:
         except (RuntimeError, KeyError, ValueError) as e:
             raise CheckpointError(f"cannot resume from {path}: {str(e).splitlines()[0]}") from e
         self.step = int(ckpt["step"])
+        if not 0 <= self.step:
+            raise CheckpointError(f"cannot resume from {path}: step {self.step} is negative")
         self.best_val = float(ckpt.get("best_val", math.inf))
         # no RNG state to restore: every step's draws derive from (seed, step) (rectify.seeding)
         self._truncate_csv(self.step)
@@ -341,6 +431,11 @@ class Trainer:
         except ImportError:
             return None
         return SummaryWriter(str(self.out / "tensorboard"))
+
+
+def _plain(value: Any) -> Any:
+    """Lists and tuples compare equal (a checkpoint stores config tuples as lists)."""
+    return [_plain(v) for v in value] if isinstance(value, (list, tuple)) else value
 
 
 def _dt(scenarios: Any) -> float:
