@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 import shapely.geometry as sg
+from rectify.envs import core
 from rectify.geometry.raster import pack_bits, raster_window, rasterize
+from rectify.policies.baselines import LogReplay
 from rectify.scenarios.schema import AgentKind, Scenario, ScenarioMeta
 
 
@@ -98,3 +100,19 @@ def make_scenario(num_agents: int = 5, T: int = 17, dt: float = 0.5, *, current:
         drivable_bits=bits, raster_origin=np.array(origin, np.float32), raster_resolution=resolution,
         raster_shape=np.array(shape),
     )
+
+
+def log_replay_rollout(scenario: Scenario, config, predictor=None):
+    """Step the core through a whole rollout by hand (not through the driver, so tests of the core
+    do not depend on it) with the log-replay oracle by default; returns the states and step results."""
+    predictor = predictor or LogReplay(config.horizons(scenario.dt).pred_steps, scenario.dt, 3)
+    state = core.reset(scenario, config)
+    states, results = [state], []
+    while not core.is_done(state, config):
+        obs, _ = core.observe(state, config)
+        lab = core.labels(state, config)
+        act = predictor(obs, labels=lab)
+        state, res = core.execute_prediction(state, act["trajectories"], act["scores"], config, labels=lab)
+        states.append(state)
+        results.append(res)
+    return states, results

@@ -11,14 +11,13 @@ from __future__ import annotations
 import hypothesis.strategies as st
 import pytest
 import torch
-from factories import make_scenario
+from factories import log_replay_rollout, make_scenario
 from hypothesis import given, settings
 from reactive_scenes import follower_scene
 from rectify import idm
 from rectify.envs import agents as ag
 from rectify.envs import core
 from rectify.geometry.boxes import obb_overlap
-from rectify.policies.baselines import LogReplay
 from rectify.scenarios.schema import Scenario
 from sample_data import missing_reason, sample_data
 
@@ -26,18 +25,7 @@ SHARED = sample_data("scenarionet_nuscenes")  # $RECTIFY_SAMPLE_DATA (tests/samp
 TOL = 1e-4  # m
 
 
-def rollout(scenario, config, predictor=None):
-    predictor = predictor or LogReplay(config.horizons(scenario.dt).pred_steps, scenario.dt, 3)
-    state = core.reset(scenario, config)
-    states, results = [state], []
-    while not core.is_done(state, config):
-        obs, _ = core.observe(state, config)
-        lab = core.labels(state, config)
-        act = predictor(obs, labels=lab)
-        state, res = core.execute_prediction(state, act["trajectories"], act["scores"], config, labels=lab)
-        states.append(state)
-        results.append(res)
-    return states, results
+rollout = log_replay_rollout
 
 
 class Waypoints:

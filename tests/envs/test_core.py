@@ -9,13 +9,12 @@ import numpy as np
 import pytest
 import shapely.geometry as sg
 import torch
-from factories import make_scenario
+from factories import log_replay_rollout, make_scenario
 from hypothesis import given, settings
 from rectify.envs import core
 from rectify.envs.observation import observation_bounds
 from rectify.errors import ActionError, EpisodeFinishedError, HorizonError
 from rectify.geometry.raster import pack_bits, raster_window, rasterize
-from rectify.policies.baselines import LogReplay
 from rectify.scenarios.schema import AgentKind, Scenario, ScenarioMeta
 
 H_STEPS = (6.0, 3.0, 2.0, 1.5, 1.0, 0.5)
@@ -48,19 +47,7 @@ def make_arc_scenario(radius: float = 25.0, speed: float = 8.0, T: int = 17, dt:
     )
 
 
-def rollout(scenario: Scenario, config: core.SimConfig, predictor=None):
-    """Run a whole rollout with the log-replay oracle; returns the states and step results."""
-    predictor = predictor or LogReplay(config.horizons(scenario.dt).pred_steps, scenario.dt, 3)
-    state = core.reset(scenario, config)
-    states, results = [state], []
-    while not core.is_done(state, config):
-        obs, _ = core.observe(state, config)
-        lab = core.labels(state, config)
-        act = predictor(obs, labels=lab)
-        state, res = core.execute_prediction(state, act["trajectories"], act["scores"], config, labels=lab)
-        states.append(state)
-        results.append(res)
-    return states, results
+rollout = log_replay_rollout
 
 
 def _angle_error(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
