@@ -62,7 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    # a data source whose optional extra is missing cannot declare its flags: its run() reports
+    # the extra to install (one line) instead of argparse rejecting flags it never saw
+    if unknown and getattr(args, "_prepare_error", None) is None:
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
         return int(args._run(args) or 0)
     except RectifyError as e:

@@ -119,12 +119,13 @@ def _populate(name: str, sp: argparse.ArgumentParser) -> None:
         sp.error(f"source {name!r} is not available in this version")
     if not isinstance(mod, Exception):
         sp.description = mod.__doc__
-    sp.add_argument("--out", type=Path, required=True, metavar="DIR", help="dataset folder to write")
+    # without its extra the source only reports what to install: --out must not be demanded first
+    sp.add_argument("--out", type=Path, required=not isinstance(mod, Exception), metavar="DIR",
+                    help="dataset folder to write")
     sp.add_argument("--overwrite", action="store_true", help="replace DIR if it is a prepared dataset")
     sp.add_argument("--no-progress", dest="progress", action="store_false", help="no progress output")
     if isinstance(mod, Exception):
-        sp.set_defaults(_prepare_error=mod)
-        sp.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+        sp.set_defaults(_prepare_error=mod)  # cli.main lets its unknown flags through to run()
     else:
         add_dataclass_options(sp, getattr(mod, SOURCES[name][1]))
 

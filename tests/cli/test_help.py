@@ -97,10 +97,14 @@ def test_eval_cli_lists_the_evaluators_baselines():
                                             ("nuscenes", "--dataroot")])
 def test_prepare_names_the_expected_layout_for_a_wrong_folder(tmp_path, capsys, source, option):
     from rectify.cli.main import main
+    from rectify.cli.prepare import _import_source
 
     (tmp_path / "empty").mkdir()
     assert main(["prepare", source, option, str(tmp_path / "empty"), "--out", str(tmp_path / "out")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
+    if isinstance(_import_source(source), Exception):  # the core install: its extra is missing
+        assert len(err) == 1 and "install the extra" in err[0], err
+        return
     assert len(err) == 1 and "does not look like" in err[0] and "expected" in err[0], err
     assert main(["prepare", source, option, str(tmp_path / "missing"), "--out", str(tmp_path / "out")]) == 1
     assert "not a directory" in capsys.readouterr().err
