@@ -454,8 +454,9 @@ def generate(config: SyntheticConfig, num: int, *, start: int = 0, workers: int 
             results = map(_worker, jobs)
             pool = None
         else:
-            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-            pool = mp.get_context(method).Pool(workers)
+            # spawn, never fork: a fork of a process whose torch/OpenMP threads hold a lock can
+            # deadlock in the child (seen in the test suite); spawned workers start clean
+            pool = mp.get_context("spawn").Pool(workers)
             results = pool.imap(_worker, jobs, chunksize=max(1, min(8, len(jobs) // (workers * 8))))
         try:
             for batch in results:
