@@ -244,24 +244,9 @@ write_dataset(sys.argv[1], PreparedSplits("factory", {"train": slow()}, "train")
 
 
 def test_killed_write_leaves_nothing_loadable(tmp_path):
-    import os
     import signal
-    import subprocess
-    import sys
-    import time
 
-    out, flag = tmp_path / "ds", tmp_path / "flag"
-    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(out), str(flag),
-                             str(Path(__file__).resolve().parents[1])])
-    try:
-        deadline = time.monotonic() + 60
-        while not flag.exists() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert flag.exists(), "the writer never reached the middle of the write"
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.kill()
-        proc.wait()
+    out, _ = _run_writer_and_signal(tmp_path, signal.SIGKILL)
     assert not out.exists()
     leftovers = [p for p in tmp_path.iterdir() if p.name.startswith("ds.tmp-")]
     assert len(leftovers) == 1 and not (leftovers[0] / MANIFEST).exists()
