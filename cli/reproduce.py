@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 
-from rectify.cli.args import add_list_option, check_output_path, flatten, float_list, int_list
+from rectify.cli.args import add_list_option, check_output_path, flatten, float_list, int_list, str_list
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -46,6 +46,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=None,
                    help="trainings in parallel worker processes (default 0: one per physical core; 1: serial)")
     p.add_argument("--threads-per-job", type=int, default=None, help="torch CPU threads per training (default 0: 1 with parallel jobs, --threads when serial)")
+    add_list_option(p, "--eval-agents", str_list, metavar="MODE",
+                    help="surrounding agents of the evaluations: log (default) or log,reactive (adds every "
+                         "model under reactive agents; resumes an existing run)")
     p.add_argument("--no-table1", action="store_true", help="skip training the full LMFormer for Table I")
     p.add_argument("--out", default="results/reproduce", help="results folder (default: results/reproduce)")
     return p
@@ -68,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         "seeds": tuple(flatten(args.seeds)) if args.seeds else None,
         "train_h_steps": tuple(flatten(args.train_h_steps)) if args.train_h_steps else None,
         "eval_h_steps": tuple(flatten(args.eval_h_steps)) if args.eval_h_steps else None,
+        "eval_agents": tuple(flatten(args.eval_agents)) if args.eval_agents else None,
     }.items() if v is not None}
     if args.no_table1:
         overrides["table1"] = False

@@ -56,7 +56,7 @@ from rectify.eval.report import (
     reduction_pct,
     write_qualitative_panels,
 )
-from rectify.experiments.schedule import Stage, default_jobs, run_stages
+from rectify.experiments.schedule import Stage, default_jobs, run_stages, run_tasks
 from rectify.horizons import EVAL_H_STEPS, h_step_key
 from rectify.io import atomic_write_text
 from rectify.policies.flops import lmformer_cost
@@ -73,7 +73,9 @@ OL, CL, DIFF = "OL", "CL", "CL+Diff"
 PRETRAIN = "OL-pretrain"
 RUN_FILE = "run.json"  # the fingerprint of the run in OUT (see Reproduction.check_fingerprint)
 # how a run is executed, not what it computes: changing them resumes the same run
-_NOT_FINGERPRINTED = ("device", "threads", "jobs", "threads_per_job", "panels")
+_NOT_FINGERPRINTED = ("device", "threads", "jobs", "threads_per_job", "panels",
+                      # stages added beside the existing ones, each cached under its own name
+                      "eval_agents")
 
 
 @dataclass(frozen=True)
@@ -106,6 +108,10 @@ class ReproduceConfig:
             pre-training; the models are bit-identical to serial training with the same threads.
         threads_per_job: torch CPU threads of each training, serial or in a worker (0: one per
             job when ``jobs > 1``; ``threads`` when serial, as before parallel trainings existed).
+        eval_agents: surrounding agents of the evaluations: ``("log",)`` (replay, the paper's),
+            ``("log", "reactive")`` adds every model under reactive agents (``SimConfig.agents``;
+            their tables in ``tables.md``, metrics in ``metrics_reactive.json``). Adding a mode to an
+            existing run resumes it: the log-replay stages are unchanged.
     """
 
     data: str = "synthetic"
@@ -129,8 +135,13 @@ class ReproduceConfig:
     threads: int = 0
     jobs: int = 0
     threads_per_job: int = 0
+    eval_agents: tuple[str, ...] = ("log",)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "eval_agents", tuple(dict.fromkeys(self.eval_agents)))
+        if not self.eval_agents or set(self.eval_agents) - {"log", "reactive"} or self.eval_agents[0] != "log":
+            raise ValueError(f"ReproduceConfig.eval_agents must be 'log' or 'log,reactive' (log first: the paper's "
+                             f"tables), got {','.join(self.eval_agents) or 'nothing'}")
         if not self.seeds:
             raise ValueError("ReproduceConfig.seeds must name at least one seed")
         if not self.train_h_steps or not self.eval_h_steps:
@@ -205,7 +216,8 @@ class Reproduction:
         per_seed = 2 + 2 * len(cfg.train_h_steps)  # pre-training, OL, CL and CL+Diff per H_step
         table1 = min(cfg.table1_seeds, len(cfg.seeds)) if cfg.table1 else 0
         trained = len(cfg.seeds) * per_seed + table1
-        evaluated = trained - len(cfg.seeds) + 2  # not the pre-training runs; plus the two baselines
+        # not the pre-training runs; plus the two baselines; under each agent mode
+        evaluated = (trained - len(cfg.seeds) + 2) * len(cfg.eval_agents)
         return 1 + trained + evaluated + 1
 
     def _announce(self, what: str, *, cached: bool = False) -> None:
@@ -374,37 +386,47 @@ class Reproduction:
         return {name: path for name, path in ckpts.items() if not name.startswith(PRETRAIN + "/")}
 
     def evaluate_all(self, data: str, checkpoints: Mapping[str, Path]) -> dict[str, dict]:
+        """Evaluate every model (and the two rule baselines) under each of ``eval_agents``.
+
+        Each evaluation is cached as ``OUT/eval/<model>[_<agents>].json`` (its metrics with
+        intervals) beside its ``.npz`` outcomes; missing ones run :meth:`jobs` at a time. Returns
+        the ``log`` results (as before reactive agents existed); every mode's results and merged
+        outcomes are kept in ``self.results_by_agents`` / ``self.outcomes_by_agents``.
+        """
         cfg = self.config
-        scenarios = load_scenarios(self.prepare_test_data(data))
-        eval_cfg = EvalConfig(eval_h_steps=tuple(cfg.eval_h_steps), k=5, device=cfg.device,
-                              num_scenarios=cfg.eval_scenarios)
+        test_data = self.prepare_test_data(data)
         cache = self.out / "eval"
         cache.mkdir(exist_ok=True)
-        results: dict[str, dict] = {}
-        models = {name: path for name, path in checkpoints.items()}
+        models: dict[str, Path | None] = dict(checkpoints)
         models["constant-velocity"] = None
         models["lane-following"] = None
-        parts = []
-        for name, path in models.items():
-            file = cache / (name.replace("/", "_").replace("@", "_h").replace("+", "") + ".json")
-            npz = file.with_suffix(".npz")
-            if file.is_file() and npz.is_file():
-                self._announce(f"evaluating {name}", cached=True)
+        files = {(name, agents): eval_file(cache, name, agents) for agents in cfg.eval_agents for name in models}
+        todo = []
+        for (name, agents), file in files.items():
+            label = name if agents == "log" else f"{name} ({agents} agents)"
+            if file.is_file() and file.with_suffix(".npz").is_file():
+                self._announce(f"evaluating {label}", cached=True)
             else:  # evaluations without outcomes are redone
-                self._announce(f"evaluating {name}")
-                if path is None:
-                    model = make_baseline(name, dt=scenarios.dt, num_modes=5)
-                else:
-                    model, _ = load_predictor_checkpoint(path, device=cfg.device)
-                accs = evaluate_accumulators(model, scenarios, eval_cfg, progress=True)
-                per = outcomes_from_accumulators({name: accs})
-                index = next(iter(per[name].values()))["index"]
-                write_outcomes(npz, per, k=eval_cfg.k, scenario_ids=[scenarios.meta(int(i)).scenario_id for i in index])
-                _write_json(file, metrics_with_ci(Outcomes.load(npz))[name])
-            results[name] = json.loads(file.read_text())
-            parts.append(Outcomes.load(npz))
-        self.outcomes = Outcomes.merge(parts)
-        return results
+                eval_cfg = EvalConfig(eval_h_steps=tuple(cfg.eval_h_steps), k=5, device=cfg.device,
+                                      num_scenarios=cfg.eval_scenarios, agents=agents)
+                path = models[name]
+                todo.append((label, (name, None if path is None else str(path), test_data, eval_cfg, str(file),
+                                     self.jobs() == 1)))
+        if self.jobs() == 1:
+            for label, args in todo:
+                self._announce(f"evaluating {label}")
+                evaluate_model(*args)
+        else:  # all start at once, so each is announced as it finishes
+            run_tasks(evaluate_model, todo, jobs=self.jobs(), threads=self.threads_per_job(),
+                      finished=lambda label, seconds: self._announce(f"evaluated {label} in {format_duration(seconds)}"))
+        self.results_by_agents: dict[str, dict[str, dict]] = {}
+        self.outcomes_by_agents: dict[str, Outcomes] = {}
+        for agents in cfg.eval_agents:
+            self.results_by_agents[agents] = {name: json.loads(files[name, agents].read_text()) for name in models}
+            self.outcomes_by_agents[agents] = Outcomes.merge(
+                [Outcomes.load(files[name, agents].with_suffix(".npz")) for name in models])
+        self.outcomes = self.outcomes_by_agents.get("log")
+        return self.results_by_agents.get("log", {})
 
     def prepare_test_data(self, data: str) -> str:
         """The evaluation data: ``data``, or the held-out synthetic test set of ``test_scenarios``
@@ -441,6 +463,12 @@ class Reproduction:
             agg[group]["ci95"] = _group_intervals(self.outcomes, group)
         tables = build_tables(cfg, agg, results, self._table1_cost() if cfg.table1 else None)
         claims = assess_claims(cfg, self.outcomes, results)
+        if "reactive" in cfg.eval_agents:
+            reactive = self.results_by_agents["reactive"]
+            rep.write_metrics_json(reactive, self.out / "metrics_reactive.json")
+            section = reactive_section(cfg, self.outcomes, self.outcomes_by_agents["reactive"])
+            tables += "\n\n" + section
+            claims += "\n\n" + section
         atomic_write_text(self.out / "tables.md", tables + "\n")
         atomic_write_text(self.out / "claims.md", claims + "\n")
         _write_json(self.out / "results.json", {"config": dataclasses.asdict(cfg), "aggregated": agg,
@@ -476,6 +504,34 @@ class Reproduction:
         pair = [(f"OL (s{seed})", model_name(OL, seed)), (f"CL H_step={h:g} (s{seed})", model_name(CL, seed, h))]
         models = [(label, load_predictor_checkpoint(checkpoints[name], device=cfg.device)[0]) for label, name in pair]
         write_qualitative_panels(models, load_scenarios(data), EvalConfig(device=cfg.device), self.out, cfg.panels)
+
+
+# ---------------------------------------------------------------------------- one evaluation
+def eval_file(cache: Path, name: str, agents: str = "log") -> Path:
+    """``cache/<model>.json`` (``log`` agents, the layout before reactive agents) or
+    ``cache/<model>_<agents>.json``; the outcomes lie beside it as ``.npz``."""
+    stem = name.replace("/", "_").replace("@", "_h").replace("+", "")
+    return cache / (stem + ("" if agents == "log" else f"_{agents}") + ".json")
+
+
+def evaluate_model(name: str, checkpoint: str | None, data: str, eval_cfg: EvalConfig, file: str,
+                   progress: bool = True) -> None:
+    """Evaluate one model (a checkpoint, or the rule baseline ``name`` when ``checkpoint`` is None)
+    on ``data`` and write its outcomes (``.npz``) and metrics with intervals (``file``).
+
+    Module-level with picklable arguments: ``reproduce`` runs it in parallel workers.
+    """
+    scenarios = load_scenarios(data)
+    if checkpoint is None:
+        model = make_baseline(name, dt=scenarios.dt, num_modes=eval_cfg.k or 1)
+    else:
+        model, _ = load_predictor_checkpoint(checkpoint, device=eval_cfg.device)
+    accs = evaluate_accumulators(model, scenarios, eval_cfg, progress=progress)
+    per = outcomes_from_accumulators({name: accs})
+    index = next(iter(per[name].values()))["index"]
+    npz = Path(file).with_suffix(".npz")
+    write_outcomes(npz, per, k=eval_cfg.k, scenario_ids=[scenarios.meta(int(i)).scenario_id for i in index])
+    _write_json(Path(file), metrics_with_ci(Outcomes.load(npz))[name])
 
 
 # ---------------------------------------------------------------------------- tables and claims
@@ -700,6 +756,57 @@ def assess_claims(cfg: ReproduceConfig, outcomes, runs: Mapping[str, dict] | Non
                      f"{'yes' if beat else 'NO (training is broken)'} (CV {cv:.3f}; "
                      + ", ".join(f"{g} {v:.3f}" for g, v in vals.items()) + ").")
     return "\n".join(lines)
+
+
+def reactive_section(cfg: ReproduceConfig, log, reactive, *, n_boot: int = 2000, seed: int = 0) -> str:
+    """Issue 15's report: the collision tables under reactive surrounding agents, how much of
+    each model's log-replay collision rate was the replay artefact (the paired reduction from
+    ``log`` to ``reactive`` outcomes on the same scenarios, seeds then scenarios resampled), whether
+    CL-vs-OL survives, and the at-fault share under both modes. ``log`` / ``reactive``: the merged
+    :class:`~rectify.eval.outcomes.Outcomes` of the two evaluations."""
+
+    hs = list(cfg.eval_h_steps)
+    h_tr = 2.0 if 2.0 in cfg.train_h_steps else cfg.train_h_steps[0]
+    groups = [OL] + [f"{kind}@{h:g}" for h in cfg.train_h_steps for kind in (CL, DIFF)] + list(REFERENCE_MODELS)
+    groups = [g for g in groups if g in log.groups() or g in log.models]
+
+    def pct(o, name, h, field="collided"):
+        return 100.0 * field_values(o.get(name, h_step_key(h)), field)
+
+    def at_fault(o, name, h):
+        return 100.0 * np.isin(o.get(name, h_step_key(h))["collision_type"], AT_FAULT_TYPES)
+
+    head = "| " + " | ".join(f"{h:g} s" for h in hs) + " |"
+    out = ["## Reactive surrounding agents (issue 15)", "",
+           "The same models and scenarios, the surrounding vehicles following their logged paths with IDM "
+           "braking for what deviates from the log ahead of them (`SimConfig(agents=\"reactive\")`). "
+           "Collisions (%), mean over seeds with the paired 95% interval of the artefact share: "
+           "100 · (log − reactive) / log on the same scenarios (bootstrap over seeds, then scenarios).", "",
+           "| Model | Agents " + head, "|---" * (len(hs) + 2) + "|"]
+    for g in groups:
+        rows = {"log": [], "reactive": [], "share": []}
+        for h in hs:
+            a, b = pct(log, g, h), pct(reactive, g, h)
+            r = stats.paired_comparison(a, b, n_boot=n_boot, seed=seed)
+            rows["log"].append(f"{a.mean():.2f}")
+            rows["reactive"].append(f"{b.mean():.2f}")
+            rows["share"].append(_fmt_ci(r["reduction_pct"], r["ci95"]))
+        out.append(f"| {g} | log | " + " | ".join(rows["log"]) + " |")
+        out.append("| | reactive | " + " | ".join(rows["reactive"]) + " |")
+        out.append("| | artefact share | " + " | ".join(rows["share"]) + " |")
+    cl = f"{CL}@{h_tr:g}"
+    out += ["", f"CL (train {h_tr:g} s) vs OL collision reduction, paired 95% interval, under each agent mode:", ""]
+    for agents, o in (("log", log), ("reactive", reactive)):
+        cells = []
+        for h in hs:
+            r = stats.paired_comparison(pct(o, OL, h), pct(o, cl, h), n_boot=n_boot, seed=seed)
+            cells.append(f"{h:g} s: {_fmt_ci(r['reduction_pct'], r['ci95'])} ({stats.verdict(r['ci95'])})")
+        out.append(f"- {agents}: " + "; ".join(cells) + ".")
+    out += ["", "At-fault collisions (%, nuPlan's rule), log → reactive:", ""]
+    for g in groups:
+        out.append(f"- {g}: " + "; ".join(
+            f"{h:g} s: {at_fault(log, g, h).mean():.2f} → {at_fault(reactive, g, h).mean():.2f}" for h in hs) + ".")
+    return "\n".join(out)
 
 
 def planned_mde_pct(cfg: ReproduceConfig, num_scenarios: int | None = None, *, baseline_rate: float = 0.2,

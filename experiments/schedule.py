@@ -273,4 +273,48 @@ def run_stages(stages: Sequence[Stage], *, jobs: int = 1, threads: int = 1,
     return result
 
 
-__all__ = ["Stage", "check_schedule", "default_jobs", "physical_cores", "run_stages", "train_stage"]
+def run_tasks(fn: Callable, tasks: Sequence[tuple[str, tuple]], *, jobs: int = 1, threads: int = 1,
+              finished: Callable[[str, float], None] | None = None) -> None:
+    """Run independent ``fn(*args)`` for each ``(name, args)`` in ``tasks``, ``jobs`` at a time.
+
+    The evaluations of ``reproduce`` use it: each writes its own files, so they need no order. Serial
+    (``jobs == 1``) in this process with ``threads`` torch threads, else in spawned workers set up
+    as the trainings' (:func:`_init_worker`). ``fn`` must be module-level and its arguments
+    picklable. ``finished(name, seconds)`` is called as each task ends, in completion order.
+
+    Raises:
+        Exception: the first failing task's error, after the running tasks have finished;
+            pending tasks are not started.
+    """
+    if jobs < 1 or threads < 1:
+        raise ValueError(f"jobs and threads must be >= 1, got jobs={jobs}, threads={threads}")
+    report = finished or (lambda name, seconds: None)
+    if jobs == 1 or len(tasks) <= 1:
+        with _torch_threads(threads):
+            for name, args in tasks:
+                t0 = time.perf_counter()
+                fn(*args)
+                report(name, time.perf_counter() - t0)
+        return
+    context = multiprocessing.get_context("spawn")
+    failure: BaseException | None = None
+    pending = list(tasks)
+    running: dict[Future, tuple[str, float]] = {}
+    with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=context, initializer=_init_worker,
+                             initargs=(threads,)) as pool:
+        while (pending and failure is None) or running:
+            while failure is None and pending and len(running) < jobs:
+                name, args = pending.pop(0)
+                running[pool.submit(fn, *args)] = (name, time.perf_counter())
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                name, t0 = running.pop(future)
+                if future.exception() is not None:
+                    failure = failure or future.exception()
+                    continue
+                report(name, time.perf_counter() - t0)
+    if failure is not None:
+        raise failure
+
+
+__all__ = ["Stage", "check_schedule", "default_jobs", "physical_cores", "run_stages", "run_tasks", "train_stage"]

@@ -178,3 +178,60 @@ def test_stages_without_a_fingerprint_are_refused(tmp_path):
     (tmp_path / "runs").mkdir()
     with pytest.raises(RunMismatchError, match=r"holds stages \(runs\) but no run\.json"):
         Reproduction(ReproduceConfig(), tmp_path, log=lambda m: None).run()
+
+
+def test_adding_reactive_agents_resumes_the_run_with_only_the_new_evaluations(toy_run, tmp_path):
+    import dataclasses
+    import shutil
+
+    cfg, out, _, _ = toy_run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    both = dataclasses.replace(cfg, eval_agents=("log", "reactive"))
+    assert Reproduction(both, copy).fingerprint() == Reproduction(cfg, copy).fingerprint()
+    logs: list[str] = []
+    Reproduction(both, copy, log=logs.append).run()
+    stages = [line for line in logs if line.startswith("stage ")]
+    assert len(stages) == Reproduction(both, copy).num_stages() == 1 + 8 + 2 * 8 + 1
+    redone = [line for line in stages if not line.endswith("(cached)") and "report" not in line]
+    assert len(redone) == 8 and all("reactive agents" in line for line in redone), redone
+    assert all(line.endswith("(cached)") for line in stages if "training" in line)
+    reactive = json.loads((copy / "metrics_reactive.json").read_text())
+    assert set(reactive) == set(json.loads((copy / "metrics.json").read_text()))
+    assert (copy / "eval" / "OL_s0_reactive.npz").is_file()
+    tables = (copy / "tables.md").read_text()
+    assert "## Reactive surrounding agents" in tables and "artefact share" in tables
+    assert "| CL@2 | log |" in tables and "- reactive:" in tables
+
+
+def test_eval_agents_must_start_with_log():
+    with pytest.raises(ValueError, match="eval_agents"):
+        ReproduceConfig(eval_agents=("reactive",))
+    with pytest.raises(ValueError, match="eval_agents"):
+        ReproduceConfig(eval_agents=("log", "sideways"))
+
+
+def test_evaluations_in_parallel_workers_equal_serial_ones(toy_run, tmp_path):
+    import numpy as np
+    from rectify.eval.evaluate import EvalConfig
+    from rectify.experiments.reproduce import evaluate_model
+    from rectify.experiments.schedule import run_tasks
+
+    cfg, out, _, _ = toy_run
+    eval_cfg = EvalConfig(eval_h_steps=(2.0, 0.5), k=5)
+    tasks = {}
+    for jobs in (1, 2):
+        folder = tmp_path / f"jobs{jobs}"
+        folder.mkdir()
+        tasks[jobs] = [(name, (name, ckpt, str(out / "data"), eval_cfg, str(folder / f"{i}.json"), False))
+                       for i, (name, ckpt) in enumerate((("CL@2/s0", str(out / "runs" / "cl-h2-s0" / "last.pt")),
+                                                         ("lane-following", None)))]
+        done: list[str] = []
+        run_tasks(evaluate_model, tasks[jobs], jobs=jobs, threads=1, finished=lambda n, s: done.append(n))
+        assert sorted(done) == ["CL@2/s0", "lane-following"]
+    for i in range(2):
+        a, b = np.load(tmp_path / "jobs1" / f"{i}.npz"), np.load(tmp_path / "jobs2" / f"{i}.npz")
+        assert set(a.files) == set(b.files)
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key])
+        assert (tmp_path / "jobs1" / f"{i}.json").read_text() == (tmp_path / "jobs2" / f"{i}.json").read_text()
