@@ -16,7 +16,14 @@ from __future__ import annotations
 
 import argparse
 
-from rectify.cli.args import add_list_option, check_output_path, flatten, float_list, int_list, str_list
+from rectify.cli.args import (
+    add_list_option,
+    check_output_path,
+    flatten,
+    float_list,
+    int_list,
+    str_list,
+)
 
 
 def register(subparsers) -> argparse.ArgumentParser:

@@ -227,7 +227,11 @@ def test_evaluations_in_parallel_workers_equal_serial_ones(toy_run, tmp_path):
                        for i, (name, ckpt) in enumerate((("CL@2/s0", str(out / "runs" / "cl-h2-s0" / "last.pt")),
                                                          ("lane-following", None)))]
         done: list[str] = []
-        run_tasks(evaluate_model, tasks[jobs], jobs=jobs, threads=1, finished=lambda n, s: done.append(n))
+
+        def finished(name, seconds, done=done):
+            done.append(name)
+
+        run_tasks(evaluate_model, tasks[jobs], jobs=jobs, threads=1, finished=finished)
         assert sorted(done) == ["CL@2/s0", "lane-following"]
     for i in range(2):
         a, b = np.load(tmp_path / "jobs1" / f"{i}.npz"), np.load(tmp_path / "jobs2" / f"{i}.npz")
