@@ -7,6 +7,8 @@ Examples::
     rectify reproduce --preset paper --device cuda --out results/paper
     rectify reproduce --preset quick --data DIR --seeds 0,1,2 --out results/mine
     rectify reproduce --preset quick --jobs 2 --threads-per-job 1 --out results/quick   # 2 trainings at once
+    rectify reproduce --preset cpu --out results/cpu --curve-steps 400,1600,3200        # + the learning curve
+    rectify reproduce --preset cpu --out results/cpu --eval-agents log,reactive         # + reactive agents
 
 A run that is interrupted resumes where it stopped when started again with the same --out; a
 different setup (config, rectify version, generator code or dataset) in that --out is refused.
@@ -56,6 +58,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     add_list_option(p, "--eval-agents", str_list, metavar="MODE",
                     help="surrounding agents of the evaluations: log (default) or log,reactive (adds every "
                          "model under reactive agents; resumes an existing run)")
+    add_list_option(p, "--curve-steps", int_list, metavar="N",
+                    help="learning curve: extra CL fine-tuning budgets, e.g. 400,1600,3200, each with OL at equal "
+                         "steps and at equal samples (the run's --finetune-steps is the last point; resumes a run)")
+    p.add_argument("--curve-seeds", type=int, default=None, help="seeds of the learning curve (default: 2)")
     p.add_argument("--no-table1", action="store_true", help="skip training the full LMFormer for Table I")
     p.add_argument("--out", default="results/reproduce", help="results folder (default: results/reproduce)")
     return p
@@ -79,6 +85,8 @@ def run(args: argparse.Namespace) -> int:
         "train_h_steps": tuple(flatten(args.train_h_steps)) if args.train_h_steps else None,
         "eval_h_steps": tuple(flatten(args.eval_h_steps)) if args.eval_h_steps else None,
         "eval_agents": tuple(flatten(args.eval_agents)) if args.eval_agents else None,
+        "curve_steps": tuple(flatten(args.curve_steps)) if args.curve_steps else None,
+        "curve_seeds": args.curve_seeds,
     }.items() if v is not None}
     if args.no_table1:
         overrides["table1"] = False

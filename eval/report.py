@@ -185,6 +185,47 @@ def plot_metric_vs_h_step(results: Mapping[str, Mapping[str, Mapping[str, Any]]]
     return path
 
 
+def plot_learning_curve(curves: Mapping[str, Mapping[str, Sequence[tuple[float, float, float, float]]]],
+                        references: Mapping[str, Mapping[str, float]], path: str | Path, *,
+                        samples_per_step: int = 1) -> Path:
+    """Collisions against the CL fine-tuning budget, one panel per eval ``H_step``.
+
+    ``curves``: ``{h: {line: [(CL steps, collision %, ci lo, ci hi), …]}}`` (OL at equal samples
+    is drawn at the CL budget it matches, having run ``samples_per_step`` × its steps);
+    ``references``: ``{h: {model: collision %}}``, drawn as grey horizontal lines.
+    """
+    plt = _pyplot()
+    keys = list(curves)
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.6 * len(keys), 3.6), dpi=120, squeeze=False)
+    for ax, key in zip(axes[0], keys):
+        lines = list(curves[key].items())
+        for i, (line, pts) in enumerate(lines):
+            # dodge the lines a little sideways (log axis: a factor) so equal values stay visible
+            x = [p[0] * 1.04 ** (i - (len(lines) - 1) / 2) for p in pts]
+            y = [p[1] for p in pts]
+            lo = [max(0.0, v - p[2]) for v, p in zip(y, pts)]
+            hi = [max(0.0, p[3] - v) for v, p in zip(y, pts)]
+            label = line if "samples" not in line else f"{line} ({samples_per_step}× steps)"
+            ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=label)
+        for i, (name, v) in enumerate(references.get(key, {}).items()):
+            ax.axhline(v, color="0.35", ls=("--", ":")[i % 2], lw=1.2, label=f"{name} (reference)", zorder=1)
+        ax.set_xscale("log", base=2)
+        budgets = sorted({p[0] for pts in curves[key].values() for p in pts})
+        ax.set_xticks(budgets)
+        ax.set_xticklabels([f"{int(b):,}" for b in budgets])
+        ax.minorticks_off()
+        ax.set_xlabel("CL fine-tuning steps (OL: same steps, or same samples)")
+        ax.set_ylabel("Collisions (%)")
+        ax.set_title(f"eval $H_{{step}}$ = {float(key):g} s; bars: 95% interval (seeds, scenarios)", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def plot_drift(stats: Mapping[str, Sequence[Any]], path: str | Path) -> Path:
     """Two panels over the closed-loop sample index ``s`` (:func:`rectify.eval.closed_loop_drift`
     stats per model): the label jump next to the drift, and the best mode's first-waypoint error.

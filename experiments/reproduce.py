@@ -56,6 +56,7 @@ from rectify.eval.report import (
     reduction_pct,
     write_qualitative_panels,
 )
+from rectify.experiments import curve
 from rectify.experiments.schedule import Stage, default_jobs, run_stages, run_tasks
 from rectify.horizons import EVAL_H_STEPS, h_step_key
 from rectify.io import atomic_write_text
@@ -75,7 +76,7 @@ RUN_FILE = "run.json"  # the fingerprint of the run in OUT (see Reproduction.che
 # how a run is executed, not what it computes: changing them resumes the same run
 _NOT_FINGERPRINTED = ("device", "threads", "jobs", "threads_per_job", "panels",
                       # stages added beside the existing ones, each cached under its own name
-                      "eval_agents")
+                      "eval_agents", "curve_steps", "curve_seeds", "curve_h_steps")
 
 
 @dataclass(frozen=True)
@@ -112,6 +113,10 @@ class ReproduceConfig:
             ``("log", "reactive")`` adds every model under reactive agents (``SimConfig.agents``;
             their tables in ``tables.md``, metrics in ``metrics_reactive.json``). Adding a mode to an
             existing run resumes it: the log-replay stages are unchanged.
+        curve_steps: extra CL fine-tuning budgets of the learning curve (:mod:`rectify.experiments.curve`;
+            empty: none). The run's ``finetune_steps`` is the curve's last point.
+        curve_seeds: the curve trains the first this many of ``seeds``.
+        curve_h_steps: the curve's evaluation H_steps (a subset of ``eval_h_steps``).
     """
 
     data: str = "synthetic"
@@ -136,8 +141,19 @@ class ReproduceConfig:
     jobs: int = 0
     threads_per_job: int = 0
     eval_agents: tuple[str, ...] = ("log",)
+    curve_steps: tuple[int, ...] = ()
+    curve_seeds: int = 2
+    curve_h_steps: tuple[float, ...] = (2.0, 0.5)
 
     def __post_init__(self) -> None:
+        if any(not isinstance(n, int) or n < 1 for n in self.curve_steps):
+            raise ValueError(f"ReproduceConfig.curve_steps must be step counts >= 1, got {self.curve_steps}")
+        if self.curve_steps and not 1 <= self.curve_seeds <= len(self.seeds):
+            raise ValueError(f"ReproduceConfig.curve_seeds must lie in [1, {len(self.seeds)}] (the number of seeds), "
+                             f"got {self.curve_seeds}")
+        if self.curve_steps and not set(self.curve_h_steps) <= set(self.eval_h_steps):
+            raise ValueError(f"ReproduceConfig.curve_h_steps {self.curve_h_steps} must be among eval_h_steps "
+                             f"{self.eval_h_steps} (the curve's last point reuses the run's evaluations)")
         object.__setattr__(self, "eval_agents", tuple(dict.fromkeys(self.eval_agents)))
         if not self.eval_agents or set(self.eval_agents) - {"log", "reactive"} or self.eval_agents[0] != "log":
             raise ValueError(f"ReproduceConfig.eval_agents must be 'log' or 'log,reactive' (log first: the paper's "
@@ -218,7 +234,8 @@ class Reproduction:
         trained = len(cfg.seeds) * per_seed + table1
         # not the pre-training runs; plus the two baselines; under each agent mode
         evaluated = (trained - len(cfg.seeds) + 2) * len(cfg.eval_agents)
-        return 1 + trained + evaluated + 1
+        curve_models = len(self._curve_plan()[3]) if cfg.curve_steps else 0  # each trained, then evaluated
+        return 1 + trained + evaluated + 2 * curve_models + 1
 
     def _announce(self, what: str, *, cached: bool = False) -> None:
         """Log ``stage i/N: what`` with an ETA from the mean time of the stages that did work."""
@@ -256,6 +273,8 @@ class Reproduction:
         data = self.prepare_data()
         checkpoints = self.train_all(data)
         results = self.evaluate_all(data, checkpoints)
+        if cfg.curve_steps:
+            self.learning_curve(data)
         summary = self.report(data, checkpoints, results)
         summary["wall_s"] = time.perf_counter() - t0
         self.log(f"reproduce: done in {summary['wall_s'] / 60:.1f} min → {self.out}; it holds:")
@@ -428,6 +447,60 @@ class Reproduction:
         self.outcomes = self.outcomes_by_agents.get("log")
         return self.results_by_agents.get("log", {})
 
+    def _curve_plan(self):
+        """``(points, S, train H_step, {name: (mode, steps, seed)})`` of the learning curve; the
+        dict holds the models to train (the main run's are reused)."""
+        cfg = self.config
+        h_tr = 2.0 if 2.0 in cfg.train_h_steps else cfg.train_h_steps[0]
+        s = curve.samples_per_step(TrainConfig().h_pred, h_tr)
+        points = curve.plan_points(cfg.curve_steps, cfg.seeds[: cfg.curve_seeds], cfg.finetune_steps, s, h_tr,
+                                   model_name)
+        wanted: dict[str, tuple[str, int, int]] = {}
+        for p in points:
+            if p.steps != cfg.finetune_steps:
+                wanted[p.cl] = ("cl", p.steps, p.seed)
+                wanted[p.ol_steps] = ("ol", p.steps, p.seed)
+            if s * p.steps != cfg.finetune_steps:
+                wanted[p.ol_samples] = ("ol", s * p.steps, p.seed)
+        return points, s, h_tr, wanted
+
+    def learning_curve(self, data: str) -> dict[str, Any]:
+        """Issue 12's learning curve (:mod:`rectify.experiments.curve`): train and evaluate the
+        extra budgets (cached like every stage), then write ``curve.md`` / ``.json`` / ``.png``."""
+        cfg = self.config
+        points, s, h_tr, wanted = self._curve_plan()
+        seeds = cfg.seeds[: cfg.curve_seeds]
+        runs, pre = self.out / "runs" / "curve", {seed: model_name(PRETRAIN, seed) for seed in seeds}
+        pre_ckpt = {stage.name: stage.checkpoint for stage in self.plan(data)}
+        stages = []
+        for name, (mode, steps, seed) in wanted.items():
+            folder = runs / name.replace("/", "-").replace("@", "-h").replace("+", "")
+            extra = dict(train_h_step=h_tr, lambdas=cfg.lambdas) if mode == "cl" else {}
+            stages.append(self._stage(data, name, folder, mode=mode, steps=steps, seed=seed, warmup_steps=10,
+                                      lr=cfg.lr / 2, init=str(pre_ckpt[pre[seed]]),
+                                      checkpoint_every=max(50, steps // 4), val_every=max(50, steps // 2), **extra))
+        for stage in stages:
+            if stage.is_done():
+                self._announce(f"curve: {_training(stage)}", cached=True)
+        ckpts = run_stages(stages, jobs=self.jobs(), threads=self.threads_per_job(), log=self.log,
+                           started=lambda stage: self._announce(f"curve: {_training(stage)}"))
+        test_data = self.prepare_test_data(data)
+        eval_cfg = curve.curve_eval_config(cfg.curve_h_steps, cfg.device, cfg.eval_scenarios)
+        cache = self.out / "eval" / "curve"
+        cache.mkdir(parents=True, exist_ok=True)
+        todo = []
+        for name, ckpt in ckpts.items():
+            file = eval_file(cache, name)
+            if _evaluated_at(file, eval_cfg.eval_h_steps):
+                self._announce(f"curve: evaluating {name}", cached=True)
+            else:
+                todo.append((f"curve: {name}", (name, str(ckpt), test_data, eval_cfg, str(file), self.jobs() == 1)))
+        run_tasks(evaluate_model, todo, jobs=self.jobs(), threads=self.threads_per_job(),
+                  finished=lambda label, seconds: self._announce(f"evaluated {label} in {format_duration(seconds)}"))
+        loaded = {"main": self.outcomes_by_agents["log"]}
+        loaded.update({name: Outcomes.load(eval_file(cache, name).with_suffix(".npz")) for name in ckpts})
+        return curve.curve_report(points, loaded, cfg.curve_h_steps, s=s, train_h_step=h_tr, out=self.out)
+
     def prepare_test_data(self, data: str) -> str:
         """The evaluation data: ``data``, or the held-out synthetic test set of ``test_scenarios``
         scenarios from generator seed ``test_seed`` (prepared once into ``OUT/test-data``)."""
@@ -507,6 +580,16 @@ class Reproduction:
 
 
 # ---------------------------------------------------------------------------- one evaluation
+def _evaluated_at(file: Path, h_steps: Sequence[float]) -> bool:
+    """An evaluation cached in ``file`` (with its outcomes) at exactly these H_steps."""
+    if not (file.is_file() and file.with_suffix(".npz").is_file()):
+        return False
+    try:
+        return set(json.loads(file.read_text())) == {h_step_key(h) for h in h_steps}
+    except (OSError, ValueError):
+        return False
+
+
 def eval_file(cache: Path, name: str, agents: str = "log") -> Path:
     """``cache/<model>.json`` (``log`` agents, the layout before reactive agents) or
     ``cache/<model>_<agents>.json``; the outcomes lie beside it as ``.npz``."""

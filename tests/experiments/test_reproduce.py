@@ -239,3 +239,35 @@ def test_evaluations_in_parallel_workers_equal_serial_ones(toy_run, tmp_path):
         for key in a.files:
             np.testing.assert_array_equal(a[key], b[key])
         assert (tmp_path / "jobs1" / f"{i}.json").read_text() == (tmp_path / "jobs2" / f"{i}.json").read_text()
+
+
+def test_the_learning_curve_trains_its_budgets_and_reuses_the_run(toy_run, tmp_path):
+    import dataclasses
+    import shutil
+
+    cfg, out, _, _ = toy_run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    with_curve = dataclasses.replace(cfg, curve_steps=(2,), curve_seeds=1, curve_h_steps=(2.0, 0.5))
+    assert Reproduction(with_curve, copy).fingerprint() == Reproduction(cfg, copy).fingerprint()
+    logs: list[str] = []
+    Reproduction(with_curve, copy, log=logs.append).run()
+    trained = [line for line in logs if line.startswith("stage ") and "curve: training" in line]
+    # budget 2: CL, OL at 2 steps, OL at 3 x 2 = 6; budget 1 (the run's): OL at 3 steps; one seed
+    assert sorted(line.split("training ")[1].split(" (")[0] for line in trained) == [
+        "CL@2/n2/s0", "OL/n2/s0", "OL/n3/s0", "OL/n6/s0"], trained
+    stages = [line for line in logs if line.startswith("stage ")]
+    assert len(stages) == Reproduction(with_curve, copy).num_stages(), stages
+    result = json.loads((copy / "curve.json").read_text())
+    assert result["budgets"] == [1, 2] and result["samples_per_step"] == 3
+    rows = result["h_steps"]["0.5"]["rows"]
+    assert rows[0]["CL"]["runs"] == ["CL@2/s0"] and rows[0]["OL, equal steps"]["runs"] == ["OL/s0"]
+    assert rows[1]["OL, equal samples"]["runs"] == ["OL/n6/s0"]
+    assert rows[1]["CL vs OL, equal steps"]["verdict"] in ("supported", "contradicted", "unresolved")
+    assert set(result["h_steps"]["0.5"]["references"]) == {"constant-velocity", "lane-following"}
+    assert (copy / "curve.png").is_file() and "## Eval H_step 0.5 s" in (copy / "curve.md").read_text()
+    again: list[str] = []
+    Reproduction(with_curve, copy, log=again.append).run()
+    assert all(line.endswith("(cached)") for line in again if line.startswith("stage ") and "curve" in line), again
+    with pytest.raises(ValueError, match="curve_h_steps"):
+        dataclasses.replace(cfg, curve_steps=(2,), curve_h_steps=(1.0,))
