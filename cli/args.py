@@ -13,6 +13,9 @@ import typing
 from collections.abc import Callable
 from pathlib import Path
 
+from rectify.config_file import build_config, location_fields, read_config
+from rectify.errors import ConfigError
+
 
 def _items(text: str, what: str) -> list[str]:
     """Split ``"6,2 0.5"`` into items; an empty list or an empty item (``"6,,2"``, ``"6,"``) is refused."""
@@ -139,10 +142,15 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix:
     Defaults come from the dataclass; help text from ``field(metadata={"help": ...})`` or else the
     field's entry in the docstring's ``Attributes:`` section (:func:`field_docs`), Sphinx markup
     stripped (:func:`plain`); a field without a default is a required option. ``metadata`` may
-    also give ``"flag"`` (the option's name, e.g. ``"--split"``) and ``"choices"``. Booleans become
-    ``--x/--no-x`` (``BooleanOptionalAction``), so ``--x False`` can't silently mean True. A field
-    that is itself a config dataclass (an adapter's options) adds its own fields, less its
-    ``metadata["skip"]``.
+    also give ``"flag"`` (the option's name, e.g. ``"--split"``), ``"choices"`` and ``"metavar"``.
+    Booleans become ``--x/--no-x`` (``BooleanOptionalAction``), so ``--x False`` can't silently mean
+    True. A field that is itself a config dataclass (an adapter's options) adds its own fields, less
+    its ``metadata["skip"]``.
+
+    The options have no argparse default (``SUPPRESS``): an option is in the namespace only when it
+    was given, so :func:`dataclass_from_args` tells a flag given on the command line from a default
+    and a flag always wins over ``--config FILE`` while a default never does. The help shows the
+    dataclass's default.
     """
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
@@ -165,41 +173,73 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix:
         choices = f.metadata.get("choices")
         if choices and typing.get_origin(typ) in (tuple, list):
             help_text = f"{help_text}; any of {', '.join(map(str, choices))}"
-        if not required:
-            help_text = f"{help_text} (default: {default})" if help_text else f"(default: {default})"
+        if not required and "(default" not in help_text:  # a help text may say what its default means
+            shown = (",".join(map(str, default)) or "none") if isinstance(default, (tuple, list)) else default
+            help_text = f"{help_text} (default: {shown})" if help_text else f"(default: {shown})"
         help_text = help_text.replace("%", "%%")  # argparse %-formats help
         dest = prefix.replace("-", "_") + f.name
+        common = {"dest": dest, "default": argparse.SUPPRESS, "help": help_text,
+                  **({"metavar": f.metadata["metavar"]} if "metavar" in f.metadata else {})}
         if typ is bool:
-            parser.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=default, help=help_text)
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **common)
         elif typ in (int, float, str):
-            parser.add_argument(flag, dest=dest, type=typ, default=default, help=help_text, required=required,
+            parser.add_argument(flag, type=typ, required=required, **common,
                                 **({"choices": choices} if choices else {}))
         elif typing.get_origin(typ) is typing.Literal:
-            choices = typing.get_args(typ)
-            parser.add_argument(flag, dest=dest, choices=choices, default=default, help=help_text)
+            parser.add_argument(flag, choices=typing.get_args(typ), **common)
         elif typing.get_origin(typ) in (tuple, list):
             inner = typing.get_args(typ)[0]
             parse = float_list if inner is float else int_list if inner is int else str_list
-            parser.add_argument(flag, dest=dest, type=parse, nargs="+", action="extend", default=None,
-                                help=help_text, required=required)
+            parser.add_argument(flag, type=parse, nargs="+", action="extend", required=required, **common)
         # other types are not exposed
 
 
-def dataclass_from_args(cls: type, args: argparse.Namespace, *, prefix: str = "", **overrides):
-    """Build ``cls`` from the options :func:`add_dataclass_options` added (plus ``overrides``)."""
+def add_config_option(parser: argparse.ArgumentParser) -> None:
+    """``--config FILE``: start from a ``config.json`` a run wrote (:mod:`rectify.config_file`)."""
+    parser.add_argument("--config", dest="config_file", metavar="FILE", default=None,
+                        help="read the run's settings from FILE (the config.json a run wrote into its output "
+                             "folder); options given on the command line override it")
+
+
+def given_options(cls: type, args: argparse.Namespace, *, prefix: str = "") -> dict:
+    """The fields of ``cls`` whose options were given on the command line (a nested config dataclass
+    when any of its options was: its defaults fill the rest)."""
     hints = typing.get_type_hints(cls)
     values = {}
     for f in dataclasses.fields(cls):
         if dataclasses.is_dataclass(hints[f.name]):
-            values[f.name] = dataclass_from_args(hints[f.name], args, prefix=prefix)
+            inner = given_options(hints[f.name], args, prefix=prefix)
+            if inner:
+                values[f.name] = hints[f.name](**inner)
             continue
         dest = prefix.replace("-", "_") + f.name
         if hasattr(args, dest):
             v = getattr(args, dest)
-            if v is None:
-                continue
-            if isinstance(v, list):
-                v = tuple(flatten(v))
-            values[f.name] = v
-    values.update(overrides)
-    return cls(**values)
+            values[f.name] = tuple(flatten(v)) if isinstance(v, list) else v
+    return values
+
+
+def dataclass_from_args(cls: type, args: argparse.Namespace, *, prefix: str = "", base=None, **overrides):
+    """Build ``cls`` from the options :func:`add_dataclass_options` added.
+
+    Precedence, lowest first: the dataclass's defaults < ``base`` (a preset: a ``cls`` instance or a
+    mapping of field values) < ``--config FILE`` (``args.config_file``, see :func:`add_config_option`)
+    < the options given on the command line < ``overrides``. Errors are one
+    :class:`~rectify.errors.ConfigError` line; one caused by the file names it.
+    """
+    if base is not None and not isinstance(base, dict):
+        base = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
+    values = dict(base or {})
+    given = given_options(cls, args, prefix=prefix)
+    file = getattr(args, "config_file", None)
+    if file is not None:
+        values.update(read_config(file, cls))
+    try:
+        return build_config(cls, {**values, **given, **overrides})
+    except ConfigError:
+        if file is None:
+            raise
+        # blame the file when it is invalid on its own (with where the run goes from the command line)
+        located = {k: v for k, v in {**given, **overrides}.items() if k in location_fields(cls)}
+        build_config(cls, {**values, **located}, source=f"config file {file}")
+        raise

@@ -27,80 +27,134 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
-from rectify.cli.args import add_list_option, check_output_path, flatten, float_list, str_list
+from rectify.cli.args import (
+    add_config_option,
+    add_dataclass_options,
+    check_output_path,
+    dataclass_from_args,
+)
 from rectify.errors import RectifyError
+from rectify.horizons import EVAL_H_STEPS
 from rectify.io import atomic_write_text
 
 # the names of rectify.eval.evaluate.BASELINES (not imported here: it imports torch; a test keeps both equal)
 BASELINES = ("constant-velocity", "lane-following", "log-replay")
+AGENT_MODES = ("log", "reactive")
 
 
 class EvalUsageError(RectifyError, ValueError):
     """Inconsistent ``rectify eval`` options (kept local: a usage error of this command only)."""
 
 
-def register(subparsers) -> argparse.ArgumentParser:
-    from rectify.horizons import EVAL_H_STEPS
+@dataclass(frozen=True)
+class EvalRunConfig:
+    """Everything ``rectify eval`` needs; its options are derived from these fields and ``config.json``
+    records them (less ``out`` and ``overwrite``).
 
+    Attributes:
+        out: output folder.
+        checkpoint: LMFormerD checkpoint(s) written by rectify train.
+        predictor: built-in predictor(s): constant-velocity, lane-following, log-replay.
+        data: 'synthetic' or a prepared dataset folder.
+        split: split to evaluate (default: the dataset's eval split).
+        verify: dataset check before reading: file sizes and small files' hashes (size), or every
+            hash (full).
+        eval_h_steps: evaluation H_step values in seconds.
+        k: per-mode rollouts for minADE_k/minFDE_k/MR_k.
+        overwrite: replace the evaluation already in out (without it, an out holding metrics.json is
+            refused).
+        name: display names, one per model (checkpoints first, then predictors).
+        num_scenarios: evaluate the first N scenarios (default: all).
+        device: torch device.
+        batch_size: scenarios per core batch.
+        mode_matching: how the k per-mode rollouts pick a mode at each replan.
+        panels: qualitative panel figures to draw (0: none).
+        drift: also measure the closed-loop training drift at training H_step H s (drift.md,
+            drift.png).
+        agents: surrounding agents: log (replay), reactive, or both: log,reactive (reactive results
+            in metrics_reactive.json).
+        progress: show a progress bar.
+    """
+
+    out: str = field(metadata={"config_file": False, "metavar": "DIR"})
+    checkpoint: tuple[str, ...] = field(default=(), metadata={"metavar": "C"})
+    predictor: tuple[str, ...] = field(default=(), metadata={"metavar": "NAME"})
+    data: str = "synthetic"
+    split: str | None = None
+    verify: Literal["size", "full"] = "size"
+    eval_h_steps: tuple[float, ...] = field(default=EVAL_H_STEPS, metadata={"metavar": "H"})
+    k: int = 5
+    overwrite: bool = field(default=False, metadata={"config_file": False})
+    name: tuple[str, ...] | None = field(default=None, metadata={"metavar": "N"})
+    num_scenarios: int | None = field(default=None, metadata={"metavar": "N"})
+    device: str = "cpu"
+    batch_size: int = 64
+    mode_matching: Literal["slot", "nearest"] = "slot"
+    panels: int = 2
+    drift: float | None = field(default=None, metadata={"metavar": "H"})
+    agents: tuple[str, ...] = field(default=("log",), metadata={"metavar": "MODE"})
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        """Refuse inconsistent options before any work (one line each)."""
+        from rectify.devices import check_device
+
+        check_device(self.device, name="--device")
+        if not self.checkpoint and not self.predictor:
+            raise EvalUsageError("give at least one --checkpoint or --predictor")
+        unknown = [p for p in self.predictor if p not in BASELINES]
+        if unknown:
+            raise EvalUsageError(f"unknown --predictor {', '.join(unknown)}; choose from {', '.join(BASELINES)}")
+        n = len(self.checkpoint) + len(self.predictor)
+        if self.name is not None and len(self.name) != n:
+            raise EvalUsageError(f"--name gives {len(self.name)} names for {n} models")
+        if not self.agents or any(m not in AGENT_MODES for m in self.agents):
+            raise EvalUsageError(f"--agents must name {' and/or '.join(AGENT_MODES)}, got {','.join(self.agents)}")
+        if not isinstance(self.panels, int) or self.panels < 0:
+            raise EvalUsageError(f"--panels must be >= 0, got {self.panels}")
+        self.eval_configs()  # EvalConfig's own checks (H_steps, k, batch size, …)
+
+    @property
+    def agent_modes(self) -> list[str]:
+        return list(dict.fromkeys(self.agents))
+
+    def eval_configs(self) -> dict:
+        """One :class:`~rectify.eval.evaluate.EvalConfig` per surrounding-agents mode, in order."""
+        from rectify.eval.evaluate import EvalConfig
+
+        return {mode: EvalConfig(eval_h_steps=self.eval_h_steps, k=self.k, batch_size=self.batch_size,
+                                 device=self.device, mode_matching=self.mode_matching,
+                                 num_scenarios=self.num_scenarios, agents=mode) for mode in self.agent_modes}
+
+
+def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "eval", help="closed-loop evaluation across replanning horizons",
         description="Roll every scenario out for 6 s in closed loop, re-predicting every eval H_step, "
-                    "and report collisions, off-road rate, ADE/FDE/MR (k=1) and minADE/minFDE/MR (k=K).")
-    add_list_option(p, "--checkpoint", str_list, default=None, metavar="C",
-                    help="LMFormerD checkpoint(s) written by rectify train")
-    add_list_option(p, "--predictor", str_list, default=None, metavar="NAME",
-                    help=f"built-in predictor(s): {', '.join(BASELINES)}")
-    p.add_argument("--data", default="synthetic", help="'synthetic' or a prepared dataset folder (default: synthetic)")
-    p.add_argument("--split", default=None, help="split to evaluate (default: the dataset's eval split)")
-    p.add_argument("--verify", choices=("size", "full"), default="size",
-                   help="dataset check before reading: file sizes and small files' hashes, or every hash (default: size)")
-    add_list_option(p, "--eval-h-steps", float_list, default=None, metavar="H",
-                    help=f"evaluation H_step values in seconds (default: {','.join(f'{h:g}' for h in EVAL_H_STEPS)})")
-    p.add_argument("--k", type=int, default=5, help="per-mode rollouts for minADE_k/minFDE_k/MR_k (default: 5)")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace the evaluation already in DIR (without it, a DIR holding metrics.json is refused)")
-    add_list_option(p, "--name", str_list, default=None, metavar="N",
-                    help="display names, one per model (checkpoints first, then predictors)")
-    p.add_argument("--num-scenarios", type=int, default=None, metavar="N", help="evaluate the first N scenarios")
-    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
-    p.add_argument("--batch-size", type=int, default=64, help="scenarios per core batch (default: 64)")
-    p.add_argument("--mode-matching", choices=("slot", "nearest"), default="slot",
-                   help="how the k per-mode rollouts pick a mode at each replan (default: slot)")
-    p.add_argument("--panels", type=int, default=2, help="qualitative panel figures to draw (default: 2; 0: none)")
-    p.add_argument("--drift", type=float, default=None, metavar="H",
-                   help="also measure the closed-loop training drift at training H_step H s (drift.md, drift.png)")
-    add_list_option(p, "--agents", str_list, default=None, metavar="MODE",
-                    help="surrounding agents: log (replay, default), reactive, or both: log,reactive "
-                         "(reactive results in metrics_reactive.json)")
-    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+                    "and report collisions, off-road rate, ADE/FDE/MR (k=1) and minADE/minFDE/MR (k=K). "
+                    "--out receives config.json, every setting but --out and --overwrite, which --config "
+                    "reads back (options given here override it).")
+    add_config_option(p)
+    add_dataclass_options(p, EvalRunConfig)
     return p
 
 
-def _models(args: argparse.Namespace, dt: float, k: int) -> list[tuple[str, object]]:
-    from rectify.eval.evaluate import BASELINES, make_baseline
+def _models(run: EvalRunConfig, dt: float) -> list[tuple[str, object]]:
+    from rectify.eval.evaluate import make_baseline
     from rectify.policies.registry import load_predictor_checkpoint
 
-    checkpoints = flatten(args.checkpoint) or []
-    predictors = flatten(args.predictor) or []
-    if not checkpoints and not predictors:
-        raise EvalUsageError("give at least one --checkpoint or --predictor")
-    unknown = [p for p in predictors if p not in BASELINES]
-    if unknown:
-        raise EvalUsageError(f"unknown --predictor {', '.join(unknown)}; choose from {', '.join(BASELINES)}")
     models: list[tuple[str, object]] = []
-    for c in checkpoints:
-        model, name = load_predictor_checkpoint(c, device=args.device)
+    for c in run.checkpoint:
+        model, name = load_predictor_checkpoint(c, device=run.device)
         models.append((name, model))
-    for p in predictors:
-        models.append((p, make_baseline(p, dt=dt, num_modes=max(k, 1))))
-    names = flatten(args.name)
-    if names is not None:
-        if len(names) != len(models):
-            raise EvalUsageError(f"--name gives {len(names)} names for {len(models)} models")
-        models = [(n, m) for n, (_, m) in zip(names, models)]
+    for p in run.predictor:
+        models.append((p, make_baseline(p, dt=dt, num_modes=max(run.k, 1))))
+    if run.name is not None:
+        models = [(n, m) for n, (_, m) in zip(run.name, models)]
     seen: dict[str, int] = {}
     unique = []
     for name, model in models:  # two checkpoints with the same stored name stay distinguishable
@@ -151,13 +205,21 @@ def _write_mode(report, results, out: Path, mode: str, data: str) -> dict[str, P
 
 
 #: What ``rectify eval`` writes into ``--out`` (globs); ``--overwrite`` removes these first.
-EVAL_FILES = ("metrics.json", "metrics.md", "metrics.csv", "metrics_*.json", "metrics_*.md", "metrics_*.csv",
+EVAL_FILES = ("config.json", "metrics.json", "metrics.md", "metrics.csv", "metrics_*.json", "metrics_*.md", "metrics_*.csv",
               "outcomes.npz", "outcomes_*.npz", "collisions.png", "qualitative_*.png", "drift.md", "drift.png")
 
 
 def check_eval_out(out: Path, overwrite: bool) -> Path:
     """``--out`` must not lie under a file nor hold another evaluation (unless ``overwrite``)."""
+    from rectify.config_file import CONFIG_FILE, read_config
+
     out = check_output_path(out)
+    if (out / CONFIG_FILE).is_file():  # another command's run (a training, a reproduction) is never replaced
+        try:
+            read_config(out / CONFIG_FILE, EvalRunConfig)
+        except RectifyError as e:
+            raise EvalUsageError(f"--out {out} holds the config.json of another kind of run, not an evaluation "
+                                 f"({e}); choose another folder") from None
     old = sorted({p.name for pattern in EVAL_FILES for p in out.glob(pattern)}) if out.is_dir() else []
     if old and not overwrite:
         raise EvalUsageError(f"--out {out} already holds an evaluation ({', '.join(old[:3])}{' …' if len(old) > 3 else ''}); "
@@ -173,76 +235,67 @@ def _remove_old_evaluation(out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-
-    from rectify.devices import check_device
+    from rectify.config_file import write_config
     from rectify.eval import report
-    from rectify.eval.evaluate import EvalConfig, check_predictor_fits, evaluate_accumulators
+    from rectify.eval.evaluate import check_predictor_fits, evaluate_accumulators
     from rectify.eval.outcomes import OUTCOMES_FILE
-    from rectify.horizons import EVAL_H_STEPS, Horizons
+    from rectify.horizons import Horizons
     from rectify.scenarios import load_scenarios
 
     out = check_output_path(args.out)  # before any work
-    check_device(args.device, name="--device")
-    h_steps = tuple(flatten(args.eval_h_steps) or EVAL_H_STEPS)
-    agent_modes = list(dict.fromkeys(flatten(getattr(args, "agents", None)) or ["log"]))
-    try:
-        configs = {mode: EvalConfig(eval_h_steps=h_steps, k=args.k, batch_size=args.batch_size, device=args.device,
-                                    mode_matching=args.mode_matching, num_scenarios=args.num_scenarios,
-                                    agents=mode) for mode in agent_modes}
-        config = configs[agent_modes[0]]
-    except ValueError as e:
-        raise EvalUsageError(str(e)) from e
-    if args.panels < 0:
-        raise EvalUsageError(f"--panels must be >= 0, got {args.panels}")
-    scenarios = load_scenarios(args.data, args.split, verify=args.verify)
+    run = dataclass_from_args(EvalRunConfig, args)
+    configs = run.eval_configs()
+    agent_modes = run.agent_modes
+    config = configs[agent_modes[0]]
+    h_steps = config.eval_h_steps
+    scenarios = load_scenarios(run.data, run.split, verify=run.verify)
     if len(scenarios) == 0:
-        raise EvalUsageError(f"{args.data} split {scenarios.name!r} has no scenarios")
+        raise EvalUsageError(f"{run.data} split {scenarios.name!r} has no scenarios")
     dt = getattr(scenarios, "dt", None) or scenarios[0].dt
-    for h in (*h_steps, *(() if args.drift is None else (args.drift,))):
+    for h in (*h_steps, *(() if run.drift is None else (run.drift,))):
         Horizons.create(h, dt, config.h_pred)  # HorizonError (one line) before any work
-    models = _models(args, dt, config.k)
+    models = _models(run, dt)
     for name, model in models:
         check_predictor_fits(model, scenarios, h_pred=config.h_pred, name=name)
-    check_eval_out(out, args.overwrite)  # after the usage checks, before the evaluation runs
+    check_eval_out(out, run.overwrite)  # after the usage checks, before the evaluation runs
     n = min(len(scenarios), config.num_scenarios or len(scenarios))
-    print(f"rectify eval: {len(models)} model(s) × {n} scenarios of {args.data} "
-          f"[{getattr(scenarios, 'name', args.split)}] × H_step {', '.join(f'{h:g}' for h in h_steps)} s, k={config.k}",
+    print(f"rectify eval: {len(models)} model(s) × {n} scenarios of {run.data} "
+          f"[{getattr(scenarios, 'name', run.split)}] × H_step {', '.join(f'{h:g}' for h in h_steps)} s, k={config.k}",
           file=sys.stderr)
 
-    accumulators_by_mode = {mode: {name: evaluate_accumulators(model, scenarios, cfg, progress=args.progress)
+    accumulators_by_mode = {mode: {name: evaluate_accumulators(model, scenarios, cfg, progress=run.progress)
                                    for name, model in models} for mode, cfg in configs.items()}
-    if args.overwrite:  # only once the evaluation has succeeded
+    if run.overwrite:  # only once the evaluation has succeeded
         _remove_old_evaluation(out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {}
+    paths = {"config": write_config(out, run)}  # replayable: rectify eval --config DIR/config.json --out …
     for mode, cfg in configs.items():
         accumulators = accumulators_by_mode[mode]
         if mode == "log":  # today's layout: outcomes.npz, metrics.json
             res = _write_outcomes(accumulators, scenarios, cfg, out)
-            paths.update(report.write_report(res, out, title=f"Closed-loop evaluation on {args.data}"))
+            paths.update(report.write_report(res, out, title=f"Closed-loop evaluation on {run.data}"))
             paths["outcomes"] = out / OUTCOMES_FILE
             results = res
         else:  # outcomes_<mode>.npz, metrics_<mode>.json in the same layout
             res = _write_outcomes(accumulators, scenarios, cfg, out, name=f"outcomes_{mode}.npz")
-            paths.update(_write_mode(report, res, out, mode, args.data))
+            paths.update(_write_mode(report, res, out, mode, run.data))
             paths[f"outcomes_{mode}"] = out / f"outcomes_{mode}.npz"
             if mode == agent_modes[0]:
                 results = res
 
-    if args.panels:
-        paths.update(report.write_qualitative_panels(models, scenarios, config, out, args.panels))
+    if run.panels:
+        paths.update(report.write_qualitative_panels(models, scenarios, config, out, run.panels))
     sys.stdout.write(report.markdown_table(results))
-    if args.drift is not None:
+    if run.drift is not None:
         from rectify.eval.drift import closed_loop_drift, drift_table
 
-        drift = {name: closed_loop_drift(model, scenarios, args.drift, h_pred=config.h_pred,
+        drift = {name: closed_loop_drift(model, scenarios, run.drift, h_pred=config.h_pred,
                                          num_scenarios=config.num_scenarios, batch_size=config.batch_size,
                                          device=config.device)
                  for name, model in models}
         table = drift_table(drift)
         paths["drift_plot"] = report.plot_drift(drift, out / "drift.png")
-        paths["drift"] = out / "drift.md"
-        paths["drift"].write_text(f"Closed-loop drift at training H_step {args.drift:g} s\n\n{table}\n")
+        paths["drift"] = atomic_write_text(out / "drift.md", f"Closed-loop drift at training H_step {run.drift:g} s\n\n{table}\n")
         sys.stdout.write("\n" + table + "\n")
     for key, path in paths.items():
         print(f"  {key}: {path}", file=sys.stderr)

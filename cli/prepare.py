@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 from rectify.cli.args import add_dataclass_options, check_output_path, dataclass_from_args
-from rectify.errors import DependencyNotInstalled, RectifyError
+from rectify.errors import ConfigError, DependencyNotInstalled, RectifyError
 
 # source name -> (module, name of its config dataclass); the module has prepare(config, progress=...)
 SOURCES: dict[str, tuple[str, str]] = {
@@ -45,9 +45,9 @@ LAYOUT = {
 }
 
 
-def _looks_like(source: str, folder: Path, args: argparse.Namespace) -> bool:
+def _looks_like(source: str, folder: Path, config) -> bool:
     if source == "nuscenes":
-        return (folder / getattr(args, "version", "")).is_dir() and (folder / "maps").is_dir()
+        return (folder / getattr(config, "version", "")).is_dir() and (folder / "maps").is_dir()
     if source == "scenarionet":
         return next(folder.rglob("*.pkl"), None) is not None
     if source == "av2":
@@ -58,19 +58,19 @@ def _looks_like(source: str, folder: Path, args: argparse.Namespace) -> bool:
     return True
 
 
-def check_layout(args: argparse.Namespace) -> None:
+def check_layout(source: str, config) -> None:
     """One line naming the expected layout when the input folder does not look like the source's."""
-    if args.source not in LAYOUT or not hasattr(args, LAYOUT[args.source][0]):
+    if source not in LAYOUT or not hasattr(config, LAYOUT[source][0]):
         return
-    option, layout = LAYOUT[args.source]
-    folder = Path(getattr(args, option)).expanduser()
+    option, layout = LAYOUT[source]
+    folder = Path(getattr(config, option)).expanduser()
     if not folder.is_dir():
         problem = "not a directory"
-    elif not _looks_like(args.source, folder, args):
-        problem = f"does not look like {args.source} data"
+    elif not _looks_like(source, folder, config):
+        problem = f"does not look like {source} data"
     else:
         return
-    layout = layout.replace("<version>", str(getattr(args, "version", "<version>")))
+    layout = layout.replace("<version>", str(getattr(config, "version", "<version>")))
     raise RectifyError(f"--{option} {folder}: {problem}; expected {layout} (see docs/DATA.md)")
 
 
@@ -149,11 +149,15 @@ def run(args: argparse.Namespace) -> int:
     out = check_output_path(args.out)
     if out.exists() and not args.overwrite:  # fail before spending time on the source
         raise RectifyError(f"{out} already exists (pass --overwrite to replace it)")
-    check_layout(args)
     module, config_name = SOURCES[args.source]
     mod = importlib.import_module(module)
     try:
         config = dataclass_from_args(getattr(mod, config_name), args)
+    except ConfigError as e:  # config validation: a usage error, one line
+        sys.stderr.write(f"rectify prepare: error: {e}\n")
+        return 2
+    check_layout(args.source, config)
+    try:
         # the writer below shows the progress; a source's own bar would print a second one
         prepared = mod.prepare(config, progress=False)
     except ValueError as e:  # config validation: a user error, one line

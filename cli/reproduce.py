@@ -12,6 +12,9 @@ Examples::
 
 A run that is interrupted resumes where it stopped when started again with the same --out; a
 different setup (config, rectify version, generator code or dataset) in that --out is refused.
+--out receives ``config.json``, the run's resolved config (every ReproduceConfig field, the
+preset's values included); ``rectify reproduce --config results/quick/config.json --out other``
+replays it. Precedence: the preset < --config FILE < the options given here.
 """
 
 from __future__ import annotations
@@ -19,9 +22,10 @@ from __future__ import annotations
 import argparse
 
 from rectify.cli.args import (
+    add_config_option,
     add_list_option,
     check_output_path,
-    flatten,
+    dataclass_from_args,
     float_list,
     int_list,
     str_list,
@@ -29,72 +33,63 @@ from rectify.cli.args import (
 
 
 def register(subparsers) -> argparse.ArgumentParser:
+    # every option but --preset, --config and --out is a ReproduceConfig field of the same name, with no
+    # argparse default: only the options given override the preset and the --config file
+    # (rectify.cli.args.dataclass_from_args); ReproduceConfig itself imports torch, so they are listed here
     p = subparsers.add_parser("reproduce", help="the paper's experiment in one command", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+                              formatter_class=argparse.RawDescriptionHelpFormatter,
+                              argument_default=argparse.SUPPRESS)
     p.add_argument("--preset", choices=("quick", "cpu", "paper"), default="quick",
                    help="sizes and budgets (default: quick; cpu: 3 seeds, 6,400 fine-tuning steps, 4,000 held-out test scenarios)")
-    p.add_argument("--data", default=None, help="'synthetic' (default) or a prepared dataset folder")
+    add_config_option(p)
+    p.add_argument("--data", help="'synthetic' (default) or a prepared dataset folder")
     add_list_option(p, "--seeds", int_list, help="training seeds, e.g. 0,1,2 (default: the preset's)")
     add_list_option(p, "--train-h-steps", float_list, help="training H_steps in s (default: the preset's)")
     add_list_option(p, "--eval-h-steps", float_list, help="evaluation H_steps in s (default: 6,3,2,1.5,1,0.5)")
-    p.add_argument("--model", default=None, help="LMFormer-D preset (quick: tiny, paper: default)")
-    p.add_argument("--pretrain-steps", type=int, default=None,
+    p.add_argument("--model", help="LMFormer-D preset (quick: tiny, paper: default)")
+    p.add_argument("--pretrain-steps", type=int,
                    help="open-loop pre-training steps per seed (quick: 800, paper: 20000)")
-    p.add_argument("--finetune-steps", type=int, default=None,
+    p.add_argument("--finetune-steps", type=int,
                    help="fine-tuning steps of each of OL, CL and CL+Diff (quick: 400, paper: 20000)")
-    p.add_argument("--batch-size", type=int, default=None, help="rollouts per training step (quick: 32, paper: 64)")
-    p.add_argument("--lambdas", choices=("uniform", "linear-decay"), default=None,
+    p.add_argument("--batch-size", type=int, help="rollouts per training step (quick: 32, paper: 64)")
+    p.add_argument("--lambdas", choices=("uniform", "linear-decay"),
                    help="λ_s schedule of the closed-loop models (default: uniform, as the paper)")
-    p.add_argument("--eval-scenarios", type=int, default=None, help="evaluation scenarios (default: the whole split)")
-    p.add_argument("--test-scenarios", type=int, default=None, metavar="N",
+    p.add_argument("--eval-scenarios", type=int, help="evaluation scenarios (default: the whole split)")
+    p.add_argument("--test-scenarios", type=int, metavar="N",
                    help="evaluate on N held-out synthetic scenarios from generator seed --test-seed (default: the preset's)")
-    p.add_argument("--test-seed", type=int, default=None, help="generator seed of the held-out test set (default: 1)")
-    p.add_argument("--device", default=None, help="cpu or cuda (default: the preset's)")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--test-seed", type=int, help="generator seed of the held-out test set (default: 1)")
+    p.add_argument("--device", help="cpu or cuda (default: the preset's)")
+    p.add_argument("--threads", type=int,
                    help="torch CPU threads of this process: data, evaluation (default: the preset's)")
-    p.add_argument("--jobs", type=int, default=None,
+    p.add_argument("--jobs", type=int,
                    help="trainings in parallel worker processes (default 0: one per physical core; 1: serial)")
-    p.add_argument("--threads-per-job", type=int, default=None, help="torch CPU threads per training (default 0: 1 with parallel jobs, --threads when serial)")
+    p.add_argument("--threads-per-job", type=int, help="torch CPU threads per training (default 0: 1 with parallel jobs, --threads when serial)")
     add_list_option(p, "--eval-agents", str_list, metavar="MODE",
                     help="surrounding agents of the evaluations: log (default) or log,reactive (adds every "
                          "model under reactive agents; resumes an existing run)")
     add_list_option(p, "--curve-steps", int_list, metavar="N",
                     help="learning curve: extra CL fine-tuning budgets, e.g. 400,1600,3200, each with OL at equal "
                          "steps and at equal samples (the run's --finetune-steps is the last point; resumes a run)")
-    p.add_argument("--curve-seeds", type=int, default=None, help="seeds of the learning curve (default: 2)")
-    p.add_argument("--no-table1", action="store_true", help="skip training the full LMFormer for Table I")
+    p.add_argument("--curve-seeds", type=int, help="seeds of the learning curve (default: 2)")
+    p.add_argument("--table1", action=argparse.BooleanOptionalAction,
+                   help="train the full LMFormer for Table I (default: the preset's; --no-table1 skips it)")
     p.add_argument("--out", default="results/reproduce", help="results folder (default: results/reproduce)")
     return p
 
 
+def config_from_args(args: argparse.Namespace):
+    """The run's ReproduceConfig: the preset < ``--config FILE`` < the options given."""
+    from rectify.experiments.reproduce import PRESETS, ReproduceConfig
+
+    return dataclass_from_args(ReproduceConfig, args, base=PRESETS[args.preset])
+
+
 def run(args: argparse.Namespace) -> int:
-    import dataclasses
-
     from rectify.devices import check_device
-    from rectify.errors import RectifyError
-    from rectify.experiments.reproduce import PRESETS, Reproduction
+    from rectify.experiments.reproduce import Reproduction
 
-    overrides = {k: v for k, v in {
-        "data": args.data, "model": args.model, "pretrain_steps": args.pretrain_steps,
-        "finetune_steps": args.finetune_steps, "batch_size": args.batch_size, "lambdas": args.lambdas,
-        "device": args.device,
-        "eval_scenarios": args.eval_scenarios, "threads": args.threads, "jobs": args.jobs,
-        "threads_per_job": args.threads_per_job,
-        "test_scenarios": args.test_scenarios, "test_seed": args.test_seed,
-        "seeds": tuple(flatten(args.seeds)) if args.seeds else None,
-        "train_h_steps": tuple(flatten(args.train_h_steps)) if args.train_h_steps else None,
-        "eval_h_steps": tuple(flatten(args.eval_h_steps)) if args.eval_h_steps else None,
-        "eval_agents": tuple(flatten(args.eval_agents)) if args.eval_agents else None,
-        "curve_steps": tuple(flatten(args.curve_steps)) if args.curve_steps else None,
-        "curve_seeds": args.curve_seeds,
-    }.items() if v is not None}
-    if args.no_table1:
-        overrides["table1"] = False
     check_output_path(args.out)  # before any work
-    try:
-        config = dataclasses.replace(PRESETS[args.preset], **overrides)
-    except ValueError as e:
-        raise RectifyError(str(e)) from e
+    config = config_from_args(args)
     check_device(config.device, name="--device")
     summary = Reproduction(config, args.out).run()
     print(open(summary["tables"]).read())

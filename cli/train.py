@@ -7,13 +7,22 @@ Examples::
     rectify train --mode cl-diff --train-h-step 1.5 --model default --device cuda --out runs/cl-diff
     rectify train --mode cl --predictor mypkg.models:MyPredictor --out runs/mine
     rectify train --mode cl --out runs/cl --resume      # continue an interrupted run
+    rectify train --config runs/cl/config.json --seed 1 --out runs/cl-s1   # replay a run, one setting changed
+
+The run folder receives ``config.json``: every setting of the run (less --out, --resume and
+--overwrite), which --config reads back; options given on the command line override the file.
 """
 
 from __future__ import annotations
 
 import argparse
 
-from rectify.cli.args import add_dataclass_options, check_output_path, dataclass_from_args
+from rectify.cli.args import (
+    add_config_option,
+    add_dataclass_options,
+    check_output_path,
+    dataclass_from_args,
+)
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -21,6 +30,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
     p = subparsers.add_parser("train", help="train a predictor (ol | cl | cl-diff)", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_option(p)
     add_dataclass_options(p, TrainConfig)
     return p
 

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import torch
 from rectify import __version__
+from rectify.config_file import config_dict, write_config
 from rectify.errors import DatasetError, RunMismatchError
 from rectify.eval import report as rep
 from rectify.eval import stats
@@ -269,6 +270,7 @@ class Reproduction:
             torch.set_num_threads(cfg.threads)
         self.out.mkdir(parents=True, exist_ok=True)
         self.check_fingerprint()
+        write_config(self.out, cfg)  # the resolved config: rectify reproduce --config OUT/config.json replays it
         t0 = time.perf_counter()
         data = self.prepare_data()
         checkpoints = self.train_all(data)
@@ -283,15 +285,16 @@ class Reproduction:
         return summary
 
     def fingerprint(self) -> dict[str, Any]:
-        """What the cached stages depend on: the config (less device, threads, jobs and panels), the
-        rectify version and the data (the synthetic generator's code, or the dataset manifest)."""
+        """What the cached stages depend on: the config (``config.json``'s dict less device, threads,
+        jobs and panels), the rectify version and the data (the synthetic generator's code, or the
+        dataset manifest)."""
 
         cfg = self.config
-        fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_FINGERPRINTED}
+        fields = {k: v for k, v in config_dict(cfg).items() if k not in _NOT_FINGERPRINTED}
         if cfg.test_scenarios is None:  # runs from before the held-out test set keep their fingerprint
             fields.pop("test_scenarios")
             fields.pop("test_seed")
-        fp: dict[str, Any] = {"config": json.loads(json.dumps(fields)), "rectify_version": __version__}
+        fp: dict[str, Any] = {"config": fields, "rectify_version": __version__}
         if cfg.data == "synthetic":
             fp["synthetic_code"] = synthetic_code_digest()
         else:

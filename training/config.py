@@ -5,7 +5,7 @@ device (``rectify.devices``) loads torch only when a config is built."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 from rectify.devices import check_device
@@ -20,7 +20,7 @@ LAMBDAS = ("uniform", "linear-decay")
 RESUME_MAY_CHANGE = frozenset({"steps", "device", "progress", "tensorboard", "checkpoint_every", "val_every",
                                "out", "resume", "overwrite"})
 #: What a run folder holds; ``overwrite`` removes these and refuses to delete anything else.
-RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "metrics.csv.tmp", "tensorboard")
+RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "metrics.csv.tmp", "tensorboard", "config.json")
 
 
 @dataclass(frozen=True)
@@ -97,13 +97,14 @@ class TrainConfig:
     reuse: int = 1
     seed: int = 0
     device: str = "cpu"
-    out: str = "runs/train"
+    # where the run goes (metadata "config_file": False): not in config.json, never read from --config
+    out: str = field(default="runs/train", metadata={"config_file": False})
     name: str | None = None
     checkpoint_every: int = 100
     val_every: int = 100
     val_scenarios: int = 64
-    resume: bool = False
-    overwrite: bool = False
+    resume: bool = field(default=False, metadata={"config_file": False})
+    overwrite: bool = field(default=False, metadata={"config_file": False})
     progress: bool = True
     tensorboard: bool = True
 

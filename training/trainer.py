@@ -31,7 +31,7 @@ the step's scenarios and DDP averages gradients (gloo on CPU, nccl on CUDA); ran
 from __future__ import annotations
 
 import csv
-import dataclasses
+import json
 import math
 import os
 import shutil
@@ -43,6 +43,7 @@ from typing import Any
 import torch
 import torch.distributed as dist
 from rectify.collectors.rollout import unroll
+from rectify.config_file import CONFIG_FILE, config_dict, read_config, write_config
 from rectify.devices import check_device
 from rectify.envs import core
 from rectify.errors import (
@@ -158,6 +159,10 @@ class Trainer:
         if not entries:
             return None
         if cfg.resume:
+            if (out / CONFIG_FILE).is_file():  # a run stopped before its first checkpoint has only this
+                read_config(out / CONFIG_FILE, TrainConfig)  # one line naming a bad key or value
+                stored = json.loads((out / CONFIG_FILE).read_text())
+                self._check_same_setup(out / CONFIG_FILE, stored)
             last = out / "last.pt"
             if not last.is_file():
                 return None
@@ -186,7 +191,14 @@ class Trainer:
         if not isinstance(stored, dict):
             raise RunMismatchError(f"cannot resume from {path}: it records no train_config, so its setup cannot be "
                                    f"checked; use another --out or --overwrite")
-        current = dataclasses.asdict(self.config)
+        self._check_same_setup(path, stored)
+
+    def _check_same_setup(self, path: Path, stored: dict) -> None:
+        """``stored`` (a checkpoint's ``train_config`` or the run's ``config.json``) must equal this
+        run's :func:`~rectify.config_file.config_dict` apart from :data:`RESUME_MAY_CHANGE`; a key
+        only one side has (a checkpoint from before ``out`` was left out, a field added since) is
+        not compared."""
+        current = config_dict(self.config)
         differ = [k for k in current if k in stored and k not in RESUME_MAY_CHANGE
                   and _plain(stored[k]) != _plain(current[k])]
         if differ:
@@ -199,6 +211,8 @@ class Trainer:
     def fit(self) -> list[dict]:
         """Train until ``config.steps``; returns the logged rows (one per step)."""
         cfg = self.config
+        if self.rank == 0:  # the resolved config, replayable with rectify train --config (checked on resume)
+            write_config(self.out, cfg)
         history: list[dict] = []
         bar = None
         last_val = ""
@@ -365,7 +379,7 @@ class Trainer:
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
         return {"model": self.model.state_dict(), "config": self.model_config, "name": self.config.run_name,
-                "train_config": dataclasses.asdict(self.config), "optimizer": self.optimizer.state_dict(),
+                "train_config": config_dict(self.config), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "step": self.step, "best_val": self.best_val}
 
     def save(self, path: Path) -> Path:
