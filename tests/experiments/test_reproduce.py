@@ -271,3 +271,71 @@ def test_the_learning_curve_trains_its_budgets_and_reuses_the_run(toy_run, tmp_p
     assert all(line.endswith("(cached)") for line in again if line.startswith("stage ") and "curve" in line), again
     with pytest.raises(ValueError, match="curve_h_steps"):
         dataclasses.replace(cfg, curve_steps=(2,), curve_h_steps=(1.0,))
+#: the "config" part of run.json as the rectify before config files wrote it (asdict, less what does
+#: not change the results, tuples as lists): runs in progress must still resume after the change
+PINNED_FINGERPRINT_CONFIG = {
+    "quick": '{"data": "synthetic", "synthetic_sizes": [8000, 400, 400], "seeds": [0, 1], "train_h_steps": [2.0], '
+             '"eval_h_steps": [6.0, 3.0, 2.0, 1.5, 1.0, 0.5], "model": "tiny", "pretrain_steps": 800, '
+             '"finetune_steps": 400, "batch_size": 32, "lr": 0.002, "lambdas": "uniform", "table1": true, '
+             '"table1_seeds": 1, "eval_scenarios": null}',
+    "cpu": '{"data": "synthetic", "synthetic_sizes": [8000, 400, 400], "seeds": [0, 1, 2], "train_h_steps": [2.0], '
+           '"eval_h_steps": [6.0, 3.0, 2.0, 1.5, 1.0, 0.5], "model": "tiny", "pretrain_steps": 800, '
+           '"finetune_steps": 6400, "batch_size": 32, "lr": 0.002, "lambdas": "uniform", "table1": false, '
+           '"table1_seeds": 1, "eval_scenarios": null, "test_scenarios": 4000, "test_seed": 1}',
+}
+
+
+@pytest.mark.parametrize("preset", sorted(PINNED_FINGERPRINT_CONFIG))
+def test_the_fingerprint_is_the_one_from_before_config_files(preset, tmp_path):
+    import dataclasses
+
+    from rectify.config_file import config_dict
+    from rectify.experiments.reproduce import _NOT_FINGERPRINTED
+
+    cfg = PRESETS[preset]
+    fp = Reproduction(cfg, tmp_path).fingerprint()
+    assert json.dumps(fp["config"]) == PINNED_FINGERPRINT_CONFIG[preset]
+    # the old construction, from dataclasses.asdict
+    old = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_FINGERPRINTED}
+    if cfg.test_scenarios is None:
+        old.pop("test_scenarios")
+        old.pop("test_seed")
+    assert fp["config"] == json.loads(json.dumps(old))
+    # and it is config.json's dict less how the run is executed
+    assert fp["config"].items() <= config_dict(cfg).items()
+
+
+def test_config_json_is_written_and_replays_into_the_same_run(toy_run, capsys):
+    from rectify.cli.main import main
+    from rectify.config_file import config_dict
+
+    cfg, out, _, _ = toy_run
+    assert json.loads((out / "config.json").read_text()) == config_dict(cfg)
+    # the file replays the run: same fingerprint, so every stage is reused; an option given overrides it
+    assert main(["reproduce", "--config", str(out / "config.json"), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "generating" not in err and "stage 2/" in err and "training OL-pretrain/s0" in err
+    assert [ln for ln in err.splitlines() if ln.startswith("stage ") and "report" not in ln
+            and not ln.endswith("(cached)")] == []
+    assert main(["reproduce", "--config", str(out / "config.json"), "--finetune-steps", "3", "--out", str(out)]) == 1
+    assert "changed: config.finetune_steps" in capsys.readouterr().err
+
+
+def test_reproduce_precedence_preset_then_file_then_options(tmp_path):
+    from rectify.cli.main import build_parser
+    from rectify.cli.reproduce import config_from_args
+    from rectify.errors import ConfigError
+
+    parser = build_parser()
+    assert config_from_args(parser.parse_args(["reproduce", "--preset", "cpu"])) == PRESETS["cpu"]
+    file = tmp_path / "c.json"
+    file.write_text(json.dumps({"seeds": [7], "finetune_steps": 9}))  # a partial file: the preset fills the rest
+    cfg = config_from_args(parser.parse_args(["reproduce", "--preset", "cpu", "--config", str(file),
+                                              "--finetune-steps", "11", "--no-table1"]))
+    assert cfg.seeds == (7,) and cfg.finetune_steps == 11 and cfg.test_scenarios == 4000 and not cfg.table1
+    file.write_text(json.dumps({"seeds": []}))
+    with pytest.raises(ConfigError, match=rf"config file {file}: ReproduceConfig.seeds must name at least one seed"):
+        config_from_args(parser.parse_args(["reproduce", "--config", str(file)]))
+    file.write_text(json.dumps({"seeds": "0,1"}))
+    with pytest.raises(ConfigError, match="seeds must be a list of integers"):
+        config_from_args(parser.parse_args(["reproduce", "--config", str(file)]))
