@@ -7,7 +7,8 @@
                  [--no-progress]
 
 Checkpoints and built-in predictors may be mixed; all models are evaluated on the same scenarios
-and reported side by side. ``DIR`` receives ``metrics.json`` (contract schema), ``metrics.md``,
+and reported side by side. ``DIR`` receives ``config.json`` (every setting but --out and
+--overwrite; ``--config`` reads it back), ``metrics.json`` (contract schema), ``metrics.md``,
 ``metrics.csv``, ``collisions.png`` and ``qualitative_<i>.png`` panels (rows: models, columns:
 ``H_step`` 6 / 2 / 0.5 s) of the scenarios on which the models disagree most, and
 ``outcomes.npz``: every model × H_step × scenario outcome behind the metrics (read by
