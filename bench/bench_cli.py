@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-COMMANDS = ("", "prepare", "show-scenario", "train", "eval", "reproduce", "audit")
+COMMANDS = ("", "prepare", "prepare synthetic", "show-scenario", "train", "eval", "reproduce", "audit")
 REPO_PARENT = Path(__file__).resolve().parents[2]
 
 
@@ -37,7 +37,8 @@ def run(quick: bool = False, *, repeats: int | None = None, pythonpath: str | No
     out: dict = {"repeats": repeats}
     cases = {"python_startup": [py, "-c", "pass"], "import_torch": [py, "-c", "import torch"]}
     for cmd in COMMANDS:
-        cases[f"help_{cmd or 'top'}".replace("-", "_")] = [py, "-m", "rectify.cli.main", *([cmd] if cmd else []), "--help"]
+        cases[f"help_{cmd or 'top'}".replace("-", "_").replace(" ", "_")] = [py, "-m", "rectify.cli.main", *cmd.split(),
+                                                                            "--help"]
     for name, argv in cases.items():
         times = sorted(_wall(argv, pythonpath) for _ in range(repeats))
         out[name] = times[len(times) // 2]

@@ -152,8 +152,21 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix:
     and a flag always wins over ``--config FILE`` while a default never does. The help shows the
     dataclass's default.
     """
+    add_options(parser, option_specs(cls, prefix=prefix, skip=skip))
+
+
+_PARSERS = {"int": int, "float": float, "str": str, "float_list": float_list, "int_list": int_list,
+            "str_list": str_list}
+
+
+def option_specs(cls: type, *, prefix: str = "", skip: tuple[str, ...] = ()) -> list[dict]:
+    """The options of :func:`add_dataclass_options` as JSON values (``kind``: ``bool``, ``value`` with
+    a ``parse`` of ``int``/``float``/``str``, ``choice``, or ``list`` with a ``parse`` of
+    ``float_list``/``int_list``/``str_list``), so a parser can be built without the class
+    (:func:`add_options`; ``rectify prepare <source> --help``)."""
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
+    specs: list[dict] = []
     for f in dataclasses.fields(cls):
         if f.name in skip or f.name.startswith("_"):
             continue
@@ -163,9 +176,8 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix:
         if origin in (typing.Union, types.UnionType) and len(args) == 1:
             typ = args[0]
         if dataclasses.is_dataclass(typ):
-            add_dataclass_options(parser, typ, prefix=prefix, skip=tuple(f.metadata.get("skip", ())))
+            specs += option_specs(typ, prefix=prefix, skip=tuple(f.metadata.get("skip", ())))
             continue
-        flag = f.metadata.get("flag") or "--" + prefix + f.name.replace("_", "-")
         required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
         default = None if required else (
             f.default if f.default is not dataclasses.MISSING else f.default_factory())
@@ -176,22 +188,41 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix:
         if not required and "(default" not in help_text:  # a help text may say what its default means
             shown = (",".join(map(str, default)) or "none") if isinstance(default, (tuple, list)) else default
             help_text = f"{help_text} (default: {shown})" if help_text else f"(default: {shown})"
-        help_text = help_text.replace("%", "%%")  # argparse %-formats help
-        dest = prefix.replace("-", "_") + f.name
-        common = {"dest": dest, "default": argparse.SUPPRESS, "help": help_text,
-                  **({"metavar": f.metadata["metavar"]} if "metavar" in f.metadata else {})}
+        spec = {"flag": f.metadata.get("flag") or "--" + prefix + f.name.replace("_", "-"),
+                "dest": prefix.replace("-", "_") + f.name, "help": help_text.replace("%", "%%"),  # argparse %-formats
+                "required": required, "metavar": f.metadata.get("metavar"), "choices": None}
         if typ is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **common)
+            spec["kind"] = "bool"
         elif typ in (int, float, str):
-            parser.add_argument(flag, type=typ, required=required, **common,
-                                **({"choices": choices} if choices else {}))
+            spec.update(kind="value", parse=typ.__name__, choices=list(choices) if choices else None)
         elif typing.get_origin(typ) is typing.Literal:
-            parser.add_argument(flag, choices=typing.get_args(typ), **common)
+            spec.update(kind="choice", choices=list(typing.get_args(typ)))
         elif typing.get_origin(typ) in (tuple, list):
             inner = typing.get_args(typ)[0]
-            parse = float_list if inner is float else int_list if inner is int else str_list
-            parser.add_argument(flag, type=parse, nargs="+", action="extend", required=required, **common)
-        # other types are not exposed
+            spec.update(kind="list", parse=f"{inner.__name__ if inner in (float, int) else 'str'}_list")
+        else:
+            continue  # other types are not exposed
+        specs.append(spec)
+    return specs
+
+
+def add_options(parser: argparse.ArgumentParser, specs: list[dict]) -> None:
+    """Add the options described by :func:`option_specs` (no argparse defaults: see
+    :func:`add_dataclass_options`)."""
+    for spec in specs:
+        common = {"dest": spec["dest"], "default": argparse.SUPPRESS, "help": spec["help"]}
+        if spec["metavar"]:
+            common["metavar"] = spec["metavar"]
+        if spec["kind"] == "bool":
+            parser.add_argument(spec["flag"], action=argparse.BooleanOptionalAction, **common)
+        elif spec["kind"] == "value":
+            parser.add_argument(spec["flag"], type=_PARSERS[spec["parse"]], required=spec["required"], **common,
+                                **({"choices": spec["choices"]} if spec["choices"] else {}))
+        elif spec["kind"] == "choice":
+            parser.add_argument(spec["flag"], choices=spec["choices"], **common)
+        else:
+            parser.add_argument(spec["flag"], type=_PARSERS[spec["parse"]], nargs="+", action="extend",
+                                required=spec["required"], **common)
 
 
 def add_config_option(parser: argparse.ArgumentParser) -> None:

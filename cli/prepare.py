@@ -15,7 +15,7 @@ import importlib
 import sys
 from pathlib import Path
 
-from rectify.cli.args import add_dataclass_options, check_output_path, dataclass_from_args
+from rectify.cli.args import add_options, check_output_path, dataclass_from_args, option_specs
 from rectify.errors import ConfigError, DependencyNotInstalled, RectifyError
 
 # source name -> (module, name of its config dataclass); the module has prepare(config, progress=...)
@@ -76,7 +76,8 @@ def check_layout(source: str, config) -> None:
 
 class _LazySubParsers(argparse._SubParsersAction):
     """Sub-parsers whose options are added only when chosen: ``rectify prepare --help`` lists the
-    sources without importing them (each source's module imports torch, numpy, shapely)."""
+    sources without importing them (each source's module imports torch, numpy, shapely), and
+    ``rectify prepare <source> --help`` reads the source's options from :data:`OPTIONS_FILE`."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -85,8 +86,63 @@ class _LazySubParsers(argparse._SubParsersAction):
     def __call__(self, parser, namespace, values, option_string=None):
         fill = self.populate.pop(values[0], None)
         if fill is not None:
-            fill()
+            fill(help_only=bool({"-h", "--help"} & set(values[1:])))
         return super().__call__(parser, namespace, values, option_string)
+
+
+#: ``rectify prepare <source> --help`` builds the source's options from this file instead of importing
+#: the source: every source imports torch (the synthetic one's config dataclasses live in its generator,
+#: which imports torch at its top and is part of ``rectify reproduce``'s fingerprint, so they cannot move).
+#: Per source: its description, :func:`rectify.cli.args.option_specs` and the SHA-256 of the files they
+#: come from; an entry whose files changed since is not used (the source is imported, as for a run).
+#: ``python -m rectify.cli.prepare`` rewrites it; tests/cli/test_prepare_show.py checks it is current.
+OPTIONS_FILE = Path(__file__).with_name("prepare_options.json")
+_PACKAGE = Path(__file__).resolve().parents[1]  # the rectify package: the files' paths are relative to it
+
+
+def _digest(files: list[str]) -> dict[str, str]:
+    import hashlib
+
+    return {f: hashlib.sha256((_PACKAGE / f).read_bytes()).hexdigest() for f in files}
+
+
+def _source_files(cls: type) -> list[str]:
+    """The files that define ``cls``'s options: its module, its bases' and nested configs', cli/args.py."""
+    import dataclasses
+    import inspect
+    import typing
+
+    files = {"cli/args.py"}  # option_specs: how the options are derived
+    todo = [cls]
+    while todo:
+        c = todo.pop()
+        for base in c.__mro__:
+            if dataclasses.is_dataclass(base):
+                files.add(str(Path(inspect.getfile(base)).resolve().relative_to(_PACKAGE)))
+        for hint in typing.get_type_hints(c).values():
+            todo += [t for t in (hint, *typing.get_args(hint)) if dataclasses.is_dataclass(t)]
+    return sorted(files)
+
+
+def option_snapshot() -> dict:
+    """What :data:`OPTIONS_FILE` holds for the sources of this rectify (imports every source)."""
+    out = {}
+    for name, (module, config_name) in SOURCES.items():
+        mod = importlib.import_module(module)
+        cls = getattr(mod, config_name)
+        out[name] = {"description": mod.__doc__, "options": option_specs(cls), "files": _digest(_source_files(cls))}
+    return out
+
+
+def _snapshot_options(name: str) -> dict | None:
+    """The source's entry of :data:`OPTIONS_FILE`, or None when it is missing or stale."""
+    import json
+
+    try:
+        entry = json.loads(OPTIONS_FILE.read_text())[name]
+        return entry if _digest(list(entry["files"])) == entry["files"] else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _import_source(name: str):
@@ -108,26 +164,28 @@ def register(subparsers) -> argparse.ArgumentParser:
     for name in SOURCES:
         sp = sources.add_parser(name, help=HELP.get(name, f"the {name} data source"),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-        sources.populate[name] = lambda name=name, sp=sp: _populate(name, sp)
+        sources.populate[name] = lambda name=name, sp=sp, help_only=False: _populate(name, sp, help_only=help_only)
     return parser
 
 
-def _populate(name: str, sp: argparse.ArgumentParser) -> None:
-    """Import source ``name`` and add its options to ``sp`` (when ``rectify prepare name`` runs)."""
-    mod = _import_source(name)
-    if mod is None:
-        sp.error(f"source {name!r} is not available in this version")
-    if not isinstance(mod, Exception):
+def _populate(name: str, sp: argparse.ArgumentParser, *, help_only: bool = False) -> None:
+    """Add source ``name``'s options to ``sp`` (when ``rectify prepare name`` runs): for ``--help``
+    from :data:`OPTIONS_FILE` when it is current, otherwise by importing the source."""
+    entry = _snapshot_options(name) if help_only else None
+    mod = None if entry is not None else _import_source(name)
+    failed = isinstance(mod, Exception)
+    if entry is not None:
+        sp.description = entry["description"]
+    elif not failed:
         sp.description = mod.__doc__
     # without its extra the source only reports what to install: --out must not be demanded first
-    sp.add_argument("--out", type=Path, required=not isinstance(mod, Exception), metavar="DIR",
-                    help="dataset folder to write")
+    sp.add_argument("--out", type=Path, required=not failed, metavar="DIR", help="dataset folder to write")
     sp.add_argument("--overwrite", action="store_true", help="replace DIR if it is a prepared dataset")
     sp.add_argument("--no-progress", dest="progress", action="store_false", help="no progress output")
-    if isinstance(mod, Exception):
+    if failed:
         sp.set_defaults(_prepare_error=mod)  # cli.main lets its unknown flags through to run()
     else:
-        add_dataclass_options(sp, getattr(mod, SOURCES[name][1]))
+        add_options(sp, entry["options"] if entry is not None else option_specs(getattr(mod, SOURCES[name][1])))
 
 
 def _human(nbytes: int) -> str:
@@ -173,3 +231,10 @@ def run(args: argparse.Namespace) -> int:
     counts = ", ".join(f"{name} {n}" for name, n in ds.splits.items())
     print(f"wrote {path} ({prepared.source}: {counts} scenarios; eval split {ds.eval_split}; {_human(total)})")
     return 0
+
+
+if __name__ == "__main__":  # python -m rectify.cli.prepare: rewrite OPTIONS_FILE after a source's config changed
+    from rectify.io import atomic_write_json
+
+    atomic_write_json(OPTIONS_FILE, option_snapshot(), indent=1, ensure_ascii=False)
+    print(f"wrote {OPTIONS_FILE}")

@@ -24,7 +24,8 @@ def test_building_the_parser_and_asking_for_help_imports_nothing_heavy():
         "import contextlib, io, json, sys\n"
         "import rectify.cli.main as m\n"
         "m.build_parser()\n"
-        "for argv in ([], *([c] for c in m.SUBCOMMANDS), ['prepare']):\n"
+        "from rectify.cli.prepare import SOURCES\n"
+        "for argv in ([], *([c] for c in m.SUBCOMMANDS), ['prepare'], *(['prepare', s] for s in SOURCES)):\n"
         "    with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
         "        m.build_parser().parse_args([*argv, '--help'])\n"
         f"print(json.dumps([n for n in {HEAVY!r} if n in sys.modules]))\n"
@@ -108,3 +109,35 @@ def test_prepare_names_the_expected_layout_for_a_wrong_folder(tmp_path, capsys, 
     assert len(err) == 1 and "does not look like" in err[0] and "expected" in err[0], err
     assert main(["prepare", source, option, str(tmp_path / "missing"), "--out", str(tmp_path / "out")]) == 1
     assert "not a directory" in capsys.readouterr().err
+
+
+def test_the_prepare_options_file_is_current():
+    """``rectify prepare <source> --help`` reads its options from cli/prepare_options.json (every source
+    imports torch); it must equal what the sources' config dataclasses give."""
+    stored = json.loads(prepare_cmd.OPTIONS_FILE.read_text())
+    assert stored == prepare_cmd.option_snapshot(), "regenerate it: python -m rectify.cli.prepare"
+
+
+def _source_help(source: str, *, help_only: bool) -> str:
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    sources = next(a for a in sub.choices["prepare"]._actions if isinstance(a, argparse._SubParsersAction))
+    sources.populate.pop(source)(help_only=help_only)
+    return sources.choices[source].format_help()
+
+
+@pytest.mark.parametrize("source", sorted(prepare_cmd.SOURCES))
+def test_a_sources_help_from_the_options_file_is_its_help(source, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "100")
+    assert prepare_cmd._snapshot_options(source) is not None
+    assert _source_help(source, help_only=True) == _source_help(source, help_only=False)
+
+
+def test_a_stale_options_file_entry_is_not_used(tmp_path, monkeypatch):
+    stored = json.loads(prepare_cmd.OPTIONS_FILE.read_text())
+    stored["synthetic"]["files"]["cli/args.py"] = "0" * 64  # as if cli/args.py changed since
+    stored["synthetic"]["options"] = []
+    (tmp_path / "options.json").write_text(json.dumps(stored))
+    monkeypatch.setattr(prepare_cmd, "OPTIONS_FILE", tmp_path / "options.json")
+    assert prepare_cmd._snapshot_options("synthetic") is None
+    assert prepare_cmd._snapshot_options("av2") is not None
+    assert "--num" in _source_help("synthetic", help_only=True)  # imported instead
