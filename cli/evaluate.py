@@ -1,6 +1,6 @@
 """``rectify eval``: closed-loop evaluation of one or more predictors across replanning horizons.
 
-    rectify eval (--checkpoint C [C ...] | --predictor constant-velocity|lane-following|log-replay [...])
+    rectify eval [--config FILE] (--checkpoint C [C ...] | --predictor constant-velocity|lane-following|log-replay [...])
                  [--data synthetic|DIR] [--split S] [--eval-h-steps 6,3,2,1.5,1,0.5] [--k 5]
                  --out DIR [--name N ...] [--num-scenarios N] [--device cpu] [--batch-size 64]
                  [--mode-matching slot|nearest] [--panels 2] [--drift H] [--agents log,reactive]
