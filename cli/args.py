@@ -241,7 +241,9 @@ def given_options(cls: type, args: argparse.Namespace, *, prefix: str = "") -> d
         if dataclasses.is_dataclass(hints[f.name]):
             inner = given_options(hints[f.name], args, prefix=prefix)
             if inner:
-                values[f.name] = hints[f.name](**inner)
+                base = f.default if f.default is not dataclasses.MISSING else (
+                    f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+                values[f.name] = dataclasses.replace(base, **inner) if base is not None else hints[f.name](**inner)
             continue
         dest = prefix.replace("-", "_") + f.name
         if hasattr(args, dest):
