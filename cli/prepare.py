@@ -95,7 +95,7 @@ class _LazySubParsers(argparse._SubParsersAction):
 #: which imports torch at its top and is part of ``rectify reproduce``'s fingerprint, so they cannot move).
 #: Per source: its description, :func:`rectify.cli.args.option_specs` and the SHA-256 of the files they
 #: come from; an entry whose files changed since is not used (the source is imported, as for a run).
-#: ``python -m rectify.cli.prepare`` rewrites it; tests/cli/test_prepare_show.py checks it is current.
+#: ``python -m rectify.cli.prepare`` rewrites it; tests/cli/test_help.py checks it is current.
 OPTIONS_FILE = Path(__file__).with_name("prepare_options.json")
 _PACKAGE = Path(__file__).resolve().parents[1]  # the rectify package: the files' paths are relative to it
 
