@@ -20,7 +20,7 @@ them. Weights are pushed to workers with ``update_policy_weights_()`` every iter
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -91,11 +91,13 @@ class CollectorConfig:
 def make_env(scenarios: Any, batch_size: int, config: CollectorConfig, seed: int) -> TargetReplayTorchEnv:
     """A training env: best-mode execution, detached (``SimConfig.for_training``, the paper's
     non-differentiable simulator)."""
+    # terminal_observation=False: torchrl replaces the observation after the last step with the
+    # next reset's (it is never a policy input, and frames keep only root entries), so it is not built
     return TargetReplayTorchEnv(batch_size=[batch_size], scenarios=scenarios, h_step=config.h_step,
                                 h_pred=config.h_pred, num_modes=config.num_modes,
                                 mode_selection="ground_truth", detach=True,
                                 observation=config.observation, device=config.device, seed=seed,
-                                agents=config.agents)
+                                agents=config.agents, terminal_observation=False)
 
 
 def make_replay_buffer(capacity: int, storage: str = "memory", scratch_dir: str | Path | None = None):
@@ -124,16 +126,33 @@ class ClosedLoopCollector:
             resumable from any iteration (in-process and ``MultiSyncCollector``; asynchronous
             workers run ahead of the learner and are seeded once, so their samples are
             reproducible only as a stream and may come from older weights — off-policy).
+        scenario_plan: in-process only: ``plan(i)`` gives the ``B`` scenarios of iteration ``i``
+            when :meth:`collect` is not told them (the trainer's ``batch_indices``); default: the
+            draw from ``seed_for(i)``.
+
+    In-process, torchrl's ``Collector`` always resets a finished env after its last step, so
+    that reset is made the next iteration's: before an iteration starts, the env is told the
+    scenarios of iteration ``i + 1`` (from ``scenario_plan`` or the seed), and a sequential
+    ``collect(i + 1)`` on those scenarios starts from it instead of resetting a second time. Any
+    other call (another iteration, other scenarios) resets first: the frames are the same either
+    way (``tests/collectors/test_collector.py``).
     """
 
-    def __init__(self, predictor: torch.nn.Module, scenarios: Any, config: CollectorConfig, *, seed: int = 0) -> None:
+    def __init__(self, predictor: torch.nn.Module, scenarios: Any, config: CollectorConfig, *, seed: int = 0,
+                 scenario_plan: Callable[[int], Sequence[int]] | None = None) -> None:
         from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 
+        if scenario_plan is not None and config.workers:
+            raise ValueError("scenario_plan needs in-process collection (workers=0): worker envs draw their "
+                             "scenarios from the collector's seed")
         self.config = config
         self.seed = seed
         self.predictor = predictor
         self.num_samples = _num_samples(scenarios, config)
         self.policy = as_tensordict_module(predictor)
+        self._num_scenarios = len(scenarios)
+        self._plan = scenario_plan
+        self._ready: tuple[int, tuple[int, ...]] | None = None  # (iteration, scenarios) the env was reset onto
         frames = config.rollouts_per_iteration * self.num_samples
         if config.workers:
             per_worker = config.rollouts_per_iteration // config.workers
@@ -144,9 +163,14 @@ class ClosedLoopCollector:
                                   auto_register_policy_transforms=False)
         else:
             self.env = make_env(scenarios, config.rollouts_per_iteration, config, seed)
+            # reset_at_each_iter=False: collect() resets only when the reset torchrl ran after the
+            # previous iteration's last step is not this iteration's; compact_obs: the ("next", …)
+            # observations are not copied into the batch (frames keep root entries only);
+            # trajectory ids are not kept (rollout_id numbers the frames); the policy is ours
             self._collector = Collector(self.env, self.policy, frames_per_batch=frames, total_frames=-1,
-                                        reset_at_each_iter=True, device=config.device,
-                                        auto_register_policy_transforms=False)
+                                        reset_at_each_iter=False, device=config.device,
+                                        auto_register_policy_transforms=False, compact_obs=True,
+                                        track_traj_ids=False, trust_policy=True)
         self._asynchronous = bool(config.workers) and not config.sync
         if self._asynchronous:
             self._collector.set_seed(self.seed_for(0))
@@ -165,15 +189,21 @@ class ClosedLoopCollector:
                 so that both CL engines train on the same scenarios); in-process collection only
                 (workers build their envs in other processes and draw from ``seed_for``).
         """
-        if scenario_index is not None:
-            if self.config.workers:
+        if self.config.workers:
+            if scenario_index is not None:
                 raise ValueError("scenario_index needs in-process collection (workers=0): worker envs draw "
                                  "their scenarios from the collector's seed")
-            self.env.plan_scenarios(scenario_index)  # consumed by the collector's reset of this iteration
-        if not self._asynchronous:  # async workers run ahead: seeded once at construction
-            self._collector.set_seed(self.seed_for(iteration))
-        if self.config.workers:
+            if not self._asynchronous:  # async workers run ahead: seeded once at construction
+                self._collector.set_seed(self.seed_for(iteration))
             self._collector.update_policy_weights_()
+        else:
+            index = self._scenarios_of(iteration, scenario_index)
+            if self._ready != (iteration, index):
+                self.env.plan_scenarios(index)
+                self._collector.reset()
+            # torchrl resets the env after this iteration's last step: onto the next iteration's scenarios
+            self._ready, upcoming = None, (iteration + 1, self._scenarios_of(iteration + 1))
+            self.env.plan_scenarios(upcoming[1])
         if self._iterator is None:
             self._iterator = iter(self._collector)
         was_training = self.predictor.training
@@ -182,9 +212,21 @@ class ClosedLoopCollector:
             batch = next(self._iterator)
         finally:
             self.predictor.train(was_training)  # [B, S] (or [workers, B/workers, S] flattened by torchrl)
+        if not self.config.workers:
+            self._ready = upcoming
         frames = self._frames(batch, iteration)
         self.buffer.extend(frames)
         return frames
+
+    def _scenarios_of(self, iteration: int, given: Sequence[int] | None = None) -> tuple[int, ...]:
+        """The scenarios iteration ``iteration`` rolls out: ``given``, the plan's, or the draw from
+        ``seed_for(iteration)`` (the env's own draw after ``set_seed(seed_for(iteration))``)."""
+        if given is None and self._plan is not None:
+            given = self._plan(iteration)
+        if given is None:
+            generator = torch.Generator().manual_seed(self.seed_for(iteration))
+            given = torch.randint(self._num_scenarios, (self.config.rollouts_per_iteration,), generator=generator)
+        return tuple(torch.as_tensor(given, dtype=torch.int64).reshape(-1).tolist())
 
     def _frames(self, batch: TensorDictBase, iteration: int) -> TensorDict:
         s = self.num_samples

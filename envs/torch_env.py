@@ -79,6 +79,10 @@ class TargetReplayTorchEnv(EnvBase):
         collision_penalty, offroad_penalty, scenarios, agents: as for ``TargetReplayEnv``.
         device: where the simulation runs and the TensorDicts live.
         seed: initial seed of the scenario generator (``set_seed`` changes it).
+        terminal_observation: False fills the observation entries after the last step with zeros
+            instead of building the final state's observation: a torchrl collector replaces that
+            ``("next", …)`` observation with the next reset's and never lets a policy see it, so
+            :class:`rectify.collectors.ClosedLoopCollector` saves one observation build per rollout.
     """
 
     def __init__(self, batch_size: int | Sequence[int] = (1,), data: str | Path = "synthetic",
@@ -86,7 +90,7 @@ class TargetReplayTorchEnv(EnvBase):
                  mode_selection: str | int = "most_likely", detach: bool = True,
                  observation: ObservationConfig | Mapping | None = None, collision_penalty: float = 10.0,
                  offroad_penalty: float = 0.0, scenarios: Any = None, device: str | torch.device = "cpu",
-                 seed: int = 0, agents: str = "log") -> None:
+                 seed: int = 0, agents: str = "log", terminal_observation: bool = True) -> None:
         bs = [batch_size] if _is_int(batch_size) else (
             list(batch_size) if isinstance(batch_size, (Sequence, torch.Size)) and not isinstance(batch_size, str) else None)
         if bs is None or len(bs) != 1 or not _is_int(bs[0]) or bs[0] < 1:
@@ -96,6 +100,8 @@ class TargetReplayTorchEnv(EnvBase):
                             h_pred=h_pred, data=data, split=split, device=device, agents=agents)
         if not isinstance(detach, bool):
             raise ConfigError(f"detach must be a bool, got {detach!r}")
+        if not isinstance(terminal_observation, bool):
+            raise ConfigError(f"terminal_observation must be a bool, got {terminal_observation!r}")
         seed = _check_seed(seed)
         device = check_device(device, name="device")
         super().__init__(device=torch.device(device), batch_size=torch.Size(bs))
@@ -109,6 +115,7 @@ class TargetReplayTorchEnv(EnvBase):
         self._sim: core.SimState | None = None
         self._labels: dict[str, torch.Tensor] | None = None
         self._planned: torch.Tensor | None = None
+        self.terminal_observation = terminal_observation
         self._make_specs()
 
     def plan_scenarios(self, scenario_index) -> None:
@@ -145,6 +152,8 @@ class TargetReplayTorchEnv(EnvBase):
                 obs[key] = Binary(n=shape[-1], shape=full, device=dev, dtype=torch.bool)
             else:
                 obs[key] = Bounded(low=float(low), high=float(high), shape=full, device=dev, dtype=dtype)
+        # the observation entries an observation dict is cut to (read on every step: no spec walk)
+        self._observation_layout = {key: (spec.shape, spec.dtype) for key, spec in obs.items()}
         label_bounds = {"sample_index": (0, hz.num_samples)}  # S after the last step
         labels = {}
         for e in schema.LABEL_ENTRIES:
@@ -223,8 +232,12 @@ class TargetReplayTorchEnv(EnvBase):
     def _observation(self) -> TensorDictBase:
         sim = self._sim
         bsz, hz, dev = self.batch_size[0], self.horizons, self.device
-        obs, _ = core.observe(sim, self.config)
-        if core.is_done(sim, self.config):
+        done = core.is_done(sim, self.config)
+        if done and not self.terminal_observation:
+            obs = {k: torch.zeros(shape, dtype=dtype, device=dev) for k, (shape, dtype) in self._observation_layout.items()}
+        else:
+            obs, _ = core.observe(sim, self.config)
+        if done:
             self._labels = None
             lab = {"gt_future": torch.zeros(bsz, hz.pred_steps, 2, device=dev),
                    "gt_mask": torch.zeros(bsz, hz.pred_steps, dtype=torch.bool, device=dev),
@@ -234,7 +247,7 @@ class TargetReplayTorchEnv(EnvBase):
             # copies: a caller editing the returned labels in place must not change the env's state
             lab = {k: v.clone() for k, v in self._labels.items()}
         # detach=False keeps obs/labels in the graph of earlier actions; TensorDict carries them.
-        obs = {k: obs[k] for k in self.observation_spec.keys() if isinstance(k, str) and k in obs}
+        obs = {k: obs[k] for k in self._observation_layout}
         return TensorDict({**obs, LABELS: TensorDict(lab, batch_size=[bsz], device=dev),
                            SCENARIO_INDEX: self._scenario_index}, batch_size=[bsz], device=dev)
 

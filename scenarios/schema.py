@@ -249,7 +249,13 @@ class Scenario:
         return dataclasses.replace(self, **changes)
 
     def to(self, device: torch.device | str) -> Scenario:
-        return self.replace(**{k: v.to(device) for k, v in self.tensors().items()})
+        """This batch on ``device``; itself when every tensor is there already (nothing to move,
+        and no second validation of the same tensors on every reset)."""
+        target = torch.device(device)
+        tensors = self.tensors()
+        if all(v.device == target for v in tensors.values()):  # "cuda" (no index) always moves
+            return self
+        return self.replace(**{k: v.to(target) for k, v in tensors.items()})
 
     def __getitem__(self, index: int | slice | torch.Tensor | Sequence[int]) -> Scenario:
         """Index the batch dimension: an int gives a single scenario, anything else a batch."""

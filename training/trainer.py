@@ -307,7 +307,7 @@ class Trainer:
             # its own scope keeps the step's stream the same whether or not the collector is new.
             with rng_scope(derive_seed(self.config.seed, "collector")):
                 self._collector = self._make_collector(per_rank)
-        frames = self._collector.collect(step, None if self.config.collector_workers else index)
+        frames = self._collector.collect(step)  # in-process: the scenarios of scenario_plan=batch_indices
         return frames_as_loss_input(frames.to(self.device), self.ddp or self.model)
 
     def _make_collector(self, per_rank: int):
@@ -320,7 +320,8 @@ class Trainer:
                                 workers=self.config.collector_workers, storage=self.config.storage,
                                 device=self.config.device, observation=self.sim_config.observation,
                                 agents=self.config.agents),
-                seed=self.config.seed * 7_717 + self.rank)
+                seed=self.config.seed * 7_717 + self.rank,
+                scenario_plan=None if self.config.collector_workers else self.batch_indices)
 
     def _replay(self) -> TensorDict:
         from rectify.collectors.collector import frames_as_loss_input
