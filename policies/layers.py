@@ -72,15 +72,32 @@ class MultiHeadAttention(nn.Module):
         self.kv_proj = nn.Linear(dim, 2 * dim)
         self.out_proj = nn.Linear(dim, dim)
 
-    def forward(self, x: Tensor, context: Tensor, bias: Tensor | None) -> Tensor:
-        """x: ``[B, Q, D]`` queries; context: ``[B, K, D]``; bias: ``[B, 1|H, 1|Q, K]``."""
+    def forward(self, x: Tensor, context: Tensor | None, bias: Tensor | None, *,
+                kv: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """x: ``[B, Q, D]`` queries; context: ``[B, K, D]``; bias: ``[B, 1|H, 1|Q, K]``; or, instead
+        of ``context``, its keys and values ``kv`` as :func:`project_contexts` computes them."""
         b, nq, d = x.shape
-        nk = context.shape[1]
         h = self.num_heads
         q = self.q_proj(x).view(b, nq, h, d // h).transpose(1, 2)
-        kv = self.kv_proj(context).view(b, nk, 2, h, d // h).permute(2, 0, 3, 1, 4)
+        if kv is None:
+            kv = project_contexts([self], context)[0]
         out = attention(q, kv[0], kv[1], bias, self.dropout if self.training else 0.0)
         return self.out_proj(out.transpose(1, 2).reshape(b, nq, d))
+
+
+def project_contexts(attentions: list[MultiHeadAttention], context: Tensor) -> list[tuple[Tensor, Tensor]]:
+    """Keys and values ``[B, H, K, d]`` of one ``context [B, K, D]`` for several attentions, in one
+    matrix product: the decoder layers attend to the same agent and lane tokens, so their ``kv_proj``
+    weights are stacked (one ``[B·K, D] x [D, n·2D]`` product instead of n small ones)."""
+    b, nk, d = context.shape
+    n, h = len(attentions), attentions[0].num_heads
+    if n == 1:
+        weight, bias = attentions[0].kv_proj.weight, attentions[0].kv_proj.bias
+    else:
+        weight = torch.cat([a.kv_proj.weight for a in attentions])
+        bias = torch.cat([a.kv_proj.bias for a in attentions])
+    kv = F.linear(context, weight, bias).view(b, nk, n, 2, h, d // h).permute(2, 3, 0, 4, 1, 5)
+    return [(kv[i, 0], kv[i, 1]) for i in range(n)]
 
 
 class MLP(nn.Module):

@@ -47,6 +47,7 @@ from rectify.policies.layers import (
     LaneGraphConv,
     MultiHeadAttention,
     mask_to_bias,
+    project_contexts,
     rotate_into,
     to_local,
 )
@@ -171,6 +172,12 @@ def _unit_heading(cos: Tensor, sin: Tensor) -> tuple[Tensor, Tensor]:
     return torch.where(ok, cos / safe, torch.ones_like(cos)), torch.where(ok, sin / safe, torch.zeros_like(sin))
 
 
+def _check_history_steps(history: Tensor, expected: int) -> None:
+    if history.shape[-2] != expected:
+        raise ValueError(f"observation has {history.shape[-2]} history steps, the model was "
+                         f"built for history_steps={expected}")
+
+
 class AgentEncoder(nn.Module):
     """History ``[B, A, T_h, 6]`` + attributes ``[B, A, 6]`` -> tokens ``[B, A, D]``."""
 
@@ -183,9 +190,7 @@ class AgentEncoder(nn.Module):
         self.norm = nn.LayerNorm(d)
 
     def forward(self, history: Tensor, step_mask: Tensor, attributes: Tensor, slot_mask: Tensor) -> Tensor:
-        if history.shape[-2] != self.history_steps:
-            raise ValueError(f"observation has {history.shape[-2]} history steps, the model was "
-                             f"built for history_steps={self.history_steps}")
+        _check_history_steps(history, self.history_steps)
         valid = step_mask & slot_mask[..., None]  # [B, A, T]
         hist = torch.where(valid[..., None], history, torch.zeros_like(history))
         attributes = torch.where(slot_mask[..., None], attributes, torch.zeros_like(attributes))
@@ -311,20 +316,30 @@ class DecoderLayer(nn.Module):
         self.head = MLP(d, d, 4 * cfg.pred_steps)
 
     def forward(self, q: Tensor, agents: Tensor, agent_bias: Tensor, lanes: Tensor, lane_valid: Tensor,
-                lane_distance: Tensor, previous: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+                lane_distance: Tensor, previous: Tensor, *, agent_kv: tuple[Tensor, Tensor] | None = None,
+                lane_kv: tuple[Tensor, Tensor] | None = None,
+                lane_prior: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """q ``[B, M, D]``; agents ``[B, 1+N, D]``; lanes ``[B, 1+L, D]`` (null token first);
-        lane_distance ``[B, M, L]`` metres; previous ``[B, M, T, 2]`` -> (q, loc, scale)."""
+        lane_distance ``[B, M, L]`` metres; previous ``[B, M, T, 2]`` -> (q, loc, scale).
+
+        ``agent_kv`` / ``lane_kv`` (keys and values of ``agents`` / ``lanes``) and ``lane_prior``
+        (``self.lane_prior(lanes[:, 1:])``, ``[B, L, H]``) may be computed by the caller for all
+        layers at once (:meth:`LMFormerD.forward`); by default they are computed here."""
         b, m, _ = q.shape
         x = self.norm_self(q)
         q = q + self.drop(self.self_attn(x, x, None))
-        q = q + self.drop(self.agent_attn(self.norm_agent(q), agents, agent_bias))
+        q = q + self.drop(self.agent_attn(self.norm_agent(q), agents, agent_bias, kv=agent_kv))
         # lane-aware bias [B, H, M, 1+L]: closeness to the current trajectory + learned prior
         w = F.softplus(self.distance_weight)[None, :, None, None]
-        lane_bias = self.lane_prior(lanes[:, 1:]).transpose(1, 2)[:, :, None, :] - w * lane_distance[:, None] / 10.0
-        lane_bias = torch.where(lane_valid[:, None, None, :], lane_bias, torch.full_like(lane_bias, float("-inf")))
-        null = self.null_bias[None, :, None, None].expand(b, -1, m, 1)
-        bias = torch.cat([null, lane_bias], dim=-1)
-        q = q + self.drop(self.lane_attn(self.norm_lane(q), lanes, bias))
+        if lane_prior is None:
+            lane_prior = self.lane_prior(lanes[:, 1:])
+        # [B, H, 1, 1+L]: the null token's bias, then the prior (-inf on padded lanes); the distance
+        # term is subtracted after masking (-inf stays -inf) with a 0 m column for the null token,
+        # so the bias is built by one broadcast subtraction instead of a where and a cat per row
+        prior = torch.where(lane_valid[:, None, :], lane_prior.transpose(1, 2), float("-inf"))
+        prior = torch.cat([self.null_bias[None, :, None].expand(b, -1, 1), prior], dim=-1)[:, :, None, :]
+        bias = prior - w * F.pad(lane_distance, (1, 0))[:, None] / 10.0
+        q = q + self.drop(self.lane_attn(self.norm_lane(q), lanes, bias, kv=lane_kv))
         q = self.ffn(q)
         out = self.head(self.head_norm(q)).view(b, m, self.pred_steps, 4)
         loc = previous + out[..., :2]
@@ -378,11 +393,15 @@ class LMFormerD(nn.Module):
         size = observation["target_size"]
         target_attr = torch.cat([size, torch.ones_like(size[:, :1]), torch.zeros_like(size[:, :1]).expand(b, 3)], -1)
         all_valid = torch.ones(b, 1, dtype=torch.bool, device=th.device)
-        target_tok = self.agent_encoder(th[:, None], th_mask[:, None], target_attr[:, None], all_valid)
-        target_tok = target_tok + self.target_type
         agents_mask = observation["agents_mask"].bool()
-        agent_tok = self.agent_encoder(observation["agents_history"], observation["agents_history_mask"].bool(),
-                                       observation["agents_attributes"], agents_mask)
+        agent_keys = torch.cat([all_valid, agents_mask], dim=1)
+        # the target and the agents through the encoder as one [B, 1+N] batch (every op is per token)
+        _check_history_steps(th, self.config.history_steps)  # before the concatenation, for a clear error
+        tokens = self.agent_encoder(
+            torch.cat([th[:, None], observation["agents_history"]], dim=1),
+            torch.cat([th_mask[:, None], observation["agents_history_mask"].bool()], dim=1),
+            torch.cat([target_attr[:, None], observation["agents_attributes"]], dim=1), agent_keys)
+        target_tok, agent_tok = tokens[:, :1] + self.target_type, tokens[:, 1:]
         lane_valid = observation["lanes_valid"].bool()
         point_valid = observation["lanes_mask"].bool() & lane_valid[..., None]
         pair = lane_valid[:, None, :, None] & lane_valid[:, None, None, :]
@@ -390,7 +409,6 @@ class LMFormerD(nn.Module):
         lane_tok = self.lane_encoder(observation["lanes"], point_valid, observation["lanes_attributes"],
                                      lane_valid, adjacency)
 
-        agent_keys = torch.cat([all_valid, agents_mask], dim=1)
         if self.encoder:
             tokens = torch.cat([target_tok, agent_tok, lane_tok], dim=1)
             key_bias = mask_to_bias(torch.cat([agent_keys, lane_valid], dim=1), tokens.dtype)
@@ -409,12 +427,19 @@ class LMFormerD(nn.Module):
         lane_t = torch.cat([lane_t, lane_t.square().sum(1, keepdim=True)], dim=1)  # [B, 3, P*L]: x, y, |p|^2
         trajectory = self._anchor(th, th_mask)  # [B, M, T, 2]
         q = self.mode_queries[None] + agents[:, :1]  # [B, M, D]
+        # every decoder layer attends to the same agent and lane tokens: their key/value
+        # projections and lane priors are computed once, as one product each
+        agent_kv = project_contexts([layer.agent_attn for layer in self.decoder], agents)
+        lane_kv = project_contexts([layer.lane_attn for layer in self.decoder], lanes)
+        priors = F.linear(lane_tok, torch.cat([layer.lane_prior.weight for layer in self.decoder]),
+                          torch.cat([layer.lane_prior.bias for layer in self.decoder])).chunk(len(self.decoder), -1)
         layer_loc, layer_scale = [], []
         for i, layer in enumerate(self.decoder):
             if i > 0:
                 q = q + self.trajectory_embed(trajectory.detach().flatten(-2) / _POS_SCALE)
             distance = self._lane_distance(trajectory.detach(), lane_t)
-            q, trajectory, scale = layer(q, agents, agent_bias, lanes, lane_valid, distance, trajectory)
+            q, trajectory, scale = layer(q, agents, agent_bias, lanes, lane_valid, distance, trajectory,
+                                         agent_kv=agent_kv[i], lane_kv=lane_kv[i], lane_prior=priors[i])
             layer_loc.append(trajectory)
             layer_scale.append(scale)
         logits = self.logit_head(self.logit_norm(q))[..., 0]
@@ -446,7 +471,7 @@ class LMFormerD(nn.Module):
         n_lanes = lane_t.shape[-1] // p
         k = min(self.config.lane_bias_points, t)
         steps = torch.linspace(t - 1, 0, k, device=trajectory.device).round().long()
-        pts = trajectory[:, :, steps].reshape(b, m * k, 2)
+        pts = trajectory.index_select(2, steps).reshape(b, m * k, 2)  # index_select: no advanced-indexing path
         with torch.no_grad():
             # min_p |a - b_p|^2 = |a|^2 + min_p (|b_p|^2 - 2 a.b_p); [-2a, 1] @ [b; |b|^2] is one
             # bmm, and the point-major layout makes both minima outer-dim (vectorised) reductions
