@@ -11,7 +11,8 @@ collector stored, one ``[B]`` batch per sample index, as the collector's policy 
   scenarios the collector drew (predictor + ``observe`` + ``execute_prediction``).
 
 Ratios: ``overhead_vs_inference`` = collector time / inference time − 1 (everything that is not
-the policy: simulation, observation, torchrl, buffer writes; aim ≤ 10 %) and
+the policy: simulation, observation, torchrl, buffer writes; aim ≤ 10 %),
+``collector_vs_bare_loop`` = collector frames/s / unroll frames/s (issue 13: ≥ 0.85) and
 ``overhead_vs_unroll`` = collector time / unroll time − 1 (what torchrl's machinery and the buffer
 add to the bare loop).
 
@@ -228,7 +229,7 @@ def run(quick: bool = False, *, level: str | None = None, threads: tuple[int, ..
     """Returns ``{"figures", "ratios", "config"}`` for the collector and the replay-buffer memory."""
     level = level or (QUICK if quick else FULL)
     batch_size = pick(level, 2, 16, 32)
-    repeats = pick(level, 2, 4, 8)
+    repeats = pick(level, 2, 8, 8)  # quick: 8 iterations of ~0.1 s, the spread on shared cores is large
     threads = threads or pick(level, (1,), (1,), thread_counts())
     scenarios = MemorySet(synthetic_scenarios(pick(level, 4, 32, 128)))
     figures: dict[str, dict] = {}
@@ -250,6 +251,9 @@ def run(quick: bool = False, *, level: str | None = None, threads: tuple[int, ..
         ratios[f"overhead_vs_inference_t{t}"] = ratio(
             figures, f"collector_s_per_iteration_t{t}", f"inference_s_per_iteration_t{t}", minus_one=True,
             aim="<= 0.10", note="collector time / policy-inference time on the same batches - 1")
+        ratios[f"collector_vs_bare_loop_t{t}"] = ratio(
+            figures, f"collector_frames_per_s_t{t}", f"unroll_frames_per_s_t{t}", aim=">= 0.85 (issue 13)",
+            note="collector frames/s / bare in-graph detached loop frames/s, same scenarios")
         ratios[f"overhead_vs_unroll_t{t}"] = ratio(
             figures, f"collector_s_per_iteration_t{t}", f"unroll_s_per_iteration_t{t}", minus_one=True,
             note="collector time / bare in-graph closed loop (no torchrl, no buffer) - 1")

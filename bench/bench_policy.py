@@ -4,7 +4,10 @@ For each batch size (1, 32, 256) the eval-mode forward under ``torch.inference_m
 (median of repeats after a warm-up) on random full-size observations. Achieved GFLOP/s =
 ``FLOPs per scene`` (``rectify.policies.flops``, 2 per multiply-add, matrix products only) x
 scenes/s; it is compared with this machine's fp32 matmul peak, measured in the same run with
-square ``torch.mm`` at the same thread count. Figures are printed, never asserted.
+square ``torch.mm`` at the same thread count. One training step as the trainer runs it (forward +
+ClosedLoopNLL + backward + fused AdamW, train mode) at B = 32 is timed the same way; its FLOPs are
+the forward's and the backward's matrix products (:func:`train_step_flops`). Figures are printed,
+never asserted.
 
     .venv/bin/python -m rectify.bench.bench_policy [--quick] [--preset default] [--threads 2] [--json]
 """
@@ -20,6 +23,8 @@ import torch
 from rectify.losses import ClosedLoopNLL, loss_input
 from rectify.policies import LMFormerD, count_parameters, preset, random_observation
 from rectify.policies.flops import lmformer_cost
+from rectify.policies.layers import math_attention
+from torch.utils.flop_counter import FlopCounterMode
 
 
 def _time(fn, repeats: int, min_time: float = 0.0) -> tuple[float, float]:
@@ -55,12 +60,23 @@ def matmul_peak_gflops(sizes: tuple[int, ...] = (512, 1024, 2048), repeats: int 
     return best
 
 
+def train_step_flops(model: torch.nn.Module, obs: dict, labels: dict, loss_fn) -> int:
+    """FLOPs of forward + loss + backward, counted like the forward's (matrix products, 2 per
+    multiply-add, attention through the explicit path); AdamW's element-wise update is not counted."""
+    counter = FlopCounterMode(display=False)
+    with math_attention(), counter:
+        loss_fn(loss_input(model(obs), labels))["loss"].backward()
+    model.zero_grad(set_to_none=True)
+    return int(counter.get_total_flops())
+
+
 def run(quick: bool = False, preset_name: str = "default", threads: int | None = None,
         batch_sizes: tuple[int, ...] = (1, 32, 256)) -> dict:
     """Measure and return ``{"preset", "params", "gflops_per_scene", "threads", "peak_gflops",
     "batches": {B: {"ms_per_batch", "ms_per_batch_median", "scenes_per_s", "achieved_gflops",
-    "peak_ratio"}}, "train_step_b32": {"ms", "ms_median", "samples_per_s"}}`` (times: the fastest
-    repeat; scenes/s and GFLOP/s from it)."""
+    "peak_ratio"}}, "train_step_b32": {"ms", "ms_median", "samples_per_s", "gflops_per_sample",
+    "achieved_gflops", "peak_ratio"}}`` (times: the fastest repeat; scenes/s and GFLOP/s from it;
+    the training step is forward + loss + backward + fused AdamW)."""
     previous = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
@@ -82,8 +98,8 @@ def run(quick: bool = False, preset_name: str = "default", threads: int | None =
             result["batches"][bsz] = {"ms_per_batch": 1e3 * sec, "ms_per_batch_median": 1e3 * median,
                                       "scenes_per_s": bsz / sec,
                                       "achieved_gflops": achieved, "peak_ratio": achieved / peak}
-        # one training step (forward + ClosedLoopNLL + backward) at B = 32 (or the largest
-        # benchmarked batch if smaller), train mode
+        # one training step as the trainer runs it (forward + ClosedLoopNLL + backward + fused
+        # AdamW) at B = 32 (or the largest benchmarked batch if smaller), train mode
         bsz = min(32, max(batch_sizes))
         obs = random_observation(bsz, cfg, generator=torch.Generator().manual_seed(1))
         labels = {"gt_future": torch.randn(bsz, cfg.pred_steps, 2, generator=torch.Generator().manual_seed(2)),
@@ -91,14 +107,19 @@ def run(quick: bool = False, preset_name: str = "default", threads: int | None =
                   "sample_index": torch.zeros(bsz, dtype=torch.long)}
         loss_fn = ClosedLoopNLL()
         model.train()
+        optimizer = torch.optim.AdamW(model.parameters(), lr=1e-6, fused=True)
 
         def step() -> None:
-            model.zero_grad(set_to_none=True)
+            optimizer.zero_grad(set_to_none=True)
             loss_fn(loss_input(model(obs), labels))["loss"].backward()
+            optimizer.step()
 
+        train_flops = train_step_flops(model, obs, labels, loss_fn) / bsz
         sec, median = _time(step, repeats=3 if quick else 10, min_time=0.2 if quick else 1.0)
+        achieved = train_flops * bsz / sec / 1e9
         result["train_step_b32"] = {"batch_size": bsz, "ms": 1e3 * sec, "ms_median": 1e3 * median,
-                                    "samples_per_s": bsz / sec}
+                                    "samples_per_s": bsz / sec, "gflops_per_sample": train_flops / 1e9,
+                                    "achieved_gflops": achieved, "peak_ratio": achieved / peak}
         return result
     finally:
         torch.set_num_threads(previous)
@@ -123,8 +144,8 @@ def main(argv: list[str] | None = None) -> None:
               f"{r['scenes_per_s']:9.1f} scenes/s  "
               f"{r['achieved_gflops']:6.1f} GFLOP/s  ({100 * r['peak_ratio']:.0f}% of peak)")
     t = res["train_step_b32"]
-    print(f"  train step (fwd+loss+bwd) B={t['batch_size']}: {t['ms']:.2f} ms (median {t['ms_median']:.2f}), "
-          f"{t['samples_per_s']:.1f} samples/s")
+    print(f"  train step (fwd+loss+bwd+AdamW) B={t['batch_size']}: {t['ms']:.2f} ms (median {t['ms_median']:.2f}), "
+          f"{t['samples_per_s']:.1f} samples/s, {t['achieved_gflops']:.1f} GFLOP/s ({100 * t['peak_ratio']:.0f}% of peak)")
 
 
 if __name__ == "__main__":

@@ -184,29 +184,43 @@ def section_geometry(level: str) -> dict:
 
 
 def section_policy(level: str) -> dict:
+    """The paper's ``default`` preset (figures without a prefix) and ``tiny`` (``tiny_`` prefix):
+    forward scenes/s and GFLOP/s per batch size, and one training step (forward + loss + backward +
+    AdamW) at B = 32 (``train_step_``); smoke runs ``tiny`` alone, unprefixed, at B = 1 / 4."""
     import bench_policy
 
     units: dict[str, tuple[str, int | None]] = {}
     values: dict[str, list[float]] = {}
-    kwargs = {"preset_name": "tiny", "batch_sizes": (1, 4)} if level == SMOKE else {}
+    runs = ((("", {"preset_name": "tiny", "batch_sizes": (1, 4)}),) if level == SMOKE else
+            (("", {"preset_name": "default"}), ("tiny_", {"preset_name": "tiny", "batch_sizes": (32, 256)})))
     config: dict = {}
     repeats = pick(level, 1, 2, 3)
-    for nt in pick(level, (1,), thread_counts(), thread_counts()):
-        def extract(raw: dict, vals: dict) -> None:
-            t = raw["threads"]
-            config.update(preset=raw["preset"], params=raw["params"], gflops_per_scene=raw["gflops_per_scene"])
-            units[f"own_matmul_peak_gflops_t{t}"] = ("GFLOP/s", t)
-            _collect(vals, f"own_matmul_peak_gflops_t{t}", raw["peak_gflops"])
-            for bsz, r in raw["batches"].items():
-                for key, unit in (("scenes_per_s", "scenes/s"), ("achieved_gflops", "GFLOP/s")):
-                    units[f"{key}_B{bsz}_t{t}"] = (unit, t)
-                    _collect(vals, f"{key}_B{bsz}_t{t}", r[key])
+    for prefix, kwargs in runs:
+        for nt in pick(level, (1,), thread_counts(), thread_counts()):
+            def extract(raw: dict, vals: dict, prefix=prefix) -> None:
+                t = raw["threads"]
+                config[prefix + "preset"] = {"name": raw["preset"], "params": raw["params"],
+                                             "gflops_per_scene": raw["gflops_per_scene"],
+                                             "train_gflops_per_sample": raw["train_step_b32"]["gflops_per_sample"]}
 
-        ctx = (_smaller(bench_policy, "matmul_peak_gflops", lambda orig: (lambda *a, **k: orig((256,), 2)))
-               if level == SMOKE else contextlib.nullcontext())
-        with ctx:
-            vals, _ = _repeat(lambda nt=nt: bench_policy.run(level != FULL, threads=nt, **kwargs), repeats, extract)
-        values.update(vals)
+                def add(name: str, unit: str, value: float) -> None:
+                    units[prefix + name] = (unit, t)
+                    _collect(vals, prefix + name, value)
+
+                add(f"own_matmul_peak_gflops_t{t}", "GFLOP/s", raw["peak_gflops"])
+                for bsz, r in raw["batches"].items():
+                    add(f"scenes_per_s_B{bsz}_t{t}", "scenes/s", r["scenes_per_s"])
+                    add(f"achieved_gflops_B{bsz}_t{t}", "GFLOP/s", r["achieved_gflops"])
+                step = raw["train_step_b32"]
+                add(f"train_step_samples_per_s_B{step['batch_size']}_t{t}", "samples/s", step["samples_per_s"])
+                add(f"train_step_achieved_gflops_B{step['batch_size']}_t{t}", "GFLOP/s", step["achieved_gflops"])
+
+            ctx = (_smaller(bench_policy, "matmul_peak_gflops", lambda orig: (lambda *a, **k: orig((256,), 2)))
+                   if level == SMOKE else contextlib.nullcontext())
+            with ctx:
+                vals, _ = _repeat(lambda nt=nt, kwargs=kwargs: bench_policy.run(level != FULL, threads=nt, **kwargs),
+                                  repeats, extract)
+            values.update(vals)
     config["repeats"] = repeats
     return {"figures": _figures(values, units), "ratios": {}, "config": config}
 
@@ -337,13 +351,23 @@ def cross_ratios(sections: dict[str, dict]) -> dict[str, dict]:
     """Ratios between sections (all from this run): the policy against the machine's matmul peak."""
     flat = {f"{s}/{n}": f for s, sec in sections.items() for n, f in sec.get("figures", {}).items()}
     out = {}
+    kinds = {"achieved_gflops_": ("", ">= 0.40 at B >= 32 (default)"),
+             "train_step_achieved_gflops_": ("train_step_", ">= 0.25 (default)")}
     for name in flat:
-        if name.startswith("policy/achieved_gflops_"):
+        if not name.startswith("policy/"):
+            continue
+        figure_name = name.removeprefix("policy/")
+        preset_prefix = "tiny_" if figure_name.startswith("tiny_") else ""
+        kind = figure_name.removeprefix(preset_prefix)
+        for start, (label, aim) in kinds.items():
+            if not kind.startswith(start):
+                continue
             t = name.rsplit("_t", 1)[1]
             peak = f"machine/matmul_gflops_t{t}"
             if peak in flat:
-                bsz = name.split("_B", 1)[1].split("_t", 1)[0]
-                out[f"policy_B{bsz}_vs_matmul_peak_t{t}"] = ratio(flat, name, peak, aim=">= 0.40 at B >= 32")
+                bsz = name.rsplit("_B", 1)[1].split("_t", 1)[0]
+                out[f"policy_{preset_prefix}{label}B{bsz}_vs_matmul_peak_t{t}"] = ratio(
+                    flat, name, peak, aim=aim if not preset_prefix else "")
     return out
 
 
@@ -418,15 +442,25 @@ def summary(results: dict) -> str:
          + " / ".join(v(f"policy/achieved_gflops_B{b}_t1", "{:.1f}") for b in policy_b) + " GFLOP/s; "
          + " / ".join(r(f"policy_B{b}_vs_matmul_peak_t1", "{:.0%}") for b in big) + f" of peak at B = {'/'.join(map(str, big))}",
          ">= 40% at B >= 32"),
+        ("4. LMFormer-D training step (forward + loss + backward + AdamW), B = 32",
+         f"{v('policy/train_step_samples_per_s_B32_t1')} samples/s = "
+         f"{v('policy/train_step_achieved_gflops_B32_t1', '{:.1f}')} GFLOP/s = "
+         f"{r('policy_train_step_B32_vs_matmul_peak_t1', '{:.0%}')} of peak", ">= 25%"),
+        ("4. tiny preset: forward B = 32 / 256; training step B = 32",
+         f"{v('policy/tiny_scenes_per_s_B32_t1')} / {v('policy/tiny_scenes_per_s_B256_t1')} scenes/s = "
+         f"{r('policy_tiny_B32_vs_matmul_peak_t1', '{:.0%}')} / {r('policy_tiny_B256_vs_matmul_peak_t1', '{:.0%}')} "
+         f"of peak; training step {v('policy/tiny_train_step_samples_per_s_B32_t1')} samples/s = "
+         f"{r('policy_tiny_train_step_B32_vs_matmul_peak_t1', '{:.0%}')} of peak", "–"),
         ("5. training samples/s: ol / cl (collector) / cl (unroll) / cl-diff",
          " / ".join(v(f"training/samples_per_s_{m}_t1") for m in ("ol", "cl_collector", "cl_unroll", "cl-diff")), "–"),
         ("5. CL step / (S x OL step)",
          f"{r('training/cl_vs_S_ol_collector_t1')} (collector), {r('training/cl_vs_S_ol_unroll_t1')} (unroll); "
-         f"CL+Diff {r('training/cl_diff_vs_S_ol_t1')}", "<= 1.2"),
+         f"CL+Diff {r('training/cl_diff_vs_S_ol_t1')}", "<= 1.1 (collector)"),
         ("6. collector vs raw policy inference (same batches)",
          f"{v('collector/collector_frames_per_s_t1')} vs {v('collector/inference_frames_per_s_t1')} frames/s: overhead "
          f"{r('collector/overhead_vs_inference_t1', '{:.0%}')}; bare loop {v('collector/unroll_frames_per_s_t1')} frames/s "
-         f"(torchrl + buffer: {r('collector/overhead_vs_unroll_t1', '{:.0%}')}); time shares policy "
+         f"(collector / bare loop {r('collector/collector_vs_bare_loop_t1')}, aim >= 0.85; torchrl + buffer: "
+         f"{r('collector/overhead_vs_unroll_t1', '{:.0%}')}); time shares policy "
          f"{v('collector/collector_share_policy_t1', '{:.0%}')}, observe {v('collector/collector_share_observe_t1', '{:.0%}')}, "
          f"execute {v('collector/collector_share_execute_t1', '{:.0%}')}, other {v('collector/collector_share_other_t1', '{:.0%}')}",
          "<= 10%"),
