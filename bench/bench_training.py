@@ -37,7 +37,6 @@ from common import (  # noqa: E402
     ratio,
     synthetic_scenarios,
     thread_counts,
-    time_calls,
 )
 
 VARIANTS = (("ol", "collector"), ("cl", "collector"), ("cl", "unroll"), ("cl-diff", "unroll"))
