@@ -1,8 +1,8 @@
 """``make bench``: every benchmark in one run → a markdown table and ``bench/results.json``.
 
 Sections (issue 8's items): ``machine`` (1: matmul peak, memory bandwidth), ``core`` (2: sim step
-and observe), ``geometry`` (3: obb_overlap vs shapely), ``policy`` (4: LMFormer-D forward vs the
-peak of ``machine``), ``training`` (5: samples/s per mode, CL vs S × OL), ``collector`` (6:
+and observe), ``geometry`` (3: obb_overlap vs shapely), ``policy`` (4: LMFormer-D forward and
+training step, ``default`` and ``tiny``, vs the matmul peak measured in the same call), ``training`` (5: samples/s per mode, CL vs S × OL), ``collector`` (6:
 collector vs raw inference; 9: memmap replay-buffer memory), ``env`` (gym / torchrl env steps),
 ``eval`` (7: rollouts/s at H_step 0.5 s), ``synthetic`` (8: generation rate), ``reproduce``
 (issue 13.3: ``reproduce`` wall time serial vs ``--jobs 2`` on a tiny budget), ``cli`` (``--help``
@@ -348,7 +348,8 @@ RUNNERS: dict[str, Callable[[str], dict]] = {name: globals()[f"section_{name}"] 
 
 # ----------------------------------------------------------------------------- cross-section ratios
 def cross_ratios(sections: dict[str, dict]) -> dict[str, dict]:
-    """Ratios between sections (all from this run): the policy against the machine's matmul peak."""
+    """Ratios between figures of this run: the policy's forward and training step against the fp32
+    matmul peak measured in the same ``bench_policy.run`` call."""
     flat = {f"{s}/{n}": f for s, sec in sections.items() for n, f in sec.get("figures", {}).items()}
     out = {}
     kinds = {"achieved_gflops_": ("", ">= 0.40 at B >= 32 (default)"),
@@ -363,7 +364,9 @@ def cross_ratios(sections: dict[str, dict]) -> dict[str, dict]:
             if not kind.startswith(start):
                 continue
             t = name.rsplit("_t", 1)[1]
-            peak = f"machine/matmul_gflops_t{t}"
+            # the peak bench_policy measured seconds before the model, at the same thread count: on
+            # these shared cores the load drifts between the machine section and this one
+            peak = f"policy/{preset_prefix}own_matmul_peak_gflops_t{t}"
             if peak in flat:
                 bsz = name.rsplit("_B", 1)[1].split("_t", 1)[0]
                 out[f"policy_{preset_prefix}{label}B{bsz}_vs_matmul_peak_t{t}"] = ratio(

@@ -160,8 +160,9 @@ def _safe_norm(x: Tensor, dim: int = -1, keepdim: bool = False) -> Tensor:
     """Euclidean norm with a finite gradient at 0 (padded slots are zeros; with the CL+Diff
     baseline gradients flow into the observation, and ``d sqrt(0)`` would turn them into NaN)."""
     sq = x.square().sum(dim, keepdim=keepdim)
-    ok = sq > 1e-12
-    return torch.where(ok, torch.where(ok, sq, torch.ones_like(sq)).sqrt(), torch.zeros_like(sq))
+    # clamp_min: sqrt never sees 0 (its gradient there is inf, and inf * 0 = NaN through where);
+    # above the threshold it changes nothing, so the value is exactly sqrt(sq)
+    return torch.where(sq > 1e-12, sq.clamp_min(1e-12).sqrt(), 0.0)
 
 
 def _unit_heading(cos: Tensor, sin: Tensor) -> tuple[Tensor, Tensor]:
@@ -192,8 +193,8 @@ class AgentEncoder(nn.Module):
     def forward(self, history: Tensor, step_mask: Tensor, attributes: Tensor, slot_mask: Tensor) -> Tensor:
         _check_history_steps(history, self.history_steps)
         valid = step_mask & slot_mask[..., None]  # [B, A, T]
-        hist = torch.where(valid[..., None], history, torch.zeros_like(history))
-        attributes = torch.where(slot_mask[..., None], attributes, torch.zeros_like(attributes))
+        hist = torch.where(valid[..., None], history, 0.0)
+        attributes = torch.where(slot_mask[..., None], attributes, 0.0)
         xy, vel = hist[..., :2], hist[..., 4:6]
         cos_t, sin_t = _unit_heading(hist[..., 2], hist[..., 3])
         cos0, sin0 = _unit_heading(hist[..., -1, 2], hist[..., -1, 3])  # current heading [B, A]
@@ -233,8 +234,8 @@ class LaneEncoder(nn.Module):
 
     def forward(self, lanes: Tensor, point_valid: Tensor, attributes: Tensor, lane_valid: Tensor,
                 adjacency: Tensor) -> Tensor:
-        pts = torch.where(point_valid[..., None], lanes, torch.zeros_like(lanes))
-        attributes = torch.where(lane_valid[..., None], attributes, torch.zeros_like(attributes))
+        pts = torch.where(point_valid[..., None], lanes, 0.0)
+        attributes = torch.where(lane_valid[..., None], attributes, 0.0)
         p = pts.shape[-2]
         if p != self.points_per_lane:
             raise ValueError(f"observation has {p} points per lane, the model was built for "
@@ -243,8 +244,8 @@ class LaneEncoder(nn.Module):
         idx = torch.arange(p, device=lanes.device)
         first = torch.where(point_valid, p - idx, 0).argmax(-1)  # [B, L]
         last = torch.where(point_valid, idx + 1, 0).argmax(-1)
-        gather = lambda i: torch.gather(pts, 2, i[..., None, None].expand(*i.shape, 1, 2))[..., 0, :]  # noqa: E731
-        origin, end = gather(first), gather(last)
+        ends = torch.stack([first, last], -1)  # [B, L, 2]: both points in one gather
+        origin, end = torch.gather(pts, 2, ends[..., None].expand(*ends.shape, 2)).unbind(-2)
         chord = end - origin
         cos, sin = _unit_heading(chord[..., 0], chord[..., 1])
         local = to_local(pts, origin, cos, sin)  # [B, L, P, 2]
@@ -252,8 +253,9 @@ class LaneEncoder(nn.Module):
         start, stop = local[..., :-1, :], local[..., 1:, :]
         vec = stop - start
         length = _safe_norm(vec, keepdim=True)
-        direction = torch.where(length > 1e-6, vec / length.clamp_min(1e-6), torch.zeros_like(vec))
-        seg = torch.cat([start / _SEG_SCALE, stop / _SEG_SCALE, length, direction], -1)
+        direction = torch.where(length > 1e-6, vec / length.clamp_min(1e-6), 0.0)
+        scaled = local / _SEG_SCALE  # once for both ends of every segment
+        seg = torch.cat([scaled[..., :-1, :], scaled[..., 1:, :], length, direction], -1)
         seg = seg * seg_valid[..., None]  # masked segments: zeros
         pooled = self.segment_mlp(seg.flatten(-2))  # [B, L, D]
         total = (length[..., 0] * seg_valid).sum(-1, keepdim=True)  # [B, L, 1] metres
@@ -315,31 +317,27 @@ class DecoderLayer(nn.Module):
         self.head_norm = nn.LayerNorm(d)
         self.head = MLP(d, d, 4 * cfg.pred_steps)
 
-    def forward(self, q: Tensor, agents: Tensor, agent_bias: Tensor, lanes: Tensor, lane_valid: Tensor,
-                lane_distance: Tensor, previous: Tensor, *, agent_kv: tuple[Tensor, Tensor] | None = None,
-                lane_kv: tuple[Tensor, Tensor] | None = None,
-                lane_prior: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
-        """q ``[B, M, D]``; agents ``[B, 1+N, D]``; lanes ``[B, 1+L, D]`` (null token first);
-        lane_distance ``[B, M, L]`` metres; previous ``[B, M, T, 2]`` -> (q, loc, scale).
-
-        ``agent_kv`` / ``lane_kv`` (keys and values of ``agents`` / ``lanes``) and ``lane_prior``
-        (``self.lane_prior(lanes[:, 1:])``, ``[B, L, H]``) may be computed by the caller for all
-        layers at once (:meth:`LMFormerD.forward`); by default they are computed here."""
+    def forward(self, q: Tensor, agent_kv: tuple[Tensor, Tensor], agent_bias: Tensor, lane_kv: tuple[Tensor, Tensor],
+                lane_prior: Tensor, lane_valid: Tensor, lane_distance: Tensor,
+                previous: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """q ``[B, M, D]``; ``agent_kv`` / ``lane_kv``: this layer's keys and values of the agent
+        tokens ``[B, 1+N, D]`` and the lane tokens ``[B, 1+L, D]`` (null token first), and
+        ``lane_prior`` = ``self.lane_prior`` of the lane tokens ``[B, L, H]`` — the tokens are the
+        same for every layer, so :meth:`LMFormerD.forward` projects them for all layers at once;
+        lane_distance ``[B, M, L]`` metres; previous ``[B, M, T, 2]`` -> (q, loc, scale)."""
         b, m, _ = q.shape
         x = self.norm_self(q)
         q = q + self.drop(self.self_attn(x, x, None))
-        q = q + self.drop(self.agent_attn(self.norm_agent(q), agents, agent_bias, kv=agent_kv))
+        q = q + self.drop(self.agent_attn(self.norm_agent(q), None, agent_bias, kv=agent_kv))
         # lane-aware bias [B, H, M, 1+L]: closeness to the current trajectory + learned prior
         w = F.softplus(self.distance_weight)[None, :, None, None]
-        if lane_prior is None:
-            lane_prior = self.lane_prior(lanes[:, 1:])
         # [B, H, 1, 1+L]: the null token's bias, then the prior (-inf on padded lanes); the distance
         # term is subtracted after masking (-inf stays -inf) with a 0 m column for the null token,
         # so the bias is built by one broadcast subtraction instead of a where and a cat per row
         prior = torch.where(lane_valid[:, None, :], lane_prior.transpose(1, 2), float("-inf"))
         prior = torch.cat([self.null_bias[None, :, None].expand(b, -1, 1), prior], dim=-1)[:, :, None, :]
         bias = prior - w * F.pad(lane_distance, (1, 0))[:, None] / 10.0
-        q = q + self.drop(self.lane_attn(self.norm_lane(q), lanes, bias, kv=lane_kv))
+        q = q + self.drop(self.lane_attn(self.norm_lane(q), None, bias, kv=lane_kv))
         q = self.ffn(q)
         out = self.head(self.head_norm(q)).view(b, m, self.pred_steps, 4)
         loc = previous + out[..., :2]
@@ -438,8 +436,8 @@ class LMFormerD(nn.Module):
             if i > 0:
                 q = q + self.trajectory_embed(trajectory.detach().flatten(-2) / _POS_SCALE)
             distance = self._lane_distance(trajectory.detach(), lane_t)
-            q, trajectory, scale = layer(q, agents, agent_bias, lanes, lane_valid, distance, trajectory,
-                                         agent_kv=agent_kv[i], lane_kv=lane_kv[i], lane_prior=priors[i])
+            q, trajectory, scale = layer(q, agent_kv[i], agent_bias, lane_kv[i], priors[i], lane_valid, distance,
+                                         trajectory)
             layer_loc.append(trajectory)
             layer_scale.append(scale)
         logits = self.logit_head(self.logit_norm(q))[..., 0]

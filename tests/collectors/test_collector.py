@@ -87,6 +87,57 @@ def test_collect_rolls_out_the_scenarios_it_is_given(tiny_dataset):
         collector.shutdown()
 
 
+def _resets_and_observations(collector, iterations):
+    """Run ``collect(i)`` for ``iterations``; the env resets and observation builds they took, and the frames."""
+    from unittest import mock
+
+    from rectify.envs import core
+
+    resets, observes = collector.env._reset, core.observe
+    with mock.patch.object(collector.env, "_reset", wraps=resets) as reset, \
+            mock.patch.object(core, "observe", wraps=observes) as observe:
+        frames = [collector.collect(i) for i in iterations]
+    return reset.call_count, observe.call_count, frames
+
+
+def test_sequential_iterations_reset_once_and_skip_the_terminal_observation(tiny_dataset):
+    collector = ClosedLoopCollector(_model(), tiny_dataset.split("train"), CollectorConfig(rollouts_per_iteration=2), seed=2)
+    try:
+        collector.collect(0)
+        resets, observes, _ = _resets_and_observations(collector, [1, 2, 3])
+        # torchrl's reset after each iteration's last step is the next iteration's (no second reset),
+        # and the observation of the finished state is never built: S observations per iteration
+        assert resets == 3
+        assert observes == 3 * collector.num_samples
+        # an iteration out of sequence resets first
+        resets, _, _ = _resets_and_observations(collector, [7])
+        assert resets == 2
+    finally:
+        collector.shutdown()
+
+
+def test_planned_resets_give_the_frames_of_a_reset_every_iteration(tiny_dataset):
+    """Sequential collection (the reset after the last step planned onto the next iteration) gives
+    exactly the frames of iterations collected out of order, each starting from its own reset."""
+    train = tiny_dataset.split("train")
+    plan = {4: [3, 9], 5: [9, 0], 6: [21, 21]}.get
+    cfg = CollectorConfig(rollouts_per_iteration=2)
+    for scenario_plan in (None, plan):
+        sequential = ClosedLoopCollector(_model(), train, cfg, seed=8, scenario_plan=scenario_plan)
+        shuffled = ClosedLoopCollector(_model(), train, cfg, seed=8, scenario_plan=scenario_plan)
+        try:
+            seq = {i: sequential.collect(i) for i in (4, 5, 6)}
+            resets, _, frames = _resets_and_observations(shuffled, [6, 5, 4])
+            assert resets == 3 + 3  # each out-of-order iteration resets first, then after its last step
+            for i, other in zip((6, 5, 4), frames):
+                for key in seq[i].keys(include_nested=True, leaves_only=True):
+                    assert torch.equal(seq[i].get(key), other.get(key)), (i, key)
+            if scenario_plan is not None:
+                assert seq[5].get("scenario_index").tolist() == [9] * 3 + [0] * 3
+        finally:
+            sequential.shutdown(), shuffled.shutdown()
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="workers"):
         CollectorConfig(workers=1)

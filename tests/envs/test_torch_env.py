@@ -16,7 +16,7 @@ pytest.importorskip("torchrl")
 import rectify  # noqa: E402,F401
 from rectify.envs.gym_env import TargetReplayEnv  # noqa: E402
 from rectify.envs.torch_env import TargetReplayTorchEnv  # noqa: E402
-from rectify.errors import ActionError, EpisodeFinishedError  # noqa: E402
+from rectify.errors import ActionError, ConfigError, EpisodeFinishedError  # noqa: E402
 from rectify.policies.adapters import OBSERVATION_KEYS, as_tensordict_module  # noqa: E402
 from rectify.policies.baselines import LogReplay  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
@@ -234,3 +234,29 @@ def test_gymenv_info_reader_carries_the_labels_for_an_oracle(scenarios):
     assert td["next", "sample_index"].tolist() == [1, 2, 3]
     assert td["gt_mask"].sum(-1).tolist() == [12, 8, 4]
     assert td["next", "reward"].abs().max() < 1e-3 and not td["next", "collision"].any()
+
+
+def test_terminal_observation_false_zeroes_only_the_observation_after_the_last_step(scenarios):
+    from rectify.envs import core
+
+    envs = {flag: TargetReplayTorchEnv(batch_size=[2], scenarios=scenarios, h_step=2.0, mode_selection="ground_truth",
+                                       terminal_observation=flag, seed=4) for flag in (True, False)}
+    tds = {flag: env.reset() for flag, env in envs.items()}
+    for step in range(envs[True].horizons.num_samples):
+        outs = {}
+        for flag, env in envs.items():
+            action = TensorDict({"trajectories": torch.zeros(2, 5, env.horizons.pred_steps, 2),
+                                 "scores": torch.full((2, 5), 0.2)}, batch_size=[2])
+            outs[flag] = env.step(tds[flag].update(action))["next"]
+        last = step == envs[True].horizons.num_samples - 1
+        for key in outs[True].keys(include_nested=True, leaves_only=True):
+            a, b = outs[True].get(key), outs[False].get(key)
+            if last and key in OBSERVATION_KEYS:
+                assert not b.any(), key  # zeros (False) where the final observation would be
+            else:
+                assert torch.equal(a, b), (step, key)
+        tds = {flag: out.clone() for flag, out in outs.items()}
+    final, _ = core.observe(envs[True]._sim, envs[True].config)
+    torch.testing.assert_close(outs[True].get("lanes"), final["lanes"])  # the default keeps building it
+    with pytest.raises(ConfigError, match="terminal_observation"):
+        TargetReplayTorchEnv(batch_size=[1], scenarios=scenarios, terminal_observation=1)
