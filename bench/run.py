@@ -2,8 +2,9 @@
 
 Sections (issue 8's items): ``machine`` (1: matmul peak, memory bandwidth), ``core`` (2: sim step
 and observe), ``geometry`` (3: obb_overlap vs shapely), ``policy`` (4: LMFormer-D forward and
-training step, ``default`` and ``tiny``, vs the matmul peak measured in the same call), ``training`` (5: samples/s per mode, CL vs S × OL), ``collector`` (6:
-collector vs raw inference; 9: memmap replay-buffer memory), ``env`` (gym / torchrl env steps),
+training step, ``default`` and ``tiny``, vs the matmul peak measured in the same call),
+``training`` (5: samples/s per mode, CL vs S × OL), ``collector`` (6: collector vs raw inference
+and vs the bare loop; 9: memmap replay-buffer memory), ``env`` (gym / torchrl env steps),
 ``eval`` (7: rollouts/s at H_step 0.5 s), ``synthetic`` (8: generation rate), ``reproduce``
 (issue 13.3: ``reproduce`` wall time serial vs ``--jobs 2`` on a tiny budget), ``cli`` (``--help``
 latency of every command, issue 17).
