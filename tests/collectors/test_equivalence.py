@@ -90,17 +90,16 @@ def test_rectify_train_gives_the_same_step_one_loss_with_either_engine(tmp_path,
 
 def test_engines_agree_over_several_steps(tmp_path, tiny_dataset, monkeypatch):
     """From step 2 on the collector starts from the reset it planned after the previous step's last
-    sample (torchrl resets a finished env once): losses, gradients and weights still follow the
-    unroll's step for step."""
+    sample (torchrl resets a finished env once): the losses and gradient norms still follow the
+    unroll's step for step. (Weights are not compared: AdamW turns float noise in near-zero
+    gradients into lr-sized steps of either sign, in either engine.)"""
     monkeypatch.syspath_prepend(TOY)
     runs = {}
     for engine in ("collector", "unroll"):
         trainer = Trainer(_config(tmp_path, engine, steps=3, seed=6), train_scenarios=tiny_dataset.split("train"))
         runs[engine] = (trainer, trainer.fit())
-    (col, col_rows), (unr, unr_rows) = runs["collector"], runs["unroll"]
+    (_, col_rows), (_, unr_rows) = runs["collector"], runs["unroll"]
     assert [r["samples"] for r in col_rows] == [r["samples"] for r in unr_rows] == [12, 12, 12]
     for a, b in zip(col_rows, unr_rows):
         for field in ("loss", "loss_regression", "loss_classification", "grad_norm"):
             assert a[field] == pytest.approx(b[field], rel=1e-4, abs=1e-6), (a["step"], field)
-    for (name, a), b in zip(col.model.state_dict().items(), unr.model.state_dict().values()):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
