@@ -47,6 +47,7 @@ from rectify.policies.layers import (
     LaneGraphConv,
     MultiHeadAttention,
     mask_to_bias,
+    project_contexts,
     rotate_into,
     to_local,
 )
@@ -159,8 +160,9 @@ def _safe_norm(x: Tensor, dim: int = -1, keepdim: bool = False) -> Tensor:
     """Euclidean norm with a finite gradient at 0 (padded slots are zeros; with the CL+Diff
     baseline gradients flow into the observation, and ``d sqrt(0)`` would turn them into NaN)."""
     sq = x.square().sum(dim, keepdim=keepdim)
-    ok = sq > 1e-12
-    return torch.where(ok, torch.where(ok, sq, torch.ones_like(sq)).sqrt(), torch.zeros_like(sq))
+    # clamp_min: sqrt never sees 0 (its gradient there is inf, and inf * 0 = NaN through where);
+    # above the threshold it changes nothing, so the value is exactly sqrt(sq)
+    return torch.where(sq > 1e-12, sq.clamp_min(1e-12).sqrt(), 0.0)
 
 
 def _unit_heading(cos: Tensor, sin: Tensor) -> tuple[Tensor, Tensor]:
@@ -169,6 +171,12 @@ def _unit_heading(cos: Tensor, sin: Tensor) -> tuple[Tensor, Tensor]:
     ok = norm > 1e-6
     safe = torch.where(ok, norm, torch.ones_like(norm))
     return torch.where(ok, cos / safe, torch.ones_like(cos)), torch.where(ok, sin / safe, torch.zeros_like(sin))
+
+
+def _check_history_steps(history: Tensor, expected: int) -> None:
+    if history.shape[-2] != expected:
+        raise ValueError(f"observation has {history.shape[-2]} history steps, the model was "
+                         f"built for history_steps={expected}")
 
 
 class AgentEncoder(nn.Module):
@@ -183,12 +191,10 @@ class AgentEncoder(nn.Module):
         self.norm = nn.LayerNorm(d)
 
     def forward(self, history: Tensor, step_mask: Tensor, attributes: Tensor, slot_mask: Tensor) -> Tensor:
-        if history.shape[-2] != self.history_steps:
-            raise ValueError(f"observation has {history.shape[-2]} history steps, the model was "
-                             f"built for history_steps={self.history_steps}")
+        _check_history_steps(history, self.history_steps)
         valid = step_mask & slot_mask[..., None]  # [B, A, T]
-        hist = torch.where(valid[..., None], history, torch.zeros_like(history))
-        attributes = torch.where(slot_mask[..., None], attributes, torch.zeros_like(attributes))
+        hist = torch.where(valid[..., None], history, 0.0)
+        attributes = torch.where(slot_mask[..., None], attributes, 0.0)
         xy, vel = hist[..., :2], hist[..., 4:6]
         cos_t, sin_t = _unit_heading(hist[..., 2], hist[..., 3])
         cos0, sin0 = _unit_heading(hist[..., -1, 2], hist[..., -1, 3])  # current heading [B, A]
@@ -228,8 +234,8 @@ class LaneEncoder(nn.Module):
 
     def forward(self, lanes: Tensor, point_valid: Tensor, attributes: Tensor, lane_valid: Tensor,
                 adjacency: Tensor) -> Tensor:
-        pts = torch.where(point_valid[..., None], lanes, torch.zeros_like(lanes))
-        attributes = torch.where(lane_valid[..., None], attributes, torch.zeros_like(attributes))
+        pts = torch.where(point_valid[..., None], lanes, 0.0)
+        attributes = torch.where(lane_valid[..., None], attributes, 0.0)
         p = pts.shape[-2]
         if p != self.points_per_lane:
             raise ValueError(f"observation has {p} points per lane, the model was built for "
@@ -238,8 +244,8 @@ class LaneEncoder(nn.Module):
         idx = torch.arange(p, device=lanes.device)
         first = torch.where(point_valid, p - idx, 0).argmax(-1)  # [B, L]
         last = torch.where(point_valid, idx + 1, 0).argmax(-1)
-        gather = lambda i: torch.gather(pts, 2, i[..., None, None].expand(*i.shape, 1, 2))[..., 0, :]  # noqa: E731
-        origin, end = gather(first), gather(last)
+        ends = torch.stack([first, last], -1)  # [B, L, 2]: both points in one gather
+        origin, end = torch.gather(pts, 2, ends[..., None].expand(*ends.shape, 2)).unbind(-2)
         chord = end - origin
         cos, sin = _unit_heading(chord[..., 0], chord[..., 1])
         local = to_local(pts, origin, cos, sin)  # [B, L, P, 2]
@@ -247,8 +253,9 @@ class LaneEncoder(nn.Module):
         start, stop = local[..., :-1, :], local[..., 1:, :]
         vec = stop - start
         length = _safe_norm(vec, keepdim=True)
-        direction = torch.where(length > 1e-6, vec / length.clamp_min(1e-6), torch.zeros_like(vec))
-        seg = torch.cat([start / _SEG_SCALE, stop / _SEG_SCALE, length, direction], -1)
+        direction = torch.where(length > 1e-6, vec / length.clamp_min(1e-6), 0.0)
+        scaled = local / _SEG_SCALE  # once for both ends of every segment
+        seg = torch.cat([scaled[..., :-1, :], scaled[..., 1:, :], length, direction], -1)
         seg = seg * seg_valid[..., None]  # masked segments: zeros
         pooled = self.segment_mlp(seg.flatten(-2))  # [B, L, D]
         total = (length[..., 0] * seg_valid).sum(-1, keepdim=True)  # [B, L, 1] metres
@@ -310,21 +317,27 @@ class DecoderLayer(nn.Module):
         self.head_norm = nn.LayerNorm(d)
         self.head = MLP(d, d, 4 * cfg.pred_steps)
 
-    def forward(self, q: Tensor, agents: Tensor, agent_bias: Tensor, lanes: Tensor, lane_valid: Tensor,
-                lane_distance: Tensor, previous: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """q ``[B, M, D]``; agents ``[B, 1+N, D]``; lanes ``[B, 1+L, D]`` (null token first);
+    def forward(self, q: Tensor, agent_kv: tuple[Tensor, Tensor], agent_bias: Tensor, lane_kv: tuple[Tensor, Tensor],
+                lane_prior: Tensor, lane_valid: Tensor, lane_distance: Tensor,
+                previous: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """q ``[B, M, D]``; ``agent_kv`` / ``lane_kv``: this layer's keys and values of the agent
+        tokens ``[B, 1+N, D]`` and the lane tokens ``[B, 1+L, D]`` (null token first), and
+        ``lane_prior`` = ``self.lane_prior`` of the lane tokens ``[B, L, H]`` — the tokens are the
+        same for every layer, so :meth:`LMFormerD.forward` projects them for all layers at once;
         lane_distance ``[B, M, L]`` metres; previous ``[B, M, T, 2]`` -> (q, loc, scale)."""
         b, m, _ = q.shape
         x = self.norm_self(q)
         q = q + self.drop(self.self_attn(x, x, None))
-        q = q + self.drop(self.agent_attn(self.norm_agent(q), agents, agent_bias))
+        q = q + self.drop(self.agent_attn(self.norm_agent(q), None, agent_bias, kv=agent_kv))
         # lane-aware bias [B, H, M, 1+L]: closeness to the current trajectory + learned prior
         w = F.softplus(self.distance_weight)[None, :, None, None]
-        lane_bias = self.lane_prior(lanes[:, 1:]).transpose(1, 2)[:, :, None, :] - w * lane_distance[:, None] / 10.0
-        lane_bias = torch.where(lane_valid[:, None, None, :], lane_bias, torch.full_like(lane_bias, float("-inf")))
-        null = self.null_bias[None, :, None, None].expand(b, -1, m, 1)
-        bias = torch.cat([null, lane_bias], dim=-1)
-        q = q + self.drop(self.lane_attn(self.norm_lane(q), lanes, bias))
+        # [B, H, 1, 1+L]: the null token's bias, then the prior (-inf on padded lanes); the distance
+        # term is subtracted after masking (-inf stays -inf) with a 0 m column for the null token,
+        # so the bias is built by one broadcast subtraction instead of a where and a cat per row
+        prior = torch.where(lane_valid[:, None, :], lane_prior.transpose(1, 2), float("-inf"))
+        prior = torch.cat([self.null_bias[None, :, None].expand(b, -1, 1), prior], dim=-1)[:, :, None, :]
+        bias = prior - w * F.pad(lane_distance, (1, 0))[:, None] / 10.0
+        q = q + self.drop(self.lane_attn(self.norm_lane(q), None, bias, kv=lane_kv))
         q = self.ffn(q)
         out = self.head(self.head_norm(q)).view(b, m, self.pred_steps, 4)
         loc = previous + out[..., :2]
@@ -378,11 +391,15 @@ class LMFormerD(nn.Module):
         size = observation["target_size"]
         target_attr = torch.cat([size, torch.ones_like(size[:, :1]), torch.zeros_like(size[:, :1]).expand(b, 3)], -1)
         all_valid = torch.ones(b, 1, dtype=torch.bool, device=th.device)
-        target_tok = self.agent_encoder(th[:, None], th_mask[:, None], target_attr[:, None], all_valid)
-        target_tok = target_tok + self.target_type
         agents_mask = observation["agents_mask"].bool()
-        agent_tok = self.agent_encoder(observation["agents_history"], observation["agents_history_mask"].bool(),
-                                       observation["agents_attributes"], agents_mask)
+        agent_keys = torch.cat([all_valid, agents_mask], dim=1)
+        # the target and the agents through the encoder as one [B, 1+N] batch (every op is per token)
+        _check_history_steps(th, self.config.history_steps)  # before the concatenation, for a clear error
+        tokens = self.agent_encoder(
+            torch.cat([th[:, None], observation["agents_history"]], dim=1),
+            torch.cat([th_mask[:, None], observation["agents_history_mask"].bool()], dim=1),
+            torch.cat([target_attr[:, None], observation["agents_attributes"]], dim=1), agent_keys)
+        target_tok, agent_tok = tokens[:, :1] + self.target_type, tokens[:, 1:]
         lane_valid = observation["lanes_valid"].bool()
         point_valid = observation["lanes_mask"].bool() & lane_valid[..., None]
         pair = lane_valid[:, None, :, None] & lane_valid[:, None, None, :]
@@ -390,7 +407,6 @@ class LMFormerD(nn.Module):
         lane_tok = self.lane_encoder(observation["lanes"], point_valid, observation["lanes_attributes"],
                                      lane_valid, adjacency)
 
-        agent_keys = torch.cat([all_valid, agents_mask], dim=1)
         if self.encoder:
             tokens = torch.cat([target_tok, agent_tok, lane_tok], dim=1)
             key_bias = mask_to_bias(torch.cat([agent_keys, lane_valid], dim=1), tokens.dtype)
@@ -409,12 +425,19 @@ class LMFormerD(nn.Module):
         lane_t = torch.cat([lane_t, lane_t.square().sum(1, keepdim=True)], dim=1)  # [B, 3, P*L]: x, y, |p|^2
         trajectory = self._anchor(th, th_mask)  # [B, M, T, 2]
         q = self.mode_queries[None] + agents[:, :1]  # [B, M, D]
+        # every decoder layer attends to the same agent and lane tokens: their key/value
+        # projections and lane priors are computed once, as one product each
+        agent_kv = project_contexts([layer.agent_attn for layer in self.decoder], agents)
+        lane_kv = project_contexts([layer.lane_attn for layer in self.decoder], lanes)
+        priors = F.linear(lane_tok, torch.cat([layer.lane_prior.weight for layer in self.decoder]),
+                          torch.cat([layer.lane_prior.bias for layer in self.decoder])).chunk(len(self.decoder), -1)
         layer_loc, layer_scale = [], []
         for i, layer in enumerate(self.decoder):
             if i > 0:
                 q = q + self.trajectory_embed(trajectory.detach().flatten(-2) / _POS_SCALE)
             distance = self._lane_distance(trajectory.detach(), lane_t)
-            q, trajectory, scale = layer(q, agents, agent_bias, lanes, lane_valid, distance, trajectory)
+            q, trajectory, scale = layer(q, agent_kv[i], agent_bias, lane_kv[i], priors[i], lane_valid, distance,
+                                         trajectory)
             layer_loc.append(trajectory)
             layer_scale.append(scale)
         logits = self.logit_head(self.logit_norm(q))[..., 0]
@@ -446,7 +469,7 @@ class LMFormerD(nn.Module):
         n_lanes = lane_t.shape[-1] // p
         k = min(self.config.lane_bias_points, t)
         steps = torch.linspace(t - 1, 0, k, device=trajectory.device).round().long()
-        pts = trajectory[:, :, steps].reshape(b, m * k, 2)
+        pts = trajectory.index_select(2, steps).reshape(b, m * k, 2)  # index_select: no advanced-indexing path
         with torch.no_grad():
             # min_p |a - b_p|^2 = |a|^2 + min_p (|b_p|^2 - 2 a.b_p); [-2a, 1] @ [b; |b|^2] is one
             # bmm, and the point-major layout makes both minima outer-dim (vectorised) reductions
