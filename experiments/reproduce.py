@@ -29,7 +29,6 @@ import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -58,11 +57,11 @@ from rectify.eval.report import (
     write_qualitative_panels,
 )
 from rectify.experiments import curve
+from rectify.experiments.config import PRESETS, ReproduceConfig
 from rectify.experiments.schedule import Stage, default_jobs, run_stages, run_tasks
-from rectify.horizons import EVAL_H_STEPS, h_step_key
+from rectify.horizons import h_step_key
 from rectify.io import atomic_write_text
 from rectify.policies.flops import lmformer_cost
-from rectify.policies.lmformer import PRESETS as MODEL_PRESETS
 from rectify.policies.lmformer import preset
 from rectify.policies.registry import load_predictor_checkpoint
 from rectify.progress import format_duration
@@ -78,132 +77,6 @@ RUN_FILE = "run.json"  # the fingerprint of the run in OUT (see Reproduction.che
 _NOT_FINGERPRINTED = ("device", "threads", "jobs", "threads_per_job", "panels",
                       # stages added beside the existing ones, each cached under its own name
                       "eval_agents", "curve_steps", "curve_seeds", "curve_h_steps")
-
-
-@dataclass(frozen=True)
-class ReproduceConfig:
-    """One reproduction of the paper's experiment.
-
-    Attributes:
-        data: ``"synthetic"`` or a prepared dataset folder.
-        synthetic_sizes: ``(train, val, test)`` scenarios generated when ``data == "synthetic"``.
-        seeds: training seeds (σ is over these runs).
-        train_h_steps: training ``H_step``s of the closed-loop models (paper: 3, 2, 1.5).
-        eval_h_steps: evaluation ``H_step``s (paper: 6, 3, 2, 1.5, 1, 0.5).
-        model: LMFormer-D preset (``tiny`` on a CPU, ``default`` ~1.2M as the paper).
-        pretrain_steps / finetune_steps: open-loop pre-training, then fine-tuning per mode.
-        batch_size / lr: rollouts per step and peak learning rate.
-        lambdas: the closed-loop models' λ_s schedule (``uniform`` as the paper, or ``linear-decay``).
-        table1: also train the full LMFormer (encoder layers) open-loop for Table I.
-        table1_seeds: how many of ``seeds`` Table I trains for each model.
-        eval_scenarios: evaluation scenarios (None: the whole evaluation split).
-        test_scenarios: synthetic data only: evaluate on this many held-out scenarios from another
-            generator seed (``test_seed``), prepared into ``OUT/test-data``, instead of the
-            ``test`` split (None: the ``test`` split). Presets that draw conclusions use ≥ 4,000.
-        test_seed: the generator seed of that held-out test set (the training data uses the
-            generator's default seed, 0).
-        panels: qualitative panels (OL vs CL on the same scenario at H_step 6, 2, 0.5).
-        device: ``cpu`` or ``cuda``.
-        threads: torch CPU threads of this process: data, evaluation, report (0: torch's default).
-        jobs: trainings run in parallel worker processes (0: one per physical core on a CPU, 1 on
-            a GPU; 1: one after another in this process). A seed's fine-tunings wait for its
-            pre-training; the models are bit-identical to serial training with the same threads.
-        threads_per_job: torch CPU threads of each training, serial or in a worker (0: one per
-            job when ``jobs > 1``; ``threads`` when serial, as before parallel trainings existed).
-        eval_agents: surrounding agents of the evaluations: ``("log",)`` (replay, the paper's),
-            ``("log", "reactive")`` adds every model under reactive agents (``SimConfig.agents``;
-            their tables in ``tables.md``, metrics in ``metrics_reactive.json``). Adding a mode to an
-            existing run resumes it: the log-replay stages are unchanged.
-        curve_steps: extra CL fine-tuning budgets of the learning curve (:mod:`rectify.experiments.curve`;
-            empty: none). The run's ``finetune_steps`` is the curve's last point.
-        curve_seeds: the curve trains the first this many of ``seeds``.
-        curve_h_steps: the curve's evaluation H_steps (a subset of ``eval_h_steps``).
-    """
-
-    data: str = "synthetic"
-    synthetic_sizes: tuple[int, int, int] = (8000, 400, 400)
-    seeds: tuple[int, ...] = (0, 1)
-    train_h_steps: tuple[float, ...] = (2.0,)
-    eval_h_steps: tuple[float, ...] = EVAL_H_STEPS
-    model: str = "tiny"
-    pretrain_steps: int = 800
-    finetune_steps: int = 400
-    batch_size: int = 32
-    lr: float = 2e-3
-    lambdas: str = "uniform"
-    table1: bool = True
-    table1_seeds: int = 1
-    eval_scenarios: int | None = None
-    test_scenarios: int | None = None
-    test_seed: int = 1
-    panels: int = 2
-    device: str = "cpu"
-    threads: int = 0
-    jobs: int = 0
-    threads_per_job: int = 0
-    eval_agents: tuple[str, ...] = ("log",)
-    curve_steps: tuple[int, ...] = ()
-    curve_seeds: int = 2
-    curve_h_steps: tuple[float, ...] = (2.0, 0.5)
-
-    def __post_init__(self) -> None:
-        if any(not isinstance(n, int) or n < 1 for n in self.curve_steps):
-            raise ValueError(f"ReproduceConfig.curve_steps must be step counts >= 1, got {self.curve_steps}")
-        if self.curve_steps and not 1 <= self.curve_seeds <= len(self.seeds):
-            raise ValueError(f"ReproduceConfig.curve_seeds must lie in [1, {len(self.seeds)}] (the number of seeds), "
-                             f"got {self.curve_seeds}")
-        if self.curve_steps and not set(self.curve_h_steps) <= set(self.eval_h_steps):
-            raise ValueError(f"ReproduceConfig.curve_h_steps {self.curve_h_steps} must be among eval_h_steps "
-                             f"{self.eval_h_steps} (the curve's last point reuses the run's evaluations)")
-        object.__setattr__(self, "eval_agents", tuple(dict.fromkeys(self.eval_agents)))
-        if not self.eval_agents or set(self.eval_agents) - {"log", "reactive"} or self.eval_agents[0] != "log":
-            raise ValueError(f"ReproduceConfig.eval_agents must be 'log' or 'log,reactive' (log first: the paper's "
-                             f"tables), got {','.join(self.eval_agents) or 'nothing'}")
-        if not self.seeds:
-            raise ValueError("ReproduceConfig.seeds must name at least one seed")
-        if not self.train_h_steps or not self.eval_h_steps:
-            raise ValueError("ReproduceConfig.train_h_steps and eval_h_steps must not be empty")
-        if self.pretrain_steps < 1 or self.finetune_steps < 1 or self.batch_size < 1:
-            raise ValueError("ReproduceConfig.pretrain_steps, finetune_steps and batch_size must be >= 1")
-        if self.lambdas not in ("uniform", "linear-decay"):
-            raise ValueError(f"ReproduceConfig.lambdas must be 'uniform' or 'linear-decay', got {self.lambdas!r}")
-        if self.test_scenarios is not None and self.test_scenarios < 1:
-            raise ValueError(f"ReproduceConfig.test_scenarios must be >= 1 or None, got {self.test_scenarios}")
-        if self.test_scenarios is not None and self.data != "synthetic":
-            raise ValueError("ReproduceConfig.test_scenarios draws a held-out synthetic test set: data must be 'synthetic'")
-        if self.jobs < 0 or self.threads_per_job < 0:
-            raise ValueError(f"ReproduceConfig.jobs and threads_per_job must be >= 0 (0: automatic), "
-                             f"got {self.jobs} and {self.threads_per_job}")
-        if self.model not in MODEL_PRESETS:
-            raise ValueError(f"ReproduceConfig.model (--model) must be an LMFormer preset, one of "
-                             f"{sorted(MODEL_PRESETS)}, got {self.model!r}")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"ReproduceConfig.lr must be a finite number > 0, got {self.lr!r}")
-        if len(self.synthetic_sizes) != 3 or min(self.synthetic_sizes) < 1:
-            raise ValueError(f"ReproduceConfig.synthetic_sizes must be (train, val, test) >= 1, got {self.synthetic_sizes}")
-
-
-PRESETS: dict[str, ReproduceConfig] = {
-    # ≤ 30 min on a 2-core CPU: training H_step 2 s, the tiny model, two seeds. One torch thread:
-    # the tiny model's small ops gain little from a second thread and lose 10–40× when the two
-    # cores are shared with anything else. A demonstration, not a verdict (planned_mde_pct): 400
-    # test scenarios resolve a CL-vs-OL collision reduction of ≥ 31% relative at a 20% rate from
-    # the scenarios alone; with a 4-point seed-to-seed spread of the difference, two seeds resolve
-    # none (≈ 365%: a t interval with one degree of freedom). claims.md prints the measured figure.
-    "quick": ReproduceConfig(threads=1),
-    # The CPU preset that draws conclusions (≈ 2 h on 2 cores with parallel trainings; not yet run
-    # end to end): three seeds, a fine-tuning budget where the answer settled in issue 12's
-    # learning curve (6,400 steps; 1,600 did not), 4,000 held-out test scenarios from another
-    # generator seed. planned_mde_pct: ≈ 10% relative from the scenarios alone at a 20% rate; a
-    # 4-point seed-to-seed spread of the difference lifts it to ≈ 88% with three seeds (≈ 55% with
-    # four): seeds, not scenarios, bound what it can resolve. claims.md prints the measured figure.
-    "cpu": ReproduceConfig(seeds=(0, 1, 2), finetune_steps=6400, table1=False, test_scenarios=4000, test_seed=1,
-                           threads=1),
-    # The paper's setting, for a GPU (--device cuda): ~1.2M LMFormer-D, three training H_steps, three seeds.
-    "paper": ReproduceConfig(synthetic_sizes=(20000, 2000, 2000), seeds=(0, 1, 2), train_h_steps=(3.0, 2.0, 1.5),
-                             model="default", pretrain_steps=20000, finetune_steps=20000, batch_size=64, lr=1e-3,
-                             table1_seeds=3, panels=4, device="cuda"),
-}
 
 
 def model_name(kind: str, seed: int, h_step: float | None = None) -> str:
