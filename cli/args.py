@@ -10,7 +10,7 @@ import math
 import re
 import types
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 from rectify.config_file import build_config, location_fields, read_config
@@ -136,7 +136,7 @@ def add_list_option(parser: argparse.ArgumentParser, flag: str, parse: Callable[
 
 
 def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix: str = "",
-                          skip: tuple[str, ...] = ()) -> None:
+                          skip: tuple[str, ...] = (), defaults: Mapping[str, str] | None = None) -> None:
     """Expose the fields of a config dataclass as ``--field-name`` options.
 
     Defaults come from the dataclass; help text from ``field(metadata={"help": ...})`` or else the
@@ -150,20 +150,28 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix:
     The options have no argparse default (``SUPPRESS``): an option is in the namespace only when it
     was given, so :func:`dataclass_from_args` tells a flag given on the command line from a default
     and a flag always wins over ``--config FILE`` while a default never does. The help shows the
-    dataclass's default.
+    dataclass's default, or ``defaults[field]`` where given (e.g. "the preset's", when a preset
+    sets the field).
     """
-    add_options(parser, option_specs(cls, prefix=prefix, skip=skip))
+    add_options(parser, option_specs(cls, prefix=prefix, skip=skip, defaults=defaults))
 
 
 _PARSERS = {"int": int, "float": float, "str": str, "float_list": float_list, "int_list": int_list,
             "str_list": str_list}
 
 
-def option_specs(cls: type, *, prefix: str = "", skip: tuple[str, ...] = ()) -> list[dict]:
+def shown_default(value) -> str:
+    """A default as the help shows it: lists joined by commas (``none`` when empty)."""
+    return (",".join(map(str, value)) or "none") if isinstance(value, (tuple, list)) else str(value)
+
+
+def option_specs(cls: type, *, prefix: str = "", skip: tuple[str, ...] = (),
+                 defaults: Mapping[str, str] | None = None) -> list[dict]:
     """The options of :func:`add_dataclass_options` as JSON values (``kind``: ``bool``, ``value`` with
     a ``parse`` of ``int``/``float``/``str``, ``choice``, or ``list`` with a ``parse`` of
     ``float_list``/``int_list``/``str_list``), so a parser can be built without the class
-    (:func:`add_options`; ``rectify prepare <source> --help``)."""
+    (:func:`add_options`; ``rectify prepare <source> --help``). ``defaults`` maps a field to the
+    text its help shows as the default (instead of the dataclass's value)."""
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
     specs: list[dict] = []
@@ -185,9 +193,10 @@ def option_specs(cls: type, *, prefix: str = "", skip: tuple[str, ...] = ()) -> 
         choices = f.metadata.get("choices")
         if choices and typing.get_origin(typ) in (tuple, list):
             help_text = f"{help_text}; any of {', '.join(map(str, choices))}"
-        if not required and "(default" not in help_text:  # a help text may say what its default means
-            shown = (",".join(map(str, default)) or "none") if isinstance(default, (tuple, list)) else default
-            help_text = f"{help_text} (default: {shown})" if help_text else f"(default: {shown})"
+        if defaults and f.name in defaults:
+            help_text = f"{help_text} (default: {defaults[f.name]})".strip()
+        elif not required and "(default" not in help_text:  # a help text may say what its default means
+            help_text = f"{help_text} (default: {shown_default(default)})".strip()
         spec = {"flag": f.metadata.get("flag") or "--" + prefix + f.name.replace("_", "-"),
                 "dest": prefix.replace("-", "_") + f.name, "help": help_text.replace("%", "%%"),  # argparse %-formats
                 "required": required, "metavar": f.metadata.get("metavar"), "choices": None}

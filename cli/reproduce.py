@@ -14,73 +14,52 @@ A run that is interrupted resumes where it stopped when started again with the s
 different setup (config, rectify version, generator code or dataset) in that --out is refused.
 --out receives ``config.json``, the run's resolved config (every ReproduceConfig field, the
 preset's values included); ``rectify reproduce --config results/quick/config.json --out other``
-replays it. Precedence: the preset < --config FILE < the options given here.
+replays it. Precedence: the preset < --config FILE < the options given here (an option whose default
+is "the preset's" takes its value from --preset unless the file or the command line gives it).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 from rectify.cli.args import (
     add_config_option,
-    add_list_option,
+    add_dataclass_options,
     check_output_path,
     dataclass_from_args,
-    float_list,
-    int_list,
-    str_list,
+    shown_default,
 )
+from rectify.experiments.config import PRESETS, ReproduceConfig  # no torch: --help stays fast
+
+
+def _preset_defaults() -> dict[str, str]:
+    """``field → "the preset's, quick: …; cpu: …; paper: …"`` for each field a preset sets."""
+    default = ReproduceConfig()
+    out = {}
+    for f in dataclasses.fields(ReproduceConfig):
+        values = {name: getattr(cfg, f.name) for name, cfg in PRESETS.items()}
+        if any(v != getattr(default, f.name) for v in values.values()):
+            out[f.name] = "the preset's, " + "; ".join(f"{name}: {shown_default(v)}" for name, v in values.items())
+    return out
 
 
 def register(subparsers) -> argparse.ArgumentParser:
     # every option but --preset, --config and --out is a ReproduceConfig field of the same name, with no
     # argparse default: only the options given override the preset and the --config file
-    # (rectify.cli.args.dataclass_from_args); ReproduceConfig itself imports torch, so they are listed here
+    # (rectify.cli.args.dataclass_from_args)
     p = subparsers.add_parser("reproduce", help="the paper's experiment in one command", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter,
-                              argument_default=argparse.SUPPRESS)
-    p.add_argument("--preset", choices=("quick", "cpu", "paper"), default="quick",
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=tuple(PRESETS), default="quick",
                    help="sizes and budgets (default: quick; cpu: 3 seeds, 6,400 fine-tuning steps, 4,000 held-out test scenarios)")
     add_config_option(p)
-    p.add_argument("--data", help="'synthetic' (default) or a prepared dataset folder")
-    add_list_option(p, "--seeds", int_list, help="training seeds, e.g. 0,1,2 (default: the preset's)")
-    add_list_option(p, "--train-h-steps", float_list, help="training H_steps in s (default: the preset's)")
-    add_list_option(p, "--eval-h-steps", float_list, help="evaluation H_steps in s (default: 6,3,2,1.5,1,0.5)")
-    p.add_argument("--model", help="LMFormer-D preset (quick: tiny, paper: default)")
-    p.add_argument("--pretrain-steps", type=int,
-                   help="open-loop pre-training steps per seed (quick: 800, paper: 20000)")
-    p.add_argument("--finetune-steps", type=int,
-                   help="fine-tuning steps of each of OL, CL and CL+Diff (quick: 400, paper: 20000)")
-    p.add_argument("--batch-size", type=int, help="rollouts per training step (quick: 32, paper: 64)")
-    p.add_argument("--lambdas", choices=("uniform", "linear-decay"),
-                   help="λ_s schedule of the closed-loop models (default: uniform, as the paper)")
-    p.add_argument("--eval-scenarios", type=int, help="evaluation scenarios (default: the whole split)")
-    p.add_argument("--test-scenarios", type=int, metavar="N",
-                   help="evaluate on N held-out synthetic scenarios from generator seed --test-seed (default: the preset's)")
-    p.add_argument("--test-seed", type=int, help="generator seed of the held-out test set (default: 1)")
-    p.add_argument("--device", help="cpu or cuda (default: the preset's)")
-    p.add_argument("--threads", type=int,
-                   help="torch CPU threads of this process: data, evaluation (default: the preset's)")
-    p.add_argument("--jobs", type=int,
-                   help="trainings in parallel worker processes (default 0: one per physical core; 1: serial)")
-    p.add_argument("--threads-per-job", type=int, help="torch CPU threads per training (default 0: 1 with parallel jobs, --threads when serial)")
-    add_list_option(p, "--eval-agents", str_list, metavar="MODE",
-                    help="surrounding agents of the evaluations: log (default) or log,reactive (adds every "
-                         "model under reactive agents; resumes an existing run)")
-    add_list_option(p, "--curve-steps", int_list, metavar="N",
-                    help="learning curve: extra CL fine-tuning budgets, e.g. 400,1600,3200, each with OL at equal "
-                         "steps and at equal samples (the run's --finetune-steps is the last point; resumes a run)")
-    p.add_argument("--curve-seeds", type=int, help="seeds of the learning curve (default: 2)")
-    p.add_argument("--table1", action=argparse.BooleanOptionalAction,
-                   help="train the full LMFormer for Table I (default: the preset's; --no-table1 skips it)")
+    add_dataclass_options(p, ReproduceConfig, defaults=_preset_defaults())
     p.add_argument("--out", default="results/reproduce", help="results folder (default: results/reproduce)")
     return p
 
 
-def config_from_args(args: argparse.Namespace):
-    """The run's ReproduceConfig: the preset < ``--config FILE`` < the options given."""
-    from rectify.experiments.reproduce import PRESETS, ReproduceConfig
-
+def config_from_args(args: argparse.Namespace) -> ReproduceConfig:
+    """The run's ReproduceConfig: the dataclass's defaults < the preset < ``--config FILE`` < the options given."""
     return dataclass_from_args(ReproduceConfig, args, base=PRESETS[args.preset])
 
 

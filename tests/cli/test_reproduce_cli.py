@@ -1,0 +1,86 @@
+"""``rectify reproduce``'s options are ReproduceConfig's fields: every field a flag, help from the
+docstring, "the preset's" default where a preset sets the field, lists and booleans as for the other
+commands (the run itself: tests/experiments/test_reproduce.py)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import pytest
+from rectify.cli.main import build_parser, main
+from rectify.cli.reproduce import config_from_args
+from rectify.experiments.config import PRESETS, ReproduceConfig
+
+
+def _reproduce_parser() -> argparse.ArgumentParser:
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices["reproduce"]
+
+
+def _options() -> dict[str, argparse.Action]:
+    return {a.dest: a for a in _reproduce_parser()._actions if a.option_strings}
+
+
+def test_every_field_is_a_flag_of_the_same_name_besides_preset_config_and_out():
+    options = _options()
+    fields = [f.name for f in dataclasses.fields(ReproduceConfig)]
+    assert set(options) == {*fields, "help", "preset", "config_file", "out"}
+    for name in fields:
+        assert options[name].option_strings[0] == "--" + name.replace("_", "-")
+        assert options[name].default is argparse.SUPPRESS  # only a flag given overrides preset and file
+    assert options["table1"].option_strings == ["--table1", "--no-table1"]
+    assert options["lambdas"].choices == ["uniform", "linear-decay"]
+    assert options["out"].default == "results/reproduce" and options["preset"].default == "quick"
+
+
+def test_a_field_a_preset_sets_shows_the_presets_default_the_others_the_dataclass_one():
+    options, default = _options(), ReproduceConfig()
+    set_by_a_preset = {f.name for f in dataclasses.fields(ReproduceConfig)
+                       if any(getattr(p, f.name) != getattr(default, f.name) for p in PRESETS.values())}
+    assert {"seeds", "finetune_steps", "table1", "test_scenarios", "device", "threads", "model"} <= set_by_a_preset
+    assert "eval_h_steps" not in set_by_a_preset and "curve_seeds" not in set_by_a_preset
+    for name, action in options.items():
+        if name in set_by_a_preset:
+            assert "(default: the preset's, quick: " in action.help, (name, action.help)
+        elif name in {f.name for f in dataclasses.fields(ReproduceConfig)}:
+            assert "the preset's" not in action.help and "(default: " in action.help, (name, action.help)
+    assert options["finetune_steps"].help.endswith("(default: the preset's, quick: 400; cpu: 6400; paper: 20000)")
+    assert options["seeds"].help.endswith("(default: the preset's, quick: 0,1; cpu: 0,1,2; paper: 0,1,2)")
+    assert options["curve_seeds"].help.endswith("(default: 2)")
+    assert options["eval_h_steps"].help.endswith("(default: 6.0,3.0,2.0,1.5,1.0,0.5)")
+    assert options["eval_scenarios"].help.endswith("(default: the whole evaluation split).")  # the docstring's
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["--seeds", "0,1,2"], {"seeds": (0, 1, 2)}),
+    (["--seeds", "3", "4"], {"seeds": (3, 4)}),
+    (["--eval-agents", "log,reactive"], {"eval_agents": ("log", "reactive")}),
+    (["--curve-steps", "400,1600,3200", "--curve-seeds", "1"], {"curve_steps": (400, 1600, 3200), "curve_seeds": 1}),
+    (["--train-h-steps", "3,1.5"], {"train_h_steps": (3.0, 1.5)}),
+    (["--synthetic-sizes", "16,8,8"], {"synthetic_sizes": (16, 8, 8)}),
+    (["--no-table1", "--lambdas", "linear-decay", "--lr", "0.01"], {"table1": False, "lambdas": "linear-decay",
+                                                                    "lr": 0.01}),
+    (["--preset", "paper", "--table1-seeds", "2"], {"table1_seeds": 2}),
+])
+def test_flags_give_config_values(argv, expected):
+    args = build_parser().parse_args(["reproduce", *argv])
+    base = PRESETS[args.preset]
+    assert config_from_args(args) == dataclasses.replace(base, **expected)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--seeds", "0,,1"], "empty item"),
+    (["--synthetic-sizes", "16,8"], "synthetic_sizes must be (train, val, test)"),
+    (["--eval-agents", "reactive"], "eval_agents must be 'log' or 'log,reactive'"),
+    (["--model", "huge"], "model (--model) must be an LMFormer preset"),
+    (["--lambdas", "exponential"], "invalid choice"),
+])
+def test_a_bad_flag_is_one_line_and_a_non_zero_exit(tmp_path, capsys, argv, message):
+    try:
+        code = main(["reproduce", *argv, "--out", str(tmp_path / "out")])
+    except SystemExit as e:  # argparse's own errors
+        code = e.code
+    err = capsys.readouterr().err
+    assert code != 0 and message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert not (tmp_path / "out").exists()  # refused before any work
