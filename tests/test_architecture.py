@@ -4,8 +4,12 @@ library, imports at the top of modules except the lazy kinds."""
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from collections import defaultdict
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]  # the repository root is the package `rectify`
 NOT_LIBRARY = {"tests", "bench", "build", "docs", "scripts", "results", "runs", "data"}
@@ -35,6 +39,9 @@ LAZY_OK = (
     "torch",  # only rectify.devices: config validation runs torch-free at import (the CLI's fast --help)
     "rectify.envs.torch_env", "rectify.collectors.collector", "rectify.envs.render",
 )
+
+#: Config modules the command line builds its ``--help`` from: importing them must not import torch.
+TORCH_FREE = ("rectify.training.config", "rectify.experiments.config")
 
 
 def _modules(root: Path = ROOT) -> list[tuple[str, Path]]:
@@ -152,6 +159,13 @@ def test_no_library_module_imports_the_cli():
 def test_function_level_imports_are_only_the_lazy_kinds():
     bad = function_level_imports()
     assert not bad, "imports inside functions (move them to the top of the module):\n" + "\n".join(bad)
+
+
+@pytest.mark.parametrize("module", TORCH_FREE)
+def test_config_modules_import_no_torch(module):
+    code = f"import sys, {module}; assert 'torch' not in sys.modules, 'torch imported'"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
 
 
 def test_the_checks_see_violations(tmp_path):
