@@ -77,41 +77,62 @@ LATERAL_MARGIN = 0.2  # m: extra lateral reach of the agent's swept box along it
 class AgentSim:
     """The simulated surrounding agents of a batch ``[B, A]`` (T = the log's steps).
 
+    Everything that depends on the log alone is laid out once by :func:`init_agents` (once per
+    episode) in the shape :func:`reactive_step` reads it: whole rows of a per-step table, and
+    field-major route nodes, so that a step gathers contiguous blocks instead of recomputing
+    routes, masks and indices (see docs/PERFORMANCE.md).
+
     Attributes:
         track: [B, A, T, 5] simulated ``(x, y, yaw, vx, vy)`` (the log where not simulated or
             replayed; the velocity is the logged one less the speed deficit along the heading);
             :attr:`xy`, :attr:`yaw`, :attr:`vel` are views of it.
-        lag: [B, A] metres behind the logged arc length at the state's time step.
-        deficit: [B, A] m/s below the logged speed over the last step.
-        route: [B, A, T + 1, 3] route nodes ``(x, y, arc length)`` (the last: the end of the
-            straight extension); :attr:`route_xy`, :attr:`route_s` are views of it.
-        arc: [B, A, T + 1] the route's arc lengths again, contiguous (the searches' boundaries).
-        log: [B, A, T, 8] per step ``(valid, u_t, L_t, x, y, yaw, vx, vy)`` of the log: ``u_t`` the
-            logged speed over ``(t, t+1]`` (0 at the last step), ``L_t`` the logged arc length,
-            the pose the route's (invalid steps filled).
+        motion: [B, A, 2] ``(lag, deficit)`` at the state's time step: metres behind the logged
+            arc length and m/s below the logged speed over the last step (:attr:`lag`,
+            :attr:`deficit`).
+        steps: [B, A, T, 13] per step ``t`` of the log: ``(movable, valid, u_{t−1}, u_t, x_t,
+            y_t, L_t, L_{t+1}, x, y, yaw, vx, vy at t + 1)`` — ``movable``: the agent may react
+            over ``(t, t+1]`` (reactive and valid at both ends); ``u_t`` the logged speed over
+            ``(t, t+1]`` (0 at the last step; ``u_{t−1}`` is ``u_t`` where step ``t − 1`` is not
+            valid); ``L`` the logged arc length; poses the route's (invalid steps filled).
+        route: [10, B·A·(T + 1)] route nodes field-major: node ``i`` of agent row ``b·A + a`` at
+            column ``(b·A + a)·(T + 1) + i`` (the last node: the end of the straight extension),
+            fields ``(L, x, y, ΔL, Δx, Δy, 1/|Δxy|², yaw, max(ΔL, 1e-9), wrap(Δyaw))`` with the
+            increments those of the segment to node ``i + 1``; :attr:`route_xy`, :attr:`route_s`,
+            :attr:`arc` are views of it.
         reactive: [B, A] bool: the agent may react (non-target vehicle with a valid step).
+        half_size: [2, B, A + 1] half length and width of every agent and, last, the target.
+        pair_ok: [B·A, A + 1] bool: obstacle slot ``o`` may lead agent row ``b·A + a`` (not itself,
+            not the target's own slot: the simulated target stands in as slot ``A``).
+        target_log: [B, T, 4] the logged target ``(x, y, vx, vy)``, the velocity a backward
+            difference (the convention of the simulated target's).
+        track_base: [B, A] int64: the flat row of step 0 in ``track`` and ``steps``.
     """
 
     track: Tensor
-    lag: Tensor
-    deficit: Tensor
+    motion: Tensor
+    steps: Tensor
     route: Tensor
-    arc: Tensor
-    log: Tensor
     reactive: Tensor
+    half_size: Tensor
+    pair_ok: Tensor
+    target_log: Tensor
+    track_base: Tensor
 
     xy = property(lambda self: self.track[..., 0:2])
     yaw = property(lambda self: self.track[..., 2])
     vel = property(lambda self: self.track[..., 3:5])
-    route_xy = property(lambda self: self.route[..., 0:2])
-    route_s = property(lambda self: self.route[..., 2])
-    log_speed = property(lambda self: self.log[..., 1])
+    lag = property(lambda self: self.motion[..., 0])
+    deficit = property(lambda self: self.motion[..., 1])
+    arc = property(lambda self: self.route[0].view(*self.reactive.shape, -1))  # [B, A, T + 1]
+    route_s = arc
+    route_xy = property(lambda self: self.route[1:3].view(2, *self.reactive.shape, -1).permute(1, 2, 3, 0))
+    log_speed = property(lambda self: self.steps[..., 3])  # [B, A, T]
 
     def replace(self, **changes) -> AgentSim:
         return dataclasses.replace(self, **changes)
 
     def detach(self) -> AgentSim:
-        return self.replace(track=self.track.detach(), lag=self.lag.detach(), deficit=self.deficit.detach())
+        return self.replace(track=self.track.detach(), motion=self.motion.detach())
 
     def progress(self, time_index: Tensor) -> Tensor:
         """[B, A] arc length along the route at ``time_index [B]``."""
@@ -135,7 +156,8 @@ def _wrap(a: Tensor) -> Tensor:
 
 
 def init_agents(scenario: Scenario) -> AgentSim:
-    """Routes and on-log states of a batched scenario's agents (the ``reset`` of reactive agents)."""
+    """Routes, step tables and on-log states of a batched scenario's agents (the ``reset`` of
+    reactive agents: everything :func:`reactive_step` reads from the log, computed once)."""
     xy, yaw, valid = scenario.xy, scenario.yaw, scenario.valid
     bsz, a, t_len = valid.shape
     dev = xy.device
@@ -161,14 +183,41 @@ def init_agents(scenario: Scenario) -> AgentSim:
     log_speed = torch.cat(((route_s[:, :, 1:t_len] - route_s[:, :, :t_len - 1]) / scenario.dt,
                            seg.new_zeros(bsz, a, 1)), -1)
     reactive = (scenario.kind == int(AgentKind.VEHICLE)) & valid.any(-1)
-    reactive[torch.arange(bsz, device=dev), scenario.target] = False
-    zeros = xy.new_zeros(bsz, a)
-    log = torch.cat((valid[..., None].to(xy.dtype), log_speed[..., None], route_s[:, :, :t_len, None],
-                     route_xy[:, :, :t_len], r_yaw[..., None], scenario.vel), -1)
+    b_idx = torch.arange(bsz, device=dev)
+    reactive[b_idx, scenario.target] = False
+
+    def shift(x: Tensor) -> Tensor:  # [B, A, T, ...] at t + 1 (the last step repeated: never read)
+        return torch.cat((x[:, :, 1:], x[:, :, -1:]), 2)
+
+    valid_next = shift(valid)
+    valid_prev = torch.cat((torch.zeros_like(valid[:, :, :1]), valid[:, :, :-1]), 2)
+    u_prev = torch.where(valid_prev, torch.cat((log_speed[:, :, :1], log_speed[:, :, :-1]), 2), log_speed)
+    pose_next = shift(torch.cat((route_xy[:, :, :t_len], r_yaw[..., None], scenario.vel), -1))
+    f = xy.dtype
+    steps = torch.cat(((reactive[..., None] & valid & valid_next)[..., None].to(f), valid[..., None].to(f),
+                       u_prev[..., None], log_speed[..., None], route_xy[:, :, :t_len], route_s[:, :, :t_len, None],
+                       route_s[:, :, 1:, None], pose_next), -1)  # [B, A, T, 13]
+    # per node i the segment (i, i + 1): its increments and inverse squared length, the constants
+    # of every projection and interpolation (0 after the last node: never read)
+    node_yaw = torch.cat((r_yaw, r_yaw[:, :, -1:]), 2)
+    d_s = torch.cat((route_s[:, :, 1:] - route_s[:, :, :-1], seg.new_zeros(bsz, a, 1)), 2)
+    d_xy = torch.cat((route_xy[:, :, 1:] - route_xy[:, :, :-1], seg.new_zeros(bsz, a, 1, 2)), 2)
+    inv = 1.0 / (d_xy[..., 0] * d_xy[..., 0] + d_xy[..., 1] * d_xy[..., 1]).clamp_min(1e-12)
+    d_yaw = _wrap(torch.cat((node_yaw[:, :, 1:] - node_yaw[:, :, :-1], seg.new_zeros(bsz, a, 1)), 2))
+    route = torch.cat((route_s[..., None], route_xy, d_s[..., None], d_xy, inv[..., None], node_yaw[..., None],
+                       d_s.clamp_min(1e-9)[..., None], d_yaw[..., None]), -1)  # [B, A, T + 1, 10]
     track = torch.cat((xy, yaw[..., None], scenario.vel), -1)
-    return AgentSim(track=track, lag=zeros, deficit=zeros.clone(),
-                    route=torch.cat((route_xy, route_s[..., None]), -1).contiguous(), arc=route_s.contiguous(), log=log,
-                    reactive=reactive)
+    size = scenario.size
+    half_size = (torch.cat((size, size[b_idx, scenario.target][:, None]), 1) / 2).permute(2, 0, 1).contiguous()
+    not_target = ~torch.nn.functional.one_hot(scenario.target, a + 1).bool()  # [B, A + 1]
+    not_self = ~torch.eye(a, a + 1, dtype=torch.bool, device=dev)
+    t_xy = xy.gather(1, scenario.target.reshape(bsz, 1, 1, 1).expand(bsz, 1, t_len, 2)).squeeze(1)
+    t_vel = torch.cat((t_xy[:, :1], t_xy[:, 1:] - t_xy[:, :-1]), 1) / scenario.dt  # step 0: never read
+    return AgentSim(track=track, motion=xy.new_zeros(bsz, a, 2), steps=steps.contiguous(),
+                    route=route.reshape(-1, route.shape[-1]).t().contiguous(), reactive=reactive, half_size=half_size,
+                    pair_ok=(not_target[:, None] & not_self).reshape(bsz * a, a + 1),
+                    target_log=torch.cat((t_xy, t_vel), -1),
+                    track_base=torch.arange(bsz * a, device=dev).reshape(bsz, a) * t_len)
 
 
 def with_agents(scenario: Scenario, agents: AgentSim | None) -> Scenario:
@@ -182,7 +231,7 @@ def with_agents(scenario: Scenario, agents: AgentSim | None) -> Scenario:
 
 
 def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: tuple[Tensor, Tensor, Tensor],
-                  target_log_next: tuple[Tensor, Tensor], params: idm.IDMParams = idm.REACTIVE) -> AgentSim:
+                  params: idm.IDMParams = idm.REACTIVE) -> AgentSim:
     """Advance every reactive agent from step ``t [B]`` to ``t + 1``.
 
     The agents that can move this step (reactive, valid at ``t`` and ``t + 1``) and can see a
@@ -190,139 +239,129 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     lagging agent) are gathered into rows ``[N]`` first (one ``nonzero``): pedestrians, static
     objects, padding and undisturbed traffic cost nothing, exactly (they stay on their logs).
 
+    Cost: a fixed number of batched kernels (no loop over agents or candidates; a 2-step
+    where-chain over the searched segments). Most act on ``[S, 2, N, K]`` (segments × the
+    simulated and logged worlds × rows × candidates), laid out field-major and contiguous: on a
+    CPU these kernels cost their launch, so every quantity is computed once, per component (a
+    reduction over a dimension of 2 costs more than two multiplies), see docs/PERFORMANCE.md.
+
     Args:
         agents: the agents' state at ``t``.
         scenario: the batched logs.
         t: [B] int64 current step (``t + 1 < T``).
-        target_next: the simulated target at ``t + 1``: ``(xy [B, 2], yaw [B], vel [B, 2])``.
-        target_log_next: the logged target at ``t + 1``: ``(xy [B, 2], vel [B, 2])``, velocities
-            in the same convention as ``target_next``'s (a backward difference).
+        target_next: the simulated target at ``t + 1``: ``(xy [B, 2], yaw [B], vel [B, 2])``, the
+            velocity a backward difference (as :attr:`AgentSim.target_log`'s).
     """
     dt = scenario.dt
     bsz, a_n, t_len = scenario.valid.shape
     dev = agents.track.device
-    n_f = agents.log.shape[-1]
-    t1 = t + 1
-    t3 = torch.stack(((t - 1).clamp_min(0), t, t1), 1)  # [B, 3]
-    # row gathers from flat tables (index_select of whole rows: far cheaper than gather)
-    base = torch.arange(bsz * a_n, device=dev).reshape(bsz, a_n, 1)  # agent rows
-    log_rows = agents.log.reshape(-1, n_f)
-    g = log_rows.index_select(0, (base * t_len + t3[:, None]).reshape(-1)).reshape(bsz, a_n, 3, n_f)  # t−1, t, t+1
+    n_s = agents.steps.shape[-1]
     track_rows = agents.track.reshape(-1, 5)
-    now = track_rows.index_select(0, (base[..., 0] * t_len + t[:, None]).reshape(-1)).reshape(bsz, a_n, 5)
-    v_t, v_t1 = g[:, :, 1, 0] > 0, g[:, :, 2, 0] > 0
-    v_prev = (g[:, :, 0, 0] > 0) & (t >= 1)[:, None]
-    active = agents.reactive & v_t & v_t1  # [B, A]
-    u_prev_all = torch.where(v_prev, g[:, :, 0, 1], g[:, :, 1, 1])
+    at_t = (agents.track_base + t[:, None]).reshape(-1)  # [B·A] flat rows of step t
+    lg = agents.steps.reshape(-1, n_s).index_select(0, at_t).reshape(bsz, a_n, n_s)  # the log's step t
+    now = track_rows.index_select(0, at_t).reshape(bsz, a_n, 5)  # the simulated pose at t
+    v_t = lg[..., 1]
+    u_prev_all = lg[..., 2]
     w_all = u_prev_all - agents.deficit * v_t  # simulated speed now (the log's where not simulated)
     hx_all, hy_all = torch.cos(now[..., 2]), torch.sin(now[..., 2])
-    head = torch.stack((hx_all, hy_all), -1)
 
-    # ---- obstacles [B, A + 1, 11]: (x, y | logged x, y | yaw | v | logged v | length, width); the
-    # agents at t (route speeds along the simulated heading), the target at t + 1
-    size_t = scenario.size[torch.arange(bsz, device=dev), scenario.target]
-    obst = torch.cat((
-        torch.cat((now[..., 0:2], g[:, :, 1, 3:5], now[..., 2:3], w_all[..., None] * head,
-                   u_prev_all[..., None] * head, scenario.size), -1),
-        torch.cat((target_next[0], target_log_next[0], target_next[1][:, None], target_next[2], target_log_next[1],
-                   size_t), -1)[:, None]), 1)
-    o_ok = torch.cat((v_t, torch.ones(bsz, 1, dtype=torch.bool, device=dev)), 1)
-    o_ok = o_ok & ~torch.nn.functional.one_hot(scenario.target, a_n + 1).bool()  # the simulated target stands in
+    # ---- obstacles, field-major [12, B, A + 1]: x, logged x, y, logged y, vx, logged vx, vy,
+    # logged vy, heading cos, sin, half length, width — the agents at t (route speeds along the
+    # simulated heading), the target (slot A) at t + 1. World pairs are adjacent so that a
+    # gather gives each as one contiguous [2, ...] block.
+    t_xy, t_yaw, t_vel = target_next
+    t_log = agents.target_log.gather(1, (t + 1).reshape(bsz, 1, 1).expand(bsz, 1, 4)).squeeze(1)  # [B, 4]
+    half = agents.half_size
+    tgt = torch.stack((t_xy[:, 0], t_log[:, 0], t_xy[:, 1], t_log[:, 1], t_vel[:, 0], t_log[:, 2], t_vel[:, 1],
+                       t_log[:, 3], torch.cos(t_yaw), torch.sin(t_yaw), half[0, :, a_n], half[1, :, a_n]))  # [12, B]
+    obst = torch.cat((torch.stack((now[..., 0], lg[..., 4], now[..., 1], lg[..., 5], w_all * hx_all, u_prev_all * hx_all,
+                                   w_all * hy_all, u_prev_all * hy_all, hx_all, hy_all, half[0, :, :a_n],
+                                   half[1, :, :a_n])), tgt[..., None]), 2)
+    n_o = obst.shape[0]
+    obst_flat = obst.reshape(n_o, -1)  # column b·(A + 1) + o
 
-    zeros = agents.lag.new_zeros(bsz * a_n)
     # Exact skip: an agent on its log whose surroundings are all on their logs sees identical
     # simulated and logged worlds (excess 0) and stays on its log. Only the target and lagging
     # agents deviate, so an agent needs the search when it lags, is near the target, or shares
     # its scene with a lagging agent.
     with torch.no_grad():
         lagging = agents.lag > 0
-        near = ((now[..., 0:2] - target_next[0][:, None]).detach().square().sum(-1) < (LOOKAHEAD + 20.0) ** 2) \
-            | ((g[:, :, 1, 3:5] - target_log_next[0][:, None]).square().sum(-1) < (LOOKAHEAD + 20.0) ** 2)
-        needs = active & (lagging | near | lagging.any(1, keepdim=True))
+        # the target only matters as a candidate, i.e. within LOOKAHEAD in the simulated world
+        # (the search's own distance; 1 m of margin for rounding)
+        rel = (tgt[0:4:2, :, None] - obst[0:4:2, :, :a_n]).detach()  # [2, B, A]
+        near = rel[0] * rel[0] + rel[1] * rel[1] < (LOOKAHEAD + 1.0) ** 2
+        needs = (lg[..., 0] > 0) & (lagging | near | lagging.any(1, keepdim=True))
     rows = needs.reshape(-1).nonzero().squeeze(1)  # [N] agent rows b·A + a
     n_r = rows.numel()
     if n_r == 0:
-        return agents.replace(lag=zeros.reshape(bsz, a_n), deficit=zeros.reshape(bsz, a_n))
-    b_r = rows // a_n
-    a_r = rows - b_r * a_n
+        return agents.replace(motion=torch.zeros_like(agents.motion))
+    b_r = torch.div(rows, a_n, rounding_mode="floor")
     t_r = t.index_select(0, b_r)
-
-    def row(x: Tensor) -> Tensor:  # [B, A, ...] -> [N, ...]
-        return x.reshape(bsz * a_n, *x.shape[2:]).index_select(0, rows)
-
-    lag, d_prev = row(agents.lag), row(agents.deficit)
-    u_prev, w = row(u_prev_all), row(w_all)
-    gr = row(g)  # [N, 3, 8]
-    u_now, s_log = gr[:, 1, 1], gr[:, 1, 2]
-    s_sim = s_log - lag
-    nr = row(now)
-    hx, hy = row(hx_all), row(hy_all)
-    size_i = row(scenario.size)  # [N, 2]
+    me = obst_flat.index_select(1, rows + b_r)  # [12, N]: each row's own obstacle entry
+    lr = lg.reshape(-1, n_s).index_select(0, rows)  # [N, 13]: its log at t
+    lag, d_prev = agents.motion.reshape(-1, 2).index_select(0, rows).unbind(-1)
+    u_prev, u_now, s_log = lr[:, 2], lr[:, 3], lr[:, 6]
+    w = u_prev - d_prev
+    hx, hy, half_i = me[8], me[9], me[10:12]  # its simulated heading and half size
     k = min(NUM_CANDIDATES, a_n + 1)
 
-    # ---- candidates: the nearest valid obstacles in front of each agent (no grad)
+    # ---- candidates: the nearest valid obstacles in front of each agent (no grad; their order
+    # does not matter, the excess is a max over them)
     with torch.no_grad():
-        o_xy = obst[..., 0:2].detach().index_select(0, b_r)  # [N, A + 1, 2]
-        dx, dy = o_xy[..., 0] - nr[:, 0:1].detach(), o_xy[..., 1] - nr[:, 1:2].detach()
+        o_xy = obst[0:4:2].detach().index_select(1, b_r)  # [2, N, A + 1] simulated x, y
+        dx, dy = o_xy[0] - me[0, :, None].detach(), o_xy[1] - me[2, :, None].detach()
         fwd = dx * hx[:, None].detach() + dy * hy[:, None].detach()
-        ok = o_ok.index_select(0, b_r) & (fwd > -size_i[:, 0:1] / 2) \
-            & (torch.arange(a_n + 1, device=dev) != a_r[:, None])
-        score = torch.where(ok, dx * dx + dy * dy, torch.inf)
-        score, cand = score.topk(k, -1, largest=False)  # [N, K]
+        o_ok = torch.cat((v_t > 0, v_t.new_ones(bsz, 1, dtype=torch.bool)), 1).index_select(0, b_r)  # slot A: the target
+        ok = o_ok & agents.pair_ok.index_select(0, rows) & (fwd > -half_i[0, :, None].detach())
+        score = dx * dx + dy * dy + (~ok) * 1e30  # (an added penalty costs less than a where here)
+        score, cand = score.topk(k, -1, largest=False, sorted=False)  # [N, K]
         cand_ok = score < LOOKAHEAD ** 2
-    c = obst.reshape(-1, obst.shape[-1]).index_select(0, (b_r[:, None] * (a_n + 1) + cand).reshape(-1))
-    c = c.reshape(n_r, k, -1)
-    # world axis 1: 0 = simulated, 1 = logged
-    c_xy = torch.stack((c[..., 0:2], c[..., 2:4]), 1)  # [N, 2, K, 2]
-    c_v = torch.stack((c[..., 5:7], c[..., 7:9]), 1)
-    ego_s = torch.stack((s_sim, s_log), -1)[..., None]  # [N, 2, 1]
-    ego_v = torch.stack((w, u_prev), -1)[..., None]
+    c = obst_flat.index_select(1, (b_r[:, None] * (a_n + 1) + cand).reshape(-1)).reshape(n_o, n_r, k)
+    # world axis 0: 0 = simulated, 1 = logged (contiguous blocks of the field-major gather)
+    cx, cy, cvx, cvy = c[0:2], c[2:4], c[4:6], c[6:8]  # [2, N, K]
+    ego_s = torch.stack((s_log - lag, s_log))[..., None]  # [2, N, 1]
+    ego_v = torch.stack((w, u_prev))[..., None]
+    ego_x, ego_y = me[0:2, :, None], me[2:4, :, None]
 
     # ---- project onto the route near each candidate: its along-route distance is at least the
     # straight one, so the segments around arc length ``s + |Δ|`` (one before, two after) hold its
     # foot point on routes that bend less than ~90° between agent and obstacle
-    ego_xy = torch.stack((nr[:, 0:2], gr[:, 1, 3:5]), 1)[:, :, None]  # [N, 2, 1, 2]
+    node0 = rows * (t_len + 1)  # [N] column of route node 0
+    arc = agents.route[0].view(-1, t_len + 1).index_select(0, rows)  # [N, T + 1]
     with torch.no_grad():
-        rel_c = c_xy.detach() - ego_xy.detach()
-        in_front = (rel_c[..., 0] * hx[:, None, None] + rel_c[..., 1] * hy[:, None, None]) > 0
-        dd = torch.linalg.vector_norm(rel_c, dim=-1)  # [N, 2, K]
-        arc = agents.arc.reshape(bsz * a_n, -1).index_select(0, rows)  # [N, T + 1]
-        node = torch.searchsorted(arc, (ego_s.detach() + dd).reshape(n_r, 2 * k))
-        first = (node - 2).clamp(0, t_len - SEARCH_SEGMENTS)  # segments up to (T − 1, T)
-        nidx = (first + rows[:, None] * (t_len + 1))[..., None] + torch.arange(SEARCH_SEGMENTS + 1, device=dev)
-    nodes = agents.route.reshape(-1, 3).index_select(0, nidx.reshape(-1)).reshape(n_r, 2, k, SEARCH_SEGMENTS + 1, 3)
-    seg_a = nodes[..., :-1, :]
-    ab = nodes[..., 1:, :] - seg_a  # [N, 2, K, S, 3]: (dx, dy, arc length)
-    abx, aby = ab[..., 0], ab[..., 1]
-    len2 = abx * abx + aby * aby
-    inv = 1.0 / len2.clamp_min(1e-12)
-    rx = c_xy[..., 0:1] - seg_a[..., 0]
-    ry = c_xy[..., 1:2] - seg_a[..., 1]
+        rcx, rcy = cx.detach() - ego_x.detach(), cy.detach() - ego_y.detach()
+        in_front = (rcx * hx[:, None].detach() + rcy * hy[:, None].detach()) > 0
+        dd = (rcx * rcx + rcy * rcy).sqrt()  # [2, N, K]
+        node = torch.searchsorted(arc, (ego_s.detach() + dd).transpose(0, 1).reshape(n_r, 2 * k))
+        first = (node - 2).clamp(0, t_len - SEARCH_SEGMENTS).view(n_r, 2, k).transpose(0, 1)  # segments up to (T − 1, T)
+        nidx = (first + node0[:, None])[None] + torch.arange(SEARCH_SEGMENTS, device=dev)[:, None, None, None]
+    seg = agents.route[0:7].index_select(1, nidx.reshape(-1)).reshape(7, SEARCH_SEGMENTS, 2, n_r, k)
+    ln, xn, yn, abl, abx, aby, inv = seg.unbind(0)  # [S, 2, N, K] each: start node and increments
+    rx, ry = cx - xn, cy - yn
     tt = ((rx * abx + ry * aby) * inv).clamp(0.0, 1.0)
     ex_, ey_ = rx - tt * abx, ry - tt * aby
     d2 = ex_ * ex_ + ey_ * ey_
-    sig = seg_a[..., 2] + tt * ab[..., 2]
+    sig = ln + tt * abl
     # the segment nearest the candidate (first of ties): a where-chain over the few segments
-    q = [d2[..., 0], sig[..., 0], abx[..., 0], aby[..., 0], inv[..., 0]]
+    q = [d2[0], sig[0], abx[0], aby[0], inv[0]]
     for i in range(1, SEARCH_SEGMENTS):
-        better = d2[..., i].detach() < q[0].detach()
-        q = [torch.where(better, x[..., i], y) for x, y in zip((d2, sig, abx, aby, inv), q)]
+        better = d2[i].detach() < q[0].detach()
+        q = [torch.where(better, x[i], y) for x, y in zip((d2, sig, abx, aby, inv), q)]
     d2, sig = q[0], q[1]
     deg = q[4] >= 1e12  # a zero-length segment: the agent's heading stands in
     il = q[4].sqrt()
-    ex = torch.where(deg, hx[:, None, None], q[2] * il)
-    ey = torch.where(deg, hy[:, None, None], q[3] * il)
-    yaw_o = c[..., 4][:, None]  # the simulated heading for both worlds (same extents)
-    hxo, hyo = torch.cos(yaw_o), torch.sin(yaw_o)
+    ex = torch.where(deg, hx[:, None], q[2] * il)
+    ey = torch.where(deg, hy[:, None], q[3] * il)
+    hxo, hyo = c[8], c[9]  # the simulated heading for both worlds
     cth = (ex * hxo + ey * hyo).abs()
     sth = (ex * hyo - ey * hxo).abs()
-    half_l, half_w = c[..., 9][:, None] / 2, c[..., 10][:, None] / 2
-    reach = size_i[:, 1, None, None] / 2 + sth * half_l + cth * half_w + LATERAL_MARGIN
-    ahead = (d2 <= reach * reach) & in_front & (sig > ego_s) & cand_ok[:, None]
-    gap = torch.where(ahead, sig - ego_s - size_i[:, 0, None, None] / 2 - (cth * half_l + sth * half_w), torch.inf)
-    v_lead = c_v[..., 0] * ex + c_v[..., 1] * ey
+    half_l, half_w = c[10], c[11]
+    reach = half_i[1, :, None] + sth * half_l + cth * half_w + LATERAL_MARGIN
+    ahead = (d2 <= reach * reach) & in_front & (sig > ego_s) & cand_ok
+    gap = torch.where(ahead, sig - ego_s - half_i[0, :, None] - (cth * half_l + sth * half_w), torch.inf)
+    v_lead = cvx * ex + cvy * ey
     inter = idm.interaction(gap, idm.desired_gap(ego_v, v_lead, params.a, params.b, params.s0, params.thw))
-    excess = (inter[:, 0] - inter[:, 1]).clamp_min(0.0).amax(-1)  # [N]
+    excess = (inter[0] - inter[1]).clamp_min(0.0).amax(-1)  # [N]
 
     # ---- speed and progress
     recover = params.a * idm.free_term(w, u_prev, params.delta).clamp_min(0.0)
@@ -332,20 +371,18 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     lag_new = lag + d_new * dt
 
     # ---- pose at t + 1 on the route: between the last node at or before it and the next
-    s_new = gr[:, 2, 2] - lag_new
+    s_new = lr[:, 7] - lag_new
     mm = torch.searchsorted(arc, s_new[:, None].contiguous(), right=True).squeeze(1) - 1  # [N]
     mm = torch.minimum(mm.clamp_min(0), t_r)
-    r0 = rows * t_len + mm
-    p0, p1 = log_rows.index_select(0, r0), log_rows.index_select(0, r0 + 1)
-    frac = ((s_new - p0[:, 2]) / (p1[:, 2] - p0[:, 2]).clamp_min(1e-9)).clamp(0.0, 1.0)[:, None]
-    xy_r = p0[:, 3:5] + frac * (p1[:, 3:5] - p0[:, 3:5])
-    yaw_r = _wrap(p0[:, 5:6] + frac * _wrap(p1[:, 5:6] - p0[:, 5:6]))
-    on_log = (lag_new <= 0)[:, None]
-    logged = gr[:, 2, 3:8]  # (x, y, yaw, vx, vy) at t + 1
-    pose = torch.where(on_log, logged[:, 0:3], torch.cat((xy_r, yaw_r), -1))
+    p = agents.route.index_select(1, node0 + mm)  # [10, N]: the node and its segment
+    frac = ((s_new - p[0]) / p[8]).clamp(0.0, 1.0)
+    xy_r = p[1:3] + frac * p[4:6]
+    yaw_r = _wrap(p[7:8] + frac * p[9:10])
+    logged = lr[:, 8:13].t()  # (x, y, yaw, vx, vy) at t + 1
+    pose = torch.where(lag_new <= 0, logged[0:3], torch.cat((xy_r, yaw_r)))  # [3, N]
     # the logged velocity less the speed deficit along the heading (the log's exactly when D = 0)
-    vel = logged[:, 3:5] - d_new[:, None] * torch.cat((torch.cos(pose[:, 2:3]), torch.sin(pose[:, 2:3])), -1)
-    new = torch.cat((pose, vel), -1).to(agents.track.dtype)
-    track = track_rows.index_copy(0, rows * t_len + t_r + 1, new).reshape(agents.track.shape)
-    return agents.replace(track=track, lag=zeros.index_copy(0, rows, lag_new).reshape(bsz, a_n),
-                          deficit=zeros.index_copy(0, rows, d_new).reshape(bsz, a_n))
+    vel = logged[3:5] - d_new * torch.cat((torch.cos(pose[2:3]), torch.sin(pose[2:3])))
+    new = torch.cat((pose, vel)).t().to(agents.track.dtype)
+    track = track_rows.index_copy(0, rows * t_len + t_r + 1, new)
+    motion = agents.motion.new_zeros(bsz * a_n, 2).index_copy(0, rows, torch.stack((lag_new, d_new), -1))
+    return agents.replace(track=track.reshape(agents.track.shape), motion=motion.reshape(bsz, a_n, 2))

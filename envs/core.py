@@ -398,12 +398,8 @@ def execute_prediction(state: SimState, trajectories: Tensor, scores: Tensor, co
     new_vel = (executed - pos[:, 1:k + 1]) / dt
     agents = state.agents
     if agents is not None:  # reactive agents: step by step against the target's executed poses
-        log_xy = state.logged_xy()
-        for j in range(k):
-            t = steps[:, j] - 1
-            log_next, log_now = log_xy[ar, t + 1], log_xy[ar, t]
-            agents = reactive_step(agents, scenario, t, (executed[:, j], new_yaw[:, j], new_vel[:, j]),
-                                   (log_next, (log_next - log_now) / dt))
+        for j in range(k):  # sequential: each step reacts to the agents' poses of the last
+            agents = reactive_step(agents, scenario, steps[:, j] - 1, (executed[:, j], new_yaw[:, j], new_vel[:, j]))
         if config.detach:
             agents = agents.detach()
 
