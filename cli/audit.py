@@ -8,7 +8,7 @@ import sys
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("audit", help="measure the gradient leak ∂L_s/∂Ŷ_s' (s' < s) in both simulators",
+    p = subparsers.add_parser("audit", help="measure the gradient leak ∂L_s/∂Ŷ_s' (s' < s) in both simulators, per path",
                               description=__doc__)
     p.add_argument("--checkpoint", help="a trained model (default: a freshly initialised one)")
     p.add_argument("--model", default="tiny", help="LMFormer preset when no checkpoint is given (default: tiny)")
@@ -17,6 +17,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--num-scenarios", type=int, default=8, help="rollouts in the audited batch (default: 8)")
     p.add_argument("--h-step", type=float, default=2.0, help="H_step in seconds (default: 2.0)")
     p.add_argument("--seed", type=int, default=0, help="initialisation seed without a checkpoint")
+    p.add_argument("--agents", choices=("log", "reactive"), default="log",
+                   help="surrounding agents: replay their logs (default) or react (adds the agents path)")
     p.add_argument("--json", action="store_true", help="print a JSON object on stdout instead of a table")
     return p
 
@@ -52,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
 
         with rng_scope(derive_seed(args.seed, "init")):
             model = LMFormerD(dataclasses.replace(preset(args.model), pred_steps=pred_steps))
-    report = audit(model, batch, h_step=args.h_step)
+    report = audit(model, batch, h_step=args.h_step, agents=args.agents)
     if args.json:
         json.dump(report, sys.stdout, indent=2)
         sys.stdout.write("\n")
