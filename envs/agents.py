@@ -89,15 +89,16 @@ class AgentSim:
         motion: [B, A, 2] ``(lag, deficit)`` at the state's time step: metres behind the logged
             arc length and m/s below the logged speed over the last step (:attr:`lag`,
             :attr:`deficit`).
-        steps: [B, A, T, 13] per step ``t`` of the log: ``(movable, valid, u_{t−1}, u_t, x_t,
+        steps: [B, T, A, 13] per step ``t`` of the log (time-major: a step reads one block per
+            scenario): ``(movable, valid, u_{t−1}, u_t, x_t,
             y_t, L_t, L_{t+1}, x, y, yaw, vx, vy at t + 1)`` — ``movable``: the agent may react
             over ``(t, t+1]`` (reactive and valid at both ends); ``u_t`` the logged speed over
             ``(t, t+1]`` (0 at the last step; ``u_{t−1}`` is ``u_t`` where step ``t − 1`` is not
             valid); ``L`` the logged arc length; poses the route's (invalid steps filled).
-        route: [10, B·A·(T + 1)] route nodes field-major: node ``i`` of agent row ``b·A + a`` at
+        route: [12, B·A·(T + 1)] route nodes field-major: node ``i`` of agent row ``b·A + a`` at
             column ``(b·A + a)·(T + 1) + i`` (the last node: the end of the straight extension),
-            fields ``(L, x, y, ΔL, Δx, Δy, 1/|Δxy|², yaw, max(ΔL, 1e-9), wrap(Δyaw))`` with the
-            increments those of the segment to node ``i + 1``; :attr:`route_xy`, :attr:`route_s`,
+            fields ``(L, x, y, ΔL, Δx, Δy, 1/|Δxy|², unit Δxy, yaw, max(ΔL, 1e-9), wrap(Δyaw))``
+            with the increments those of the segment to node ``i + 1``; :attr:`route_xy`, :attr:`route_s`,
             :attr:`arc` are views of it.
         reactive: [B, A] bool: the agent may react (non-target vehicle with a valid step).
         half_size: [2, B, A + 1] half length and width of every agent and, last, the target.
@@ -105,7 +106,7 @@ class AgentSim:
             not the target's own slot: the simulated target stands in as slot ``A``).
         target_log: [B, T, 4] the logged target ``(x, y, vx, vy)``, the velocity a backward
             difference (the convention of the simulated target's).
-        track_base: [B, A] int64: the flat row of step 0 in ``track`` and ``steps``.
+        track_base: [B, A] int64: the flat row of step 0 in ``track``.
     """
 
     track: Tensor
@@ -126,7 +127,7 @@ class AgentSim:
     arc = property(lambda self: self.route[0].view(*self.reactive.shape, -1))  # [B, A, T + 1]
     route_s = arc
     route_xy = property(lambda self: self.route[1:3].view(2, *self.reactive.shape, -1).permute(1, 2, 3, 0))
-    log_speed = property(lambda self: self.steps[..., 3])  # [B, A, T]
+    log_speed = property(lambda self: self.steps[..., 3].transpose(1, 2))  # [B, A, T]
 
     def replace(self, **changes) -> AgentSim:
         return dataclasses.replace(self, **changes)
@@ -204,8 +205,9 @@ def init_agents(scenario: Scenario) -> AgentSim:
     d_xy = torch.cat((route_xy[:, :, 1:] - route_xy[:, :, :-1], seg.new_zeros(bsz, a, 1, 2)), 2)
     inv = 1.0 / (d_xy[..., 0] * d_xy[..., 0] + d_xy[..., 1] * d_xy[..., 1]).clamp_min(1e-12)
     d_yaw = _wrap(torch.cat((node_yaw[:, :, 1:] - node_yaw[:, :, :-1], seg.new_zeros(bsz, a, 1)), 2))
-    route = torch.cat((route_s[..., None], route_xy, d_s[..., None], d_xy, inv[..., None], node_yaw[..., None],
-                       d_s.clamp_min(1e-9)[..., None], d_yaw[..., None]), -1)  # [B, A, T + 1, 10]
+    unit = d_xy * inv.sqrt()[..., None]
+    route = torch.cat((route_s[..., None], route_xy, d_s[..., None], d_xy, inv[..., None], unit, node_yaw[..., None],
+                       d_s.clamp_min(1e-9)[..., None], d_yaw[..., None]), -1)  # [B, A, T + 1, 12]
     track = torch.cat((xy, yaw[..., None], scenario.vel), -1)
     size = scenario.size
     half_size = (torch.cat((size, size[b_idx, scenario.target][:, None]), 1) / 2).permute(2, 0, 1).contiguous()
@@ -213,7 +215,7 @@ def init_agents(scenario: Scenario) -> AgentSim:
     not_self = ~torch.eye(a, a + 1, dtype=torch.bool, device=dev)
     t_xy = xy.gather(1, scenario.target.reshape(bsz, 1, 1, 1).expand(bsz, 1, t_len, 2)).squeeze(1)
     t_vel = torch.cat((t_xy[:, :1], t_xy[:, 1:] - t_xy[:, :-1]), 1) / scenario.dt  # step 0: never read
-    return AgentSim(track=track, motion=xy.new_zeros(bsz, a, 2), steps=steps.contiguous(),
+    return AgentSim(track=track, motion=xy.new_zeros(bsz, a, 2), steps=steps.transpose(1, 2).contiguous(),
                     route=route.reshape(-1, route.shape[-1]).t().contiguous(), reactive=reactive, half_size=half_size,
                     pair_ok=(not_target[:, None] & not_self).reshape(bsz * a, a + 1),
                     target_log=torch.cat((t_xy, t_vel), -1),
@@ -257,9 +259,9 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     dev = agents.track.device
     n_s = agents.steps.shape[-1]
     track_rows = agents.track.reshape(-1, 5)
-    at_t = (agents.track_base + t[:, None]).reshape(-1)  # [B·A] flat rows of step t
-    lg = agents.steps.reshape(-1, n_s).index_select(0, at_t).reshape(bsz, a_n, n_s)  # the log's step t
-    now = track_rows.index_select(0, at_t).reshape(bsz, a_n, 5)  # the simulated pose at t
+    lg = agents.steps.reshape(bsz * t_len, -1).index_select(0, torch.arange(bsz, device=dev) * t_len + t)
+    lg = lg.reshape(bsz, a_n, n_s)  # the log's step t
+    now = track_rows.index_select(0, (agents.track_base + t[:, None]).reshape(-1)).reshape(bsz, a_n, 5)  # simulated
     v_t = lg[..., 1]
     u_prev_all = lg[..., 2]
     w_all = u_prev_all - agents.deficit * v_t  # simulated speed now (the log's where not simulated)
@@ -289,7 +291,7 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
         # the target only matters as a candidate, i.e. within LOOKAHEAD in the simulated world
         # (the search's own distance; 1 m of margin for rounding)
         rel = (tgt[0:4:2, :, None] - obst[0:4:2, :, :a_n]).detach()  # [2, B, A]
-        near = rel[0] * rel[0] + rel[1] * rel[1] < (LOOKAHEAD + 1.0) ** 2
+        near = torch.addcmul(rel[0] * rel[0], rel[1], rel[1]) < (LOOKAHEAD + 1.0) ** 2
         needs = (lg[..., 0] > 0) & (lagging | near | lagging.any(1, keepdim=True))
     rows = needs.reshape(-1).nonzero().squeeze(1)  # [N] agent rows b·A + a
     n_r = rows.numel()
@@ -310,10 +312,10 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     with torch.no_grad():
         o_xy = obst[0:4:2].detach().index_select(1, b_r)  # [2, N, A + 1] simulated x, y
         dx, dy = o_xy[0] - me[0, :, None].detach(), o_xy[1] - me[2, :, None].detach()
-        fwd = dx * hx[:, None].detach() + dy * hy[:, None].detach()
+        fwd = torch.addcmul(dx * hx[:, None].detach(), dy, hy[:, None].detach())
         o_ok = torch.cat((v_t > 0, v_t.new_ones(bsz, 1, dtype=torch.bool)), 1).index_select(0, b_r)  # slot A: the target
         ok = o_ok & agents.pair_ok.index_select(0, rows) & (fwd > -half_i[0, :, None].detach())
-        score = dx * dx + dy * dy + (~ok) * 1e30  # (an added penalty costs less than a where here)
+        score = torch.addcmul(dx * dx, dy, dy) + (~ok) * 1e30  # (an added penalty costs less than a where here)
         score, cand = score.topk(k, -1, largest=False, sorted=False)  # [N, K]
         cand_ok = score < LOOKAHEAD ** 2
     c = obst_flat.index_select(1, (b_r[:, None] * (a_n + 1) + cand).reshape(-1)).reshape(n_o, n_r, k)
@@ -330,36 +332,38 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     arc = agents.route[0].view(-1, t_len + 1).index_select(0, rows)  # [N, T + 1]
     with torch.no_grad():
         rcx, rcy = cx.detach() - ego_x.detach(), cy.detach() - ego_y.detach()
-        in_front = (rcx * hx[:, None].detach() + rcy * hy[:, None].detach()) > 0
-        dd = (rcx * rcx + rcy * rcy).sqrt()  # [2, N, K]
+        in_front = torch.addcmul(rcx * hx[:, None].detach(), rcy, hy[:, None].detach()) > 0
+        dd = torch.addcmul(rcx * rcx, rcy, rcy).sqrt()  # [2, N, K]
         node = torch.searchsorted(arc, (ego_s.detach() + dd).transpose(0, 1).reshape(n_r, 2 * k))
         first = (node - 2).clamp(0, t_len - SEARCH_SEGMENTS).view(n_r, 2, k).transpose(0, 1)  # segments up to (T − 1, T)
         nidx = (first + node0[:, None])[None] + torch.arange(SEARCH_SEGMENTS, device=dev)[:, None, None, None]
-    seg = agents.route[0:7].index_select(1, nidx.reshape(-1)).reshape(7, SEARCH_SEGMENTS, 2, n_r, k)
-    ln, xn, yn, abl, abx, aby, inv = seg.unbind(0)  # [S, 2, N, K] each: start node and increments
+    seg = agents.route[0:9].index_select(1, nidx.reshape(-1)).reshape(9, SEARCH_SEGMENTS, 2, n_r, k)
+    ln, xn, yn, abl, abx, aby, inv, ux, uy = seg.unbind(0)  # [S, 2, N, K] each: start node and segment
     rx, ry = cx - xn, cy - yn
-    tt = ((rx * abx + ry * aby) * inv).clamp(0.0, 1.0)
-    ex_, ey_ = rx - tt * abx, ry - tt * aby
-    d2 = ex_ * ex_ + ey_ * ey_
-    sig = ln + tt * abl
-    # the segment nearest the candidate (first of ties): a where-chain over the few segments
-    q = [d2[0], sig[0], abx[0], aby[0], inv[0]]
-    for i in range(1, SEARCH_SEGMENTS):
-        better = d2[i].detach() < q[0].detach()
-        q = [torch.where(better, x[i], y) for x, y in zip((d2, sig, abx, aby, inv), q)]
-    d2, sig = q[0], q[1]
-    deg = q[4] >= 1e12  # a zero-length segment: the agent's heading stands in
-    il = q[4].sqrt()
-    ex = torch.where(deg, hx[:, None], q[2] * il)
-    ey = torch.where(deg, hy[:, None], q[3] * il)
+    tt = (torch.addcmul(rx * abx, ry, aby) * inv).clamp(0.0, 1.0)
+    sig = torch.addcmul(ln, tt, abl)  # [S, 2, N, K] along-route position of each foot point
+    with torch.no_grad():  # which segment: the nearest foot point (first of ties)
+        ex_, ey_ = torch.addcmul(rx, tt, abx, value=-1), torch.addcmul(ry, tt, aby, value=-1)
+        d2_all = torch.addcmul(ex_ * ex_, ey_, ey_)
+        d2, pick = d2_all[0], torch.zeros_like(d2_all[0])  # (a float index: an int64 where costs more)
+        for i in range(1, SEARCH_SEGMENTS):
+            pick = torch.where(d2_all[i] < d2, float(i), pick)
+            d2 = torch.minimum(d2, d2_all[i])
+        pick = pick.long()
+    # the chosen segment's foot point and unit direction (zero length: the agent's heading stands in)
+    sel = torch.stack((sig, ux, uy)).gather(1, pick[None, None].expand(3, 1, -1, -1, -1)).squeeze(1)
+    sig, ex, ey = sel.unbind(0)
+    deg = inv.gather(0, pick[None]).squeeze(0) >= 1e12
+    ex = torch.where(deg, hx[:, None], ex)
+    ey = torch.where(deg, hy[:, None], ey)
     hxo, hyo = c[8], c[9]  # the simulated heading for both worlds
-    cth = (ex * hxo + ey * hyo).abs()
-    sth = (ex * hyo - ey * hxo).abs()
+    cth = torch.addcmul(ex * hxo, ey, hyo).abs()
+    sth = torch.addcmul(ex * hyo, ey, hxo, value=-1).abs()
     half_l, half_w = c[10], c[11]
-    reach = half_i[1, :, None] + sth * half_l + cth * half_w + LATERAL_MARGIN
+    reach = torch.addcmul(torch.addcmul(half_i[1, :, None] + LATERAL_MARGIN, sth, half_l), cth, half_w)
     ahead = (d2 <= reach * reach) & in_front & (sig > ego_s) & cand_ok
-    gap = torch.where(ahead, sig - ego_s - half_i[0, :, None] - (cth * half_l + sth * half_w), torch.inf)
-    v_lead = cvx * ex + cvy * ey
+    gap = torch.where(ahead, sig - ego_s - half_i[0, :, None] - torch.addcmul(cth * half_l, sth, half_w), torch.inf)
+    v_lead = torch.addcmul(cvx * ex, cvy, ey)
     inter = idm.interaction(gap, idm.desired_gap(ego_v, v_lead, params.a, params.b, params.s0, params.thw))
     excess = (inter[0] - inter[1]).clamp_min(0.0).amax(-1)  # [N]
 
@@ -374,10 +378,10 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     s_new = lr[:, 7] - lag_new
     mm = torch.searchsorted(arc, s_new[:, None].contiguous(), right=True).squeeze(1) - 1  # [N]
     mm = torch.minimum(mm.clamp_min(0), t_r)
-    p = agents.route.index_select(1, node0 + mm)  # [10, N]: the node and its segment
-    frac = ((s_new - p[0]) / p[8]).clamp(0.0, 1.0)
-    xy_r = p[1:3] + frac * p[4:6]
-    yaw_r = _wrap(p[7:8] + frac * p[9:10])
+    p = agents.route.index_select(1, node0 + mm)  # [12, N]: the node and its segment
+    frac = ((s_new - p[0]) / p[10]).clamp(0.0, 1.0)
+    xy_r = torch.addcmul(p[1:3], frac, p[4:6])
+    yaw_r = _wrap(torch.addcmul(p[9:10], frac, p[11:12]))
     logged = lr[:, 8:13].t()  # (x, y, yaw, vx, vy) at t + 1
     pose = torch.where(lag_new <= 0, logged[0:3], torch.cat((xy_r, yaw_r)))  # [3, N]
     # the logged velocity less the speed deficit along the heading (the log's exactly when D = 0)

@@ -341,10 +341,11 @@ def test_init_lays_out_the_same_routes_and_logs():
     assert torch.equal(new.route_xy, old.route_xy) and torch.equal(new.route_s, old.route_s)
     assert torch.equal(new.log_speed, old.log_speed) and torch.equal(new.arc, old.arc)
     assert torch.equal(new.reactive, old.reactive)
-    assert torch.equal(new.steps[..., 4:7], old.log[..., 2:5].roll(-1, -1))  # x, y, L at t
-    assert torch.equal(new.steps[:, :, :-1, 8:13], old.log[:, :, 1:, 3:8])  # the pose at t + 1
+    steps = new.steps.transpose(1, 2)  # [B, A, T, 13]
+    assert torch.equal(steps[..., 4:7], old.log[..., 2:5].roll(-1, -1))  # x, y, L at t
+    assert torch.equal(steps[:, :, :-1, 8:13], old.log[:, :, 1:, 3:8])  # the pose at t + 1
     moves = old.reactive[..., None] & (old.log[..., 0] > 0) & (old.log[..., 0] > 0).roll(-1, -1)
-    assert torch.equal(new.steps[:, :, :-1, 0] > 0, moves[:, :, :-1])
+    assert torch.equal(steps[:, :, :-1, 0] > 0, moves[:, :, :-1])
 
 
 @pytest.mark.parametrize("seed", range(6))
