@@ -237,12 +237,13 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     """Advance every reactive agent from step ``t [B]`` to ``t + 1``.
 
     The agents that can move this step (reactive, valid at ``t`` and ``t + 1``) and can see a
-    deviation (they lag, are within ``LOOKAHEAD + 20`` m of the target, or share the scene with a
-    lagging agent) are gathered into rows ``[N]`` first (one ``nonzero``): pedestrians, static
-    objects, padding and undisturbed traffic cost nothing, exactly (they stay on their logs).
+    deviation (they lag, have the simulated target within ``LOOKAHEAD`` (+ 1 m), or share the
+    scene with a lagging agent) are gathered into rows ``[N]`` first (one ``nonzero``):
+    pedestrians, static objects, padding and undisturbed traffic cost nothing, exactly (they stay
+    on their logs: everything else they could see is on its log in both worlds).
 
     Cost: a fixed number of batched kernels (no loop over agents or candidates; a 2-step
-    where-chain over the searched segments). Most act on ``[S, 2, N, K]`` (segments × the
+    min-chain over the searched segments). Most act on ``[S, 2, N, K]`` (segments × the
     simulated and logged worlds × rows × candidates), laid out field-major and contiguous: on a
     CPU these kernels cost their launch, so every quantity is computed once, per component (a
     reduction over a dimension of 2 costs more than two multiplies), see docs/PERFORMANCE.md.
