@@ -55,3 +55,17 @@ def test_reactive_agents_are_a_third_path_cut_when_detached_and_live_in_cl_diff(
     assert all(row["agents"] is None for row in log["differentiable"]["pairs"])
     assert log["differentiable"]["paths"]["observation"] > 0.0
     assert "n/a" in format_table(log) and "n/a" not in format_table(report)
+
+
+def test_audit_cli_agents_flag(tiny_dataset, capsys):
+    from rectify.cli.main import main
+
+    argv = ["audit", "--data", str(tiny_dataset.path), "--num-scenarios", "1", "--h-step", "3.0", "--json"]
+    assert main([*argv, "--agents", "reactive"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["agents"] == "reactive" and out["detached"]["paths"]["agents"] == 0.0
+    assert out["differentiable"]["paths"]["agents"] is not None
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["differentiable"]["paths"]["agents"] is None  # log replay: n/a
+    with pytest.raises(SystemExit):
+        main([*argv, "--agents", "idm"])
