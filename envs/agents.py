@@ -268,17 +268,18 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
     w_all = u_prev_all - agents.deficit * v_t  # simulated speed now (the log's where not simulated)
     hx_all, hy_all = torch.cos(now[..., 2]), torch.sin(now[..., 2])
 
-    # ---- obstacles, field-major [12, B, A + 1]: x, logged x, y, logged y, vx, logged vx, vy,
-    # logged vy, heading cos, sin, half length, width — the agents at t (route speeds along the
-    # simulated heading), the target (slot A) at t + 1. World pairs are adjacent so that a
-    # gather gives each as one contiguous [2, ...] block.
+    # ---- obstacles, field-major [13, B, A + 1]: (x, y, valid | logged x, y | vx, vy | heading cos |
+    # logged vx, vy | heading sin | half length, width) — the agents at t (route speeds along the
+    # simulated heading), the target (slot A) at t + 1. A simulated field and its logged one are
+    # 3 rows apart, so a gathered field is a [2 (world), ...] view; x, y, valid lead for the search.
     t_xy, t_yaw, t_vel = target_next
     t_log = agents.target_log.gather(1, (t + 1).reshape(bsz, 1, 1).expand(bsz, 1, 4)).squeeze(1)  # [B, 4]
     half = agents.half_size
-    tgt = torch.stack((t_xy[:, 0], t_log[:, 0], t_xy[:, 1], t_log[:, 1], t_vel[:, 0], t_log[:, 2], t_vel[:, 1],
-                       t_log[:, 3], torch.cos(t_yaw), torch.sin(t_yaw), half[0, :, a_n], half[1, :, a_n]))  # [12, B]
-    obst = torch.cat((torch.stack((now[..., 0], lg[..., 4], now[..., 1], lg[..., 5], w_all * hx_all, u_prev_all * hx_all,
-                                   w_all * hy_all, u_prev_all * hy_all, hx_all, hy_all, half[0, :, :a_n],
+    tgt = torch.stack((t_xy[:, 0], t_xy[:, 1], torch.ones_like(t_yaw), t_log[:, 0], t_log[:, 1], t_vel[:, 0],
+                       t_vel[:, 1], torch.cos(t_yaw), t_log[:, 2], t_log[:, 3], torch.sin(t_yaw), half[0, :, a_n],
+                       half[1, :, a_n]))  # [13, B]
+    obst = torch.cat((torch.stack((now[..., 0], now[..., 1], v_t, lg[..., 4], lg[..., 5], w_all * hx_all, w_all * hy_all,
+                                   hx_all, u_prev_all * hx_all, u_prev_all * hy_all, hy_all, half[0, :, :a_n],
                                    half[1, :, :a_n])), tgt[..., None]), 2)
     n_o = obst.shape[0]
     obst_flat = obst.reshape(n_o, -1)  # column b·(A + 1) + o
@@ -291,7 +292,7 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
         lagging = agents.lag > 0
         # the target only matters as a candidate, i.e. within LOOKAHEAD in the simulated world
         # (the search's own distance; 1 m of margin for rounding)
-        rel = (tgt[0:4:2, :, None] - obst[0:4:2, :, :a_n]).detach()  # [2, B, A]
+        rel = (tgt[0:2, :, None] - obst[0:2, :, :a_n]).detach()  # [2, B, A]
         near = torch.addcmul(rel[0] * rel[0], rel[1], rel[1]) < (LOOKAHEAD + 1.0) ** 2
         needs = (lg[..., 0] > 0) & (lagging | near | lagging.any(1, keepdim=True))
     rows = needs.reshape(-1).nonzero().squeeze(1)  # [N] agent rows b·A + a
@@ -300,31 +301,30 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
         return agents.replace(motion=torch.zeros_like(agents.motion))
     b_r = torch.div(rows, a_n, rounding_mode="floor")
     t_r = t.index_select(0, b_r)
-    me = obst_flat.index_select(1, rows + b_r)  # [12, N]: each row's own obstacle entry
+    me = obst_flat.index_select(1, rows + b_r)  # [13, N]: each row's own obstacle entry
     lr = lg.reshape(-1, n_s).index_select(0, rows)  # [N, 13]: its log at t
     lag, d_prev = agents.motion.reshape(-1, 2).index_select(0, rows).unbind(-1)
     u_prev, u_now, s_log = lr[:, 2], lr[:, 3], lr[:, 6]
     w = u_prev - d_prev
-    hx, hy, half_i = me[8], me[9], me[10:12]  # its simulated heading and half size
+    hx, hy, half_i = me[7], me[10], me[11:13]  # its simulated heading and half size
     k = min(NUM_CANDIDATES, a_n + 1)
 
     # ---- candidates: the nearest valid obstacles in front of each agent (no grad; their order
     # does not matter, the excess is a max over them)
     with torch.no_grad():
-        o_xy = obst[0:4:2].detach().index_select(1, b_r)  # [2, N, A + 1] simulated x, y
-        dx, dy = o_xy[0] - me[0, :, None].detach(), o_xy[1] - me[2, :, None].detach()
+        o_xy = obst[0:3].detach().index_select(1, b_r)  # [3, N, A + 1] simulated x, y, valid
+        dx, dy = o_xy[0] - me[0, :, None].detach(), o_xy[1] - me[1, :, None].detach()
         fwd = torch.addcmul(dx * hx[:, None].detach(), dy, hy[:, None].detach())
-        o_ok = torch.cat((v_t > 0, v_t.new_ones(bsz, 1, dtype=torch.bool)), 1).index_select(0, b_r)  # slot A: the target
-        ok = o_ok & agents.pair_ok.index_select(0, rows) & (fwd > -half_i[0, :, None].detach())
+        ok = (o_xy[2] > 0) & agents.pair_ok.index_select(0, rows) & (fwd > -half_i[0, :, None].detach())
         score = torch.addcmul(dx * dx, dy, dy) + (~ok) * 1e30  # (an added penalty costs less than a where here)
         score, cand = score.topk(k, -1, largest=False, sorted=False)  # [N, K]
         cand_ok = score < LOOKAHEAD ** 2
     c = obst_flat.index_select(1, (b_r[:, None] * (a_n + 1) + cand).reshape(-1)).reshape(n_o, n_r, k)
-    # world axis 0: 0 = simulated, 1 = logged (contiguous blocks of the field-major gather)
-    cx, cy, cvx, cvy = c[0:2], c[2:4], c[4:6], c[6:8]  # [2, N, K]
+    # world axis 0: 0 = simulated, 1 = logged (views of the field-major gather)
+    cx, cy, cvx, cvy = c[0:4:3], c[1:5:3], c[5:9:3], c[6:10:3]  # [2, N, K]
     ego_s = torch.stack((s_log - lag, s_log))[..., None]  # [2, N, 1]
     ego_v = torch.stack((w, u_prev))[..., None]
-    ego_x, ego_y = me[0:2, :, None], me[2:4, :, None]
+    ego_x, ego_y = me[0:4:3, :, None], me[1:5:3, :, None]
 
     # ---- project onto the route near each candidate: its along-route distance is at least the
     # straight one, so the segments around arc length ``s + |Δ|`` (one before, two after) hold its
@@ -339,7 +339,7 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
         first = (node - 2).clamp(0, t_len - SEARCH_SEGMENTS).view(n_r, 2, k).transpose(0, 1)  # segments up to (T − 1, T)
         nidx = (first + node0[:, None])[None] + torch.arange(SEARCH_SEGMENTS, device=dev)[:, None, None, None]
     seg = agents.route[0:9].index_select(1, nidx.reshape(-1)).reshape(9, SEARCH_SEGMENTS, 2, n_r, k)
-    ln, xn, yn, abl, abx, aby, inv, ux, uy = seg.unbind(0)  # [S, 2, N, K] each: start node and segment
+    ln, xn, yn, abl, abx, aby, inv = seg[0:7].unbind(0)  # [S, 2, N, K] each: start node and segment
     rx, ry = cx - xn, cy - yn
     tt = (torch.addcmul(rx * abx, ry, aby) * inv).clamp(0.0, 1.0)
     sig = torch.addcmul(ln, tt, abl)  # [S, 2, N, K] along-route position of each foot point
@@ -352,15 +352,15 @@ def reactive_step(agents: AgentSim, scenario: Scenario, t: Tensor, target_next: 
             d2 = torch.minimum(d2, d2_all[i])
         pick = pick.long()
     # the chosen segment's foot point and unit direction (zero length: the agent's heading stands in)
-    sel = torch.stack((sig, ux, uy)).gather(1, pick[None, None].expand(3, 1, -1, -1, -1)).squeeze(1)
-    sig, ex, ey = sel.unbind(0)
-    deg = inv.gather(0, pick[None]).squeeze(0) >= 1e12
+    sig = sig.gather(0, pick[None]).squeeze(0)
+    inv, ex, ey = seg[6:9].gather(1, pick[None, None].expand(3, 1, -1, -1, -1)).squeeze(1).unbind(0)
+    deg = inv >= 1e12
     ex = torch.where(deg, hx[:, None], ex)
     ey = torch.where(deg, hy[:, None], ey)
-    hxo, hyo = c[8], c[9]  # the simulated heading for both worlds
+    hxo, hyo = c[7], c[10]  # the simulated heading for both worlds
     cth = torch.addcmul(ex * hxo, ey, hyo).abs()
     sth = torch.addcmul(ex * hyo, ey, hxo, value=-1).abs()
-    half_l, half_w = c[10], c[11]
+    half_l, half_w = c[11], c[12]
     reach = torch.addcmul(torch.addcmul(half_i[1, :, None] + LATERAL_MARGIN, sth, half_l), cth, half_w)
     ahead = (d2 <= reach * reach) & in_front & (sig > ego_s) & cand_ok
     gap = torch.where(ahead, sig - ego_s - half_i[0, :, None] - torch.addcmul(cth * half_l, sth, half_w), torch.inf)
