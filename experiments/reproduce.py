@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import torch
 from rectify import __version__
+from rectify.config_file import config_dict, write_config
 from rectify.errors import DatasetError, RunMismatchError
 from rectify.eval import report as rep
 from rectify.eval import stats
@@ -56,7 +57,8 @@ from rectify.eval.report import (
     reduction_pct,
     write_qualitative_panels,
 )
-from rectify.experiments.schedule import Stage, default_jobs, run_stages
+from rectify.experiments import curve
+from rectify.experiments.schedule import Stage, default_jobs, run_stages, run_tasks
 from rectify.horizons import EVAL_H_STEPS, h_step_key
 from rectify.io import atomic_write_text
 from rectify.policies.flops import lmformer_cost
@@ -73,7 +75,9 @@ OL, CL, DIFF = "OL", "CL", "CL+Diff"
 PRETRAIN = "OL-pretrain"
 RUN_FILE = "run.json"  # the fingerprint of the run in OUT (see Reproduction.check_fingerprint)
 # how a run is executed, not what it computes: changing them resumes the same run
-_NOT_FINGERPRINTED = ("device", "threads", "jobs", "threads_per_job", "panels")
+_NOT_FINGERPRINTED = ("device", "threads", "jobs", "threads_per_job", "panels",
+                      # stages added beside the existing ones, each cached under its own name
+                      "eval_agents", "curve_steps", "curve_seeds", "curve_h_steps")
 
 
 @dataclass(frozen=True)
@@ -106,6 +110,14 @@ class ReproduceConfig:
             pre-training; the models are bit-identical to serial training with the same threads.
         threads_per_job: torch CPU threads of each training, serial or in a worker (0: one per
             job when ``jobs > 1``; ``threads`` when serial, as before parallel trainings existed).
+        eval_agents: surrounding agents of the evaluations: ``("log",)`` (replay, the paper's),
+            ``("log", "reactive")`` adds every model under reactive agents (``SimConfig.agents``;
+            their tables in ``tables.md``, metrics in ``metrics_reactive.json``). Adding a mode to an
+            existing run resumes it: the log-replay stages are unchanged.
+        curve_steps: extra CL fine-tuning budgets of the learning curve (:mod:`rectify.experiments.curve`;
+            empty: none). The run's ``finetune_steps`` is the curve's last point.
+        curve_seeds: the curve trains the first this many of ``seeds``.
+        curve_h_steps: the curve's evaluation H_steps (a subset of ``eval_h_steps``).
     """
 
     data: str = "synthetic"
@@ -129,8 +141,24 @@ class ReproduceConfig:
     threads: int = 0
     jobs: int = 0
     threads_per_job: int = 0
+    eval_agents: tuple[str, ...] = ("log",)
+    curve_steps: tuple[int, ...] = ()
+    curve_seeds: int = 2
+    curve_h_steps: tuple[float, ...] = (2.0, 0.5)
 
     def __post_init__(self) -> None:
+        if any(not isinstance(n, int) or n < 1 for n in self.curve_steps):
+            raise ValueError(f"ReproduceConfig.curve_steps must be step counts >= 1, got {self.curve_steps}")
+        if self.curve_steps and not 1 <= self.curve_seeds <= len(self.seeds):
+            raise ValueError(f"ReproduceConfig.curve_seeds must lie in [1, {len(self.seeds)}] (the number of seeds), "
+                             f"got {self.curve_seeds}")
+        if self.curve_steps and not set(self.curve_h_steps) <= set(self.eval_h_steps):
+            raise ValueError(f"ReproduceConfig.curve_h_steps {self.curve_h_steps} must be among eval_h_steps "
+                             f"{self.eval_h_steps} (the curve's last point reuses the run's evaluations)")
+        object.__setattr__(self, "eval_agents", tuple(dict.fromkeys(self.eval_agents)))
+        if not self.eval_agents or set(self.eval_agents) - {"log", "reactive"} or self.eval_agents[0] != "log":
+            raise ValueError(f"ReproduceConfig.eval_agents must be 'log' or 'log,reactive' (log first: the paper's "
+                             f"tables), got {','.join(self.eval_agents) or 'nothing'}")
         if not self.seeds:
             raise ValueError("ReproduceConfig.seeds must name at least one seed")
         if not self.train_h_steps or not self.eval_h_steps:
@@ -205,8 +233,10 @@ class Reproduction:
         per_seed = 2 + 2 * len(cfg.train_h_steps)  # pre-training, OL, CL and CL+Diff per H_step
         table1 = min(cfg.table1_seeds, len(cfg.seeds)) if cfg.table1 else 0
         trained = len(cfg.seeds) * per_seed + table1
-        evaluated = trained - len(cfg.seeds) + 2  # not the pre-training runs; plus the two baselines
-        return 1 + trained + evaluated + 1
+        # not the pre-training runs; plus the two baselines; under each agent mode
+        evaluated = (trained - len(cfg.seeds) + 2) * len(cfg.eval_agents)
+        curve_models = len(self._curve_plan()[3]) if cfg.curve_steps else 0  # each trained, then evaluated
+        return 1 + trained + evaluated + 2 * curve_models + 1
 
     def _announce(self, what: str, *, cached: bool = False) -> None:
         """Log ``stage i/N: what`` with an ETA from the mean time of the stages that did work."""
@@ -240,10 +270,13 @@ class Reproduction:
             torch.set_num_threads(cfg.threads)
         self.out.mkdir(parents=True, exist_ok=True)
         self.check_fingerprint()
+        write_config(self.out, cfg)  # the resolved config: rectify reproduce --config OUT/config.json replays it
         t0 = time.perf_counter()
         data = self.prepare_data()
         checkpoints = self.train_all(data)
         results = self.evaluate_all(data, checkpoints)
+        if cfg.curve_steps:
+            self.learning_curve(data)
         summary = self.report(data, checkpoints, results)
         summary["wall_s"] = time.perf_counter() - t0
         self.log(f"reproduce: done in {summary['wall_s'] / 60:.1f} min → {self.out}; it holds:")
@@ -252,15 +285,16 @@ class Reproduction:
         return summary
 
     def fingerprint(self) -> dict[str, Any]:
-        """What the cached stages depend on: the config (less device, threads, jobs and panels), the
-        rectify version and the data (the synthetic generator's code, or the dataset manifest)."""
+        """What the cached stages depend on: the config (``config.json``'s dict less device, threads,
+        jobs and panels), the rectify version and the data (the synthetic generator's code, or the
+        dataset manifest)."""
 
         cfg = self.config
-        fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_FINGERPRINTED}
+        fields = {k: v for k, v in config_dict(cfg).items() if k not in _NOT_FINGERPRINTED}
         if cfg.test_scenarios is None:  # runs from before the held-out test set keep their fingerprint
             fields.pop("test_scenarios")
             fields.pop("test_seed")
-        fp: dict[str, Any] = {"config": json.loads(json.dumps(fields)), "rectify_version": __version__}
+        fp: dict[str, Any] = {"config": fields, "rectify_version": __version__}
         if cfg.data == "synthetic":
             fp["synthetic_code"] = synthetic_code_digest()
         else:
@@ -374,37 +408,101 @@ class Reproduction:
         return {name: path for name, path in ckpts.items() if not name.startswith(PRETRAIN + "/")}
 
     def evaluate_all(self, data: str, checkpoints: Mapping[str, Path]) -> dict[str, dict]:
+        """Evaluate every model (and the two rule baselines) under each of ``eval_agents``.
+
+        Each evaluation is cached as ``OUT/eval/<model>[_<agents>].json`` (its metrics with
+        intervals) beside its ``.npz`` outcomes; missing ones run :meth:`jobs` at a time. Returns
+        the ``log`` results (as before reactive agents existed); every mode's results and merged
+        outcomes are kept in ``self.results_by_agents`` / ``self.outcomes_by_agents``.
+        """
         cfg = self.config
-        scenarios = load_scenarios(self.prepare_test_data(data))
-        eval_cfg = EvalConfig(eval_h_steps=tuple(cfg.eval_h_steps), k=5, device=cfg.device,
-                              num_scenarios=cfg.eval_scenarios)
+        test_data = self.prepare_test_data(data)
         cache = self.out / "eval"
         cache.mkdir(exist_ok=True)
-        results: dict[str, dict] = {}
-        models = {name: path for name, path in checkpoints.items()}
+        models: dict[str, Path | None] = dict(checkpoints)
         models["constant-velocity"] = None
         models["lane-following"] = None
-        parts = []
-        for name, path in models.items():
-            file = cache / (name.replace("/", "_").replace("@", "_h").replace("+", "") + ".json")
-            npz = file.with_suffix(".npz")
-            if file.is_file() and npz.is_file():
-                self._announce(f"evaluating {name}", cached=True)
+        files = {(name, agents): eval_file(cache, name, agents) for agents in cfg.eval_agents for name in models}
+        todo = []
+        for (name, agents), file in files.items():
+            label = name if agents == "log" else f"{name} ({agents} agents)"
+            if file.is_file() and file.with_suffix(".npz").is_file():
+                self._announce(f"evaluating {label}", cached=True)
             else:  # evaluations without outcomes are redone
-                self._announce(f"evaluating {name}")
-                if path is None:
-                    model = make_baseline(name, dt=scenarios.dt, num_modes=5)
-                else:
-                    model, _ = load_predictor_checkpoint(path, device=cfg.device)
-                accs = evaluate_accumulators(model, scenarios, eval_cfg, progress=True)
-                per = outcomes_from_accumulators({name: accs})
-                index = next(iter(per[name].values()))["index"]
-                write_outcomes(npz, per, k=eval_cfg.k, scenario_ids=[scenarios.meta(int(i)).scenario_id for i in index])
-                _write_json(file, metrics_with_ci(Outcomes.load(npz))[name])
-            results[name] = json.loads(file.read_text())
-            parts.append(Outcomes.load(npz))
-        self.outcomes = Outcomes.merge(parts)
-        return results
+                eval_cfg = EvalConfig(eval_h_steps=tuple(cfg.eval_h_steps), k=5, device=cfg.device,
+                                      num_scenarios=cfg.eval_scenarios, agents=agents)
+                path = models[name]
+                todo.append((label, (name, None if path is None else str(path), test_data, eval_cfg, str(file),
+                                     self.jobs() == 1)))
+        if self.jobs() == 1:
+            for label, args in todo:
+                self._announce(f"evaluating {label}")
+                evaluate_model(*args)
+        else:  # all start at once, so each is announced as it finishes
+            run_tasks(evaluate_model, todo, jobs=self.jobs(), threads=self.threads_per_job(),
+                      finished=lambda label, seconds: self._announce(f"evaluated {label} in {format_duration(seconds)}"))
+        self.results_by_agents: dict[str, dict[str, dict]] = {}
+        self.outcomes_by_agents: dict[str, Outcomes] = {}
+        for agents in cfg.eval_agents:
+            self.results_by_agents[agents] = {name: json.loads(files[name, agents].read_text()) for name in models}
+            self.outcomes_by_agents[agents] = Outcomes.merge(
+                [Outcomes.load(files[name, agents].with_suffix(".npz")) for name in models])
+        self.outcomes = self.outcomes_by_agents.get("log")
+        return self.results_by_agents.get("log", {})
+
+    def _curve_plan(self):
+        """``(points, S, train H_step, {name: (mode, steps, seed)})`` of the learning curve; the
+        dict holds the models to train (the main run's are reused)."""
+        cfg = self.config
+        h_tr = 2.0 if 2.0 in cfg.train_h_steps else cfg.train_h_steps[0]
+        s = curve.samples_per_step(TrainConfig().h_pred, h_tr)
+        points = curve.plan_points(cfg.curve_steps, cfg.seeds[: cfg.curve_seeds], cfg.finetune_steps, s, h_tr,
+                                   model_name)
+        wanted: dict[str, tuple[str, int, int]] = {}
+        for p in points:
+            if p.steps != cfg.finetune_steps:
+                wanted[p.cl] = ("cl", p.steps, p.seed)
+                wanted[p.ol_steps] = ("ol", p.steps, p.seed)
+            if s * p.steps != cfg.finetune_steps:
+                wanted[p.ol_samples] = ("ol", s * p.steps, p.seed)
+        return points, s, h_tr, wanted
+
+    def learning_curve(self, data: str) -> dict[str, Any]:
+        """Issue 12's learning curve (:mod:`rectify.experiments.curve`): train and evaluate the
+        extra budgets (cached like every stage), then write ``curve.md`` / ``.json`` / ``.png``."""
+        cfg = self.config
+        points, s, h_tr, wanted = self._curve_plan()
+        seeds = cfg.seeds[: cfg.curve_seeds]
+        runs, pre = self.out / "runs" / "curve", {seed: model_name(PRETRAIN, seed) for seed in seeds}
+        pre_ckpt = {stage.name: stage.checkpoint for stage in self.plan(data)}
+        stages = []
+        for name, (mode, steps, seed) in wanted.items():
+            folder = runs / name.replace("/", "-").replace("@", "-h").replace("+", "")
+            extra = dict(train_h_step=h_tr, lambdas=cfg.lambdas) if mode == "cl" else {}
+            stages.append(self._stage(data, name, folder, mode=mode, steps=steps, seed=seed, warmup_steps=10,
+                                      lr=cfg.lr / 2, init=str(pre_ckpt[pre[seed]]),
+                                      checkpoint_every=max(50, steps // 4), val_every=max(50, steps // 2), **extra))
+        for stage in stages:
+            if stage.is_done():
+                self._announce(f"curve: {_training(stage)}", cached=True)
+        ckpts = run_stages(stages, jobs=self.jobs(), threads=self.threads_per_job(), log=self.log,
+                           started=lambda stage: self._announce(f"curve: {_training(stage)}"))
+        test_data = self.prepare_test_data(data)
+        eval_cfg = curve.curve_eval_config(cfg.curve_h_steps, cfg.device, cfg.eval_scenarios)
+        cache = self.out / "eval" / "curve"
+        cache.mkdir(parents=True, exist_ok=True)
+        todo = []
+        for name, ckpt in ckpts.items():
+            file = eval_file(cache, name)
+            if _evaluated_at(file, eval_cfg.eval_h_steps):
+                self._announce(f"curve: evaluating {name}", cached=True)
+            else:
+                todo.append((f"curve: {name}", (name, str(ckpt), test_data, eval_cfg, str(file), self.jobs() == 1)))
+        run_tasks(evaluate_model, todo, jobs=self.jobs(), threads=self.threads_per_job(),
+                  finished=lambda label, seconds: self._announce(f"evaluated {label} in {format_duration(seconds)}"))
+        loaded = {"main": self.outcomes_by_agents["log"]}
+        loaded.update({name: Outcomes.load(eval_file(cache, name).with_suffix(".npz")) for name in ckpts})
+        return curve.curve_report(points, loaded, cfg.curve_h_steps, s=s, train_h_step=h_tr, out=self.out)
 
     def prepare_test_data(self, data: str) -> str:
         """The evaluation data: ``data``, or the held-out synthetic test set of ``test_scenarios``
@@ -441,6 +539,12 @@ class Reproduction:
             agg[group]["ci95"] = _group_intervals(self.outcomes, group)
         tables = build_tables(cfg, agg, results, self._table1_cost() if cfg.table1 else None)
         claims = assess_claims(cfg, self.outcomes, results)
+        if "reactive" in cfg.eval_agents:
+            reactive = self.results_by_agents["reactive"]
+            rep.write_metrics_json(reactive, self.out / "metrics_reactive.json")
+            section = reactive_section(cfg, self.outcomes, self.outcomes_by_agents["reactive"])
+            tables += "\n\n" + section
+            claims += "\n\n" + section
         atomic_write_text(self.out / "tables.md", tables + "\n")
         atomic_write_text(self.out / "claims.md", claims + "\n")
         _write_json(self.out / "results.json", {"config": dataclasses.asdict(cfg), "aggregated": agg,
@@ -476,6 +580,44 @@ class Reproduction:
         pair = [(f"OL (s{seed})", model_name(OL, seed)), (f"CL H_step={h:g} (s{seed})", model_name(CL, seed, h))]
         models = [(label, load_predictor_checkpoint(checkpoints[name], device=cfg.device)[0]) for label, name in pair]
         write_qualitative_panels(models, load_scenarios(data), EvalConfig(device=cfg.device), self.out, cfg.panels)
+
+
+# ---------------------------------------------------------------------------- one evaluation
+def _evaluated_at(file: Path, h_steps: Sequence[float]) -> bool:
+    """An evaluation cached in ``file`` (with its outcomes) at exactly these H_steps."""
+    if not (file.is_file() and file.with_suffix(".npz").is_file()):
+        return False
+    try:
+        return set(json.loads(file.read_text())) == {h_step_key(h) for h in h_steps}
+    except (OSError, ValueError):
+        return False
+
+
+def eval_file(cache: Path, name: str, agents: str = "log") -> Path:
+    """``cache/<model>.json`` (``log`` agents, the layout before reactive agents) or
+    ``cache/<model>_<agents>.json``; the outcomes lie beside it as ``.npz``."""
+    stem = name.replace("/", "_").replace("@", "_h").replace("+", "")
+    return cache / (stem + ("" if agents == "log" else f"_{agents}") + ".json")
+
+
+def evaluate_model(name: str, checkpoint: str | None, data: str, eval_cfg: EvalConfig, file: str,
+                   progress: bool = True) -> None:
+    """Evaluate one model (a checkpoint, or the rule baseline ``name`` when ``checkpoint`` is None)
+    on ``data`` and write its outcomes (``.npz``) and metrics with intervals (``file``).
+
+    Module-level with picklable arguments: ``reproduce`` runs it in parallel workers.
+    """
+    scenarios = load_scenarios(data)
+    if checkpoint is None:
+        model = make_baseline(name, dt=scenarios.dt, num_modes=eval_cfg.k or 1)
+    else:
+        model, _ = load_predictor_checkpoint(checkpoint, device=eval_cfg.device)
+    accs = evaluate_accumulators(model, scenarios, eval_cfg, progress=progress)
+    per = outcomes_from_accumulators({name: accs})
+    index = next(iter(per[name].values()))["index"]
+    npz = Path(file).with_suffix(".npz")
+    write_outcomes(npz, per, k=eval_cfg.k, scenario_ids=[scenarios.meta(int(i)).scenario_id for i in index])
+    _write_json(Path(file), metrics_with_ci(Outcomes.load(npz))[name])
 
 
 # ---------------------------------------------------------------------------- tables and claims
@@ -700,6 +842,57 @@ def assess_claims(cfg: ReproduceConfig, outcomes, runs: Mapping[str, dict] | Non
                      f"{'yes' if beat else 'NO (training is broken)'} (CV {cv:.3f}; "
                      + ", ".join(f"{g} {v:.3f}" for g, v in vals.items()) + ").")
     return "\n".join(lines)
+
+
+def reactive_section(cfg: ReproduceConfig, log, reactive, *, n_boot: int = 2000, seed: int = 0) -> str:
+    """Issue 15's report: the collision tables under reactive surrounding agents, how much of
+    each model's log-replay collision rate was the replay artefact (the paired reduction from
+    ``log`` to ``reactive`` outcomes on the same scenarios, seeds then scenarios resampled), whether
+    CL-vs-OL survives, and the at-fault share under both modes. ``log`` / ``reactive``: the merged
+    :class:`~rectify.eval.outcomes.Outcomes` of the two evaluations."""
+
+    hs = list(cfg.eval_h_steps)
+    h_tr = 2.0 if 2.0 in cfg.train_h_steps else cfg.train_h_steps[0]
+    groups = [OL] + [f"{kind}@{h:g}" for h in cfg.train_h_steps for kind in (CL, DIFF)] + list(REFERENCE_MODELS)
+    groups = [g for g in groups if g in log.groups() or g in log.models]
+
+    def pct(o, name, h, field="collided"):
+        return 100.0 * field_values(o.get(name, h_step_key(h)), field)
+
+    def at_fault(o, name, h):
+        return 100.0 * np.isin(o.get(name, h_step_key(h))["collision_type"], AT_FAULT_TYPES)
+
+    head = "| " + " | ".join(f"{h:g} s" for h in hs) + " |"
+    out = ["## Reactive surrounding agents (issue 15)", "",
+           "The same models and scenarios, the surrounding vehicles following their logged paths with IDM "
+           "braking for what deviates from the log ahead of them (`SimConfig(agents=\"reactive\")`). "
+           "Collisions (%), mean over seeds with the paired 95% interval of the artefact share: "
+           "100 · (log − reactive) / log on the same scenarios (bootstrap over seeds, then scenarios).", "",
+           "| Model | Agents " + head, "|---" * (len(hs) + 2) + "|"]
+    for g in groups:
+        rows = {"log": [], "reactive": [], "share": []}
+        for h in hs:
+            a, b = pct(log, g, h), pct(reactive, g, h)
+            r = stats.paired_comparison(a, b, n_boot=n_boot, seed=seed)
+            rows["log"].append(f"{a.mean():.2f}")
+            rows["reactive"].append(f"{b.mean():.2f}")
+            rows["share"].append(_fmt_ci(r["reduction_pct"], r["ci95"]))
+        out.append(f"| {g} | log | " + " | ".join(rows["log"]) + " |")
+        out.append("| | reactive | " + " | ".join(rows["reactive"]) + " |")
+        out.append("| | artefact share | " + " | ".join(rows["share"]) + " |")
+    cl = f"{CL}@{h_tr:g}"
+    out += ["", f"CL (train {h_tr:g} s) vs OL collision reduction, paired 95% interval, under each agent mode:", ""]
+    for agents, o in (("log", log), ("reactive", reactive)):
+        cells = []
+        for h in hs:
+            r = stats.paired_comparison(pct(o, OL, h), pct(o, cl, h), n_boot=n_boot, seed=seed)
+            cells.append(f"{h:g} s: {_fmt_ci(r['reduction_pct'], r['ci95'])} ({stats.verdict(r['ci95'])})")
+        out.append(f"- {agents}: " + "; ".join(cells) + ".")
+    out += ["", "At-fault collisions (%, nuPlan's rule), log → reactive:", ""]
+    for g in groups:
+        out.append(f"- {g}: " + "; ".join(
+            f"{h:g} s: {at_fault(log, g, h).mean():.2f} → {at_fault(reactive, g, h).mean():.2f}" for h in hs) + ".")
+    return "\n".join(out)
 
 
 def planned_mde_pct(cfg: ReproduceConfig, num_scenarios: int | None = None, *, baseline_rate: float = 0.2,

@@ -178,3 +178,164 @@ def test_stages_without_a_fingerprint_are_refused(tmp_path):
     (tmp_path / "runs").mkdir()
     with pytest.raises(RunMismatchError, match=r"holds stages \(runs\) but no run\.json"):
         Reproduction(ReproduceConfig(), tmp_path, log=lambda m: None).run()
+
+
+def test_adding_reactive_agents_resumes_the_run_with_only_the_new_evaluations(toy_run, tmp_path):
+    import dataclasses
+    import shutil
+
+    cfg, out, _, _ = toy_run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    both = dataclasses.replace(cfg, eval_agents=("log", "reactive"))
+    assert Reproduction(both, copy).fingerprint() == Reproduction(cfg, copy).fingerprint()
+    logs: list[str] = []
+    Reproduction(both, copy, log=logs.append).run()
+    stages = [line for line in logs if line.startswith("stage ")]
+    assert len(stages) == Reproduction(both, copy).num_stages() == 1 + 8 + 2 * 8 + 1
+    redone = [line for line in stages if not line.endswith("(cached)") and "report" not in line]
+    assert len(redone) == 8 and all("reactive agents" in line for line in redone), redone
+    assert all(line.endswith("(cached)") for line in stages if "training" in line)
+    reactive = json.loads((copy / "metrics_reactive.json").read_text())
+    assert set(reactive) == set(json.loads((copy / "metrics.json").read_text()))
+    assert (copy / "eval" / "OL_s0_reactive.npz").is_file()
+    tables = (copy / "tables.md").read_text()
+    assert "## Reactive surrounding agents" in tables and "artefact share" in tables
+    assert "| CL@2 | log |" in tables and "- reactive:" in tables
+
+
+def test_eval_agents_must_start_with_log():
+    with pytest.raises(ValueError, match="eval_agents"):
+        ReproduceConfig(eval_agents=("reactive",))
+    with pytest.raises(ValueError, match="eval_agents"):
+        ReproduceConfig(eval_agents=("log", "sideways"))
+
+
+def test_evaluations_in_parallel_workers_equal_serial_ones(toy_run, tmp_path):
+    import numpy as np
+    from rectify.eval.evaluate import EvalConfig
+    from rectify.experiments.reproduce import evaluate_model
+    from rectify.experiments.schedule import run_tasks
+
+    cfg, out, _, _ = toy_run
+    eval_cfg = EvalConfig(eval_h_steps=(2.0, 0.5), k=5)
+    tasks = {}
+    for jobs in (1, 2):
+        folder = tmp_path / f"jobs{jobs}"
+        folder.mkdir()
+        tasks[jobs] = [(name, (name, ckpt, str(out / "data"), eval_cfg, str(folder / f"{i}.json"), False))
+                       for i, (name, ckpt) in enumerate((("CL@2/s0", str(out / "runs" / "cl-h2-s0" / "last.pt")),
+                                                         ("lane-following", None)))]
+        done: list[str] = []
+
+        def finished(name, seconds, done=done):
+            done.append(name)
+
+        run_tasks(evaluate_model, tasks[jobs], jobs=jobs, threads=1, finished=finished)
+        assert sorted(done) == ["CL@2/s0", "lane-following"]
+    for i in range(2):
+        a, b = np.load(tmp_path / "jobs1" / f"{i}.npz"), np.load(tmp_path / "jobs2" / f"{i}.npz")
+        assert set(a.files) == set(b.files)
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key])
+        assert (tmp_path / "jobs1" / f"{i}.json").read_text() == (tmp_path / "jobs2" / f"{i}.json").read_text()
+
+
+def test_the_learning_curve_trains_its_budgets_and_reuses_the_run(toy_run, tmp_path):
+    import dataclasses
+    import shutil
+
+    cfg, out, _, _ = toy_run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    with_curve = dataclasses.replace(cfg, curve_steps=(2,), curve_seeds=1, curve_h_steps=(2.0, 0.5))
+    assert Reproduction(with_curve, copy).fingerprint() == Reproduction(cfg, copy).fingerprint()
+    logs: list[str] = []
+    Reproduction(with_curve, copy, log=logs.append).run()
+    trained = [line for line in logs if line.startswith("stage ") and "curve: training" in line]
+    # budget 2: CL, OL at 2 steps, OL at 3 x 2 = 6; budget 1 (the run's): OL at 3 steps; one seed
+    assert sorted(line.split("training ")[1].split(" (")[0] for line in trained) == [
+        "CL@2/n2/s0", "OL/n2/s0", "OL/n3/s0", "OL/n6/s0"], trained
+    stages = [line for line in logs if line.startswith("stage ")]
+    assert len(stages) == Reproduction(with_curve, copy).num_stages(), stages
+    result = json.loads((copy / "curve.json").read_text())
+    assert result["budgets"] == [1, 2] and result["samples_per_step"] == 3
+    rows = result["h_steps"]["0.5"]["rows"]
+    assert rows[0]["CL"]["runs"] == ["CL@2/s0"] and rows[0]["OL, equal steps"]["runs"] == ["OL/s0"]
+    assert rows[1]["OL, equal samples"]["runs"] == ["OL/n6/s0"]
+    assert rows[1]["CL vs OL, equal steps"]["verdict"] in ("supported", "contradicted", "unresolved")
+    assert set(result["h_steps"]["0.5"]["references"]) == {"constant-velocity", "lane-following"}
+    assert (copy / "curve.png").is_file() and "## Eval H_step 0.5 s" in (copy / "curve.md").read_text()
+    again: list[str] = []
+    Reproduction(with_curve, copy, log=again.append).run()
+    assert all(line.endswith("(cached)") for line in again if line.startswith("stage ") and "curve" in line), again
+    with pytest.raises(ValueError, match="curve_h_steps"):
+        dataclasses.replace(cfg, curve_steps=(2,), curve_h_steps=(1.0,))
+#: the "config" part of run.json as the rectify before config files wrote it (asdict, less what does
+#: not change the results, tuples as lists): runs in progress must still resume after the change
+PINNED_FINGERPRINT_CONFIG = {
+    "quick": '{"data": "synthetic", "synthetic_sizes": [8000, 400, 400], "seeds": [0, 1], "train_h_steps": [2.0], '
+             '"eval_h_steps": [6.0, 3.0, 2.0, 1.5, 1.0, 0.5], "model": "tiny", "pretrain_steps": 800, '
+             '"finetune_steps": 400, "batch_size": 32, "lr": 0.002, "lambdas": "uniform", "table1": true, '
+             '"table1_seeds": 1, "eval_scenarios": null}',
+    "cpu": '{"data": "synthetic", "synthetic_sizes": [8000, 400, 400], "seeds": [0, 1, 2], "train_h_steps": [2.0], '
+           '"eval_h_steps": [6.0, 3.0, 2.0, 1.5, 1.0, 0.5], "model": "tiny", "pretrain_steps": 800, '
+           '"finetune_steps": 6400, "batch_size": 32, "lr": 0.002, "lambdas": "uniform", "table1": false, '
+           '"table1_seeds": 1, "eval_scenarios": null, "test_scenarios": 4000, "test_seed": 1}',
+}
+
+
+@pytest.mark.parametrize("preset", sorted(PINNED_FINGERPRINT_CONFIG))
+def test_the_fingerprint_is_the_one_from_before_config_files(preset, tmp_path):
+    import dataclasses
+
+    from rectify.config_file import config_dict
+    from rectify.experiments.reproduce import _NOT_FINGERPRINTED
+
+    cfg = PRESETS[preset]
+    fp = Reproduction(cfg, tmp_path).fingerprint()
+    assert json.dumps(fp["config"]) == PINNED_FINGERPRINT_CONFIG[preset]
+    # the old construction, from dataclasses.asdict
+    old = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_FINGERPRINTED}
+    if cfg.test_scenarios is None:
+        old.pop("test_scenarios")
+        old.pop("test_seed")
+    assert fp["config"] == json.loads(json.dumps(old))
+    # and it is config.json's dict less how the run is executed
+    assert fp["config"].items() <= config_dict(cfg).items()
+
+
+def test_config_json_is_written_and_replays_into_the_same_run(toy_run, capsys):
+    from rectify.cli.main import main
+    from rectify.config_file import config_dict
+
+    cfg, out, _, _ = toy_run
+    assert json.loads((out / "config.json").read_text()) == config_dict(cfg)
+    # the file replays the run: same fingerprint, so every stage is reused; an option given overrides it
+    assert main(["reproduce", "--config", str(out / "config.json"), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "generating" not in err and "stage 2/" in err and "training OL-pretrain/s0" in err
+    assert [ln for ln in err.splitlines() if ln.startswith("stage ") and "report" not in ln
+            and not ln.endswith("(cached)")] == []
+    assert main(["reproduce", "--config", str(out / "config.json"), "--finetune-steps", "3", "--out", str(out)]) == 1
+    assert "changed: config.finetune_steps" in capsys.readouterr().err
+
+
+def test_reproduce_precedence_preset_then_file_then_options(tmp_path):
+    from rectify.cli.main import build_parser
+    from rectify.cli.reproduce import config_from_args
+    from rectify.errors import ConfigError
+
+    parser = build_parser()
+    assert config_from_args(parser.parse_args(["reproduce", "--preset", "cpu"])) == PRESETS["cpu"]
+    file = tmp_path / "c.json"
+    file.write_text(json.dumps({"seeds": [7], "finetune_steps": 9}))  # a partial file: the preset fills the rest
+    cfg = config_from_args(parser.parse_args(["reproduce", "--preset", "cpu", "--config", str(file),
+                                              "--finetune-steps", "11", "--no-table1"]))
+    assert cfg.seeds == (7,) and cfg.finetune_steps == 11 and cfg.test_scenarios == 4000 and not cfg.table1
+    file.write_text(json.dumps({"seeds": []}))
+    with pytest.raises(ConfigError, match=rf"config file {file}: ReproduceConfig.seeds must name at least one seed"):
+        config_from_args(parser.parse_args(["reproduce", "--config", str(file)]))
+    file.write_text(json.dumps({"seeds": "0,1"}))
+    with pytest.raises(ConfigError, match="seeds must be a list of integers"):
+        config_from_args(parser.parse_args(["reproduce", "--config", str(file)]))
