@@ -79,6 +79,19 @@ _NOT_FINGERPRINTED = ("device", "threads", "jobs", "threads_per_job", "panels",
                       "eval_agents", "curve_steps", "curve_seeds", "curve_h_steps")
 
 
+# prior cost of a stage's units, seconds of one torch thread on the 2-core development machine
+# (the quick preset's stages): they weight the ETA; the pace measured in the run scales them
+_COST_S = {"scenario": 0.012,  # generating and writing one synthetic scenario (2 workers)
+           "sample_step": 0.1,  # one training step per sample of a rollout (OL: 1, CL: S = H_pred / H_step)
+           "evaluated_scenario_h": 0.0125,  # one scenario at one eval H_step, k = 5
+           "report": 20.0}
+_REACTIVE_EVAL = 2.5  # a reactive evaluation's time over a log-replay one (the demo's models, issue 15)
+
+
+def _training_cost(stage: Stage) -> float:
+    return _COST_S["sample_step"] * stage.weight
+
+
 def model_name(kind: str, seed: int, h_step: float | None = None) -> str:
     return f"{kind}/s{seed}" if h_step is None else f"{kind}@{h_step:g}/s{seed}"
 
@@ -96,8 +109,11 @@ class Reproduction:
         self.out = Path(out)
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self._stage_i = 0
-        self._stage_s: list[float] = []  # wall time of every stage that did work (not cached)
-        self._stage_t0: float | None = None
+        # the ETA (_announce): prior cost of all stages, of the cached ones, of those done; the clock
+        self._total_cost: float | None = None
+        self._free_cost = 0.0
+        self._worked_cost = 0.0
+        self._work_t0: float | None = None
 
     # ------------------------------------------------------------------ stage counter
     def num_stages(self) -> int:
@@ -111,18 +127,56 @@ class Reproduction:
         curve_models = len(self._curve_plan()[3]) if cfg.curve_steps else 0  # each trained, then evaluated
         return 1 + trained + evaluated + 2 * curve_models + 1
 
-    def _announce(self, what: str, *, cached: bool = False) -> None:
-        """Log ``stage i/N: what`` with an ETA from the mean time of the stages that did work."""
-        now = time.perf_counter()
-        if self._stage_t0 is not None:
-            self._stage_s.append(now - self._stage_t0)
-        self._stage_t0 = None if cached else now
+    def planned_cost(self) -> float:
+        """Prior cost of every stage (:data:`_COST_S`, seconds of one thread): the ETA's weights."""
+        cfg = self.config
+        train, val, test = cfg.synthetic_sizes
+        total = _COST_S["scenario"] * ((train + val + test) if cfg.data == "synthetic" else 0)
+        total += _COST_S["scenario"] * (cfg.test_scenarios or 0)
+        total += sum(_training_cost(stage) for stage in self.plan(cfg.data))
+        models = len(self.plan(cfg.data)) - len(cfg.seeds) + 2
+        total += models * sum(self._eval_cost(agents, cfg.eval_h_steps) for agents in cfg.eval_agents)
+        if cfg.curve_steps:
+            wanted = self._curve_plan()[3]
+            steps_per = {"ol": 1, "cl": self._curve_plan()[1]}
+            total += sum(_COST_S["sample_step"] * steps * steps_per[mode] for mode, steps, _ in wanted.values())
+            total += len(wanted) * self._eval_cost("log", cfg.curve_h_steps)
+        return total + _COST_S["report"]
+
+    def _eval_cost(self, agents: str, h_steps) -> float:
+        cfg = self.config
+        n = cfg.test_scenarios or (cfg.synthetic_sizes[2] if cfg.data == "synthetic" else 1000)
+        if cfg.eval_scenarios:
+            n = min(n, cfg.eval_scenarios)
+        return _COST_S["evaluated_scenario_h"] * n * len(h_steps) * (_REACTIVE_EVAL if agents == "reactive" else 1.0)
+
+    def _work_begins(self) -> None:
+        """Start the ETA's clock (if no stage has done work yet): parallel work is announced as it ends."""
+        if self._work_t0 is None:
+            self._work_t0 = time.perf_counter()
+
+    def _announce(self, what: str, *, cached: bool = False, cost: float = 0.0, finished: bool = False) -> None:
+        """Log ``stage i/N: what`` with an ETA: the prior cost of the stages left (:meth:`planned_cost`,
+        less the cached ones) at the pace measured so far (wall seconds per unit of prior cost of the
+        stages that did work). ``finished``: the stage is announced as it ends (parallel evaluations);
+        otherwise as it starts, and the stages announced before it count as done."""
+        if self._total_cost is None:
+            self._total_cost = self.planned_cost()
         self._stage_i += 1
         n = self.num_stages()
         eta = ""
-        if self._stage_s:
-            left = n - self._stage_i + (0 if cached else 1)
-            eta = f" (ETA {format_duration(left * sum(self._stage_s) / len(self._stage_s))})"
+        if cached:
+            self._free_cost += cost
+        else:
+            self._work_begins()
+            if finished:
+                self._worked_cost += cost
+            if self._worked_cost > 0:
+                pace = (time.perf_counter() - self._work_t0) / self._worked_cost
+                left = max(0.0, self._total_cost - self._free_cost - self._worked_cost)
+                eta = f" (ETA {format_duration(left * pace)})"
+            if not finished:
+                self._worked_cost += cost
         self.log(f"stage {self._stage_i}/{n}: {what}{' (cached)' if cached else ''}{eta}")
 
     def written_files(self) -> list[str]:
@@ -214,11 +268,13 @@ class Reproduction:
         train, val, test = cfg.synthetic_sizes
         try:
             open_dataset(path)
-            self._announce(f"data: {train}/{val}/{test} synthetic scenarios in {path}", cached=True)
+            self._announce(f"data: {train}/{val}/{test} synthetic scenarios in {path}", cached=True,
+                           cost=_COST_S["scenario"] * (train + val + test))
             return str(path)
         except DatasetError:
             pass
-        self._announce(f"data: generating {train}/{val}/{test} synthetic scenarios → {path}")
+        self._announce(f"data: generating {train}/{val}/{test} synthetic scenarios → {path}",
+                       cost=_COST_S["scenario"] * (train + val + test))
         prepared = synthetic_default_prepared({"train": train, "val": val, "test": test},
                                               workers=min(2, os.cpu_count() or 1))
         write_dataset(path, prepared, progress=True, overwrite=True)
@@ -275,9 +331,9 @@ class Reproduction:
         stages = self.plan(data)
         for stage in stages:
             if stage.is_done():
-                self._announce(_training(stage), cached=True)
+                self._announce(_training(stage), cached=True, cost=_training_cost(stage))
         ckpts = run_stages(stages, jobs=self.jobs(), threads=self.threads_per_job(), log=self.log,
-                           started=lambda stage: self._announce(_training(stage)))
+                           started=lambda stage: self._announce(_training(stage), cost=_training_cost(stage)))
         return {name: path for name, path in ckpts.items() if not name.startswith(PRETRAIN + "/")}
 
     def evaluate_all(self, data: str, checkpoints: Mapping[str, Path]) -> dict[str, dict]:
@@ -300,20 +356,14 @@ class Reproduction:
         for (name, agents), file in files.items():
             label = name if agents == "log" else f"{name} ({agents} agents)"
             if file.is_file() and file.with_suffix(".npz").is_file():
-                self._announce(f"evaluating {label}", cached=True)
+                self._announce(f"evaluating {label}", cached=True, cost=self._eval_cost(agents, cfg.eval_h_steps))
             else:  # evaluations without outcomes are redone
                 eval_cfg = EvalConfig(eval_h_steps=tuple(cfg.eval_h_steps), k=5, device=cfg.device,
                                       num_scenarios=cfg.eval_scenarios, agents=agents)
                 path = models[name]
                 todo.append((label, (name, None if path is None else str(path), test_data, eval_cfg, str(file),
                                      self.jobs() == 1)))
-        if self.jobs() == 1:
-            for label, args in todo:
-                self._announce(f"evaluating {label}")
-                evaluate_model(*args)
-        else:  # all start at once, so each is announced as it finishes
-            run_tasks(evaluate_model, todo, jobs=self.jobs(), threads=self.threads_per_job(),
-                      finished=lambda label, seconds: self._announce(f"evaluated {label} in {format_duration(seconds)}"))
+        self._run_evaluations(todo, "evaluating")
         self.results_by_agents: dict[str, dict[str, dict]] = {}
         self.outcomes_by_agents: dict[str, Outcomes] = {}
         for agents in cfg.eval_agents:
@@ -340,6 +390,21 @@ class Reproduction:
                 wanted[p.ol_samples] = ("ol", s * p.steps, p.seed)
         return points, s, h_tr, wanted
 
+    def _run_evaluations(self, todo: Sequence[tuple[str, tuple]], verb: str) -> None:
+        """Run :func:`evaluate_model` for each ``(label, args)``: serially, each announced as it
+        starts, or :meth:`jobs` at a time in workers, each announced as it ends."""
+        cost = {label: self._eval_cost(args[3].agents, args[3].eval_h_steps) for label, args in todo}
+        if self.jobs() == 1:
+            for label, args in todo:
+                self._announce(f"{verb} {label}", cost=cost[label])
+                evaluate_model(*args)
+            return
+        self._work_begins()
+        run_tasks(evaluate_model, todo, jobs=self.jobs(), threads=self.threads_per_job(),
+                  finished=lambda label, seconds: self._announce(
+                      f"{verb.replace('evaluating', 'evaluated')} {label} in {format_duration(seconds)}",
+                      cost=cost[label], finished=True))
+
     def learning_curve(self, data: str) -> dict[str, Any]:
         """Issue 12's learning curve (:mod:`rectify.experiments.curve`): train and evaluate the
         extra budgets (cached like every stage), then write ``curve.md`` / ``.json`` / ``.png``."""
@@ -357,9 +422,10 @@ class Reproduction:
                                       checkpoint_every=max(50, steps // 4), val_every=max(50, steps // 2), **extra))
         for stage in stages:
             if stage.is_done():
-                self._announce(f"curve: {_training(stage)}", cached=True)
+                self._announce(f"curve: {_training(stage)}", cached=True, cost=_training_cost(stage))
         ckpts = run_stages(stages, jobs=self.jobs(), threads=self.threads_per_job(), log=self.log,
-                           started=lambda stage: self._announce(f"curve: {_training(stage)}"))
+                           started=lambda stage: self._announce(f"curve: {_training(stage)}",
+                                                                cost=_training_cost(stage)))
         test_data = self.prepare_test_data(data)
         eval_cfg = curve.curve_eval_config(cfg.curve_h_steps, cfg.device, cfg.eval_scenarios)
         cache = self.out / "eval" / "curve"
@@ -368,11 +434,11 @@ class Reproduction:
         for name, ckpt in ckpts.items():
             file = eval_file(cache, name)
             if _evaluated_at(file, eval_cfg.eval_h_steps):
-                self._announce(f"curve: evaluating {name}", cached=True)
+                self._announce(f"curve: evaluating {name}", cached=True,
+                               cost=self._eval_cost("log", eval_cfg.eval_h_steps))
             else:
-                todo.append((f"curve: {name}", (name, str(ckpt), test_data, eval_cfg, str(file), self.jobs() == 1)))
-        run_tasks(evaluate_model, todo, jobs=self.jobs(), threads=self.threads_per_job(),
-                  finished=lambda label, seconds: self._announce(f"evaluated {label} in {format_duration(seconds)}"))
+                todo.append((name, (name, str(ckpt), test_data, eval_cfg, str(file), self.jobs() == 1)))
+        self._run_evaluations(todo, "curve: evaluating")
         loaded = {"main": self.outcomes_by_agents["log"]}
         loaded.update({name: Outcomes.load(eval_file(cache, name).with_suffix(".npz")) for name in ckpts})
         return curve.curve_report(points, loaded, cfg.curve_h_steps, s=s, train_h_step=h_tr, out=self.out)
@@ -400,7 +466,7 @@ class Reproduction:
     # ------------------------------------------------------------------ report
     def report(self, data: str, checkpoints: Mapping[str, Path], results: Mapping[str, dict]) -> dict[str, Any]:
         cfg = self.config
-        self._announce("report: tables, claims, plots and panels")
+        self._announce("report: tables, claims, plots and panels", cost=_COST_S["report"])
         rep.write_metrics_json(results, self.out / "metrics.json")
         agg = {}
         groups = {OL: [model_name(OL, s) for s in cfg.seeds]}

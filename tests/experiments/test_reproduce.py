@@ -339,3 +339,22 @@ def test_reproduce_precedence_preset_then_file_then_options(tmp_path):
     file.write_text(json.dumps({"seeds": "0,1"}))
     with pytest.raises(ConfigError, match="seeds must be a list of integers"):
         config_from_args(parser.parse_args(["reproduce", "--config", str(file)]))
+
+
+def test_the_eta_weights_the_stages_left_by_their_prior_cost(monkeypatch, tmp_path):
+    import rectify.experiments.reproduce as rp
+
+    clock = iter([0.0, 5.0, 5.0])  # the clock is read where work begins and for each ETA
+    monkeypatch.setattr(rp.time, "perf_counter", lambda: next(clock))
+    logs: list[str] = []
+    r = Reproduction(ReproduceConfig(), tmp_path, log=logs.append)
+    r._total_cost = 100.0
+    r._announce("data", cached=True, cost=20.0)        # free: 80 left to do
+    r._announce("a", cost=10.0)                         # t = 0: nothing measured yet
+    r._announce("b", cost=30.0)                         # t = 5: 10 done in 5 s -> 70 left x 0.5 s
+    r._announce("c", cost=10.0, finished=True)          # t = 5: ended; b, c done: 50 in 5 s -> 30 left x 0.1 s
+    assert "ETA" not in logs[0] and "ETA" not in logs[1]
+    assert logs[2].endswith("(ETA 0:35)") and logs[3].endswith("(ETA 0:03)"), logs
+    # the presets' priors are of the measured order: the cpu run takes hours, the quick one minutes
+    assert Reproduction(PRESETS["cpu"], tmp_path).planned_cost() > 4 * 3600
+    assert 10 * 60 < Reproduction(PRESETS["quick"], tmp_path).planned_cost() < 60 * 60
