@@ -111,6 +111,17 @@ def test_prepare_names_the_expected_layout_for_a_wrong_folder(tmp_path, capsys, 
     assert "not a directory" in capsys.readouterr().err
 
 
+def _skip_without_its_extra(source: str) -> None:
+    """A source whose module needs a missing optional extra (the core-only environment) is skipped."""
+    import importlib
+
+    try:
+        importlib.import_module(prepare_cmd.SOURCES[source][0])
+    except ModuleNotFoundError as e:
+        pytest.skip(f"{source} needs the optional module {e.name}")
+
+
+@pytest.mark.needs_extra  # it imports every source, and deepscenario's OpenDRIVE reader needs scipy
 def test_the_prepare_options_file_is_current():
     """``rectify prepare <source> --help`` reads its options from cli/prepare_options.json (every source
     imports torch); it must equal what the sources' config dataclasses give."""
@@ -127,6 +138,7 @@ def _source_help(source: str, *, help_only: bool) -> str:
 
 @pytest.mark.parametrize("source", sorted(prepare_cmd.SOURCES))
 def test_a_sources_help_from_the_options_file_is_its_help(source, monkeypatch):
+    _skip_without_its_extra(source)
     monkeypatch.setenv("COLUMNS", "100")
     assert prepare_cmd._snapshot_options(source) is not None
     assert _source_help(source, help_only=True) == _source_help(source, help_only=False)
