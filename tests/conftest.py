@@ -31,13 +31,8 @@ def _restore_rng_state():
 # A small prepared synthetic dataset shared by the collector and training tests (written once per session).
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
-    from rectify.scenarios.sources.synthetic import SyntheticConfig, generate_scenario
-    from rectify.scenarios.storage import PreparedSplits, open_dataset, write_dataset
+    from factories import write_synthetic_dataset
+    from rectify.scenarios.storage import open_dataset
 
-    cfg = SyntheticConfig(seed=11)
-    splits = {"train": range(0, 24), "val": range(24, 32), "test": range(32, 40)}
-    prepared = PreparedSplits(source="synthetic",
-                              splits={k: (generate_scenario(cfg, i) for i in r) for k, r in splits.items()},
-                              eval_split="test", config={"seed": 11})
-    path = write_dataset(tmp_path_factory.mktemp("data") / "synthetic", prepared, progress=False)
-    return open_dataset(path)
+    return open_dataset(write_synthetic_dataset(tmp_path_factory.mktemp("data") / "synthetic", seed=11,
+                                                sizes=(24, 8, 8)))

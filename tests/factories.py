@@ -116,3 +116,17 @@ def log_replay_rollout(scenario: Scenario, config, predictor=None):
         states.append(state)
         results.append(res)
     return states, results
+
+
+def write_synthetic_dataset(out_dir, *, seed: int, sizes: tuple[int, int, int]):
+    """A prepared dataset of ``sizes = (train, val, test)`` synthetic scenarios from generator
+    ``seed`` (consecutive scenario indices across the splits) in ``out_dir``; returns its path."""
+    from rectify.scenarios.sources.synthetic import SyntheticConfig, generate_scenario
+    from rectify.scenarios.storage import PreparedSplits, write_dataset
+
+    cfg = SyntheticConfig(seed=seed)
+    train, val, test = sizes
+    splits = {"train": range(0, train), "val": range(train, train + val), "test": range(train + val, train + val + test)}
+    prepared = PreparedSplits(source="synthetic", eval_split="test", config={"seed": seed},
+                              splits={k: (generate_scenario(cfg, i) for i in r) for k, r in splits.items()})
+    return write_dataset(out_dir, prepared, progress=False)

@@ -7,11 +7,6 @@ import pytest
 
 @pytest.fixture(scope="session")
 def tiny_dataset_path(tmp_path_factory):
-    from rectify.scenarios.sources.synthetic import SyntheticConfig, generate_scenario
-    from rectify.scenarios.storage import PreparedSplits, write_dataset
+    from factories import write_synthetic_dataset
 
-    cfg = SyntheticConfig(seed=5)
-    splits = {"train": range(0, 8), "val": range(8, 12), "test": range(12, 16)}
-    prepared = PreparedSplits(source="synthetic", eval_split="test", config={"seed": 5},
-                              splits={k: (generate_scenario(cfg, i) for i in r) for k, r in splits.items()})
-    return write_dataset(tmp_path_factory.mktemp("cli-data") / "synthetic", prepared, progress=False)
+    return write_synthetic_dataset(tmp_path_factory.mktemp("cli-data") / "synthetic", seed=5, sizes=(8, 4, 4))
