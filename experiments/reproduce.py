@@ -111,36 +111,37 @@ class Reproduction:
         self._stage_i = 0
         # the ETA (_announce): prior cost of all stages, of the cached ones, of those done; the clock
         self._total_cost: float | None = None
+        self._num_stages = 0
         self._free_cost = 0.0
         self._worked_cost = 0.0
         self._work_t0: float | None = None
 
     # ------------------------------------------------------------------ stage counter
-    def num_stages(self) -> int:
-        """Data + every training run + every evaluation (models, constant velocity, lane following) + report."""
+    def _planned_stages(self) -> tuple[list, int, list]:
+        """The run's trainings, its evaluated models' count and the curve's trainings (stage data
+        paths aside, what :meth:`train_all` and :meth:`learning_curve` will run)."""
         cfg = self.config
-        per_seed = 2 + 2 * len(cfg.train_h_steps)  # pre-training, OL, CL and CL+Diff per H_step
-        table1 = min(cfg.table1_seeds, len(cfg.seeds)) if cfg.table1 else 0
-        trained = len(cfg.seeds) * per_seed + table1
-        # not the pre-training runs; plus the two baselines; under each agent mode
-        evaluated = (trained - len(cfg.seeds) + 2) * len(cfg.eval_agents)
-        curve_models = len(self._curve_plan()[3]) if cfg.curve_steps else 0  # each trained, then evaluated
-        return 1 + trained + evaluated + 2 * curve_models + 1
+        trainings = self.plan(cfg.data)
+        evaluated = len(trainings) - len(cfg.seeds) + 2  # not the pre-trainings; plus the two baselines
+        curve_trainings = self._curve_stages(cfg.data)[3] if cfg.curve_steps else []
+        return trainings, evaluated, curve_trainings
+
+    def num_stages(self) -> int:
+        """Data + every training run + every evaluation (models, constant velocity, lane following,
+        under each agent mode) + the curve's trainings and evaluations + report."""
+        trainings, evaluated, curve_trainings = self._planned_stages()
+        return 1 + len(trainings) + evaluated * len(self.config.eval_agents) + 2 * len(curve_trainings) + 1
 
     def planned_cost(self) -> float:
         """Prior cost of every stage (:data:`_COST_S`, seconds of one thread): the ETA's weights."""
         cfg = self.config
+        trainings, evaluated, curve_trainings = self._planned_stages()
         train, val, test = cfg.synthetic_sizes
         total = _COST_S["scenario"] * ((train + val + test) if cfg.data == "synthetic" else 0)
         total += _COST_S["scenario"] * (cfg.test_scenarios or 0)
-        total += sum(_training_cost(stage) for stage in self.plan(cfg.data))
-        models = len(self.plan(cfg.data)) - len(cfg.seeds) + 2
-        total += models * sum(self._eval_cost(agents, cfg.eval_h_steps) for agents in cfg.eval_agents)
-        if cfg.curve_steps:
-            wanted = self._curve_plan()[3]
-            steps_per = {"ol": 1, "cl": self._curve_plan()[1]}
-            total += sum(_COST_S["sample_step"] * steps * steps_per[mode] for mode, steps, _ in wanted.values())
-            total += len(wanted) * self._eval_cost("log", cfg.curve_h_steps)
+        total += sum(_training_cost(stage) for stage in trainings + curve_trainings)
+        total += evaluated * sum(self._eval_cost(agents, cfg.eval_h_steps) for agents in cfg.eval_agents)
+        total += len(curve_trainings) * self._eval_cost("log", cfg.curve_h_steps)
         return total + _COST_S["report"]
 
     def _eval_cost(self, agents: str, h_steps) -> float:
@@ -160,10 +161,10 @@ class Reproduction:
         less the cached ones) at the pace measured so far (wall seconds per unit of prior cost of the
         stages that did work). ``finished``: the stage is announced as it ends (parallel evaluations);
         otherwise as it starts, and the stages announced before it count as done."""
-        if self._total_cost is None:
-            self._total_cost = self.planned_cost()
+        if self._total_cost is None:  # the plan does not change during a run: counted once
+            self._total_cost, self._num_stages = self.planned_cost(), self.num_stages()
         self._stage_i += 1
-        n = self.num_stages()
+        n = self._num_stages
         eta = ""
         if cached:
             self._free_cost += cost
@@ -355,9 +356,9 @@ class Reproduction:
         todo = []
         for (name, agents), file in files.items():
             label = name if agents == "log" else f"{name} ({agents} agents)"
-            if file.is_file() and file.with_suffix(".npz").is_file():
+            if _evaluated_at(file, cfg.eval_h_steps):  # evaluations without outcomes are redone
                 self._announce(f"evaluating {label}", cached=True, cost=self._eval_cost(agents, cfg.eval_h_steps))
-            else:  # evaluations without outcomes are redone
+            else:
                 eval_cfg = EvalConfig(eval_h_steps=tuple(cfg.eval_h_steps), k=5, device=cfg.device,
                                       num_scenarios=cfg.eval_scenarios, agents=agents)
                 path = models[name]
@@ -373,22 +374,30 @@ class Reproduction:
         self.outcomes = self.outcomes_by_agents.get("log")
         return self.results_by_agents.get("log", {})
 
-    def _curve_plan(self):
-        """``(points, S, train H_step, {name: (mode, steps, seed)})`` of the learning curve; the
-        dict holds the models to train (the main run's are reused)."""
+    def _curve_stages(self, data: str):
+        """``(points, S, train H_step, stages)`` of the learning curve: the trainings it adds (the
+        main run's models are reused), each from its seed's pre-trained checkpoint."""
         cfg = self.config
         h_tr = 2.0 if 2.0 in cfg.train_h_steps else cfg.train_h_steps[0]
         s = curve.samples_per_step(TrainConfig().h_pred, h_tr)
         points = curve.plan_points(cfg.curve_steps, cfg.seeds[: cfg.curve_seeds], cfg.finetune_steps, s, h_tr,
                                    model_name)
-        wanted: dict[str, tuple[str, int, int]] = {}
+        wanted: dict[str, tuple[str, int, int]] = {}  # name -> (mode, steps, seed)
         for p in points:
             if p.steps != cfg.finetune_steps:
                 wanted[p.cl] = ("cl", p.steps, p.seed)
                 wanted[p.ol_steps] = ("ol", p.steps, p.seed)
             if s * p.steps != cfg.finetune_steps:
                 wanted[p.ol_samples] = ("ol", s * p.steps, p.seed)
-        return points, s, h_tr, wanted
+        pre_ckpt = {stage.name: stage.checkpoint for stage in self.plan(data)}
+        stages = []
+        for name, (mode, steps, seed) in wanted.items():
+            folder = self.out / "runs" / "curve" / name.replace("/", "-").replace("@", "-h").replace("+", "")
+            extra = dict(train_h_step=h_tr, lambdas=cfg.lambdas) if mode == "cl" else {}
+            stages.append(self._stage(data, name, folder, mode=mode, steps=steps, seed=seed, warmup_steps=10,
+                                      lr=cfg.lr / 2, init=str(pre_ckpt[model_name(PRETRAIN, seed)]),
+                                      checkpoint_every=max(50, steps // 4), val_every=max(50, steps // 2), **extra))
+        return points, s, h_tr, stages
 
     def _run_evaluations(self, todo: Sequence[tuple[str, tuple]], verb: str) -> None:
         """Run :func:`evaluate_model` for each ``(label, args)``: serially, each announced as it
@@ -409,17 +418,7 @@ class Reproduction:
         """Issue 12's learning curve (:mod:`rectify.experiments.curve`): train and evaluate the
         extra budgets (cached like every stage), then write ``curve.md`` / ``.json`` / ``.png``."""
         cfg = self.config
-        points, s, h_tr, wanted = self._curve_plan()
-        seeds = cfg.seeds[: cfg.curve_seeds]
-        runs, pre = self.out / "runs" / "curve", {seed: model_name(PRETRAIN, seed) for seed in seeds}
-        pre_ckpt = {stage.name: stage.checkpoint for stage in self.plan(data)}
-        stages = []
-        for name, (mode, steps, seed) in wanted.items():
-            folder = runs / name.replace("/", "-").replace("@", "-h").replace("+", "")
-            extra = dict(train_h_step=h_tr, lambdas=cfg.lambdas) if mode == "cl" else {}
-            stages.append(self._stage(data, name, folder, mode=mode, steps=steps, seed=seed, warmup_steps=10,
-                                      lr=cfg.lr / 2, init=str(pre_ckpt[pre[seed]]),
-                                      checkpoint_every=max(50, steps // 4), val_every=max(50, steps // 2), **extra))
+        points, s, h_tr, stages = self._curve_stages(data)
         for stage in stages:
             if stage.is_done():
                 self._announce(f"curve: {_training(stage)}", cached=True, cost=_training_cost(stage))
