@@ -1,9 +1,10 @@
 """``rectify compare``: a paired comparison of two models of one ``rectify eval`` run.
 
     rectify compare EVAL_DIR --baseline NAME --model NAME [--metric collision_pct,at_fault_collision_pct]
-                    [--out FILE] [--overwrite] [--bootstrap 2000] [--seed 0]
+                    [--agents log] [--out FILE] [--overwrite] [--bootstrap 2000] [--seed 0]
 
-Reads ``EVAL_DIR/outcomes.npz`` and prints, per metric and eval ``H_step``, the relative reduction
+Reads ``EVAL_DIR/outcomes.npz`` (``outcomes_reactive.npz`` with ``--agents reactive``), or, in
+``rectify reproduce``'s ``OUT/eval``, its per-model outcome files, and prints, per metric and eval ``H_step``, the relative reduction
 ``100 · (baseline − model) / baseline``, its paired 95% bootstrap interval (the same scenarios
 resampled for both models) and a paired test's p-value (exact McNemar for binary outcomes of one
 run each, a sign-flip permutation test otherwise). ``NAME`` is a model of the run, or a group of
@@ -35,11 +36,14 @@ def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "compare", help="paired comparison of two evaluated models (reduction, 95%% CI, p-value)",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("eval_dir", type=Path, metavar="EVAL_DIR", help="an output folder of rectify eval")
+    p.add_argument("eval_dir", type=Path, metavar="EVAL_DIR",
+                   help="an output folder of rectify eval, or OUT/eval of rectify reproduce")
     p.add_argument("--baseline", required=True, metavar="NAME", help="the reference model or seed group")
     p.add_argument("--model", required=True, metavar="NAME", help="the model or seed group compared with it")
     add_list_option(p, "--metric", str_list, default=None, metavar="M",
                     help=f"metrics (default: {','.join(DEFAULT_METRICS)}; 'all': every metric)")
+    p.add_argument("--agents", choices=("log", "reactive"), default="log",
+                   help="the surrounding agents of the evaluations to compare (default: log)")
     p.add_argument("--out", type=Path, default=None, metavar="FILE", help="output JSON (default: EVAL_DIR/compare.json)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--bootstrap", type=int, default=2000, metavar="B", help="bootstrap replicates (default: 2000)")
@@ -92,18 +96,18 @@ def _clean(x):
 
 
 def run(args: argparse.Namespace) -> int:
-    from rectify.eval.outcomes import OUTCOMES_FILE, Outcomes, metric_fields
+    from rectify.eval.outcomes import load_eval_dir, metric_fields
 
     eval_dir = Path(args.eval_dir)
     if not eval_dir.is_dir():
         raise CompareError(f"{eval_dir} is not a folder (give an output folder of rectify eval)")
-    file = eval_dir / OUTCOMES_FILE
-    if not file.is_file():
-        raise CompareError(f"{eval_dir} has no {OUTCOMES_FILE} (written by rectify eval of this version)")
     try:
-        outcomes = Outcomes.load(file)
+        outcomes = load_eval_dir(eval_dir, args.agents)
+    except FileNotFoundError as e:
+        raise CompareError(f"{e} (written by rectify eval or reproduce of this version)") from None
     except (OSError, ValueError, KeyError) as e:
-        raise CompareError(f"{file} is unreadable: {e}") from e
+        raise CompareError(f"outcomes in {eval_dir} are unreadable: {e}") from e
+    file = eval_dir
     available = outcomes.names()
     for role, name in (("--baseline", args.baseline), ("--model", args.model)):
         try:
@@ -123,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not args.overwrite:
         raise CompareError(f"{out} exists; pass --overwrite to replace it or --out another file")
     result = compare(outcomes, args.baseline, args.model, metrics, n_boot=args.bootstrap, seed=args.seed)
-    doc = {"eval_dir": str(eval_dir), "baseline": args.baseline, "model": args.model,
+    doc = {"eval_dir": str(eval_dir), "agents": args.agents, "baseline": args.baseline, "model": args.model,
            "baseline_runs": outcomes.resolve(args.baseline), "model_runs": outcomes.resolve(args.model),
            "reduction": "100 * (baseline - model) / baseline", "ci": "paired percentile bootstrap, 95%",
            "bootstrap": args.bootstrap, "seed": args.seed, "num_scenarios": int(outcomes.scenario_index.size),

@@ -203,6 +203,32 @@ def group_of(name: str) -> str:
     return head if sep and tail.isdigit() and head else name
 
 
+def agents_suffix(agents: str) -> str:
+    """The file-name suffix of an agent mode: ``""`` for ``log`` (the layout before reactive
+    agents), ``"_reactive"`` otherwise: ``outcomes.npz`` / ``outcomes_reactive.npz`` of
+    ``rectify eval``, ``OL_s0.npz`` / ``OL_s0_reactive.npz`` of ``rectify reproduce``'s cache."""
+    return "" if agents == "log" else f"_{agents}"
+
+
+def load_eval_dir(folder: str | Path, agents: str = "log") -> Outcomes:
+    """The outcomes of an output folder, for surrounding agents ``agents``: ``rectify eval``'s one
+    file (``outcomes.npz``, ``outcomes_reactive.npz``), or else ``rectify reproduce``'s cache
+    (``OUT/eval``: one ``<model><suffix>.npz`` per model, merged; every file must hold the same
+    scenarios and H_steps). ``FileNotFoundError`` names what is missing; ``ValueError`` a file
+    that does not fit."""
+    folder = Path(folder)
+    suffix = agents_suffix(agents)
+    single = folder / f"outcomes{suffix}.npz"
+    if single.is_file():
+        return Outcomes.load(single)
+    files = sorted(f for f in folder.glob(f"*{suffix}.npz") if not f.name.startswith("outcomes")
+                   and (suffix or not f.stem.endswith("_reactive")))
+    if not files:
+        raise FileNotFoundError(f"{folder} has neither {single.name} (rectify eval) nor per-model *{suffix}.npz "
+                                f"files (rectify reproduce's OUT/eval)")
+    return Outcomes.merge([Outcomes.load(f) for f in files])
+
+
 def metrics_with_ci(outcomes: Outcomes, *, seed: int = 0, n_boot: int = stats.N_BOOT) -> dict[str, dict[str, dict]]:
     """``metrics.json``'s layout ``{model: {h: metrics}}`` derived from loaded outcomes."""
     return {m: {h: metrics_from_outcomes({f: v[0] for f, v in outcomes.get(m, h).items()}, outcomes.k,
@@ -210,5 +236,5 @@ def metrics_with_ci(outcomes: Outcomes, *, seed: int = 0, n_boot: int = stats.N_
                 for h in outcomes.h_steps} for m in outcomes.models}
 
 
-__all__ = ["OUTCOMES_FILE", "Outcomes", "group_of", "metric_fields", "metrics_from_outcomes", "metrics_with_ci",
+__all__ = ["OUTCOMES_FILE", "Outcomes", "agents_suffix", "group_of", "load_eval_dir", "metric_fields", "metrics_from_outcomes", "metrics_with_ci",
            "outcomes_from_accumulators", "write_outcomes"]

@@ -43,6 +43,7 @@ from rectify.eval.collisions import AT_FAULT_TYPES, COLLISION_TYPES
 from rectify.eval.evaluate import EvalConfig, evaluate_accumulators, make_baseline
 from rectify.eval.outcomes import (
     Outcomes,
+    agents_suffix,
     field_values,
     metrics_from_outcomes,
     metrics_with_ci,
@@ -535,7 +536,7 @@ def eval_file(cache: Path, name: str, agents: str = "log") -> Path:
     """``cache/<model>.json`` (``log`` agents, the layout before reactive agents) or
     ``cache/<model>_<agents>.json``; the outcomes lie beside it as ``.npz``."""
     stem = name.replace("/", "_").replace("@", "_h").replace("+", "")
-    return cache / (stem + ("" if agents == "log" else f"_{agents}") + ".json")
+    return cache / (stem + agents_suffix(agents) + ".json")
 
 
 def evaluate_model(name: str, checkpoint: str | None, data: str, eval_cfg: EvalConfig, file: str,

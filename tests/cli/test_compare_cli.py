@@ -95,6 +95,39 @@ def test_compare_errors_are_one_line(eval_dir, tmp_path, capsys, extra, message)
 
 def test_compare_refuses_a_folder_without_outcomes(tmp_path, capsys):
     assert main(["compare", str(tmp_path), "--baseline", "a", "--model", "b"]) == 1
-    assert "has no outcomes.npz" in capsys.readouterr().err
+    assert "has neither outcomes.npz" in capsys.readouterr().err
     assert main(["compare", str(tmp_path / "missing"), "--baseline", "a", "--model", "b"]) == 1
     assert "is not a folder" in capsys.readouterr().err
+
+
+def test_compare_reads_reproduces_per_model_outcome_files(eval_dir, tmp_path, capsys):
+    """``rectify reproduce``'s OUT/eval holds one outcome file per model (``<stem>.npz``, reactive
+    ones ``<stem>_reactive.npz``): compare merges them and finds what it finds in one file."""
+    from rectify.eval.outcomes import Outcomes, write_outcomes
+
+    whole = Outcomes.load(eval_dir / "outcomes.npz")
+
+    def one_model(model, flip_collisions=False):
+        per = {}
+        for h in whole.h_steps:
+            fields = {f: v[0] for f, v in whole.get(model, h).items()}
+            if flip_collisions:
+                fields["collided"] = ~fields["collided"].astype(bool)
+            per[h] = {**fields, "index": whole.scenario_index}
+        return {model: per}
+
+    cache = tmp_path / "eval"
+    cache.mkdir()
+    for model in ("constant-velocity", "lane-following"):
+        write_outcomes(cache / f"{model}.npz", one_model(model), k=whole.k, scenario_ids=whole.scenario_id.tolist())
+    # a reactive file beside them is not mixed into the log comparison
+    write_outcomes(cache / "lane-following_reactive.npz", one_model("lane-following", flip_collisions=True),
+                   k=whole.k, scenario_ids=whole.scenario_id.tolist())
+    argv = ["--baseline", "constant-velocity", "--model", "lane-following", "--bootstrap", "200"]
+    assert main(["compare", str(eval_dir), "--out", str(tmp_path / "one.json"), *argv]) == 0
+    assert main(["compare", str(cache), "--out", str(tmp_path / "merged.json"), *argv]) == 0
+    one, merged = (json.loads((tmp_path / f).read_text()) for f in ("one.json", "merged.json"))
+    assert merged["metrics"] == one["metrics"] and merged["agents"] == "log"
+    # --agents reactive finds only the reactive file: constant velocity has none
+    assert main(["compare", str(cache), "--agents", "reactive", "--out", str(tmp_path / "r.json"), *argv]) == 1
+    assert "'constant-velocity' is not in" in capsys.readouterr().err
