@@ -1,0 +1,30 @@
+"""bench/bench_compile.py's helpers (the compiled runs themselves take minutes: not run here)."""
+
+from __future__ import annotations
+
+import torch
+from rectify.bench import bench_compile
+from rectify.bench.bench_core import _scenario_batch
+from rectify.envs import core
+
+
+def test_max_abs_diff_reads_every_float_tensor_of_nested_outputs():
+    a = {"loc": torch.zeros(2, 3), "n": torch.tensor([1, 2]), "more": (torch.ones(2),)}
+    b = {"loc": torch.full((2, 3), 0.25), "n": torch.tensor([7, 9]), "more": (torch.ones(2) * 3,)}
+    assert bench_compile._max_abs_diff(a, b) == 2.0  # the int tensor is not a float output
+    assert bench_compile._max_abs_diff(a, a) == 0.0
+
+
+def test_tracks_of_a_step_hold_the_target_and_the_reactive_agents():
+    scenarios = _scenario_batch(2)
+    traj, scores = torch.zeros(2, 5, 12, 2), torch.full((2, 5), 0.2)
+    for agents, count in (("log", 1), ("reactive", 2)):
+        cfg = core.SimConfig(h_step=0.5, agents=agents)
+        tracks = bench_compile._tracks(core.execute_prediction(core.reset(scenarios, cfg), traj, scores, cfg))
+        assert len(tracks) == count and tracks[0].shape[0] == 2
+
+
+def test_cpu_time_is_positive_and_counts_the_calls():
+    calls = []
+    seconds = bench_compile._cpu_time(lambda: calls.append(sum(range(1000))), calls=3, repeats=2)
+    assert seconds > 0 and len(calls) == 1 + 3 * 2
