@@ -8,7 +8,7 @@ One torch thread. Figures are printed (``--json``: the dict), never asserted; th
 absolute difference between eager and compiled outputs is reported beside each speed-up,
 because a compiled model is not bit-identical to the eager one (docs/PERFORMANCE.md).
 
-    .venv/bin/python -m rectify.bench.bench_compile [--only policy|core] [--json]
+    .venv/bin/python bench/bench_compile.py [--only policy|core] [--json]
 """
 
 from __future__ import annotations
@@ -16,9 +16,13 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import sys
 import time
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the bench modules beside it, as bench/run.py
 
 
 def _cpu_time(fn, calls: int = 10, repeats: int = 5) -> float:
@@ -86,7 +90,7 @@ def _tracks(step_output) -> list:
 def core_step(batch_size: int = 64) -> dict:
     """The log-replay and the reactive step (H_step = dt), eager and compiled (dynamic shapes)."""
     import torch._dynamo
-    from rectify.bench.bench_core import _scenario_batch
+    from bench_core import _scenario_batch
     from rectify.envs import core
 
     torch._dynamo.config.capture_dynamic_output_shape_ops = True  # the reactive step's nonzero

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import torch
-from rectify.bench import bench_compile
-from rectify.bench.bench_core import _scenario_batch
 from rectify.envs import core
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))  # bench modules are scripts, as bench/run.py
+import bench_compile  # noqa: E402
+from bench_core import _scenario_batch  # noqa: E402
 
 
 def test_max_abs_diff_reads_every_float_tensor_of_nested_outputs():
