@@ -23,29 +23,22 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the bench modules beside it, as bench/run.py
+from bench_policy import matmul_peak_gflops  # noqa: E402
+from common import time_calls  # noqa: E402
 
 
 def _cpu_time(fn, calls: int = 10, repeats: int = 5) -> float:
     """Best thread CPU seconds per call of ``fn`` over ``repeats`` × ``calls`` (after one warm-up)."""
     fn()
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.thread_time()
-        for _ in range(calls):
-            fn()
-        best = min(best, (time.thread_time() - t0) / calls)
-    return best
+    batch = [fn] * calls
+    seconds = time_calls(lambda: [f() for f in batch], repeats=repeats, warmup=0,
+                         max_repeats=repeats, clock=time.thread_time)
+    return min(seconds) / calls
 
 
 def _peak_gflops(size: int = 1024, repeats: int = 8) -> float:
-    a, b = torch.randn(size, size), torch.randn(size, size)
-    torch.mm(a, b)
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.thread_time()
-        torch.mm(a, b)
-        best = min(best, time.thread_time() - t0)
-    return 2 * size**3 / best / 1e9
+    """The 1024² matmul peak in thread CPU time, as the forwards beside it are timed."""
+    return matmul_peak_gflops((size,), repeats, clock=time.thread_time)
 
 
 def _max_abs_diff(a, b) -> float:

@@ -15,9 +15,13 @@ never asserted.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
+import sys
 import time
+from collections.abc import Callable
+from pathlib import Path
 
 import torch
 from rectify.losses import ClosedLoopNLL, loss_input
@@ -26,24 +30,21 @@ from rectify.policies.flops import lmformer_cost
 from rectify.policies.layers import math_attention
 from torch.utils.flop_counter import FlopCounterMode
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import time_calls  # noqa: E402
+
 
 def _time(fn, repeats: int, min_time: float = 0.0) -> tuple[float, float]:
     """Minimum seconds per call of ``fn`` after one warm-up call (the least-disturbed run on a
     shared machine; the median is reported beside it)."""
-    fn()
-    times: list[float] = []
-    start = time.perf_counter()
-    while len(times) < repeats or (time.perf_counter() - start) < min_time:
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-        if len(times) >= 10 * repeats:
-            break
+    times = time_calls(fn, repeats=repeats, min_time=min_time, max_repeats=10 * repeats)
     return min(times), statistics.median(times)
 
 
-def matmul_peak_gflops(sizes: tuple[int, ...] = (512, 1024, 2048), repeats: int = 5) -> float:
-    """fp32 ``torch.mm`` throughput (GFLOP/s): the best over square ``sizes`` and ``repeats``.
+def matmul_peak_gflops(sizes: tuple[int, ...] = (512, 1024, 2048), repeats: int = 5,
+                       clock: Callable[[], float] = time.perf_counter) -> float:
+    """fp32 ``torch.mm`` throughput (GFLOP/s): the best over square ``sizes`` and ``repeats``,
+    timed by ``clock`` (wall time; ``time.thread_time`` for this thread's CPU time).
 
     On a shared machine the best run is the closest to the hardware's peak (others only lose
     time to neighbours), so the ratio achieved/peak is, if anything, an underestimate.
@@ -52,11 +53,8 @@ def matmul_peak_gflops(sizes: tuple[int, ...] = (512, 1024, 2048), repeats: int 
     best = 0.0
     for size in sizes:
         a, b = torch.randn(size, size, generator=g), torch.randn(size, size, generator=g)
-        torch.mm(a, b)
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            torch.mm(a, b)
-            best = max(best, 2 * size**3 / (time.perf_counter() - t0) / 1e9)
+        seconds = min(time_calls(functools.partial(torch.mm, a, b), repeats=repeats, clock=clock))
+        best = max(best, 2 * size**3 / seconds / 1e9)
     return best
 
 

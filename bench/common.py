@@ -58,11 +58,14 @@ def thread_counts() -> tuple[int, ...]:
 
 
 def time_calls(fn: Callable[[], Any], *, repeats: int, warmup: int = 1, min_time: float = 0.0,
-               max_repeats: int | None = None) -> list[float]:
+               max_repeats: int | None = None,
+               clock: Callable[[], float] = time.perf_counter) -> list[float]:
     """Seconds per call of ``fn`` for each of at least ``repeats`` timed calls after ``warmup``.
 
     Calls continue past ``repeats`` until ``min_time`` seconds are spent (at most ``max_repeats``,
-    default ``20 · repeats``), so tiny ops get enough samples on a noisy machine.
+    default ``20 · repeats``), so tiny ops get enough samples on a noisy machine. ``clock`` is
+    wall time by default; ``time.thread_time`` counts only this thread's CPU time, which other
+    processes on shared cores disturb far less.
     """
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
@@ -70,11 +73,11 @@ def time_calls(fn: Callable[[], Any], *, repeats: int, warmup: int = 1, min_time
         fn()
     cap = max_repeats if max_repeats is not None else 20 * repeats
     times: list[float] = []
-    start = time.perf_counter()
-    while len(times) < repeats or (time.perf_counter() - start < min_time and len(times) < cap):
-        t0 = time.perf_counter()
+    start = clock()
+    while len(times) < repeats or (clock() - start < min_time and len(times) < cap):
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return times
 
 

@@ -107,13 +107,12 @@ def run(args: argparse.Namespace) -> int:
         raise CompareError(f"{e} (written by rectify eval or reproduce of this version)") from None
     except (OSError, ValueError, KeyError) as e:
         raise CompareError(f"outcomes in {eval_dir} are unreadable: {e}") from e
-    file = eval_dir
     available = outcomes.names()
     for role, name in (("--baseline", args.baseline), ("--model", args.model)):
         try:
             outcomes.resolve(name)
         except KeyError:
-            raise CompareError(f"{role} {name!r} is not in {file}; available: {', '.join(available)}") from None
+            raise CompareError(f"{role} {name!r} is not in {eval_dir}; available: {', '.join(available)}") from None
     known = list(metric_fields(outcomes.k))
     metrics = flatten(args.metric) or list(DEFAULT_METRICS)
     if metrics == ["all"]:

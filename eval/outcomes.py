@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rectify.envs.agents import AGENT_MODES
 from rectify.eval import stats
 from rectify.eval.collisions import AT_FAULT_TYPES, COLLISION_TYPES
 
@@ -167,6 +168,32 @@ class Outcomes:
             arrays[name] = np.concatenate([p.arrays[name] for p in parts])
         return cls(arrays, source=first.source)
 
+    def subset(self, scenario_id: Sequence[str] | np.ndarray | None = None,
+               h_steps: Sequence[str] | None = None) -> Outcomes:
+        """The same models on the scenarios named by ``scenario_id`` (in that order) and at the
+        H_step keys ``h_steps``: e.g. a full evaluation cut to the scenarios and H_steps of a
+        smaller one, to pair the two. ``KeyError`` names a scenario or H_step it does not hold."""
+        hs = self.h_steps if h_steps is None else [str(h) for h in h_steps]
+        missing = [h for h in hs if h not in self.h_steps]
+        if missing:
+            raise KeyError(f"{self.source} has no H_step {', '.join(missing)} (it has {', '.join(self.h_steps)})")
+        if scenario_id is None:
+            cols = np.arange(self.scenario_id.size)
+        else:
+            where = {str(s): i for i, s in enumerate(self.scenario_id)}
+            wanted = [str(s) for s in np.asarray(scenario_id)]
+            absent = [s for s in wanted if s not in where]
+            if absent:
+                raise KeyError(f"{self.source} does not hold scenario {absent[0]!r} ({len(absent)} missing)")
+            cols = np.array([where[s] for s in wanted], dtype=np.int64)
+        rows = [self.h_steps.index(h) for h in hs]
+        arrays: dict[str, np.ndarray] = {"models": np.array(self.models, dtype=str), "h_steps": np.array(hs, dtype=str),
+                                         "k": np.array(self.k), "scenario_index": self.scenario_index[cols],
+                                         "scenario_id": self.scenario_id[cols]}
+        for name, a in self.arrays.items():  # [M, H, N]
+            arrays[name] = a[:, rows][:, :, cols]
+        return Outcomes(arrays, source=self.source)
+
     def groups(self) -> dict[str, list[str]]:
         """``{group: [run names]}``: ``<group>/s<seed>`` runs grouped by ``<group>``; others alone."""
         out: dict[str, list[str]] = {}
@@ -221,8 +248,10 @@ def load_eval_dir(folder: str | Path, agents: str = "log") -> Outcomes:
     single = folder / f"outcomes{suffix}.npz"
     if single.is_file():
         return Outcomes.load(single)
+    # a log load (suffix "") must not take another mode's files: they end in that mode's suffix
+    others = tuple(agents_suffix(m) for m in AGENT_MODES if agents_suffix(m) not in ("", suffix))
     files = sorted(f for f in folder.glob(f"*{suffix}.npz") if not f.name.startswith("outcomes")
-                   and (suffix or not f.stem.endswith("_reactive")))
+                   and not f.stem.endswith(others))
     if not files:
         raise FileNotFoundError(f"{folder} has neither {single.name} (rectify eval) nor per-model *{suffix}.npz "
                                 f"files (rectify reproduce's OUT/eval)")

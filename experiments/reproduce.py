@@ -788,9 +788,12 @@ def reactive_section(cfg: ReproduceConfig, log, reactive, *, n_boot: int = 2000,
     each model's log-replay collision rate was the replay artefact (the paired reduction from
     ``log`` to ``reactive`` outcomes on the same scenarios, seeds then scenarios resampled), whether
     CL-vs-OL survives, and the at-fault share under both modes. ``log`` / ``reactive``: the merged
-    :class:`~rectify.eval.outcomes.Outcomes` of the two evaluations."""
+    :class:`~rectify.eval.outcomes.Outcomes` of the two evaluations; a reactive evaluation of fewer
+    scenarios or H_steps is paired with the log outcomes of the same scenarios (by id) and H_steps."""
 
-    hs = list(cfg.eval_h_steps)
+    hs = [h for h in cfg.eval_h_steps if h_step_key(h) in reactive.h_steps]
+    keys = [h_step_key(h) for h in hs]
+    log, reactive = log.subset(reactive.scenario_id, keys), reactive.subset(None, keys)
     h_tr = 2.0 if 2.0 in cfg.train_h_steps else cfg.train_h_steps[0]
     groups = [OL] + [f"{kind}@{h:g}" for h in cfg.train_h_steps for kind in (CL, DIFF)] + list(REFERENCE_MODELS)
     groups = [g for g in groups if g in log.groups() or g in log.models]

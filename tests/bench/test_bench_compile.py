@@ -10,6 +10,7 @@ from rectify.envs import core
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))  # bench modules are scripts, as bench/run.py
 import bench_compile  # noqa: E402
+import bench_policy  # noqa: E402
 from bench_core import _scenario_batch  # noqa: E402
 
 
@@ -33,3 +34,9 @@ def test_cpu_time_is_positive_and_counts_the_calls():
     calls = []
     seconds = bench_compile._cpu_time(lambda: calls.append(sum(range(1000))), calls=3, repeats=2)
     assert seconds > 0 and len(calls) == 1 + 3 * 2
+
+
+def test_peak_is_timed_by_the_given_clock():
+    # a clock that advances 1 s per reading makes every product take 1 s: 2·64³ FLOP/s
+    ticks = iter(range(10_000))
+    assert bench_policy.matmul_peak_gflops((64,), 3, clock=lambda: float(next(ticks))) == 2 * 64**3 / 1e9

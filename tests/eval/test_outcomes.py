@@ -64,3 +64,21 @@ def test_group_names():
     assert group_of("OL/s0") == "OL"
     assert group_of("constant-velocity") == "constant-velocity"
     assert group_of("a/sx") == "a/sx"
+
+
+def test_subset_picks_scenarios_by_id_in_the_given_order_and_h_steps(tmp_path):
+    runs = {"OL/s0": {"6.0": _acc(0), "0.5": _acc(1)}, "CL@2/s0": {"6.0": _acc(2), "0.5": _acc(3)}}
+    ids = [f"scene-{i}" for i in range(10)]
+    o = Outcomes.load(write_outcomes(tmp_path / "outcomes.npz", outcomes_from_accumulators(runs), k=2, scenario_ids=ids))
+    cut = o.subset(["scene-7", "scene-2"], ["0.5"])
+    assert cut.h_steps == ["0.5"] and cut.models == o.models
+    assert list(cut.scenario_id) == ["scene-7", "scene-2"] and list(cut.scenario_index) == [7, 2]
+    for name in ("OL/s0", "CL@2/s0"):
+        full, part = o.get(name, "0.5"), cut.get(name, "0.5")
+        for field in ("ADE_1", "collided", "minADE_k"):
+            np.testing.assert_array_equal(part[field], full[field][:, [7, 2]])
+    assert o.subset().scenario_id.tolist() == ids  # no arguments: everything
+    with pytest.raises(KeyError, match="scene-99"):
+        o.subset(["scene-1", "scene-99"])
+    with pytest.raises(KeyError, match="H_step 2.0"):
+        o.subset(None, ["2.0"])

@@ -358,3 +358,21 @@ def test_the_eta_weights_the_stages_left_by_their_prior_cost(monkeypatch, tmp_pa
     # the presets' priors are of the measured order: the cpu run takes hours, the quick one minutes
     assert Reproduction(PRESETS["cpu"], tmp_path).planned_cost() > 4 * 3600
     assert 10 * 60 < Reproduction(PRESETS["quick"], tmp_path).planned_cost() < 60 * 60
+
+
+def test_reactive_section_pairs_a_smaller_reactive_evaluation_with_the_same_log_scenarios(toy_run):
+    from rectify.eval.outcomes import load_eval_dir
+    from rectify.experiments.reproduce import reactive_section
+
+    cfg, out, _, _ = toy_run
+    log = load_eval_dir(out / "eval")
+    ids = log.scenario_id[[5, 1, 3]]
+    # "reactive" outcomes that are the log's own on 3 scenarios in another order, at one H_step:
+    # paired by id, both rows must then read the same rates
+    section = reactive_section(cfg, log, log.subset(ids, ["0.5"]), n_boot=200)
+    assert "| Model | Agents | 0.5 s |" in section and "6 s" not in section
+    lines = section.splitlines()
+    i = lines.index(next(line for line in lines if line.startswith("| OL | log |")))
+    assert lines[i].split("|")[3] == lines[i + 1].split("|")[3]
+    expected = 100 * log.subset(ids, ["0.5"]).get("OL", "0.5")["collided"].mean()
+    assert float(lines[i].split("|")[3]) == pytest.approx(expected, abs=0.006)
