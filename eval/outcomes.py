@@ -168,15 +168,31 @@ class Outcomes:
             arrays[name] = np.concatenate([p.arrays[name] for p in parts])
         return cls(arrays, source=first.source)
 
+    def save(self, path: str | Path) -> Path:
+        """Write these outcomes as an ``outcomes.npz``-layout file (atomic), which :meth:`load` reads back."""
+        arrays = {"models": np.array(self.models, dtype=str), "h_steps": np.array(self.h_steps, dtype=str),
+                  "scenario_index": self.scenario_index, "k": np.array(self.k, np.int64),
+                  "scenario_id": self.scenario_id, **self.arrays}
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, path)
+        return path
+
     def subset(self, scenario_id: Sequence[str] | np.ndarray | None = None,
-               h_steps: Sequence[str] | None = None) -> Outcomes:
-        """The same models on the scenarios named by ``scenario_id`` (in that order) and at the
-        H_step keys ``h_steps``: e.g. a full evaluation cut to the scenarios and H_steps of a
-        smaller one, to pair the two. ``KeyError`` names a scenario or H_step it does not hold."""
+               h_steps: Sequence[str] | None = None, models: Sequence[str] | None = None) -> Outcomes:
+        """The models ``models`` (default: all) on the scenarios named by ``scenario_id`` (in that
+        order; default: all) and at the H_step keys ``h_steps`` (default: all): e.g. a full
+        evaluation cut to the scenarios and H_steps of a smaller one, to pair the two, or one
+        model's file out of several. ``KeyError`` names a model, scenario or H_step it does not hold."""
         hs = self.h_steps if h_steps is None else [str(h) for h in h_steps]
         missing = [h for h in hs if h not in self.h_steps]
         if missing:
             raise KeyError(f"{self.source} has no H_step {', '.join(missing)} (it has {', '.join(self.h_steps)})")
+        names = self.models if models is None else [str(m) for m in models]
+        absent_models = [m for m in names if m not in self.models]
+        if absent_models:
+            raise KeyError(f"{self.source} has no model {', '.join(absent_models)} (it has {', '.join(self.models)})")
         if scenario_id is None:
             cols = np.arange(self.scenario_id.size)
         else:
@@ -187,11 +203,12 @@ class Outcomes:
                 raise KeyError(f"{self.source} does not hold scenario {absent[0]!r} ({len(absent)} missing)")
             cols = np.array([where[s] for s in wanted], dtype=np.int64)
         rows = [self.h_steps.index(h) for h in hs]
-        arrays: dict[str, np.ndarray] = {"models": np.array(self.models, dtype=str), "h_steps": np.array(hs, dtype=str),
+        model_rows = [self.models.index(m) for m in names]
+        arrays: dict[str, np.ndarray] = {"models": np.array(names, dtype=str), "h_steps": np.array(hs, dtype=str),
                                          "k": np.array(self.k), "scenario_index": self.scenario_index[cols],
                                          "scenario_id": self.scenario_id[cols]}
         for name, a in self.arrays.items():  # [M, H, N]
-            arrays[name] = a[:, rows][:, :, cols]
+            arrays[name] = a[model_rows][:, rows][:, :, cols]
         return Outcomes(arrays, source=self.source)
 
     def groups(self) -> dict[str, list[str]]:

@@ -735,12 +735,16 @@ def assess_claims(cfg: ReproduceConfig, outcomes, runs: Mapping[str, dict] | Non
     # 4. multi-modal metrics, 5. off-road
     mm = [h for h in hs if h <= 3.0]
     k = outcomes.k
-    cells = {(m, h): compare(ol, cl, h, f, 1.0) for h in mm
-             for m, f in ((f"minADE_{k}", "minADE_k"), (f"minFDE_{k}", "minFDE_k"), (f"MR_{k}", "miss_k"))}
-    v4 = _combine([stats.verdict(r["ci95"]) for r in cells.values()])
-    lines.append(f"4. *At eval H_step ≤ 3 s CL has lower minADE_{k} / minFDE_{k} / MR_{k} than OL*: **{v4}** — CL vs OL "
-                 "reduction " + "; ".join(f"{m} {h:g} s: {_fmt_ci(r['reduction_pct'], r['ci95'])}"
-                                          for (m, h), r in cells.items()) + ".")
+    if k:
+        cells = {(m, h): compare(ol, cl, h, f, 1.0) for h in mm
+                 for m, f in ((f"minADE_{k}", "minADE_k"), (f"minFDE_{k}", "minFDE_k"), (f"MR_{k}", "miss_k"))}
+        v4 = _combine([stats.verdict(r["ci95"]) for r in cells.values()])
+        lines.append(f"4. *At eval H_step ≤ 3 s CL has lower minADE_{k} / minFDE_{k} / MR_{k} than OL*: **{v4}** — CL vs OL "
+                     "reduction " + "; ".join(f"{m} {h:g} s: {_fmt_ci(r['reduction_pct'], r['ci95'])}"
+                                              for (m, h), r in cells.items()) + ".")
+    else:  # an evaluation with k = 0 ran no per-mode rollouts: there is nothing to judge
+        lines.append("4. *At eval H_step ≤ 3 s CL has lower minADE_k / minFDE_k / MR_k than OL*: **not measured** — "
+                     "this evaluation ran with k = 0 (no per-mode rollouts).")
     off = {h: compare(ol, cl, h, "offroad", 1.0) for h in mm}
     v5 = _combine([stats.verdict(r["ci95"]) for r in off.values()])
     lines.append(f"5. *…and lower OffRoad*: **{v5}** — " + "; ".join(
@@ -771,7 +775,7 @@ def assess_claims(cfg: ReproduceConfig, outcomes, runs: Mapping[str, dict] | Non
             share = 100 * faulty / total if total else math.nan
             counts = ", ".join(f"{COLLISION_TYPES[c]} {int((types == c).sum())}" for c in range(1, len(COLLISION_TYPES)))
             lines.append(f"- {name} at {h:g} s: {share:.0f}% of {total} collisions at fault ({counts}).")
-    if runs and "constant-velocity" in runs:
+    if runs and "constant-velocity" in runs and k:
         trained = [OL] + [f"{kind}@{h:g}" for h in cfg.train_h_steps for kind in (CL, DIFF)]
         trained = [g for g in trained if g in outcomes.groups()]
         cv = float(get("constant-velocity", 6.0, "minADE_k", 1.0).mean())
@@ -830,6 +834,18 @@ def reactive_section(cfg: ReproduceConfig, log, reactive, *, n_boot: int = 2000,
             r = stats.paired_comparison(pct(o, OL, h), pct(o, cl, h), n_boot=n_boot, seed=seed)
             cells.append(f"{h:g} s: {_fmt_ci(r['reduction_pct'], r['ci95'])} ({stats.verdict(r['ci95'])})")
         out.append(f"- {agents}: " + "; ".join(cells) + ".")
+    # does the advantage survive? the reduction under reactive agents minus under log replay, one
+    # joint draw of seeds and scenarios for all four (the same models on the same scenarios)
+    cells = []
+    for h in hs:
+        a_log, b_log, a_re, b_re = stats.paired_replicates(
+            [pct(log, OL, h), pct(log, cl, h), pct(reactive, OL, h), pct(reactive, cl, h)], n_boot=n_boot, seed=seed)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            change = 100 * (a_re - b_re) / a_re - 100 * (a_log - b_log) / a_log
+            point = [100 * (x.mean() - y.mean()) / x.mean() for x, y in
+                     ((pct(reactive, OL, h), pct(reactive, cl, h)), (pct(log, OL, h), pct(log, cl, h)))]
+        cells.append(f"{h:g} s: {_fmt_ci(point[0] - point[1], stats.interval(change), ' points')}")
+    out.append("- reactive minus log (change of the reduction): " + "; ".join(cells) + ".")
     out += ["", "At-fault collisions (%, nuPlan's rule), log → reactive:", ""]
     for g in groups:
         out.append(f"- {g}: " + "; ".join(

@@ -82,3 +82,20 @@ def test_subset_picks_scenarios_by_id_in_the_given_order_and_h_steps(tmp_path):
         o.subset(["scene-1", "scene-99"])
     with pytest.raises(KeyError, match="H_step 2.0"):
         o.subset(None, ["2.0"])
+    one = o.subset(models=["CL@2/s0"])
+    assert one.models == ["CL@2/s0"] and one.h_steps == o.h_steps
+    np.testing.assert_array_equal(one.get("CL@2/s0", "6.0")["FDE_1"], o.get("CL@2/s0", "6.0")["FDE_1"])
+    with pytest.raises(KeyError, match="model LF"):
+        o.subset(models=["LF"])
+
+
+def test_save_writes_what_load_reads_and_per_model_files_merge_back(tmp_path):
+    runs = {f"OL/s{s}": {"6.0": _acc(s), "0.5": _acc(s + 5)} for s in (0, 1)}
+    o = Outcomes.load(write_outcomes(tmp_path / "outcomes.npz", outcomes_from_accumulators(runs), k=2))
+    parts = [Outcomes.load(o.subset(models=[m]).save(tmp_path / f"part{i}.npz")) for i, m in enumerate(o.models)]
+    back = Outcomes.merge(parts)
+    assert back.models == o.models and back.h_steps == o.h_steps and back.k == o.k
+    np.testing.assert_array_equal(back.scenario_id, o.scenario_id)
+    for name in o.arrays:
+        np.testing.assert_array_equal(back.arrays[name], o.arrays[name])
+    assert not list(tmp_path.glob("*.tmp.npz"))

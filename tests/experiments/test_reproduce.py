@@ -376,3 +376,22 @@ def test_reactive_section_pairs_a_smaller_reactive_evaluation_with_the_same_log_
     assert lines[i].split("|")[3] == lines[i + 1].split("|")[3]
     expected = 100 * log.subset(ids, ["0.5"]).get("OL", "0.5")["collided"].mean()
     assert float(lines[i].split("|")[3]) == pytest.approx(expected, abs=0.006)
+    change = next(line for line in lines if line.startswith("- reactive minus log"))
+    assert "0.5 s: " in change and ("+0.0 points [+0.0, +0.0]" in change or "n/a" in change)  # identical outcomes
+
+
+def test_claims_of_an_evaluation_without_per_mode_rollouts_leave_claim_4_unmeasured(toy_run):
+    import numpy as np
+    from rectify.eval.outcomes import Outcomes, load_eval_dir
+    from rectify.experiments.reproduce import assess_claims
+
+    cfg, out, _, _ = toy_run
+    full = load_eval_dir(out / "eval")
+    k0 = Outcomes({"models": np.array(full.models), "h_steps": np.array(full.h_steps), "k": np.array(0),
+                   "scenario_index": full.scenario_index, "scenario_id": full.scenario_id,
+                   **{f: a for f, a in full.arrays.items() if not f.endswith("_k")}})
+    with_k, without = assess_claims(cfg, full, n_boot=200).splitlines(), assess_claims(cfg, k0, n_boot=200).splitlines()
+    four = next(line for line in without if line.startswith("4. "))
+    assert "**not measured**" in four and "k = 0" in four
+    for number in ("1. ", "2. ", "3. ", "5. "):  # the collision and off-road claims read only the k = 1 rollout
+        assert [line for line in with_k if line.startswith(number)] == [line for line in without if line.startswith(number)]
