@@ -49,6 +49,10 @@ class ReproduceConfig:
             ``log,reactive``, which adds every model under reactive agents (``SimConfig.agents``;
             their tables in ``tables.md``, metrics in ``metrics_reactive.json``). Adding a mode to an
             existing run resumes it: the log-replay stages are unchanged.
+        reactive_k: per-mode rollouts (minADE_k / minFDE_k / MR_k) of the reactive evaluations.
+            0 runs the best-mode rollout only (collisions, at-fault, off-road, ADE/FDE_1: all that
+            the reactive tables read), about a sixth of the cost of 5; the log-replay evaluations
+            always use k = 5 (the paper's tables).
         curve_steps: extra CL fine-tuning budgets of the learning curve, e.g. 400,1600,3200, each with
             OL at equal steps and at equal samples (:mod:`rectify.experiments.curve`; empty: none).
             The run's ``finetune_steps`` is the curve's last point; adding a curve resumes a run.
@@ -78,6 +82,7 @@ class ReproduceConfig:
     jobs: int = 0
     threads_per_job: int = 0
     eval_agents: tuple[str, ...] = field(default=("log",), metadata={"metavar": "MODE"})
+    reactive_k: int = 5
     curve_steps: tuple[int, ...] = field(default=(), metadata={"metavar": "N"})
     curve_seeds: int = 2
     curve_h_steps: tuple[float, ...] = field(default=(2.0, 0.5), metadata={"metavar": "H"})
@@ -96,6 +101,8 @@ class ReproduceConfig:
         if not self.eval_agents or set(self.eval_agents) - {"log", "reactive"} or self.eval_agents[0] != "log":
             raise ConfigError(f"ReproduceConfig.eval_agents must be 'log' or 'log,reactive' (log first: the paper's "
                               f"tables), got {','.join(self.eval_agents) or 'nothing'}")
+        if not isinstance(self.reactive_k, int) or isinstance(self.reactive_k, bool) or self.reactive_k < 0:
+            raise ConfigError(f"ReproduceConfig.reactive_k must be an int >= 0, got {self.reactive_k!r}")
         if not self.seeds:
             raise ConfigError("ReproduceConfig.seeds must name at least one seed")
         if not self.train_h_steps or not self.eval_h_steps:

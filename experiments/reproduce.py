@@ -77,7 +77,7 @@ RUN_FILE = "run.json"  # the fingerprint of the run in OUT (see Reproduction.che
 # how a run is executed, not what it computes: changing them resumes the same run
 _NOT_FINGERPRINTED = ("device", "threads", "jobs", "threads_per_job", "panels",
                       # stages added beside the existing ones, each cached under its own name
-                      "eval_agents", "curve_steps", "curve_seeds", "curve_h_steps")
+                      "eval_agents", "reactive_k", "curve_steps", "curve_seeds", "curve_h_steps")
 
 
 # prior cost of a stage's units, seconds of one torch thread on the 2-core development machine
@@ -141,16 +141,22 @@ class Reproduction:
         total = _COST_S["scenario"] * ((train + val + test) if cfg.data == "synthetic" else 0)
         total += _COST_S["scenario"] * (cfg.test_scenarios or 0)
         total += sum(_training_cost(stage) for stage in trainings + curve_trainings)
-        total += evaluated * sum(self._eval_cost(agents, cfg.eval_h_steps) for agents in cfg.eval_agents)
+        total += evaluated * sum(self._eval_cost(agents, cfg.eval_h_steps, self._eval_k(agents)) for agents in cfg.eval_agents)
         total += len(curve_trainings) * self._eval_cost("log", cfg.curve_h_steps)
         return total + _COST_S["report"]
 
-    def _eval_cost(self, agents: str, h_steps) -> float:
+    def _eval_k(self, agents: str) -> int:
+        """Per-mode rollouts of an evaluation under ``agents``: 5 under log replay, ``reactive_k`` else."""
+        return 5 if agents == "log" else self.config.reactive_k
+
+    def _eval_cost(self, agents: str, h_steps, k: int = 5) -> float:
         cfg = self.config
         n = cfg.test_scenarios or (cfg.synthetic_sizes[2] if cfg.data == "synthetic" else 1000)
         if cfg.eval_scenarios:
             n = min(n, cfg.eval_scenarios)
-        return _COST_S["evaluated_scenario_h"] * n * len(h_steps) * (_REACTIVE_EVAL if agents == "reactive" else 1.0)
+        rollouts = (1 + k) / 6  # the best-mode rollout and k per-mode ones, against the prior's k = 5
+        return (_COST_S["evaluated_scenario_h"] * n * len(h_steps) * rollouts
+                * (_REACTIVE_EVAL if agents == "reactive" else 1.0))
 
     def _work_begins(self) -> None:
         """Start the ETA's clock (if no stage has done work yet): parallel work is announced as it ends."""
@@ -357,10 +363,11 @@ class Reproduction:
         todo = []
         for (name, agents), file in files.items():
             label = name if agents == "log" else f"{name} ({agents} agents)"
-            if _evaluated_at(file, cfg.eval_h_steps):  # evaluations without outcomes are redone
-                self._announce(f"evaluating {label}", cached=True, cost=self._eval_cost(agents, cfg.eval_h_steps))
+            k = self._eval_k(agents)
+            if _evaluated_at(file, cfg.eval_h_steps, k):  # evaluations without outcomes are redone
+                self._announce(f"evaluating {label}", cached=True, cost=self._eval_cost(agents, cfg.eval_h_steps, k))
             else:
-                eval_cfg = EvalConfig(eval_h_steps=tuple(cfg.eval_h_steps), k=5, device=cfg.device,
+                eval_cfg = EvalConfig(eval_h_steps=tuple(cfg.eval_h_steps), k=k, device=cfg.device,
                                       num_scenarios=cfg.eval_scenarios, agents=agents)
                 path = models[name]
                 todo.append((label, (name, None if path is None else str(path), test_data, eval_cfg, str(file),
@@ -403,7 +410,7 @@ class Reproduction:
     def _run_evaluations(self, todo: Sequence[tuple[str, tuple]], verb: str) -> None:
         """Run :func:`evaluate_model` for each ``(label, args)``: serially, each announced as it
         starts, or :meth:`jobs` at a time in workers, each announced as it ends."""
-        cost = {label: self._eval_cost(args[3].agents, args[3].eval_h_steps) for label, args in todo}
+        cost = {label: self._eval_cost(args[3].agents, args[3].eval_h_steps, args[3].k) for label, args in todo}
         if self.jobs() == 1:
             for label, args in todo:
                 self._announce(f"{verb} {label}", cost=cost[label])
@@ -433,9 +440,9 @@ class Reproduction:
         todo = []
         for name, ckpt in ckpts.items():
             file = eval_file(cache, name)
-            if _evaluated_at(file, eval_cfg.eval_h_steps):
+            if _evaluated_at(file, eval_cfg.eval_h_steps, eval_cfg.k):
                 self._announce(f"curve: evaluating {name}", cached=True,
-                               cost=self._eval_cost("log", eval_cfg.eval_h_steps))
+                               cost=self._eval_cost("log", eval_cfg.eval_h_steps, eval_cfg.k))
             else:
                 todo.append((name, (name, str(ckpt), test_data, eval_cfg, str(file), self.jobs() == 1)))
         self._run_evaluations(todo, "curve: evaluating")
@@ -522,13 +529,17 @@ class Reproduction:
 
 
 # ---------------------------------------------------------------------------- one evaluation
-def _evaluated_at(file: Path, h_steps: Sequence[float]) -> bool:
-    """An evaluation cached in ``file`` (with its outcomes) at exactly these H_steps."""
+def _evaluated_at(file: Path, h_steps: Sequence[float], k: int = 5) -> bool:
+    """An evaluation cached in ``file`` (with its outcomes) at exactly these H_steps, with at least
+    ``k`` per-mode rollouts (one of more rollouts holds everything a smaller ``k`` reports)."""
     if not (file.is_file() and file.with_suffix(".npz").is_file()):
         return False
     try:
-        return set(json.loads(file.read_text())) == {h_step_key(h) for h in h_steps}
-    except (OSError, ValueError):
+        if set(json.loads(file.read_text())) != {h_step_key(h) for h in h_steps}:
+            return False
+        with np.load(file.with_suffix(".npz"), allow_pickle=False) as z:
+            return int(z["k"]) >= k
+    except (OSError, ValueError, KeyError):
         return False
 
 

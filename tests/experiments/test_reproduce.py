@@ -395,3 +395,39 @@ def test_claims_of_an_evaluation_without_per_mode_rollouts_leave_claim_4_unmeasu
     assert "**not measured**" in four and "k = 0" in four
     for number in ("1. ", "2. ", "3. ", "5. "):  # the collision and off-road claims read only the k = 1 rollout
         assert [line for line in with_k if line.startswith(number)] == [line for line in without if line.startswith(number)]
+
+
+def test_reactive_k_0_runs_the_best_mode_rollout_only_and_a_larger_k_redoes_it(toy_run, tmp_path):
+    import dataclasses
+    import shutil
+
+    import numpy as np
+
+    cfg, out, _, _ = toy_run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    k0 = dataclasses.replace(cfg, eval_agents=("log", "reactive"), reactive_k=0)
+    assert Reproduction(k0, copy).fingerprint() == Reproduction(cfg, copy).fingerprint()
+    logs: list[str] = []
+    Reproduction(k0, copy, log=logs.append).run()
+    with np.load(copy / "eval" / "OL_s0_reactive.npz") as z:
+        assert int(z["k"]) == 0 and "minADE_k" not in z.files
+    with np.load(copy / "eval" / "OL_s0.npz") as z:
+        assert int(z["k"]) == 5  # log replay keeps the paper's k
+    assert "artefact share" in (copy / "tables.md").read_text()
+
+    def redone(c):
+        lines: list[str] = []
+        Reproduction(c, copy, log=lines.append).run()
+        return [line for line in lines if line.startswith("stage ") and "evaluat" in line and not line.endswith("(cached)")]
+
+    assert redone(k0) == []  # cached
+    again = redone(dataclasses.replace(k0, reactive_k=5))  # fewer rollouts than asked for: redone
+    assert len(again) == 8 and all("reactive agents" in line for line in again), again
+    assert redone(k0) == []  # k = 5 holds everything k = 0 reports
+
+
+def test_reactive_k_must_be_a_non_negative_int():
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="reactive_k"):
+            ReproduceConfig(reactive_k=bad)
