@@ -1,4 +1,4 @@
-"""What ``torch.compile`` (inductor) would buy: LMFormer-D's forward and the sim step, eager vs compiled.
+"""What ``torch.compile`` (inductor) would buy: LMFormer-D's forward and training step, and the sim step, eager vs compiled.
 
 Not part of ``make bench``: compiling takes from half a minute (a forward) to several minutes (the
 reactive step, whose ``nonzero`` row selection needs dynamic shapes) on a small CPU. Times are
@@ -8,12 +8,13 @@ One torch thread. Figures are printed (``--json``: the dict), never asserted; th
 absolute difference between eager and compiled outputs is reported beside each speed-up,
 because a compiled model is not bit-identical to the eager one (docs/PERFORMANCE.md).
 
-    .venv/bin/python bench/bench_compile.py [--only policy|core] [--json]
+    .venv/bin/python bench/bench_compile.py [--only policy|train|core] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import sys
@@ -74,6 +75,44 @@ def policy(presets: tuple[str, ...] = ("default", "tiny"), batch_size: int = 32)
     return out
 
 
+def train_step(presets: tuple[str, ...] = ("tiny", "default"), batch_size: int = 32) -> dict:
+    """``{preset: {eager_ms, compiled_ms, speedup, compile_s, peak_ratio_eager, peak_ratio_compiled,
+    loss_diff, grad_diff}}``: one training step (forward + ClosedLoopNLL + backward + fused AdamW,
+    train mode, dropout 0 so that both compute the same function) eager and under ``torch.compile``;
+    the differences are those of the first step's loss and gradients, from the same weights."""
+    from bench_policy import make_train_step, train_step_flops, train_step_inputs
+    from rectify.losses import ClosedLoopNLL
+    from rectify.policies import LMFormerD, preset
+
+    out = {}
+    for name in presets:
+        cfg = dataclasses.replace(preset(name), dropout=0.0)  # dropout would draw differently under compile
+        obs, labels = train_step_inputs(cfg, batch_size)
+        loss_fn = ClosedLoopNLL()
+        runs = {}
+        for mode in ("eager", "compiled"):
+            torch.manual_seed(0)
+            model = LMFormerD(cfg).train()
+            forward = torch.compile(model) if mode == "compiled" else model
+            step = make_train_step(model, forward, obs, labels, loss_fn)
+            t0 = time.perf_counter()
+            loss = step()
+            first_s = time.perf_counter() - t0
+            grads = [p.grad.detach().clone() for p in model.parameters() if p.grad is not None]
+            runs[mode] = {"loss": loss, "grads": grads, "first_s": first_s, "seconds": _cpu_time(step, calls=5, repeats=4)}
+            if mode == "eager":
+                flops = train_step_flops(model, obs, labels, loss_fn)
+        peak = _peak_gflops()
+        e, c = runs["eager"], runs["compiled"]
+        out[name] = {"batch_size": batch_size, "eager_ms": 1e3 * e["seconds"], "compiled_ms": 1e3 * c["seconds"],
+                     "speedup": e["seconds"] / c["seconds"], "compile_s": c["first_s"] - e["first_s"],
+                     "peak_gflops": peak, "peak_ratio_eager": flops / e["seconds"] / 1e9 / peak,
+                     "peak_ratio_compiled": flops / c["seconds"] / 1e9 / peak,
+                     "loss_diff": abs(float(e["loss"]) - float(c["loss"])),
+                     "grad_diff": _max_abs_diff(e["grads"], c["grads"])}
+    return out
+
+
 def _tracks(step_output) -> list:
     """The next state's target track and (reactive) agent tracks: what a compiled step must reproduce."""
     state, _ = step_output
@@ -113,13 +152,16 @@ def core_step(batch_size: int = 64) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--only", choices=("policy", "core"), default=None, help="one of the two measurements")
+    parser.add_argument("--only", choices=("policy", "train", "core"), default=None,
+                        help="one measurement: the forward, the training step or the sim step")
     parser.add_argument("--json", action="store_true", help="print the raw dict as JSON")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     res = {}
     if args.only in (None, "policy"):
         res["policy"] = policy()
+    if args.only in (None, "train"):
+        res["train"] = train_step()
     if args.only in (None, "core"):
         res["core"] = core_step()
     if args.json:
@@ -129,6 +171,10 @@ def main(argv: list[str] | None = None) -> None:
         print(f"LMFormer-D {name:<8} B={r['batch_size']}: eager {r['eager_ms']:.1f} ms ({r['peak_ratio_eager']:.0%} of peak), "
               f"compiled {r['compiled_ms']:.1f} ms ({r['peak_ratio_compiled']:.0%}), {r['speedup']:.2f}x, "
               f"compile {r['compile_s']:.0f} s, max |diff| {r['max_abs_diff']:.1e}")
+    for name, r in res.get("train", {}).items():
+        print(f"training step {name:<8} B={r['batch_size']}: eager {r['eager_ms']:.1f} ms ({r['peak_ratio_eager']:.0%} of peak), "
+              f"compiled {r['compiled_ms']:.1f} ms ({r['peak_ratio_compiled']:.0%}), {r['speedup']:.2f}x, "
+              f"compile {r['compile_s']:.0f} s, |loss diff| {r['loss_diff']:.1e}, max |grad diff| {r['grad_diff']:.1e}")
     if "core" in res:
         c = res["core"]
         for agents in ("log", "reactive"):

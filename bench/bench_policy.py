@@ -58,6 +58,31 @@ def matmul_peak_gflops(sizes: tuple[int, ...] = (512, 1024, 2048), repeats: int 
     return best
 
 
+def train_step_inputs(cfg, batch_size: int) -> tuple[dict, dict]:
+    """Fixed random observations and labels of one training batch (seeded)."""
+    obs = random_observation(batch_size, cfg, generator=torch.Generator().manual_seed(1))
+    labels = {"gt_future": torch.randn(batch_size, cfg.pred_steps, 2, generator=torch.Generator().manual_seed(2)),
+              "gt_mask": torch.ones(batch_size, cfg.pred_steps, dtype=torch.bool),
+              "sample_index": torch.zeros(batch_size, dtype=torch.long)}
+    return obs, labels
+
+
+def make_train_step(model: torch.nn.Module, forward: Callable, obs: dict, labels: dict, loss_fn,
+                    lr: float = 1e-6) -> Callable[[], torch.Tensor]:
+    """One training step as the trainer runs it: forward (``forward``, the model or a compiled
+    wrapper of it) + loss + backward + fused AdamW on ``model``'s parameters; returns the loss."""
+    optimizer = torch.optim.AdamW(model.parameters(), lr=lr, fused=True)
+
+    def step() -> torch.Tensor:
+        optimizer.zero_grad(set_to_none=True)
+        loss = loss_fn(loss_input(forward(obs), labels))["loss"]
+        loss.backward()
+        optimizer.step()
+        return loss.detach()
+
+    return step
+
+
 def train_step_flops(model: torch.nn.Module, obs: dict, labels: dict, loss_fn) -> int:
     """FLOPs of forward + loss + backward, counted like the forward's (matrix products, 2 per
     multiply-add, attention through the explicit path); AdamW's element-wise update is not counted."""
@@ -99,19 +124,10 @@ def run(quick: bool = False, preset_name: str = "default", threads: int | None =
         # one training step as the trainer runs it (forward + ClosedLoopNLL + backward + fused
         # AdamW) at B = 32 (or the largest benchmarked batch if smaller), train mode
         bsz = min(32, max(batch_sizes))
-        obs = random_observation(bsz, cfg, generator=torch.Generator().manual_seed(1))
-        labels = {"gt_future": torch.randn(bsz, cfg.pred_steps, 2, generator=torch.Generator().manual_seed(2)),
-                  "gt_mask": torch.ones(bsz, cfg.pred_steps, dtype=torch.bool),
-                  "sample_index": torch.zeros(bsz, dtype=torch.long)}
+        obs, labels = train_step_inputs(cfg, bsz)
         loss_fn = ClosedLoopNLL()
         model.train()
-        optimizer = torch.optim.AdamW(model.parameters(), lr=1e-6, fused=True)
-
-        def step() -> None:
-            optimizer.zero_grad(set_to_none=True)
-            loss_fn(loss_input(model(obs), labels))["loss"].backward()
-            optimizer.step()
-
+        step = make_train_step(model, model, obs, labels, loss_fn)
         train_flops = train_step_flops(model, obs, labels, loss_fn) / bsz
         sec, median = _time(step, repeats=3 if quick else 10, min_time=0.2 if quick else 1.0)
         achieved = train_flops * bsz / sec / 1e9

@@ -40,3 +40,23 @@ def test_peak_is_timed_by_the_given_clock():
     # a clock that advances 1 s per reading makes every product take 1 s: 2·64³ FLOP/s
     ticks = iter(range(10_000))
     assert bench_policy.matmul_peak_gflops((64,), 3, clock=lambda: float(next(ticks))) == 2 * 64**3 / 1e9
+
+
+def test_train_step_runs_the_given_forward_and_updates_the_model():
+    from rectify.losses import ClosedLoopNLL
+    from rectify.policies import LMFormerD, preset
+
+    cfg = preset("tiny")
+    torch.manual_seed(0)
+    model = LMFormerD(cfg).train()
+    obs, labels = bench_policy.train_step_inputs(cfg, 2)
+    calls = []
+
+    def forward(o):  # stands in for a compiled wrapper of the model
+        calls.append(1)
+        return model(o)
+
+    before = [p.detach().clone() for p in model.parameters()]
+    loss = bench_policy.make_train_step(model, forward, obs, labels, ClosedLoopNLL(), lr=1e-3)()
+    assert torch.isfinite(loss) and len(calls) == 1
+    assert any(not torch.equal(a, p) for a, p in zip(before, model.parameters()))
