@@ -58,6 +58,11 @@ class TrainConfig:
         reuse: passes over each collected batch (1 = on-policy; more reuses samples: off-policy).
         seed: every random draw of the run derives from it.
         device: torch device (``cpu`` or ``cuda``).
+        compile: run the loss's forward (and so its backward) through ``torch.compile``
+            (inductor; needs a C++ compiler on a CPU). Measured on the 2-core CPU, B = 32: a
+            training step 1.47x (tiny) to 1.51x (default) faster after about a minute of
+            compiling. Repeatable for a seed, but not the eager run: rounding differs (gradients
+            within ~2e-5) and compiled dropout draws other masks. Rollouts and validation stay eager.
         out: run folder (checkpoints, ``metrics.csv``, TensorBoard events).
         name: model name written into checkpoints (default: ``<mode>-h<train_h_step>-s<seed>``).
         checkpoint_every: write ``last.pt`` every this many steps.
@@ -97,6 +102,7 @@ class TrainConfig:
     reuse: int = 1
     seed: int = 0
     device: str = "cpu"
+    compile: bool = False
     # where the run goes (metadata "config_file": False): not in config.json, never read from --config
     out: str = field(default="runs/train", metadata={"config_file": False})
     name: str | None = None
@@ -139,6 +145,8 @@ class TrainConfig:
             raise bad("weight_decay", "must be >= 0")
         if self.collector_workers == 1 or self.collector_workers < 0:
             raise bad("collector_workers", "must be 0 (in-process) or >= 2 (worker processes)")
+        if not isinstance(self.compile, bool):
+            raise bad("compile", "must be true or false")
         if self.cl_engine not in ("collector", "unroll"):
             raise bad("cl_engine", "must be 'collector' or 'unroll'")
         if self.classification not in ("cross_entropy", "mixture"):

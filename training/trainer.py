@@ -140,6 +140,11 @@ class Trainer:
         self.ddp = None
         if self.world > 1:
             self.ddp = DistributedDataParallel(self.model)
+        # the forward whose loss is optimised (rollouts and validation run self.model eagerly):
+        # compiled once per batch shape, which is constant over a run's steps
+        self._loss_forward = self.ddp or self.model
+        if config.compile:
+            self._loss_forward = torch.compile(self._loss_forward)
         self._collector = None
         if config.init:
             self._load_weights(config.init)
@@ -301,12 +306,11 @@ class Trainer:
         """The loss input of ``step`` (with grad through the current weights): flat samples with
         ``rollout_id`` and ``("labels", …)`` (:mod:`rectify.envs.schema`), whichever the engine."""
         cfg = self.config
-        model = self.ddp or self.model
         if cfg.mode == "cl" and cfg.cl_engine == "collector":
             return self._collect(step)
         idx = self.batch_indices(step)
         scenario = self.train_set.batch(idx).to(self.device)
-        return unroll(model, scenario, self.sim_config, max_samples=1 if cfg.mode == "ol" else None)
+        return unroll(self._loss_forward, scenario, self.sim_config, max_samples=1 if cfg.mode == "ol" else None)
 
     def _collect(self, step: int) -> TensorDict:
         """Collect iteration ``step`` with the current weights on the step's scenarios
@@ -322,7 +326,7 @@ class Trainer:
             with rng_scope(derive_seed(self.config.seed, "collector")):
                 self._collector = self._make_collector(per_rank)
         frames = self._collector.collect(step)  # in-process: the scenarios of scenario_plan=batch_indices
-        return frames_as_loss_input(frames.to(self.device), self.ddp or self.model)
+        return frames_as_loss_input(frames.to(self.device), self._loss_forward)
 
     def _make_collector(self, per_rank: int):
         from rectify.collectors.collector import ClosedLoopCollector, CollectorConfig
@@ -341,7 +345,7 @@ class Trainer:
         from rectify.collectors.collector import frames_as_loss_input
 
         frames = self._collector.buffer.sample(len(self._collector.buffer))
-        return frames_as_loss_input(frames.to(self.device), self.ddp or self.model)
+        return frames_as_loss_input(frames.to(self.device), self._loss_forward)
 
     # ------------------------------------------------------------------ validation
     def val_step_label(self, row: dict) -> str:

@@ -126,3 +126,35 @@ def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="steps"):
         TrainConfig(steps=0)
     assert preset("tiny").hidden_dim > 0
+
+
+def _without_dropout(trainer):
+    for m in trainer.model.modules():  # under compile dropout draws other masks (its own RNG stream)
+        if isinstance(m, torch.nn.Dropout):
+            m.p = 0.0
+        elif isinstance(getattr(m, "dropout", None), float):
+            m.dropout = 0.0
+    return trainer
+
+
+def test_compiled_training_follows_the_eager_one_and_saves_the_plain_model(tmp_path, tiny_dataset):
+    # torch.compile changes the last bits, not the result: the same losses within float tolerance
+    # over a few steps (dropout off: it would draw other masks), and checkpoints an eager model
+    # loads (no compile-wrapper key prefix)
+    kw = dict(mode="ol", steps=2, model="tiny", checkpoint_every=2)
+    eager = _without_dropout(_trainer(_config(tmp_path / "eager", **kw), tiny_dataset)).fit()
+    trainer = _without_dropout(_trainer(_config(tmp_path / "compiled", compile=True, **kw), tiny_dataset))
+    compiled = trainer.fit()
+    assert trainer._loss_forward is not trainer.model  # the loss ran through the compiled wrapper
+    for e, c in zip(eager, compiled):
+        assert c["loss"] == pytest.approx(e["loss"], rel=1e-4, abs=1e-4)
+    ckpt = torch.load(tmp_path / "compiled" / "run" / "last.pt", weights_only=True)
+    assert set(ckpt["model"]) == set(trainer.model.state_dict())
+
+
+def test_compiled_training_is_the_same_run_for_the_same_seed(tmp_path, tiny_dataset):
+    # with dropout on: compiled dropout draws from its own stream, seeded by the run as eager's is
+    kw = dict(mode="ol", steps=2, model="tiny", compile=True)
+    a = _trainer(_config(tmp_path / "a", **kw), tiny_dataset).fit()
+    b = _trainer(_config(tmp_path / "b", **kw), tiny_dataset).fit()
+    assert [r["loss"] for r in a] == [r["loss"] for r in b]
