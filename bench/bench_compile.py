@@ -31,8 +31,7 @@ from common import time_calls  # noqa: E402
 def _cpu_time(fn, calls: int = 10, repeats: int = 5) -> float:
     """Best thread CPU seconds per call of ``fn`` over ``repeats`` × ``calls`` (after one warm-up)."""
     fn()
-    batch = [fn] * calls
-    seconds = time_calls(lambda: [f() for f in batch], repeats=repeats, warmup=0,
+    seconds = time_calls(lambda: [fn() for _ in range(calls)], repeats=repeats, warmup=0,
                          max_repeats=repeats, clock=time.thread_time)
     return min(seconds) / calls
 

@@ -16,14 +16,13 @@ Writes ``compare.json`` (default ``EVAL_DIR/compare.json``; an existing file is 
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
 import sys
 from pathlib import Path
 
 from rectify.cli.args import add_list_option, flatten, str_list
 from rectify.errors import RectifyError
+from rectify.io import atomic_write_json
 
 DEFAULT_METRICS = ("collision_pct", "at_fault_collision_pct")
 
@@ -131,10 +130,7 @@ def run(args: argparse.Namespace) -> int:
            "reduction": "100 * (baseline - model) / baseline", "ci": "paired percentile bootstrap, 95%",
            "bootstrap": args.bootstrap, "seed": args.seed, "num_scenarios": int(outcomes.scenario_index.size),
            "metrics": result}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(_clean(doc), indent=2) + "\n")
-    os.replace(tmp, out)
+    atomic_write_json(out, _clean(doc), indent=2)
     sys.stdout.write(format_comparison(result, args.baseline, args.model))
     print(f"  compare: {out}", file=sys.stderr)
     return 0

@@ -18,7 +18,6 @@ collision type) and a ``"<metric>_ci95": [lo, hi]`` bootstrap interval over scen
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ import numpy as np
 from rectify.envs.agents import AGENT_MODES
 from rectify.eval import stats
 from rectify.eval.collisions import AT_FAULT_TYPES, COLLISION_TYPES
+from rectify.io import atomic_write
 
 OUTCOMES_FILE = "outcomes.npz"
 FIELDS = ("collided", "collision_type", "offroad", "ADE_1", "FDE_1", "miss_1", "minADE_k", "minFDE_k", "miss_k")
@@ -130,11 +130,7 @@ def write_outcomes(path: str | Path, outcomes: Mapping[str, Mapping[str, Mapping
                     raise ValueError(f"model {m!r} at H_step {h} was evaluated on other scenarios")
             rows.append(np.stack([np.asarray(outcomes[m][h][name]) for h in hs]))
         arrays[name] = np.stack(rows)
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
-    return path
+    return Outcomes(arrays, source=str(path)).save(path)
 
 
 class Outcomes:
@@ -173,11 +169,9 @@ class Outcomes:
         arrays = {"models": np.array(self.models, dtype=str), "h_steps": np.array(self.h_steps, dtype=str),
                   "scenario_index": self.scenario_index, "k": np.array(self.k, np.int64),
                   "scenario_id": self.scenario_id, **self.arrays}
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, path)
-        return path
+        with atomic_write(path, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        return Path(path)
 
     def subset(self, scenario_id: Sequence[str] | np.ndarray | None = None,
                h_steps: Sequence[str] | None = None, models: Sequence[str] | None = None) -> Outcomes:

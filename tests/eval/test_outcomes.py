@@ -98,4 +98,4 @@ def test_save_writes_what_load_reads_and_per_model_files_merge_back(tmp_path):
     np.testing.assert_array_equal(back.scenario_id, o.scenario_id)
     for name in o.arrays:
         np.testing.assert_array_equal(back.arrays[name], o.arrays[name])
-    assert not list(tmp_path.glob("*.tmp.npz"))
+    assert not [p for p in tmp_path.iterdir() if "tmp" in p.name]  # atomic: no temporary left
