@@ -6,7 +6,7 @@ CORE_VENV ?= .venv-core
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
 
-.PHONY: demo test test-full test-core test-fast bench lint install install-core clean
+.PHONY: demo test test-full test-core test-fast bench gpu-check lint install install-core clean
 
 $(VENV)/.installed: pyproject.toml scripts/install.sh
 	scripts/install.sh $(VENV) full
@@ -36,6 +36,11 @@ test-fast: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(PY) bench/run.py
+
+# On one GPU, under 10 minutes: device tests on cuda, CUDA-vs-CPU equality, a --preset paper smoke;
+# one summary table. Without CUDA: the CPU-only parts (scripts/gpu_check.py --cpu-only --quick in the suite).
+gpu-check: $(VENV)/.installed
+	$(PY) scripts/gpu_check.py
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .
