@@ -115,7 +115,9 @@ def test_mde_against_connors_closed_form():
     assert stats.minimum_detectable_effect(1.0) == pytest.approx(za + zb)
     # the relative MDE of a rate: 100 · δ / p_baseline, with seed variance on top
     rel = stats.mde_reduction_pct(4000, baseline_rate=0.2, discordance=0.2)
-    assert rel == pytest.approx(100 * (za + zb) * math.sqrt(0.2 / 4000) / 0.2)
+    assert rel == pytest.approx(100 * (za + zb) * math.sqrt(0.2 / 4000) / 0.2, rel=1e-3)  # t with 3,999 df ≈ z
+    t_rel = 100 * (stats.t_ppf(0.975, 3999) + stats.t_ppf(0.8, 3999)) * math.sqrt(0.2 / 4000) / 0.2
+    assert rel == pytest.approx(t_rel, rel=1e-12)
     assert stats.mde_reduction_pct(4000, baseline_rate=0.2, discordance=0.2, seeds=3, seed_sd=0.03) > rel
 
 
