@@ -7,6 +7,8 @@ Contract (docs/CONTRACTS.md, "Time and horizons"): ``H_step`` must be a positive
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 from rectify.errors import HorizonError
@@ -17,6 +19,10 @@ H_HISTORY_DEFAULT = 2.0
 EVAL_H_STEPS = (6.0, 3.0, 2.0, 1.5, 1.0, 0.5)
 
 
+#: The most steps one duration may span (10^6 steps: a day at 0.1 s); longer is a typo, not a horizon.
+MAX_STEPS = 1_000_000
+
+
 def steps_in(seconds: float, dt: float, *, name: str = "horizon") -> int:
     """Return ``seconds / dt`` as an int; raise :class:`HorizonError` unless it is a whole number.
 
@@ -25,11 +31,13 @@ def steps_in(seconds: float, dt: float, *, name: str = "horizon") -> int:
         dt: the scenario time step in seconds (> 0).
         name: how the duration is called in the error message (e.g. ``"H_step"``).
     """
-    if not dt > 0:
-        raise HorizonError(f"dt must be positive, got dt={dt!r} s")
-    if not seconds > 0:
-        raise HorizonError(f"{name} must be positive, got {name}={seconds!r} s")
+    if not (math.isfinite(dt) and dt > 0):  # inf / dt cannot be rounded to a step count
+        raise HorizonError(f"dt must be positive and finite, got dt={dt!r} s")
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise HorizonError(f"{name} must be positive and finite, got {name}={seconds!r} s")
     ratio = seconds / dt
+    if not ratio <= MAX_STEPS:  # also inf: 1e308 s / 0.5 s overflows
+        raise HorizonError(f"{name}={seconds!r} s is more than {MAX_STEPS:,} steps of dt={dt!r} s")
     n = round(ratio)
     if n < 1 or abs(n * dt - seconds) > TOLERANCE_S:
         raise HorizonError(

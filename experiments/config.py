@@ -4,12 +4,28 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
+from rectify.config_checks import SEED, check_fields, limits
 from rectify.errors import ConfigError
-from rectify.horizons import EVAL_H_STEPS
-from rectify.training.config import LAMBDAS, MODEL_PRESETS
+from rectify.horizons import EVAL_H_STEPS, H_PRED_DEFAULT
+from rectify.modes import AGENT_MODES
+from rectify.training.config import (
+    LAMBDAS,
+    MAX_BATCH,
+    MAX_SCENARIOS,
+    MAX_STEPS,
+    MAX_WORKERS,
+    MODEL_PRESETS,
+)
+
+H_PRED = H_PRED_DEFAULT  # reproduce rolls every scenario out for the default prediction horizon
+_H_STEPS = limits(0, H_PRED, open_low=True, metavar="H", unique=True)
+MAX_SEEDS = 1000  # seeds a table or the curve trains
+MAX_THREADS = MAX_WORKERS  # threads and worker processes
+MAX_K = 64  # per-mode rollouts
+#: ``ReproduceConfig.arms``' choices (:mod:`rectify.experiments.plan`)
+ARMS = ("ol-samples", "ol-time")
 
 
 @dataclass(frozen=True)
@@ -58,39 +74,75 @@ class ReproduceConfig:
             The run's ``finetune_steps`` is the curve's last point; adding a curve resumes a run.
         curve_seeds: the curve trains the first this many of ``seeds``.
         curve_h_steps: the curve's evaluation H_steps (a subset of ``eval_h_steps``).
+        arms: budget-matched OL arms beside OL at equal steps, per seed and training H_step, each
+            fine-tuned from the seed's pre-training and evaluated like every model (the cost study:
+            is CL worth its cost?). ``ol-samples``: OL at equal samples and equal updates, a batch of
+            S × batch_size (S = H_pred / H_step closed-loop samples per CL rollout) for CL's steps under
+            CL's schedule (model ``OL-samples@H``). ``ol-time``: OL at equal time, batch_size rollouts
+            for ol_time_ratio × finetune_steps steps (model ``OL-time@H``). Adding arms resumes a run.
+        ol_time_ratio: OL-time's steps over CL's, a config value so that the run is reproducible
+            (default: S, 3 at H_step 2 s; the cpu run's logged steps of 32 rollouts took 0.17–0.23 s
+            in CL and 0.053–0.060 s in OL, 3–3.5×: about 500 samples/s either way). The run's
+            ``training_summary.csv`` and tables.md report the CPU and wall time each training took,
+            so the achieved ratio is measured beside this one.
+        train_sizes: the data-scarcity axis: for each size N (smaller than the training split), CL,
+            OL at equal steps and OL at equal samples and updates trained on the first N training
+            scenarios (pre-training on the same subset; the run's steps and schedules), evaluated at
+            curve_h_steps on the run's test set (:mod:`rectify.experiments.scarcity`); tables.md
+            gives CL's advantage against the training-set size. Empty: none. Adding sizes resumes a run.
+        scarcity_seeds: the data-scarcity models train the first at most this many of ``seeds``.
+        report_only: rebuild the report (``claims.json``, ``tables.md``, ``claims.md``, metrics, plots)
+            from the evaluations stored in ``OUT/eval`` without training or evaluating anything (no
+            panels: they need checkpoints); models without stored outcomes are left out and named.
+            How a run is executed, not what it computes: not fingerprinted; a report-only run writes
+            neither ``config.json`` nor ``run.json``.
     """
 
     data: str = "synthetic"
-    synthetic_sizes: tuple[int, int, int] = field(default=(8000, 400, 400), metadata={"metavar": "N"})
-    seeds: tuple[int, ...] = field(default=(0, 1), metadata={"metavar": "SEED"})
-    train_h_steps: tuple[float, ...] = field(default=(2.0,), metadata={"metavar": "H"})
-    eval_h_steps: tuple[float, ...] = field(default=EVAL_H_STEPS, metadata={"metavar": "H"})
+    synthetic_sizes: tuple[int, int, int] = field(default=(8000, 400, 400),
+                                                  metadata=limits(1, MAX_SCENARIOS, metavar="N"))
+    seeds: tuple[int, ...] = field(default=(0, 1), metadata={**SEED, "metavar": "SEED", "unique": True})
+    train_h_steps: tuple[float, ...] = field(default=(2.0,), metadata=_H_STEPS)
+    eval_h_steps: tuple[float, ...] = field(default=EVAL_H_STEPS, metadata=_H_STEPS)
     model: str = "tiny"
-    pretrain_steps: int = 800
-    finetune_steps: int = 400
-    batch_size: int = 32
-    lr: float = 2e-3
+    pretrain_steps: int = field(default=800, metadata=limits(1, MAX_STEPS))
+    finetune_steps: int = field(default=400, metadata=limits(1, MAX_STEPS))
+    batch_size: int = field(default=32, metadata=limits(1, MAX_BATCH))
+    lr: float = field(default=2e-3, metadata=limits(0, 10, open_low=True))
     lambdas: str = field(default="uniform", metadata={"choices": LAMBDAS})
     table1: bool = True
-    table1_seeds: int = 1
-    eval_scenarios: int | None = field(default=None, metadata={"metavar": "N"})
-    test_scenarios: int | None = field(default=None, metadata={"metavar": "N"})
-    test_seed: int = 1
-    panels: int = 2
+    table1_seeds: int = field(default=1, metadata=limits(1, MAX_SEEDS))
+    eval_scenarios: int | None = field(default=None, metadata=limits(1, MAX_SCENARIOS, metavar="N"))
+    test_scenarios: int | None = field(default=None, metadata=limits(1, MAX_SCENARIOS, metavar="N"))
+    test_seed: int = field(default=1, metadata=SEED)
+    panels: int = field(default=2, metadata=limits(0, 100))
     device: str = "cpu"
-    threads: int = 0
-    jobs: int = 0
-    threads_per_job: int = 0
-    eval_agents: tuple[str, ...] = field(default=("log",), metadata={"metavar": "MODE"})
-    reactive_k: int = 5
-    curve_steps: tuple[int, ...] = field(default=(), metadata={"metavar": "N"})
-    curve_seeds: int = 2
-    curve_h_steps: tuple[float, ...] = field(default=(2.0, 0.5), metadata={"metavar": "H"})
+    threads: int = field(default=0, metadata=limits(0, MAX_THREADS))
+    jobs: int = field(default=0, metadata=limits(0, MAX_THREADS))
+    threads_per_job: int = field(default=0, metadata=limits(0, MAX_THREADS))
+    eval_agents: tuple[str, ...] = field(default=("log",), metadata={"metavar": "MODE", "choices": AGENT_MODES})
+    reactive_k: int = field(default=5, metadata=limits(0, MAX_K))
+    curve_steps: tuple[int, ...] = field(default=(), metadata=limits(1, MAX_STEPS, metavar="N", unique=True))
+    curve_seeds: int = field(default=2, metadata=limits(1, MAX_SEEDS))
+    curve_h_steps: tuple[float, ...] = field(default=(2.0, 0.5), metadata=_H_STEPS)
+    arms: tuple[str, ...] = field(default=(), metadata={"metavar": "ARM", "choices": ARMS, "unique": True})
+    ol_time_ratio: float | None = field(default=None, metadata=limits(0, 1000, open_low=True, metavar="R"))
+    train_sizes: tuple[int, ...] = field(default=(), metadata=limits(1, MAX_SCENARIOS, metavar="N", unique=True))
+    scarcity_seeds: int = field(default=3, metadata=limits(1, MAX_SEEDS, metavar="N"))
+    report_only: bool = False
 
     def __post_init__(self) -> None:
         """Refuse every invalid value before anything runs (:class:`ConfigError` naming the field)."""
-        if any(not isinstance(n, int) or n < 1 for n in self.curve_steps):
-            raise ConfigError(f"ReproduceConfig.curve_steps must be step counts >= 1, got {self.curve_steps}")
+        check_fields(self, flags=True)  # types, finite numbers, the fields' ranges and choices
+        for name in ("train_h_steps", "eval_h_steps", "curve_h_steps"):
+            for h in getattr(self, name):
+                if abs(H_PRED / h - round(H_PRED / h)) > 1e-6:
+                    raise ConfigError(f"ReproduceConfig.{name} (--{name.replace('_', '-')}) must divide H_pred = "
+                                      f"{H_PRED:g} s into whole replans, got {h:g}")
+        if self.eval_h_steps and H_PRED not in self.eval_h_steps:
+            raise ConfigError(f"ReproduceConfig.eval_h_steps (--eval-h-steps) must include {H_PRED:g} (H_pred, the "
+                              f"open-loop column the tables and the sanity check read), got "
+                              f"{','.join(f'{h:g}' for h in self.eval_h_steps)}")
         if self.curve_steps and not 1 <= self.curve_seeds <= len(self.seeds):
             raise ConfigError(f"ReproduceConfig.curve_seeds must lie in [1, {len(self.seeds)}] (the number of seeds), "
                               f"got {self.curve_seeds}")
@@ -98,53 +150,49 @@ class ReproduceConfig:
             raise ConfigError(f"ReproduceConfig.curve_h_steps {self.curve_h_steps} must be among eval_h_steps "
                               f"{self.eval_h_steps} (the curve's last point reuses the run's evaluations)")
         object.__setattr__(self, "eval_agents", tuple(dict.fromkeys(self.eval_agents)))
-        if not self.eval_agents or set(self.eval_agents) - {"log", "reactive"} or self.eval_agents[0] != "log":
+        if not self.eval_agents or set(self.eval_agents) - set(AGENT_MODES) or self.eval_agents[0] != "log":
             raise ConfigError(f"ReproduceConfig.eval_agents must be 'log' or 'log,reactive' (log first: the paper's "
                               f"tables), got {','.join(self.eval_agents) or 'nothing'}")
-        if not isinstance(self.reactive_k, int) or isinstance(self.reactive_k, bool) or self.reactive_k < 0:
-            raise ConfigError(f"ReproduceConfig.reactive_k must be an int >= 0, got {self.reactive_k!r}")
         if not self.seeds:
             raise ConfigError("ReproduceConfig.seeds must name at least one seed")
         if not self.train_h_steps or not self.eval_h_steps:
             raise ConfigError("ReproduceConfig.train_h_steps and eval_h_steps must not be empty")
-        if self.pretrain_steps < 1 or self.finetune_steps < 1 or self.batch_size < 1:
-            raise ConfigError("ReproduceConfig.pretrain_steps, finetune_steps and batch_size must be >= 1")
-        if self.lambdas not in LAMBDAS:
-            raise ConfigError(f"ReproduceConfig.lambdas must be 'uniform' or 'linear-decay', got {self.lambdas!r}")
-        if self.test_scenarios is not None and self.test_scenarios < 1:
-            raise ConfigError(f"ReproduceConfig.test_scenarios must be >= 1 or None, got {self.test_scenarios}")
+        if self.data == "synthetic" and any(n >= self.synthetic_sizes[0] for n in self.train_sizes):
+            raise ConfigError(f"ReproduceConfig.train_sizes must be smaller than the training split "
+                              f"({self.synthetic_sizes[0]} scenarios: the main run), got {self.train_sizes}")
         if self.test_scenarios is not None and self.data != "synthetic":
             raise ConfigError("ReproduceConfig.test_scenarios draws a held-out synthetic test set: "
                               "data must be 'synthetic'")
-        if self.jobs < 0 or self.threads_per_job < 0:
-            raise ConfigError(f"ReproduceConfig.jobs and threads_per_job must be >= 0 (0: automatic), "
-                              f"got {self.jobs} and {self.threads_per_job}")
         if self.model not in MODEL_PRESETS:
             raise ConfigError(f"ReproduceConfig.model (--model) must be an LMFormer preset, one of "
                               f"{sorted(MODEL_PRESETS)}, got {self.model!r}")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ConfigError(f"ReproduceConfig.lr must be a finite number > 0, got {self.lr!r}")
-        if len(self.synthetic_sizes) != 3 or min(self.synthetic_sizes) < 1:
-            raise ConfigError(f"ReproduceConfig.synthetic_sizes must be (train, val, test) >= 1, "
-                              f"got {self.synthetic_sizes}")
 
 
 PRESETS: dict[str, ReproduceConfig] = {
     # ≤ 30 min on a 2-core CPU: training H_step 2 s, the tiny model, two seeds. One torch thread:
     # the tiny model's small ops gain little from a second thread and lose 10–40× when the two
-    # cores are shared with anything else. A demonstration, not a verdict (planned_mde_pct): 400
-    # test scenarios resolve a CL-vs-OL collision reduction of ≥ 31% relative at a 20% rate from
-    # the scenarios alone; with a 4-point seed-to-seed spread of the difference, two seeds resolve
-    # none (≈ 365%: a t interval with one degree of freedom). claims.md prints the measured figure.
+    # cores are shared with anything else. A demonstration, not a verdict (planned_mde_pct, i.e.
+    # stats.mde_reduction_pct): 400 test scenarios resolve a CL-vs-OL collision reduction of ≥ 31%
+    # relative at a 20% rate from the scenarios alone; with a 4-point seed-to-seed spread of the
+    # difference, two seeds resolve none (≈ 254%: t with one degree of freedom). claims.md prints
+    # the measured figure.
     "quick": ReproduceConfig(threads=1),
     # The CPU preset that draws conclusions (≈ 2 h on 2 cores with parallel trainings; not yet run
     # end to end): three seeds, a fine-tuning budget where the answer settled in issue 12's
     # learning curve (6,400 steps; 1,600 did not), 4,000 held-out test scenarios from another
     # generator seed. planned_mde_pct: ≈ 10% relative from the scenarios alone at a 20% rate; a
-    # 4-point seed-to-seed spread of the difference lifts it to ≈ 88% with three seeds (≈ 55% with
-    # four): seeds, not scenarios, bound what it can resolve. claims.md prints the measured figure.
+    # 4-point seed-to-seed spread of the difference lifts it to ≈ 65% with three seeds (≈ 44% with
+    # four; seed-scenario-t, S − 1 df): seeds, not scenarios, bound what it can resolve. claims.md
+    # prints the measured figure.
     "cpu": ReproduceConfig(seeds=(0, 1, 2), finetune_steps=6400, table1=False, test_scenarios=4000, test_seed=1,
                            threads=1),
+    # The cost study (is CL worth its cost?): exactly the cpu preset with four seeds (its
+    # fingerprint: rectify reproduce --preset cpu --seeds 0,1,2,3 resumes into the same folder) and
+    # both budget-matched OL arms, OL at CL's samples and updates and OL at CL's time; and the
+    # data-scarcity axis: CL, OL and OL-samples on the first 500 and 2,000 training scenarios
+    # (3 seeds). Neither enters the fingerprint.
+    "cost": ReproduceConfig(seeds=(0, 1, 2, 3), finetune_steps=6400, table1=False, test_scenarios=4000, test_seed=1,
+                            threads=1, arms=("ol-samples", "ol-time"), train_sizes=(500, 2000)),
     # The paper's setting, for a GPU (--device cuda): ~1.2M LMFormer-D, three training H_steps, three seeds.
     "paper": ReproduceConfig(synthetic_sizes=(20000, 2000, 2000), seeds=(0, 1, 2), train_h_steps=(3.0, 2.0, 1.5),
                              model="default", pretrain_steps=20000, finetune_steps=20000, batch_size=64, lr=1e-3,

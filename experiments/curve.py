@@ -14,7 +14,7 @@ longer one):
 Each is evaluated at ``curve_h_steps`` (0.5 s and 2 s) on the run's test set, the outcomes cached
 under ``OUT/eval/curve``; the report (``OUT/curve.md``, ``curve.json``, ``curve.png``) gives per
 budget the collision rates (mean and σ over seeds), CL-vs-OL reductions with paired 95% intervals
-(seeds, then scenarios) and their verdicts, where the verdict changes, lane following and constant
+(``seed-scenario-t``) and their verdicts, where the verdict changes, lane following and constant
 velocity as reference lines, and whether OL is a strong baseline (it collides less than lane
 following, resolved).
 """
@@ -81,13 +81,16 @@ def plan_points(budgets: Sequence[int], seeds: Sequence[int], finetune_steps: in
     return points
 
 
-def _stack(outcomes: Mapping[str, Outcomes], runs: Sequence[str], h: str) -> dict[str, np.ndarray]:
+def stack_runs(outcomes: Mapping[str, Outcomes], runs: Sequence[str], h: str) -> dict[str, np.ndarray]:
     """``{field: [S, N]}`` of several runs, each read from whichever loaded outcomes hold it."""
     parts = []
     for run in runs:
         source = next(o for o in outcomes.values() if run in o.models)
         parts.append(source.get(run, h))
     return {f: np.concatenate([p[f] for p in parts]) for f in parts[0]}
+
+
+_stack = stack_runs
 
 
 def curve_report(points: Sequence[CurvePoint], outcomes: Mapping[str, Outcomes], h_steps: Sequence[float], *,
@@ -111,7 +114,7 @@ def curve_report(points: Sequence[CurvePoint], outcomes: Mapping[str, Outcomes],
              f"budget. CL (train H_step {train_h_step:g} s) sees {s} closed-loop samples per rollout, so OL is given "
              f"both the same optimiser steps and the same samples ({s}× the steps). Collisions (%) are means over "
              f"{len(seeds)} seed(s) (σ across seeds in brackets); reductions are 100 · (OL − CL) / OL with paired "
-             f"95% intervals (bootstrap over seeds, then scenarios) and their verdict: *supported* (CL collides "
+             f"95% intervals (`{stats.METHOD}`) and their verdict: *supported* (CL collides "
              f"less, resolved), *contradicted* (more, resolved) or *unresolved*.", ""]
     for h in h_steps:
         key = h_step_key(h)
@@ -131,7 +134,7 @@ def curve_report(points: Sequence[CurvePoint], outcomes: Mapping[str, Outcomes],
             for base in (OL_STEPS, OL_SAMPLES):
                 r = stats.paired_comparison(rates[base], rates[CL_LINE], n_boot=n_boot, seed=seed)
                 row[f"CL vs {base}"] = {"reduction_pct": r["reduction_pct"], "ci95": r["ci95"],
-                                        "p_value": r["p_value"], "verdict": stats.verdict(r["ci95"])}
+                                        "p_value": r["p_value"], "verdict": stats.paired_verdict(r)}
             rows.append(row)
             table.append(f"| {n:,} | " + " | ".join(
                 f"{row[line]['collision_pct']:.2f} ({_sd(row[line]['seed_sd'])})" for line in groups) + " | "
@@ -170,7 +173,7 @@ def _strong_ol(outcomes, runs, key, n_boot, seed) -> dict[str, Any]:
     lf = 100.0 * field_values(_stack(outcomes, ["lane-following"], key), "collided")
     ol = 100.0 * field_values(_stack(outcomes, runs, key), "collided")
     r = stats.paired_comparison(lf, ol, n_boot=n_boot, seed=seed)
-    return {"reduction_pct": r["reduction_pct"], "ci95": r["ci95"], "verdict": stats.verdict(r["ci95"])}
+    return {"reduction_pct": r["reduction_pct"], "ci95": r["ci95"], "verdict": stats.paired_verdict(r)}
 
 
 def _changes(rows: Sequence[Mapping[str, Any]], key: str) -> list[str]:

@@ -3,8 +3,8 @@
 A :class:`Stage` is one training (a picklable :class:`~rectify.training.trainer.TrainConfig`) and
 the stage it starts from (``after``: a fine-tuning waits for its seed's pre-training). :func:`run_stages`
 trains the stages whose checkpoint is missing or short, either in this process one after another
-(``jobs == 1``) or in a pool of ``jobs`` worker processes (spawn context: torchrl switches
-multiprocessing to spawn anyway, and a forked torch is unsafe), each with ``threads`` torch threads
+(``jobs == 1``) or in a pool of ``jobs`` worker processes (spawned without re-running ``__main__``:
+:func:`rectify.processes.spawn_context`; a forked torch is unsafe), each with ``threads`` torch threads
 set before any work. Every random draw of a training derives from ``(seed, stream, step)``
 (:mod:`rectify.seeding`), so a model trained in a worker is bit-identical to the same stage trained
 serially with the same thread count.
@@ -19,7 +19,6 @@ from __future__ import annotations
 import atexit
 import contextlib
 import math
-import multiprocessing
 import os
 import sys
 import time
@@ -30,6 +29,7 @@ from pathlib import Path
 
 import torch
 from rectify.policies.checkpoint import load_checkpoint
+from rectify.processes import spawn_context
 from rectify.training.trainer import Trainer
 
 
@@ -53,10 +53,11 @@ class Stage:
 
     @property
     def weight(self) -> float:
-        """Relative cost for the ETA: steps × samples per step (S = H_pred / H_step in closed loop)."""
+        """Relative cost for the ETA: the samples it trains on, steps × batch × samples per rollout
+        (1 in open loop, S = H_pred / H_step in closed loop)."""
         cfg = self.config
-        per_step = 1.0 if cfg.mode == "ol" else max(1.0, cfg.h_pred / cfg.train_h_step)
-        return float(cfg.steps) * per_step
+        per_rollout = 1.0 if cfg.mode == "ol" else max(1.0, cfg.h_pred / cfg.train_h_step)
+        return float(cfg.steps) * cfg.batch_size * per_rollout
 
     def is_done(self) -> bool:
         """True when the checkpoint exists and has reached ``config.steps``."""
@@ -243,7 +244,7 @@ def run_stages(stages: Sequence[Stage], *, jobs: int = 1, threads: int = 1,
     unlocks = {s.after for s in stages if s.after is not None}
     pending.sort(key=lambda s: (s.name not in unlocks, -s.weight))
     workers = min(jobs, len(pending))
-    context = multiprocessing.get_context("spawn")
+    context = spawn_context()
     running: dict[Future, tuple[Stage, float]] = {}
     failure: BaseException | None = None
     with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
@@ -296,7 +297,7 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple[str, tuple]], *, jobs: int = 1
                 fn(*args)
                 report(name, time.perf_counter() - t0)
         return
-    context = multiprocessing.get_context("spawn")
+    context = spawn_context()
     failure: BaseException | None = None
     pending = list(tasks)
     running: dict[Future, tuple[str, float]] = {}

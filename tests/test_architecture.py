@@ -17,7 +17,7 @@ NOT_LIBRARY = {"tests", "bench", "build", "docs", "scripts", "results", "runs", 
 #: Low → high: a package may import packages of a lower layer only (and, in layer 0, each other
 #: without a cycle). ``<root>`` is ``rectify/__init__.py`` (version, env registration).
 LAYERS: dict[str, int] = {
-    "<root>": 0, "errors": 0, "devices": 0, "io": 0, "config_file": 0, "progress": 0, "seeding": 0, "horizons": 0, "idm": 0,
+    "<root>": 0, "errors": 0, "devices": 0, "io": 0, "config_checks": 0, "config_file": 0, "processes": 0, "modes": 0, "progress": 0, "seeding": 0, "horizons": 0, "idm": 0,
     "geometry": 0,
     "scenarios": 1,
     "envs": 2,

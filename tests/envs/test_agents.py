@@ -207,3 +207,34 @@ def test_routes_extend_straight_after_the_log_ends():
     ext = r[last + 1:] - r[last]
     assert (ext[:, 1].abs() < 1e-4).all() and (ext[:, 0] > 0).all()  # along its heading (+x)
     assert abs(float(a.route_s[0, -1, -1] - a.route_s[0, -1, last]) - ag.ROUTE_EXTENSION) < 1e-3
+
+
+# ----------------------------------------------------------------------------------- layouts
+def test_tables_have_their_layouts_sizes_and_layouts_are_fixed():
+    sc = Scenario.stack([make_scenario(num_agents=5), follower_scene(gap=3.0)])
+    a = ag.init_agents(sc)
+    bsz, n_a, t_len = sc.valid.shape
+    assert a.track.shape == (bsz, n_a, t_len, len(ag.Pose)) and a.motion.shape == (bsz, n_a, len(ag.Motion))
+    assert a.steps.shape == (bsz, t_len, n_a, len(ag.Step)) and a.route.shape == (len(ag.Node), bsz * n_a * (t_len + 1))
+    assert a.target_log.shape == (bsz, t_len, len(ag.TargetLog)) and a.half_size.shape == (len(ag.Extent), bsz, n_a + 1)
+    assert ag.Step.names[ag.Step.U] == "U" and list(ag.Pose) == list(range(5))
+    with pytest.raises(AttributeError, match="fixed layout"):
+        ag.Obst.X = 1
+    with pytest.raises(TypeError, match="numbered"):
+        type("Gap", (ag.Layout,), {"A": 0, "B": 2})
+    with pytest.raises(ValueError, match=r"Motion: fields \['DEFICIT', 'LAG'\]"):
+        ag._pack({ag.Motion.DEFICIT: torch.zeros(1), ag.Motion.LAG: torch.zeros(1)}, ag.Motion, 0)
+
+
+def test_reactive_step_refuses_inputs_of_other_shapes():
+    sc = Scenario.stack([make_scenario(num_agents=5), follower_scene(gap=3.0)])
+    a = ag.init_agents(sc)
+    t = sc.current.clone()
+    xy, yaw = sc.target_track()
+    ar = torch.arange(len(sc))
+    good = (xy[ar, t + 1], yaw[ar, t + 1], (xy[ar, t + 1] - xy[ar, t]) / sc.dt)
+    ag.reactive_step(a, sc, t, good)
+    with pytest.raises(ValueError, match="shapes do not match"):
+        ag.reactive_step(a, sc, t, (good[0][:, None], *good[1:]))
+    with pytest.raises(ValueError, match="shapes do not match"):
+        ag.reactive_step(a.replace(motion=a.motion[..., :1]), sc, t, good)

@@ -67,18 +67,18 @@ def _heading_rule(xy: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
 
 
 def assert_reproduces_log(scenario: Scenario, h_step: float, mode_selection="ground_truth",
-                          heading_tol: float = 1e-2) -> None:
+                          heading_tol: float = 1e-2, device: torch.device | str = "cpu") -> None:
     """Positions within 1e-3 m, headings within ``heading_tol`` of the log (where moving), no
     collision, no off-road, at every executed step; headings always follow the documented rule."""
     cfg = core.SimConfig(h_step=h_step, mode_selection=mode_selection)
-    states, results = rollout(scenario, cfg)
+    states, results = rollout(scenario.to(device), cfg)
     sc = states[0].scenario
     hz = cfg.horizons(sc.dt)
     assert len(results) == hz.num_samples
     log_xy, log_yaw = sc.target_track()
     bsz = len(sc)
     speed = sc.vel[torch.arange(bsz), sc.target].norm(dim=-1)  # [B, T]
-    rule = _heading_rule(log_xy.double(), sc.current + hz.pred_steps).float()
+    rule = _heading_rule(log_xy.double().cpu(), sc.current.cpu() + hz.pred_steps).float().to(log_xy.device)
     for res in results:
         assert res.displacement.max() < 1e-3, (h_step, res.displacement.max())
         torch.testing.assert_close(res.executed_xy, log_xy.gather(1, res.time_index[..., None].expand(-1, -1, 2)),
@@ -93,15 +93,15 @@ def assert_reproduces_log(scenario: Scenario, h_step: float, mode_selection="gro
 
 
 @pytest.mark.parametrize("h_step", H_STEPS)
-def test_log_replay_reproduces_straight_log(h_step):
+def test_log_replay_reproduces_straight_log(h_step, device):
     batch = Scenario.stack([make_scenario(num_agents=6), make_scenario(num_agents=4, current=3, speed=7.0)])
-    assert_reproduces_log(batch, h_step)
+    assert_reproduces_log(batch, h_step, device=device)
 
 
 @pytest.mark.parametrize("h_step", H_STEPS)
-def test_log_replay_reproduces_curved_log(h_step):
+def test_log_replay_reproduces_curved_log(h_step, device):
     batch = Scenario.stack([make_arc_scenario(sign=1.0), make_arc_scenario(sign=-1.0, radius=15.0, speed=6.0)])
-    assert_reproduces_log(batch, h_step, mode_selection="most_likely")
+    assert_reproduces_log(batch, h_step, mode_selection="most_likely", device=device)
 
 
 def test_log_replay_standing_target_holds_heading():
@@ -272,12 +272,14 @@ def test_collision_counts_kinds_and_offroad_is_flagged():
     torch.testing.assert_close(res.displacement[0], torch.tensor([math.hypot(5, 30), math.hypot(10, 30)]))
 
 
-def test_batch_equals_individual_rollouts():
+def test_batch_equals_individual_rollouts(device):
     a, b = make_scenario(num_agents=6, speed=9.0), make_arc_scenario()
-    batch = Scenario.stack([a, b])
+    batch = Scenario.stack([a, b]).to(device)
+    a, b = a.to(device), b.to(device)
     g = torch.Generator().manual_seed(0)
     cfg = core.SimConfig(h_step=1.5, mode_selection="most_likely")
-    acts = [(torch.randn(2, 4, 12, 2, generator=g) * 3, torch.rand(2, 4, generator=g)) for _ in range(4)]
+    acts = [((torch.randn(2, 4, 12, 2, generator=g) * 3).to(device), torch.rand(2, 4, generator=g).to(device))
+            for _ in range(4)]
     sb, s0, s1 = core.reset(batch, cfg), core.reset(a, cfg), core.reset(b, cfg)
     for traj, scores in acts:
         ob, _ = core.observe(sb, cfg)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -75,3 +77,63 @@ def test_torch_reset_scenario_index_is_checked(scenarios, index, message):
         env.reset(TensorDict({"scenario_index": index}, batch_size=[2]))
     with pytest.raises(ConfigError, match="seed"):
         env.set_seed(2**70)
+
+
+@pytest.mark.parametrize("kwargs,name", [
+    ({"h_pred": 1e308}, "h_pred"), ({"h_step": 1e308}, "h_step"), ({"num_modes": 10**9}, "num_modes"),
+    ({"num_modes": 1e9}, "num_modes"), ({"collision_penalty": 1e308}, "collision_penalty"),
+    ({"observation": {"max_agents": 10**9}}, "max_agents"), ({"observation": {"lane_radius": math.inf}}, "lane_radius"),
+])
+def test_hostile_sizes_are_refused_before_allocation(scenarios, kwargs, name):
+    for make in (lambda: TargetReplayEnv(scenarios=scenarios, **kwargs),
+                 lambda: _torch_env()(scenarios=scenarios, **kwargs)):
+        with pytest.raises(ConfigError, match=name) as e:
+            make()
+        assert "\n" not in str(e.value)
+
+
+def _torch_env():
+    pytest.importorskip("torchrl")
+    from rectify.envs.torch_env import TargetReplayTorchEnv
+
+    return TargetReplayTorchEnv
+
+
+@pytest.mark.parametrize("device_or_dtype", ["meta", torch.int32, torch.complex64])
+def test_an_action_on_another_device_or_of_another_dtype_is_one_line_in_both_shells(scenarios, device_or_dtype):
+    from tensordict import TensorDict
+
+    gym_env = TargetReplayEnv(scenarios=scenarios)
+    gym_env.reset(seed=0)
+    torch_env = _torch_env()(batch_size=[2], scenarios=scenarios)
+    td = torch_env.reset()
+    m, t = gym_env.num_modes, gym_env.horizons.pred_steps
+    kw = {"device": device_or_dtype} if isinstance(device_or_dtype, str) else {"dtype": device_or_dtype}
+    with pytest.raises(ActionError, match="meta" if kw.get("device") else "dtype") as e:
+        gym_env.step({"trajectories": torch.zeros(m, t, 2, **kw), "scores": torch.ones(m, **kw)})
+    assert "\n" not in str(e.value)
+    action = TensorDict({"trajectories": torch.zeros(2, m, t, 2, **kw), "scores": torch.ones(2, m, **kw)},
+                        batch_size=[2])  # no device: the entries keep theirs
+    with pytest.raises(ActionError, match="meta" if kw.get("device") else "dtype"):
+        torch_env._check_action(action)
+    assert td["labels", "sample_index"].eq(0).all()  # the env's state was not changed
+
+
+def test_a_float64_action_beyond_float32_gives_the_same_finite_step_in_both_shells(scenarios):
+    gym_env = TargetReplayEnv(scenarios=scenarios)
+    gym_env.reset(seed=0, options={"scenario": 0})
+    torch_env = _torch_env()(batch_size=[1], scenarios=scenarios)
+    td = torch_env.reset(TensorDictFor(torch_env))
+    m, t = gym_env.num_modes, gym_env.horizons.pred_steps
+    traj = torch.full((m, t, 2), 1e300, dtype=torch.float64)
+    _, r_gym, *_ = gym_env.step({"trajectories": traj, "scores": torch.ones(m, dtype=torch.float64)})
+    td.update({"trajectories": traj[None], "scores": torch.ones(1, m, dtype=torch.float64)})
+    r_torch = torch_env.step(td)["next", "reward"]
+    assert math.isfinite(r_gym) and torch.isfinite(r_torch).all()
+    assert r_gym == pytest.approx(float(r_torch), rel=1e-6)
+
+
+def TensorDictFor(env):  # noqa: N802 - a reset input picking scenario 0
+    from tensordict import TensorDict
+
+    return TensorDict({"scenario_index": torch.zeros(1, dtype=torch.int64)}, batch_size=[1])

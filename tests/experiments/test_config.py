@@ -12,7 +12,7 @@ from rectify.policies.lmformer import PRESETS as LMFORMER_PRESETS
 
 def test_reproduce_re_exports_the_config_and_presets():
     assert reproduce.ReproduceConfig is config.ReproduceConfig and reproduce.PRESETS is config.PRESETS
-    assert set(PRESETS) == {"quick", "cpu", "paper"}
+    assert set(PRESETS) == {"quick", "cpu", "cost", "paper"}
 
 
 def test_every_lmformer_preset_is_a_valid_model_and_nothing_else():

@@ -96,7 +96,7 @@ def _synthetic_outcomes(collision_rates: dict[str, tuple[float, ...]], hs=("6.0"
 def test_claims_follow_the_intervals():
     cfg = ReproduceConfig(seeds=(0, 1, 2), eval_h_steps=(6.0, 2.0, 0.5), train_h_steps=(2.0,))
     o = _synthetic_outcomes({"OL": (0.20, 0.20, 0.25), "CL@2": (0.20, 0.12, 0.12), "CL+Diff@2": (0.20, 0.12, 0.22)})
-    text = assess_claims(cfg, o, n_boot=300)
+    text = assess_claims(cfg, o)
     assert "1. *CL collides less than OL at eval H_step ≤ train H_step (2 s)*: **supported**" in text
     assert "2. *CL's advantage grows with the replanning frequency*: **supported**" in text
     assert "degrades below its training H_step while CL stays stable*: **supported**" in text
@@ -104,10 +104,10 @@ def test_claims_follow_the_intervals():
     assert "this run can resolve a CL-vs-OL collision reduction of ≥" in text
     assert "% of" in text and "collisions at fault" in text
     o = _synthetic_outcomes({"OL": (0.20, 0.12, 0.12), "CL@2": (0.20, 0.20, 0.25), "CL+Diff@2": (0.2, 0.2, 0.2)})
-    text = assess_claims(cfg, o, n_boot=300)
+    text = assess_claims(cfg, o)
     assert "1. *CL collides less than OL at eval H_step ≤ train H_step (2 s)*: **contradicted**" in text
     o = _synthetic_outcomes({"OL": (0.2,) * 3, "CL@2": (0.2,) * 3, "CL+Diff@2": (0.2,) * 3}, n=400)
-    text = assess_claims(cfg, o, n_boot=300)
+    text = assess_claims(cfg, o)
     assert "1. *CL collides less than OL at eval H_step ≤ train H_step (2 s)*: **unresolved**" in text
 
 
@@ -342,10 +342,10 @@ def test_reproduce_precedence_preset_then_file_then_options(tmp_path):
 
 
 def test_the_eta_weights_the_stages_left_by_their_prior_cost(monkeypatch, tmp_path):
-    import rectify.experiments.reproduce as rp
+    import rectify.experiments.pipeline as pipeline
 
     clock = iter([0.0, 5.0, 5.0])  # the clock is read where work begins and for each ETA
-    monkeypatch.setattr(rp.time, "perf_counter", lambda: next(clock))
+    monkeypatch.setattr(pipeline.time, "perf_counter", lambda: next(clock))
     logs: list[str] = []
     r = Reproduction(ReproduceConfig(), tmp_path, log=logs.append)
     r._total_cost = 100.0
@@ -369,7 +369,7 @@ def test_reactive_section_pairs_a_smaller_reactive_evaluation_with_the_same_log_
     ids = log.scenario_id[[5, 1, 3]]
     # "reactive" outcomes that are the log's own on 3 scenarios in another order, at one H_step:
     # paired by id, both rows must then read the same rates
-    section = reactive_section(cfg, log, log.subset(ids, ["0.5"]), n_boot=200)
+    section = reactive_section(cfg, log, log.subset(ids, ["0.5"]))
     assert "| Model | Agents | 0.5 s |" in section and "6 s" not in section
     lines = section.splitlines()
     i = lines.index(next(line for line in lines if line.startswith("| OL | log |")))
@@ -390,7 +390,7 @@ def test_claims_of_an_evaluation_without_per_mode_rollouts_leave_claim_4_unmeasu
     k0 = Outcomes({"models": np.array(full.models), "h_steps": np.array(full.h_steps), "k": np.array(0),
                    "scenario_index": full.scenario_index, "scenario_id": full.scenario_id,
                    **{f: a for f, a in full.arrays.items() if not f.endswith("_k")}})
-    with_k, without = assess_claims(cfg, full, n_boot=200).splitlines(), assess_claims(cfg, k0, n_boot=200).splitlines()
+    with_k, without = assess_claims(cfg, full).splitlines(), assess_claims(cfg, k0).splitlines()
     four = next(line for line in without if line.startswith("4. "))
     assert "**not measured**" in four and "k = 0" in four
     for number in ("1. ", "2. ", "3. ", "5. "):  # the collision and off-road claims read only the k = 1 rollout
@@ -431,3 +431,89 @@ def test_reactive_k_must_be_a_non_negative_int():
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="reactive_k"):
             ReproduceConfig(reactive_k=bad)
+
+
+@pytest.mark.slow  # trains and evaluates four models under both agent modes (about a minute on 2 idle cores)
+def test_the_budget_matched_arms_resume_the_run_and_are_reported_with_their_budgets(toy_run, tmp_path):
+    import csv
+    import dataclasses
+    import math
+    import shutil
+
+    from rectify.errors import RunMismatchError
+
+    cfg, out, _, _ = toy_run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    arms = dataclasses.replace(cfg, arms=("ol-samples", "ol-time"), eval_agents=("log", "reactive"), reactive_k=0)
+    assert Reproduction(arms, copy).fingerprint() == Reproduction(cfg, copy).fingerprint()
+    logs: list[str] = []
+    Reproduction(arms, copy, log=logs.append).run()
+    trained = sorted(line.split("training ")[1].split(" (")[0] for line in logs
+                     if line.startswith("stage ") and "training" in line and not line.endswith("(cached)"))
+    assert trained == ["OL-samples@2/s0", "OL-samples@2/s1", "OL-time@2/s0", "OL-time@2/s1"], logs
+    metrics = json.loads((copy / "metrics.json").read_text())
+    assert {"OL-samples@2/s0", "OL-time@2/s1"} <= set(metrics) and set(metrics["OL-time@2/s1"]) == {"6.0", "2.0", "0.5"}
+    assert "OL-samples@2/s0" in json.loads((copy / "metrics_reactive.json").read_text())
+    tables = (copy / "tables.md").read_text()
+    assert "## Is CL worth its cost? CL (train H_step = 2 s) vs OL at equal steps, samples and time" in tables
+    assert tables.count("## Is CL worth its cost?") == 1  # one table: every budget, eval H_step and agent mode
+    assert "| log | 0.5 s | samples and updates | OL-samples@2 | 0, 1 |" in tables
+    assert "| reactive | 6 s | time | OL-time@2 | 0, 1 |" in tables and "| log | 2 s | steps | OL | 0, 1 |" in tables
+    assert "`seed-scenario-t`" in tables and "## Training cost" in tables
+    found = json.loads((copy / "claims.json").read_text())
+    row = found["arms"]["log"]["train_h_steps"][0]
+    assert row["baselines"] == ["OL", "OL-samples@2", "OL-time@2"] and row["ol_time_steps"] == 3
+    assert row["rows"][0]["cl_vs"]["OL-time@2"]["verdict"] in ("supported", "contradicted", "unresolved")
+    assert "CL@2 vs OL-samples@2 (equal samples and updates; seeds 0, 1)" in (copy / "claims.md").read_text()
+    assert found["arms"]["log"]["method"] == "seed-scenario-t" and row["seeds"]["OL-time@2"] == [0, 1]
+    with (copy / "training_summary.csv").open() as f:
+        summary = {r["run"]: r for r in csv.DictReader(f)}
+    assert summary["OL-samples@2/s0"]["batch_size"] == "6" and summary["OL-samples@2/s0"]["samples"] == "6"
+    assert summary["OL-time@2/s0"]["steps"] == "3" and summary["CL@2/s0"]["samples"] == "6"
+    for r in summary.values():  # trained by this rectify: CPU and wall time recorded in the checkpoint
+        assert math.isfinite(float(r["cpu_s"])) and float(r["wall_s"]) > 0 and float(r["step_wall_s"]) > 0
+    cost = {r["group"]: r for r in found["training_cost"]}
+    assert cost["CL@2"]["cpu_ratio"] == 1.0 and cost["OL-time@2"]["budget"] == "time"
+    # a changed ratio would reuse (or resume) a checkpoint trained for other steps: refused
+    with pytest.raises(RunMismatchError, match="OL-time@2/s0 was trained for 3 steps"):
+        Reproduction(dataclasses.replace(arms, ol_time_ratio=2.0), copy, log=lambda m: None).run()
+
+
+@pytest.mark.slow  # four trainings and three evaluations (about a minute on 2 loaded cores)
+def test_the_data_scarcity_axis_trains_on_a_subset_and_reports_cls_advantage_by_size(toy_run, tmp_path):
+    import dataclasses
+    import shutil
+
+    import torch
+    from rectify.scenarios import load_scenarios
+
+    cfg, out, _, _ = toy_run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    scarce = dataclasses.replace(cfg, train_sizes=(8,), scarcity_seeds=1, curve_h_steps=(2.0, 0.5))
+    assert Reproduction(scarce, copy).fingerprint() == Reproduction(cfg, copy).fingerprint()
+    logs: list[str] = []
+    Reproduction(scarce, copy, log=logs.append).run()
+    stages = [line for line in logs if line.startswith("stage ")]
+    assert len(stages) == Reproduction(scarce, copy).num_stages() == 1 + 8 + 8 + 4 + 3 + 1
+    redone = [line.split(": ", 1)[1] for line in stages if not line.endswith("(cached)") and "report" not in line]
+    assert all(line.startswith("scarcity: ") for line in redone), redone
+    trained = sorted(line.split("training ")[1].split(" (")[0] for line in redone if ": training " in line)
+    evaluated = sorted(line.split(" ")[2] for line in redone if ": evaluat" in line)  # serial or in workers
+    assert trained == ["CL@2/N8/s0", "OL-pretrain/N8/s0", "OL-samples@2/N8/s0", "OL/N8/s0"], redone
+    assert evaluated == ["CL@2/N8/s0", "OL-samples@2/N8/s0", "OL/N8/s0"], redone
+    full, subset = load_scenarios(copy / "data", "train"), load_scenarios(copy / "scarcity" / "data-n8", "train")
+    first = list(range(8))  # the first 8 training scenarios, bit for bit
+    assert len(subset) == 8 and torch.equal(subset.batch(first).xy, full.batch(first).xy)
+    assert [subset.meta(i).scenario_id for i in first] == [full.meta(i).scenario_id for i in first]
+    found = json.loads((copy / "claims.json").read_text())["scarcity"]
+    rows = found["h_steps"][1]["rows"]
+    assert found["h_steps"][1]["h_step"] == 0.5 and [r["train_scenarios"] for r in rows] == [8, 16]
+    assert set(rows[0]["cl_vs"]) == {"OL", "OL-samples"} and set(rows[1]["cl_vs"]) == {"OL"}  # no arm: no full-size OL-samples
+    tables = (copy / "tables.md").read_text()
+    assert "## Data scarcity: CL's advantage against the training-set size" in tables and "| 8 | " in tables
+    assert "| 16 | " in tables and "n/a" in tables
+    again: list[str] = []
+    Reproduction(scarce, copy, log=again.append).run()
+    assert all(line.endswith("(cached)") for line in again if line.startswith("stage ") and "scarcity" in line)

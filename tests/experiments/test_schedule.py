@@ -14,7 +14,7 @@ from rectify.experiments.schedule import Stage, check_schedule, physical_cores, 
 from rectify.training.trainer import TrainConfig
 
 TINY_BUDGET = dict(synthetic_sizes=(12, 4, 4), seeds=(0,), pretrain_steps=2, finetune_steps=1, batch_size=2,
-                   table1=False, panels=0, eval_h_steps=(2.0,), threads_per_job=1)
+                   table1=False, panels=0, eval_h_steps=(6.0,), threads_per_job=1)
 
 
 def _weights(path) -> dict[str, torch.Tensor]:
