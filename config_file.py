@@ -18,17 +18,18 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
-import math
-import types
 import typing
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from rectify.config_checks import check_value
 from rectify.errors import ConfigError
 from rectify.io import atomic_write_json
 
 CONFIG_FILE = "config.json"
+#: how deep a config file's objects and lists may nest (a config is 3 deep: options, a nested config, a list)
+MAX_DEPTH = 16
 
 
 def location_fields(cls: type) -> tuple[str, ...]:
@@ -80,6 +81,12 @@ def read_config(path: str | Path, cls: type) -> dict[str, Any]:
         data = json.loads(text)
     except json.JSONDecodeError as e:
         raise ConfigError(f"config file {path} is not JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    except RecursionError:  # nested deeper than the parser's stack
+        raise ConfigError(f"config file {path} nests its values deeper than {MAX_DEPTH} levels") from None
+    depth = _depth(data)
+    if depth > MAX_DEPTH:
+        raise ConfigError(f"config file {path} nests its values {depth} levels deep; a config is at most "
+                          f"{MAX_DEPTH} levels deep")
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must hold a JSON object of {cls.__name__} fields, "
                           f"got a {type(data).__name__}")
@@ -102,7 +109,8 @@ def values_from_dict(cls: type, data: Mapping[str, Any], *, source: str) -> dict
             close = difflib.get_close_matches(str(key), list(fields), n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise ConfigError(f"{source}: unknown key {key!r}{hint}; {cls.__name__} has no such field")
-        out[key] = _value(value, hints[key], key, source)
+        # the types here (JSON → field values); the ranges when the class checks itself (Class.field and its flag)
+        out[key] = _value(value, hints[key], key, source, {k: v for k, v in fields[key].metadata.items() if k == "inf"})
     return out
 
 
@@ -119,74 +127,33 @@ def build_config(cls: type, values: Mapping[str, Any], *, source: str | None = N
         raise ConfigError(f"{source}: {e}" if source else str(e)) from None
 
 
-def _value(value: Any, typ: Any, key: str, source: str) -> Any:
-    """``value`` as a ``typ`` (JSON lists → tuples), or a ConfigError naming ``key``."""
-    def bad(what: str) -> ConfigError:
-        return ConfigError(f"{source}: {key} must be {what}, got {json.dumps(value)}")
+def _value(value: Any, typ: Any, key: str, source: str, meta: Mapping[str, Any] | None = None) -> Any:
+    """``value`` as a ``typ`` (JSON lists → tuples, objects → nested dataclasses), checked by the one
+    rule every config class uses (:func:`rectify.config_checks.check_value`: type, finite, range,
+    choices), or a ConfigError naming ``source`` and ``key``."""
+    def nested(obj: dict, cls: type, name: str):
+        return build_config(cls, values_from_dict(cls, obj, source=source), source=source)
 
-    origin = typing.get_origin(typ)
-    args = typing.get_args(typ)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        options = [a for a in args if a is not type(None)]
-        errors = []
-        for option in options:
-            try:
-                return _value(value, option, key, source)
-            except ConfigError as e:
-                errors.append(e)
-        if len(options) == 1:
-            raise errors[0] from None
-        raise bad(" or ".join(_describe(a) for a in args))
-    if origin is typing.Literal:
-        if not any(value == a and type(value) is type(a) for a in args):  # 1 is not True, "1" is not 1
-            raise bad("one of " + ", ".join(json.dumps(a) for a in args))
-        return value
-    if origin in (tuple, list):
-        if not isinstance(value, list):
-            raise bad(_describe(typ))
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(value) != len(args):
-                raise bad(_describe(typ))
-            return tuple(_value(v, t, f"{key}[{i}]", source) for i, (v, t) in enumerate(zip(value, args)))
-        inner = args[0] if args else Any
-        items = [_value(v, inner, f"{key}[{i}]", source) for i, v in enumerate(value)]
-        return tuple(items) if origin is tuple else items
-    if dataclasses.is_dataclass(typ):
-        if not isinstance(value, dict):
-            raise bad(f"an object of {typ.__name__} fields")
-        return build_config(typ, values_from_dict(typ, value, source=source), source=source)
-    if typ is bool:
-        if not isinstance(value, bool):
-            raise bad("true or false")
-        return value
-    if typ is int:
-        if not isinstance(value, int) or isinstance(value, bool):
-            raise bad("an integer")
-        return value
-    if typ is float:
-        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-            raise bad("a finite number")
-        return float(value)
-    if typ is str:
-        if not isinstance(value, str):
-            raise bad("a string")
-        return value
-    return value  # a type the files do not constrain further (the dataclass validates it)
+    try:
+        return check_value(value, typ, key, meta=meta, from_json=True, nested=nested)
+    except ConfigError as e:
+        if str(e).startswith(f"{source}: "):  # a nested config's own error already names the file
+            raise
+        raise ConfigError(f"{source}: {e}") from None
 
 
-def _describe(typ: Any) -> str:
-    if typ is type(None):
-        return "null"
-    origin = typing.get_origin(typ)
-    if origin in (tuple, list):
-        args = typing.get_args(typ)
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            return f"a list of {len(args)} {_describe(args[0]).removeprefix('a ').removeprefix('an ')}s"
-        return f"a list of {_describe(args[0]).removeprefix('a ').removeprefix('an ')}s" if args else "a list"
-    return {bool: "true or false", int: "an integer", float: "a finite number", str: "a string"}.get(
-        typ, getattr(typ, "__name__", str(typ)))
+def _depth(data: Any) -> int:
+    """How deeply ``data``'s lists and objects nest (iterative: never a RecursionError); stops
+    counting past :data:`MAX_DEPTH`."""
+    deepest, todo = 0, [(data, 1)]
+    while todo:
+        value, depth = todo.pop()
+        if isinstance(value, (dict, list)):
+            deepest = max(deepest, depth)
+            if depth > MAX_DEPTH:
+                return depth
+            todo += [(v, depth + 1) for v in (value.values() if isinstance(value, dict) else value)]
+    return deepest
 
 
 __all__ = ["CONFIG_FILE", "build_config", "config_dict", "location_fields", "read_config", "values_from_dict",

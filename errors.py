@@ -56,3 +56,27 @@ class UnsafePickleError(DatasetError):
 
 class DependencyNotInstalled(RectifyError, ImportError):
     """An optional dependency (an extra such as ``rectify[nuscenes]``) is missing."""
+
+
+class OutputError(RectifyError, OSError):
+    """A file or folder could not be written (a full disk, an I/O error, a read-only or missing
+    path). Names the path; the command leaves its output as it was before it started."""
+
+
+class OutputPathError(RectifyError, ValueError):
+    """An output path would write over one of the command's inputs, or into or over a prepared
+    dataset or a run folder other than the command's own output (:func:`rectify.io.check_output`)."""
+
+
+class InputFileError(RectifyError, ValueError):
+    """An input file is missing, not a regular file (a FIFO, a device), or larger than the limit its
+    reader sets; refused before it is opened (:func:`rectify.io.check_regular_file`)."""
+
+
+class OutcomesError(RectifyError, ValueError):
+    """An ``outcomes.npz`` is truncated, corrupt, or its arrays disagree with its model and H_step lists."""
+
+
+class RolloutLogError(RectifyError, ValueError):
+    """A rollout log (``rollouts/*.npz`` of ``rectify eval --save-rollouts``) is truncated, corrupt,
+    not a rollout log, or of a format version this rectify does not read."""

@@ -46,7 +46,7 @@ from common import FULL, QUICK, SMOKE, figure, machine_info, num_threads, pick, 
 from rectify.io import atomic_write_text  # noqa: E402
 
 SECTIONS = ("machine", "core", "geometry", "policy", "training", "collector", "env", "eval", "synthetic", "storage",
-            "reproduce", "cli")
+            "rollouts", "reproduce", "cli")
 SCHEMA_VERSION = 1
 
 
@@ -333,6 +333,21 @@ def section_storage(level: str) -> dict:
     return {"figures": figures, "ratios": ratios, "config": config}
 
 
+def section_rollouts(level: str) -> dict:
+    """Rollout-log bytes per model × H_step × scenario (``rectify eval --save-rollouts``), by model
+    and agents mode, and per record by H_step; sizes are deterministic, so one run."""
+    import bench_rollouts
+
+    num = pick(level, 4, 16, 32)
+    raw = bench_rollouts.run(num)
+    figures = {f"bytes_per_record_{key}": figure([v], "bytes/record", None, note="file bytes / (H_steps × scenarios)")
+               for key, v in raw["bytes_per_record"].items()}
+    figures.update({f"bytes_per_record_{key}": figure([v], "bytes/record", None, note="one H_step's file / scenarios")
+                    for key, v in raw["bytes_per_record_by_h"].items()})
+    return {"figures": figures, "ratios": {}, "config": {"num": num, "h_steps": raw["h_steps"],
+                                                          "aim": "<= 20,000 bytes/record"}}
+
+
 def section_cli(level: str) -> dict:
     import bench_cli
 
@@ -485,6 +500,10 @@ def summary(results: dict) -> str:
          f"{v('storage/bytes_per_scenario_vel')}, drivable_bits {v('storage/bytes_per_scenario_drivable_bits')}; "
          f"{v('storage/batch32_ms_t1', '{:.1f}')} / {v('storage/getitem_ms_t1', '{:.2f}')} ms",
          "<= 50,000 bytes"),
+        ("rollout logs (--save-rollouts) per model x H_step x scenario: tiny LMFormer-D / constant velocity, log / reactive",
+         f"{v('rollouts/bytes_per_record_tiny_log')} / {v('rollouts/bytes_per_record_constant-velocity_log')} / "
+         f"{v('rollouts/bytes_per_record_tiny_reactive')} / {v('rollouts/bytes_per_record_constant-velocity_reactive')} "
+         "bytes", "<= 20,000 bytes"),
         ("13.3 reproduce wall time, serial / --jobs 2 (tiny budget; training stages alone in brackets)",
          f"{v('reproduce/wall_s_j1', '{:.1f}')} s / {v('reproduce/wall_s_j2', '{:.1f}')} s = "
          f"{r('reproduce/speedup_j2')}x ({v('reproduce/train_s_j1', '{:.1f}')} s / {v('reproduce/train_s_j2', '{:.1f}')} s "

@@ -109,6 +109,21 @@ def str_list(text: str) -> list[str]:
     return _items(text, "names")
 
 
+def key_value(text: str) -> tuple[str, object]:
+    """``"dropout=0.1"`` → ``("dropout", 0.1)``: the value as JSON (a number, ``true``/``false``,
+    ``null``) or else as the plain string (``name=a`` → ``"a"``); the config class checks its type."""
+    import json
+
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip() or not value.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        parsed = json.loads(value)
+    except ValueError:
+        parsed = value
+    return key.strip(), parsed
+
+
 def check_output_path(path: str | Path, flag: str = "--out", *, folder: bool = True) -> Path:
     """Refuse (one line, before any work) an output path under an existing file, or a folder
     output that is an existing file. Returns the path."""
@@ -157,11 +172,13 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls: type, *, prefix:
 
 
 _PARSERS = {"int": int, "float": float, "str": str, "float_list": float_list, "int_list": int_list,
-            "str_list": str_list}
+            "str_list": str_list, "key_value": key_value}
 
 
 def shown_default(value) -> str:
-    """A default as the help shows it: lists joined by commas (``none`` when empty)."""
+    """A default as the help shows it: lists joined by commas, mappings as ``k=v`` (``none`` when empty)."""
+    if isinstance(value, Mapping):
+        value = [f"{k}={v}" for k, v in value.items()]
     return (",".join(map(str, value)) or "none") if isinstance(value, (tuple, list)) else str(value)
 
 
@@ -169,9 +186,10 @@ def option_specs(cls: type, *, prefix: str = "", skip: tuple[str, ...] = (),
                  defaults: Mapping[str, str] | None = None) -> list[dict]:
     """The options of :func:`add_dataclass_options` as JSON values (``kind``: ``bool``, ``value`` with
     a ``parse`` of ``int``/``float``/``str``, ``choice``, or ``list`` with a ``parse`` of
-    ``float_list``/``int_list``/``str_list``), so a parser can be built without the class
-    (:func:`add_options`; ``rectify prepare <source> --help``). ``defaults`` maps a field to the
-    text its help shows as the default (instead of the dataclass's value)."""
+    ``float_list``/``int_list``/``str_list``, or ``mapping``: ``KEY=VALUE ...`` into a dict field), so
+    a parser can be built without the class (:func:`add_options`; ``rectify prepare <source> --help``).
+    ``defaults`` maps a field to the text its help shows as the default (instead of the dataclass's
+    value)."""
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
     specs: list[dict] = []
@@ -209,6 +227,8 @@ def option_specs(cls: type, *, prefix: str = "", skip: tuple[str, ...] = (),
         elif typing.get_origin(typ) in (tuple, list):
             inner = typing.get_args(typ)[0]
             spec.update(kind="list", parse=f"{inner.__name__ if inner in (float, int) else 'str'}_list")
+        elif typing.get_origin(typ) is dict:
+            spec.update(kind="mapping", parse="key_value", metavar=spec["metavar"] or "KEY=VALUE")
         else:
             continue  # other types are not exposed
         specs.append(spec)
@@ -229,7 +249,7 @@ def add_options(parser: argparse.ArgumentParser, specs: list[dict]) -> None:
                                 **({"choices": spec["choices"]} if spec["choices"] else {}))
         elif spec["kind"] == "choice":
             parser.add_argument(spec["flag"], choices=spec["choices"], **common)
-        else:
+        else:  # list, mapping: read back with flatten / given_options
             parser.add_argument(spec["flag"], type=_PARSERS[spec["parse"]], nargs="+", action="extend",
                                 required=spec["required"], **common)
 
@@ -257,8 +277,18 @@ def given_options(cls: type, args: argparse.Namespace, *, prefix: str = "") -> d
         dest = prefix.replace("-", "_") + f.name
         if hasattr(args, dest):
             v = getattr(args, dest)
-            values[f.name] = tuple(flatten(v)) if isinstance(v, list) else v
+            if _is_mapping(hints[f.name]):  # KEY=VALUE pairs; a key given twice: the last wins
+                values[f.name] = dict(v)
+            else:
+                values[f.name] = tuple(flatten(v)) if isinstance(v, list) else v
     return values
+
+
+def _is_mapping(typ) -> bool:
+    args = [a for a in typing.get_args(typ) if a is not type(None)]
+    if typing.get_origin(typ) in (typing.Union, types.UnionType) and len(args) == 1:
+        typ = args[0]
+    return typing.get_origin(typ) is dict
 
 
 def dataclass_from_args(cls: type, args: argparse.Namespace, *, prefix: str = "", base=None, **overrides):
@@ -266,7 +296,8 @@ def dataclass_from_args(cls: type, args: argparse.Namespace, *, prefix: str = ""
 
     Precedence, lowest first: the dataclass's defaults < ``base`` (a preset: a ``cls`` instance or a
     mapping of field values) < ``--config FILE`` (``args.config_file``, see :func:`add_config_option`)
-    < the options given on the command line < ``overrides``. Errors are one
+    < the options given on the command line < ``overrides``; a dict field (``--model-config KEY=VALUE``)
+    merges key by key along the same order. Errors are one
     :class:`~rectify.errors.ConfigError` line; one caused by the file names it.
     """
     if base is not None and not isinstance(base, dict):
@@ -276,6 +307,9 @@ def dataclass_from_args(cls: type, args: argparse.Namespace, *, prefix: str = ""
     file = getattr(args, "config_file", None)
     if file is not None:
         values.update(read_config(file, cls))
+    for name, value in given.items():  # a dict field: the given keys over the preset's and the file's
+        if isinstance(value, dict) and isinstance(values.get(name), Mapping):
+            given[name] = {**values[name], **value}
     try:
         return build_config(cls, {**values, **given, **overrides})
     except ConfigError:

@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from rectify.modes import AGENT_MODES
+
 
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("audit", help="measure the gradient leak ∂L_s/∂Ŷ_s' (s' < s) in both simulators, per path",
@@ -17,7 +19,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--num-scenarios", type=int, default=8, help="rollouts in the audited batch (default: 8)")
     p.add_argument("--h-step", type=float, default=2.0, help="H_step in seconds (default: 2.0)")
     p.add_argument("--seed", type=int, default=0, help="initialisation seed without a checkpoint")
-    p.add_argument("--agents", choices=("log", "reactive"), default="log",
+    p.add_argument("--agents", choices=AGENT_MODES, default="log",
                    help="surrounding agents: replay their logs (default) or react (adds the agents path)")
     p.add_argument("--json", action="store_true", help="print a JSON object on stdout instead of a table")
     return p

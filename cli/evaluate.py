@@ -38,13 +38,14 @@ from rectify.cli.args import (
     check_output_path,
     dataclass_from_args,
 )
+from rectify.config_checks import limits
 from rectify.errors import RectifyError
 from rectify.horizons import EVAL_H_STEPS
-from rectify.io import atomic_write_text
+from rectify.io import atomic_write_text, check_output, staged_dir, staged_path
+from rectify.modes import AGENT_MODES
 
 # the names of rectify.eval.evaluate.BASELINES (not imported here: it imports torch; a test keeps both equal)
 BASELINES = ("constant-velocity", "lane-following", "log-replay")
-AGENT_MODES = ("log", "reactive")
 
 
 class EvalUsageError(RectifyError, ValueError):
@@ -79,6 +80,9 @@ class EvalRunConfig:
         agents: surrounding agents: log (replay), reactive, or both: log,reactive (reactive results
             in metrics_reactive.json).
         progress: show a progress bar.
+        save_rollouts: also write rollouts/<model>.npz: every replanning's predicted modes and scores,
+            the executed path, the first collision and off-road steps (docs/ROLLOUTS.md) of N
+            scenarios (a fixed subset: smallest hash of the scenario id) or of all; read by rectify view.
     """
 
     out: str = field(metadata={"config_file": False, "metavar": "DIR"})
@@ -95,15 +99,18 @@ class EvalRunConfig:
     device: str = "cpu"
     batch_size: int = 64
     mode_matching: Literal["slot", "nearest"] = "slot"
-    panels: int = 2
-    drift: float | None = field(default=None, metadata={"metavar": "H"})
+    panels: int = field(default=2, metadata=limits(0, 100))
+    drift: float | None = field(default=None, metadata=limits(0, 60, open_low=True, metavar="H"))
     agents: tuple[str, ...] = field(default=("log",), metadata={"metavar": "MODE"})
     progress: bool = True
+    save_rollouts: str | None = field(default=None, metadata={"metavar": "N|all"})
 
     def __post_init__(self) -> None:
         """Refuse inconsistent options before any work (one line each)."""
+        from rectify.config_checks import check_fields
         from rectify.devices import check_device
 
+        check_fields(self, flags=True)  # types, finite numbers, ranges: one line naming the option
         check_device(self.device, name="--device")
         if not self.checkpoint and not self.predictor:
             raise EvalUsageError("give at least one --checkpoint or --predictor")
@@ -117,7 +124,23 @@ class EvalRunConfig:
             raise EvalUsageError(f"--agents must name {' and/or '.join(AGENT_MODES)}, got {','.join(self.agents)}")
         if not isinstance(self.panels, int) or self.panels < 0:
             raise EvalUsageError(f"--panels must be >= 0, got {self.panels}")
+        self.rollout_count()
         self.eval_configs()  # EvalConfig's own checks (H_steps, k, batch size, …)
+
+    def rollout_count(self) -> int | None:
+        """``--save-rollouts``: the number of scenarios to log, None for all (0: none given)."""
+        value = self.save_rollouts
+        if value is None:
+            return 0
+        if str(value).strip().lower() == "all":
+            return None
+        try:
+            n = int(str(value).strip())
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise EvalUsageError(f"--save-rollouts must be a number of scenarios >= 1 or 'all', got {value!r}")
+        return n
 
     @property
     def agent_modes(self) -> list[str]:
@@ -229,17 +252,45 @@ def check_eval_out(out: Path, overwrite: bool) -> Path:
 
 
 def _remove_old_evaluation(out: Path) -> None:
+    import shutil
+
     for pattern in EVAL_FILES:
         for p in out.glob(pattern):
             if p.is_file():
                 p.unlink()
+    if (out / ROLLOUTS_DIR).is_dir():  # an old evaluation's rollout logs would not match the new one
+        shutil.rmtree(out / ROLLOUTS_DIR)
+
+
+ROLLOUTS_DIR = "rollouts"  # rectify.eval.rollout_log.ROLLOUTS_DIR (not imported here: it imports torch)
+
+
+def _rollout_recorders(run: EvalRunConfig, models, scenarios, n: int, dt: float) -> dict:
+    """One :class:`~rectify.eval.rollout_log.RolloutRecorder` per (agents mode, model) for
+    ``--save-rollouts`` (none without it)."""
+    count = run.rollout_count()
+    if count == 0:
+        return {}
+    from rectify.eval.rollout_log import RolloutRecorder, select_scenarios
+
+    ids = _scenario_ids(scenarios, range(n))
+    chosen = select_scenarios(ids, count)
+    names = {i: ids[i] for i in chosen}
+    return {(mode, name): RolloutRecorder(chosen, model=name, agents=mode, dt=dt, scenario_ids=names)
+            for mode in run.agent_modes for name, _ in models}
+
+
+def _write_rollouts(recorders: dict, config, out: Path) -> dict:
+    from rectify.eval.rollout_log import rollout_log_name
+    from rectify.horizons import h_step_key
+
+    hs = [h_step_key(h) for h in config.eval_h_steps]
+    return {f"rollouts_{name}" + ("" if mode == "log" else f"_{mode}"):
+            rec.write(out / ROLLOUTS_DIR / rollout_log_name(name, mode), hs) for (mode, name), rec in recorders.items()}
 
 
 def run(args: argparse.Namespace) -> int:
-    from rectify.config_file import write_config
-    from rectify.eval import report
     from rectify.eval.evaluate import check_predictor_fits, evaluate_accumulators
-    from rectify.eval.outcomes import OUTCOMES_FILE
     from rectify.horizons import Horizons
     from rectify.scenarios import load_scenarios
 
@@ -258,17 +309,37 @@ def run(args: argparse.Namespace) -> int:
     models = _models(run, dt)
     for name, model in models:
         check_predictor_fits(model, scenarios, h_pred=config.h_pred, name=name)
+    check_output(out, command="eval", own="evaluation", inputs=[*run.checkpoint, *(
+        [run.data] if run.data != "synthetic" else [])], replaces=run.overwrite)
     check_eval_out(out, run.overwrite)  # after the usage checks, before the evaluation runs
     n = min(len(scenarios), config.num_scenarios or len(scenarios))
     print(f"rectify eval: {len(models)} model(s) × {n} scenarios of {run.data} "
           f"[{getattr(scenarios, 'name', run.split)}] × H_step {', '.join(f'{h:g}' for h in h_steps)} s, k={config.k}",
           file=sys.stderr)
 
-    accumulators_by_mode = {mode: {name: evaluate_accumulators(model, scenarios, cfg, progress=run.progress)
+    recorders = _rollout_recorders(run, models, scenarios, n, dt)
+    accumulators_by_mode = {mode: {name: evaluate_accumulators(model, scenarios, cfg, progress=run.progress,
+                                                               rollout_log=recorders.get((mode, name)))
                                    for name, model in models} for mode, cfg in configs.items()}
-    if run.overwrite:  # only once the evaluation has succeeded
-        _remove_old_evaluation(out)
-    out.mkdir(parents=True, exist_ok=True)
+    # every file goes to a temporary sibling of out and is moved in only once all are written: a
+    # failure (a full disk, an error, an interrupt) leaves out as it was (rectify.io.staged_dir)
+    with staged_dir(out) as stage:
+        paths = _write_results(run, configs, accumulators_by_mode, models, scenarios, config, stage)
+        paths.update(_write_rollouts(recorders, config, stage))
+        if run.overwrite:  # only once the new evaluation is complete
+            _remove_old_evaluation(out)
+    for key, path in paths.items():
+        print(f"  {key}: {staged_path(path, stage, out)}", file=sys.stderr)
+    return 0
+
+
+def _write_results(run, configs, accumulators_by_mode, models, scenarios, config, out: Path) -> dict:
+    """Write every file of the evaluation into ``out`` (the staging folder); returns their paths."""
+    from rectify.config_file import write_config
+    from rectify.eval import report
+    from rectify.eval.outcomes import OUTCOMES_FILE
+
+    agent_modes = run.agent_modes
     paths = {"config": write_config(out, run)}  # replayable: rectify eval --config DIR/config.json --out …
     for mode, cfg in configs.items():
         accumulators = accumulators_by_mode[mode]
@@ -298,6 +369,4 @@ def run(args: argparse.Namespace) -> int:
         paths["drift_plot"] = report.plot_drift(drift, out / "drift.png")
         paths["drift"] = atomic_write_text(out / "drift.md", f"Closed-loop drift at training H_step {run.drift:g} s\n\n{table}\n")
         sys.stdout.write("\n" + table + "\n")
-    for key, path in paths.items():
-        print(f"  {key}: {path}", file=sys.stderr)
-    return 0
+    return paths

@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, str] = {
     "compare": "rectify.cli.compare",
     "reproduce": "rectify.cli.reproduce",
     "audit": "rectify.cli.audit",
+    "view": "rectify.cli.view",
 }
 
 
@@ -75,8 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write(f"rectify {args.command}: interrupted\n")
         return 130
-    except (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as e:
-        sys.stderr.write(f"rectify {args.command}: error: {e}\n")
+    except OSError as e:  # any other file-system error (a full disk, a read-only folder, a name too long): one line
+        text = " ".join(str(e).split()) or type(e).__name__
+        sys.stderr.write(f"rectify {args.command}: error: {text}\n")
         return 1
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from rectify.cli.args import add_options, check_output_path, dataclass_from_args, option_specs
 from rectify.errors import ConfigError, DependencyNotInstalled, RectifyError
+from rectify.io import check_output
 
 # source name -> (module, name of its config dataclass); the module has prepare(config, progress=...)
 SOURCES: dict[str, tuple[str, str]] = {
@@ -188,6 +189,23 @@ def _populate(name: str, sp: argparse.ArgumentParser, *, help_only: bool = False
         add_options(sp, entry["options"] if entry is not None else option_specs(getattr(mod, SOURCES[name][1])))
 
 
+MAX_WORKERS = 256  # --workers: processes a source may start
+
+
+def prepare_config(cls: type, args: argparse.Namespace):
+    """The source's config from the options, checked by the one rule (:func:`rectify.config_checks.check_fields`:
+    types, finite numbers, ranges) also where the source's class does not call it (the synthetic one), and
+    ``--workers`` at most :data:`MAX_WORKERS`; :class:`ConfigError` (one line) otherwise."""
+    from rectify.config_checks import check_fields
+
+    config = dataclass_from_args(cls, args)
+    check_fields(config, flags=True)
+    workers = getattr(config, "workers", None)
+    if isinstance(workers, int) and workers > MAX_WORKERS:
+        raise ConfigError(f"{cls.__name__}.workers (--workers) must be an integer in [1, {MAX_WORKERS}], got {workers}")
+    return config
+
+
 def _human(nbytes: int) -> str:
     for unit in ("B", "KiB", "MiB", "GiB"):
         if nbytes < 1024 or unit == "GiB":
@@ -210,11 +228,14 @@ def run(args: argparse.Namespace) -> int:
     module, config_name = SOURCES[args.source]
     mod = importlib.import_module(module)
     try:
-        config = dataclass_from_args(getattr(mod, config_name), args)
+        config = prepare_config(getattr(mod, config_name), args)
     except ConfigError as e:  # config validation: a usage error, one line
         sys.stderr.write(f"rectify prepare: error: {e}\n")
         return 2
     check_layout(args.source, config)
+    inputs = [getattr(config, LAYOUT[args.source][0])] if args.source in LAYOUT and hasattr(
+        config, LAYOUT[args.source][0]) else []
+    check_output(out, command="prepare", own="dataset", inputs=inputs, replaces=True)
     try:
         # the writer below shows the progress; a source's own bar would print a second one
         prepared = mod.prepare(config, progress=False)

@@ -9,6 +9,7 @@ Examples::
     rectify reproduce --preset quick --jobs 2 --threads-per-job 1 --out results/quick   # 2 trainings at once
     rectify reproduce --preset cpu --out results/cpu --curve-steps 400,1600,3200        # + the learning curve
     rectify reproduce --preset cpu --out results/cpu --eval-agents log,reactive         # + reactive agents
+    rectify reproduce --preset cost --out results/cost --jobs 1 --threads 1             # cpu, 4 seeds + OL at CL's samples/time + data scarcity
 
 A run that is interrupted resumes where it stopped when started again with the same --out; a
 different setup (config, rectify version, generator code or dataset) in that --out is refused.
@@ -31,6 +32,7 @@ from rectify.cli.args import (
     shown_default,
 )
 from rectify.experiments.config import PRESETS, ReproduceConfig  # no torch: --help stays fast
+from rectify.io import check_output
 
 
 def _preset_defaults() -> dict[str, str]:
@@ -69,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
 
     check_output_path(args.out)  # before any work
     config = config_from_args(args)
+    check_output(args.out, command="reproduce", own="reproduction",
+                 inputs=[config.data] if config.data != "synthetic" else [])
     check_device(config.device, name="--device")
     summary = Reproduction(config, args.out).run()
     print(open(summary["tables"]).read())

@@ -11,7 +11,8 @@ import argparse
 from pathlib import Path
 
 from rectify.cli.args import check_output_path
-from rectify.errors import ConfigError, DatasetError
+from rectify.errors import ConfigError, DatasetError, OutputPathError
+from rectify.io import atomic_write, check_output
 
 MAX_SIZE = 8192  # pixels per side
 
@@ -35,6 +36,14 @@ def register(subparsers) -> argparse.ArgumentParser:
     return parser
 
 
+def _is_png(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(8) == b"\x89PNG\r\n\x1a\n"
+    except OSError:
+        return False
+
+
 def run(args: argparse.Namespace) -> int:
     from rectify.envs.render import save_png
     from rectify.scenarios import load_scenarios
@@ -48,6 +57,11 @@ def run(args: argparse.Namespace) -> int:
     check_output_path(out, folder=False)
     if out.exists() and not out.is_file():
         raise ConfigError(f"--out {out} exists and is not a file")
+    check_output(out, command="show-scenario", folder=False,
+                 inputs=[args.data] if args.data != "synthetic" else [])
+    if out.is_file() and not _is_png(out):  # an earlier picture may be replaced, nothing else
+        raise OutputPathError(f"--out {out} exists and is not a PNG; rectify show-scenario replaces only a picture "
+                              f"it drew: choose another --out")
     scenarios = load_scenarios(args.data, args.split, verify=args.verify)
     n = len(scenarios)
     if not -n <= args.index < n:
@@ -60,8 +74,9 @@ def run(args: argparse.Namespace) -> int:
     m = scenario.meta[0]
     title = (f"{m.source} {m.scenario_id} ({m.map_name}) · split {scenarios.name} #{args.index} · "
              f"t = {t * scenario.dt:.1f} s of {(scenario.num_steps - 1) * scenario.dt:.1f} s")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with out.open("wb") as f:  # a file object: matplotlib writes PNG here and never renames (no ".png" added)
+    # a file object: matplotlib writes PNG here and never renames (no ".png" added); atomic, so a
+    # failed write (a full disk) leaves no partial picture and any earlier one as it was
+    with atomic_write(out, "wb") as f:
         save_png(f, scenario, size=(w, h), time_index=t, title=title)
     print(f"wrote {out}")
     return 0

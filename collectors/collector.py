@@ -19,6 +19,7 @@ them. Weights are pushed to workers with ``update_policy_weights_()`` every iter
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -26,11 +27,16 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
+from rectify.config_checks import check_fields, limits
+from rectify.envs.agents import AGENT_MODES
+from rectify.envs.core import MAX_HORIZON_S, MAX_MODES
 from rectify.envs.observation import ObservationConfig
 from rectify.envs.schema import NESTED_LABEL_KEYS, OBSERVATION_KEYS, ROLLOUT_ID, SCENARIO_INDEX
 from rectify.envs.torch_env import TargetReplayTorchEnv
+from rectify.errors import ConfigError
 from rectify.horizons import Horizons
 from rectify.policies.adapters import as_tensordict_module
+from rectify.processes import defined_in_main, main_hidden
 from rectify.progress import quiet_torchrl_logging
 from tensordict import TensorDict, TensorDictBase
 
@@ -61,31 +67,26 @@ class CollectorConfig:
         agents: the surrounding agents, ``"log"`` or ``"reactive"`` (``SimConfig.agents``).
     """
 
-    rollouts_per_iteration: int = 32
-    h_step: float = 2.0
-    h_pred: float = 6.0
-    num_modes: int = 5
-    workers: int = 0
+    rollouts_per_iteration: int = field(default=32, metadata=limits(1, 65_536))
+    h_step: float = field(default=2.0, metadata=limits(0, MAX_HORIZON_S, open_low=True))
+    h_pred: float = field(default=6.0, metadata=limits(0, MAX_HORIZON_S, open_low=True))
+    num_modes: int = field(default=5, metadata=limits(1, MAX_MODES))
+    workers: int = field(default=0, metadata=limits(0, 256))
     sync: bool = True
     storage: Literal["memory", "memmap"] = "memory"
-    buffer_iterations: int = 1
+    buffer_iterations: int = field(default=1, metadata=limits(1, 10_000))
     scratch_dir: str | None = None
     device: str = "cpu"
     observation: ObservationConfig = field(default_factory=ObservationConfig)
-    agents: str = "log"
+    agents: str = field(default="log", metadata={"choices": AGENT_MODES})
 
     def __post_init__(self) -> None:
-        if self.rollouts_per_iteration < 1:
-            raise ValueError(f"CollectorConfig.rollouts_per_iteration must be >= 1, got {self.rollouts_per_iteration}")
-        if self.workers == 1 or self.workers < 0:
-            raise ValueError(f"CollectorConfig.workers must be 0 (in-process) or >= 2, got {self.workers}")
+        check_fields(self)  # types, finite numbers, ranges (ConfigError naming the field) before any allocation
+        if self.workers == 1:
+            raise ConfigError(f"CollectorConfig.workers must be 0 (in-process) or >= 2, got {self.workers}")
         if self.workers and self.rollouts_per_iteration % self.workers:
-            raise ValueError(f"CollectorConfig.rollouts_per_iteration ({self.rollouts_per_iteration}) must be a "
-                             f"multiple of workers ({self.workers})")
-        if self.storage not in ("memory", "memmap"):
-            raise ValueError(f"CollectorConfig.storage must be 'memory' or 'memmap', got {self.storage!r}")
-        if self.buffer_iterations < 1:
-            raise ValueError(f"CollectorConfig.buffer_iterations must be >= 1, got {self.buffer_iterations}")
+            raise ConfigError(f"CollectorConfig.rollouts_per_iteration ({self.rollouts_per_iteration}) must be a "
+                              f"multiple of workers ({self.workers})")
 
 
 def make_env(scenarios: Any, batch_size: int, config: CollectorConfig, seed: int) -> TargetReplayTorchEnv:
@@ -158,9 +159,13 @@ class ClosedLoopCollector:
             per_worker = config.rollouts_per_iteration // config.workers
             factory = functools.partial(make_env, scenarios, per_worker, config, seed)
             cls = MultiSyncCollector if config.sync else MultiAsyncCollector
-            self._collector = cls([factory] * config.workers, self.policy, frames_per_batch=frames,
-                                  total_frames=-1, reset_at_each_iter=True, device=config.device,
-                                  auto_register_policy_transforms=False)
+            # torchrl spawns its workers here; they would re-run an unguarded caller's script (and
+            # hang it) unless __main__ is hidden, which is safe when nothing pickled comes from it
+            hide = contextlib.nullcontext() if defined_in_main(predictor) else main_hidden()
+            with hide:
+                self._collector = cls([factory] * config.workers, self.policy, frames_per_batch=frames,
+                                      total_frames=-1, reset_at_each_iter=True, device=config.device,
+                                      auto_register_policy_transforms=False)
         else:
             self.env = make_env(scenarios, config.rollouts_per_iteration, config, seed)
             # reset_at_each_iter=False: collect() resets only when the reset torchrl ran after the

@@ -43,15 +43,14 @@ drift and audit; the env shells call the same transition with the action they ar
 from __future__ import annotations
 
 import dataclasses
-import math
 import numbers
 from dataclasses import dataclass, field
 
 import torch
-from rectify.envs.agents import AgentSim, init_agents, reactive_step, with_agents
-from rectify.envs.agents import check_mode as check_agents_mode
+from rectify.config_checks import check_fields, limits
+from rectify.envs.agents import AGENT_MODES, AgentSim, init_agents, reactive_step, with_agents
 from rectify.envs.observation import ObservationConfig, build_observation
-from rectify.errors import ActionError, EpisodeFinishedError, HorizonError
+from rectify.errors import ActionError, ConfigError, EpisodeFinishedError, HorizonError
 from rectify.geometry.boxes import obb_overlap
 from rectify.geometry.frames import expand_frame, rotate, to_frame
 from rectify.geometry.kinematics import DEFAULT_SPEED_THRESHOLD, hold_heading, motion_direction
@@ -63,6 +62,8 @@ Tensor = torch.Tensor
 MODE_SELECTIONS = ("ground_truth", "most_likely")
 WAYPOINT_BOUND = 1e6  # metres; actions are clamped to this before execution (finite state)
 POSITION_BOUND = 1e7  # metres; executed positions are clamped to this
+MAX_HORIZON_S = 60.0  # seconds: the longest H_step / H_pred a config may ask for (sizes tensors by H / dt)
+MAX_MODES = 1024  # modes of a prediction (sizes the action and the per-mode rollouts)
 
 
 @dataclass(frozen=True)
@@ -88,40 +89,25 @@ class SimConfig:
             :mod:`rectify.envs.agents`).
     """
 
-    h_step: float = 2.0
-    h_pred: float = 6.0
-    mode_selection: str | int = "ground_truth"
+    h_step: float = field(default=2.0, metadata=limits(0, MAX_HORIZON_S, open_low=True))
+    h_pred: float = field(default=6.0, metadata=limits(0, MAX_HORIZON_S, open_low=True))
+    mode_selection: str | int = field(default="ground_truth", metadata=limits(0, MAX_MODES - 1))
     detach: bool = True
     observation: ObservationConfig = field(default_factory=ObservationConfig)
-    speed_threshold: float = DEFAULT_SPEED_THRESHOLD
+    speed_threshold: float = field(default=DEFAULT_SPEED_THRESHOLD, metadata=limits(0, 100))
     collision_kinds: tuple[AgentKind, ...] = (AgentKind.VEHICLE, AgentKind.PEDESTRIAN, AgentKind.CYCLIST)
-    target_velocity: str = "finite_difference"
-    agents: str = "log"
+    target_velocity: str = field(default="finite_difference", metadata={"choices": ("finite_difference", "log")})
+    agents: str = field(default="log", metadata={"choices": AGENT_MODES})
 
     def __post_init__(self) -> None:
-        for name in ("h_step", "h_pred"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise HorizonError(f"SimConfig.{name} must be a positive number of seconds, got {v!r}")
+        check_fields(self)  # types, finite numbers, ranges (ConfigError naming the field) before any allocation
         ms = self.mode_selection
         if isinstance(ms, numbers.Integral) and not isinstance(ms, bool) and ms >= 0:
             object.__setattr__(self, "mode_selection", int(ms))  # numpy ints from a config file
         elif not (isinstance(ms, str) and ms in MODE_SELECTIONS):
-            raise ValueError(f"SimConfig.mode_selection must be one of {MODE_SELECTIONS} or a mode index >= 0, got {ms!r}")
-        if not isinstance(self.detach, bool):
-            raise ValueError(f"SimConfig.detach must be a bool, got {self.detach!r}")
-        if not isinstance(self.observation, ObservationConfig):
-            raise ValueError(f"SimConfig.observation must be an ObservationConfig, got {type(self.observation).__name__}")
-        if self.target_velocity not in ("finite_difference", "log"):
-            raise ValueError(f"SimConfig.target_velocity must be 'finite_difference' or 'log', got {self.target_velocity!r}")
-        if not (math.isfinite(self.speed_threshold) and self.speed_threshold >= 0):
-            raise ValueError(f"SimConfig.speed_threshold must be >= 0 m/s, got {self.speed_threshold!r}")
-        try:
-            kinds = tuple(AgentKind(int(k)) for k in self.collision_kinds)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"SimConfig.collision_kinds must hold AgentKind values, got {self.collision_kinds!r}") from e
-        object.__setattr__(self, "collision_kinds", kinds)
-        check_agents_mode(self.agents)
+            raise ConfigError(f"SimConfig.mode_selection must be one of {MODE_SELECTIONS} or a mode index >= 0, "
+                              f"got {ms!r}")
+        object.__setattr__(self, "collision_kinds", tuple(AgentKind(int(k)) for k in self.collision_kinds))
 
     def horizons(self, dt: float) -> Horizons:
         """The step counts at ``dt``; raises :class:`HorizonError` (a ``ValueError``) if invalid.

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -14,7 +12,17 @@ import torch
 from gymnasium import spaces
 from rectify.devices import check_device
 from rectify.envs import core, schema
-from rectify.envs.agents import AGENT_MODES
+from rectify.envs.args import (
+    check_action_array,
+    check_action_tensor,
+    check_env_arguments,
+    check_flag,
+    check_render_size,
+    end_labels,
+    is_int,
+    make_sim_config,
+    reward,
+)
 from rectify.envs.observation import ObservationConfig, observation_bounds
 from rectify.envs.rollout import step as sim_step
 from rectify.envs.schema import ACTION_KEYS
@@ -91,72 +99,6 @@ def load_source(data: str | Path, split: str | None, scenarios: Any) -> _Scenari
     if scenarios is None:
         scenarios = load_scenarios(data, split)
     return _Scenarios(scenarios)
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
-
-
-def check_env_arguments(num_modes: int, mode_selection: str | int, collision_penalty: float,
-                        offroad_penalty: float, *, h_step: Any = 2.0, h_pred: Any = 6.0, data: Any = "synthetic",
-                        split: Any = None, device: Any = "cpu", agents: Any = "log") -> None:
-    """Validate the keyword arguments both env shells share (:class:`ConfigError`, a ``ValueError``,
-    naming the argument)."""
-    for name, v in (("h_step", h_step), ("h_pred", h_pred)):
-        if not _is_number(v) or not math.isfinite(float(v)) or not float(v) > 0:
-            raise ConfigError(f"{name} must be a positive finite number of seconds, got {v!r}")
-    if not isinstance(data, (str, Path)):
-        raise ConfigError(f"data must be 'synthetic' or a dataset folder (str or Path), got {type(data).__name__}")
-    if split is not None and not isinstance(split, str):
-        raise ConfigError(f"split must be a split name (str) or None, got {split!r}")
-    if not isinstance(device, (str, torch.device)):
-        raise ConfigError(f"device must be a str or torch.device, got {device!r}")
-    if not _is_int(num_modes) or num_modes < 1:
-        raise ConfigError(f"num_modes must be an int >= 1, got {num_modes!r}")
-    if _is_int(mode_selection):
-        if not 0 <= mode_selection < num_modes:
-            raise ConfigError(f"mode_selection={mode_selection} is not a slot of num_modes={num_modes}")
-    elif mode_selection not in core.MODE_SELECTIONS:
-        raise ConfigError(f"mode_selection must be one of {core.MODE_SELECTIONS} or a mode slot, got {mode_selection!r}")
-    for name, v in (("collision_penalty", collision_penalty), ("offroad_penalty", offroad_penalty)):
-        if not (_is_number(v) and math.isfinite(v)):
-            raise ConfigError(f"{name} must be a finite number, got {v!r}")
-    if not isinstance(agents, str) or agents not in AGENT_MODES:
-        raise ConfigError(f"agents must be one of {AGENT_MODES}, got {agents!r}")
-
-
-def check_render_size(render_size: Any) -> tuple[int, int]:
-    """``(W, H)`` positive ints (:class:`ConfigError` naming ``render_size`` otherwise)."""
-    if (isinstance(render_size, (str, bytes)) or not isinstance(render_size, Sequence) or len(render_size) != 2
-            or not all(_is_int(v) and 0 < v <= 8192 for v in render_size)):
-        raise ConfigError(f"render_size must be (W, H): two ints in 1…8192 pixels, got {render_size!r}")
-    return int(render_size[0]), int(render_size[1])
-
-
-def make_sim_config(h_step: float, h_pred: float, mode_selection: str | int, detach: bool,
-                    observation: ObservationConfig | Mapping | None, **extra) -> core.SimConfig:
-    """The core config from the envs' keyword arguments (``observation`` may be a dict)."""
-    if observation is None:
-        observation = ObservationConfig()
-    elif isinstance(observation, Mapping):
-        try:
-            observation = ObservationConfig(**observation)
-        except TypeError as e:  # an unknown field
-            raise ConfigError(f"observation: {e}") from None
-    elif not isinstance(observation, ObservationConfig):
-        raise ConfigError(f"observation must be an ObservationConfig, a dict of its fields or None, got "
-                          f"{type(observation).__name__}")
-    if mode_selection == "ground_truth":  # the training simulator
-        return core.SimConfig.for_training(float(h_step), detach=detach, h_pred=float(h_pred),
-                                           observation=observation, **extra)
-    config = core.SimConfig.for_evaluation(float(h_step), h_pred=float(h_pred), mode_selection=mode_selection,
-                                           observation=observation, **extra)
-    # detach=False with another mode rule: a differentiable env outside training (leak studies)
-    return config if detach is True else dataclasses.replace(config, detach=detach)
 
 
 class TargetReplayEnv(gym.Env):
@@ -287,8 +229,7 @@ class TargetReplayEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ConfigError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         render_size = check_render_size(render_size)
-        if not isinstance(detach, bool):
-            raise ConfigError(f"detach must be a bool, got {detach!r}")
+        check_flag("detach", detach)
         self.config = make_sim_config(h_step, h_pred, mode_selection, detach, observation, agents=agents)
         self.scenarios = load_source(data, split, scenarios)
         self.horizons = self.config.horizons(self.scenarios.dt)  # raises HorizonError (ValueError)
@@ -308,8 +249,8 @@ class TargetReplayEnv(gym.Env):
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        if seed is not None and (not _is_int(seed) or seed < 0):
-            raise ConfigError(f"seed must be None or an int >= 0, got {seed!r}")
+        if seed is not None and (not is_int(seed) or not 0 <= seed < 2**63):
+            raise ConfigError(f"seed must be None or an int in [0, 2**63), got {seed!r}")
         if options is not None and not isinstance(options, Mapping):
             raise ConfigError(f"options must be a dict such as {{'scenario': 3}} or None, got {type(options).__name__}")
         options = dict(options or {})
@@ -319,7 +260,7 @@ class TargetReplayEnv(gym.Env):
         super().reset(seed=seed)
         if "scenario" in options:
             index = options["scenario"]
-            if not _is_int(index) or not 0 <= index < len(self.scenarios):
+            if not is_int(index) or not 0 <= index < len(self.scenarios):
                 raise ConfigError(f"options['scenario'] must be an int in [0, {len(self.scenarios)}), got {index!r}")
             index = int(index)
         else:
@@ -352,14 +293,14 @@ class TargetReplayEnv(gym.Env):
         collision = bool(result.collision.any())
         offroad = bool(result.offroad.any())
         displacement = float(result.displacement.mean())
-        reward = -displacement - self.collision_penalty * collision - self.offroad_penalty * offroad
+        step_reward = reward(displacement, collision, offroad, self.collision_penalty, self.offroad_penalty)
         terminated = core.is_done(new_state, self.config)
         obs = self._observe()
         info = self._info(collision=collision, offroad=offroad,
                           executed=result.executed_xy[0].detach().cpu().numpy().astype(np.float32),
                           logged=result.logged_xy[0].cpu().numpy().astype(np.float32),
                           displacement=displacement, mode=int(result.mode[0]))
-        return obs, float(reward), terminated, False, info
+        return obs, float(step_reward), terminated, False, info
 
     def render(self):
         if self.render_mode is None:
@@ -402,8 +343,9 @@ class TargetReplayEnv(gym.Env):
                    "gt_mask": self._labels["gt_mask"][0].cpu().numpy().astype(np.bool_),
                    "sample_index": np.int64(self._labels["sample_index"][0])}
         else:  # after the last step: no next sample
-            lab = {"gt_future": np.zeros((hz.pred_steps, 2), np.float32),
-                   "gt_mask": np.zeros(hz.pred_steps, np.bool_), "sample_index": np.int64(hz.num_samples)}
+            end = end_labels(1, hz.pred_steps, hz.num_samples)
+            lab = {"gt_future": end["gt_future"][0].numpy(), "gt_mask": end["gt_mask"][0].numpy(),
+                   "sample_index": np.int64(end["sample_index"][0])}
         return {**lab, "scenario_index": np.int64(self._scenario_index), "collision": np.bool_(collision),
                 "offroad": np.bool_(offroad), "executed_xy": executed, "logged_xy": logged,
                 "displacement": np.float32(displacement), "mode": np.int64(mode)}
@@ -415,28 +357,11 @@ class TargetReplayEnv(gym.Env):
         if keys != set(ACTION_KEYS):
             raise ActionError(f"the action must have exactly the keys {ACTION_KEYS}, got {sorted(map(str, keys))}")
         out = []
-        for key in ACTION_KEYS:
-            value = action[key]
+        for key in ACTION_KEYS:  # the rules of rectify.envs.args, shared with the TorchRL shell
+            value, shape = action[key], self.action_space[key].shape
             if torch.is_tensor(value):
-                value = value.detach().cpu().numpy()
-            try:
-                value = np.asarray(value)
-            except (ValueError, TypeError) as e:  # ragged nested lists and the like
-                raise ActionError(f"action[{key!r}] is not a rectangular array ({' '.join(str(e).split())[:120]})") from None
-            expected = self.action_space[key].shape
-            if value.dtype.kind != "f":
-                raise ActionError(f"action[{key!r}] must be floating point (float32), got dtype {value.dtype}")
-            if value.shape != expected:
-                raise ActionError(f"action[{key!r}] must have shape {expected}, got {value.shape}")
-            if not np.isfinite(value).all():
-                raise ActionError(f"action[{key!r}] holds NaN or inf; the state was not changed")
-            if key == "trajectories":  # executed as documented: waypoints beyond ±1e6 m are clamped
-                value = np.clip(value, -core.WAYPOINT_BOUND, core.WAYPOINT_BOUND)
-            elif np.abs(value).max(initial=0.0) > np.finfo(np.float32).max:
-                raise ActionError(f"action[{key!r}] holds finite values beyond the float32 range (|x| ≤ "
-                                  f"{np.finfo(np.float32).max:.3g}); the state was not changed")
-            # a contiguous float32 copy: negative-stride views (scores[::-1]) are valid actions
-            out.append(np.ascontiguousarray(value, dtype=np.float32))
+                value = check_action_tensor(key, value.detach(), shape, self.device).cpu().numpy()
+            out.append(check_action_array(key, value, shape))
         return out[0], out[1]
 
 

@@ -24,15 +24,18 @@ The observation never contains labels or any logged future of the target.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
+from rectify.config_checks import check_fields, limits
 from rectify.envs import schema
 from rectify.geometry.frames import expand_frame, heading_to_frame, to_frame, vector_to_frame
 from rectify.scenarios.schema import Scenario
 
 Tensor = torch.Tensor
 NUM_KINDS = schema.NUM_KINDS
+MAX_SLOTS = 4096  # agent / lane / point slots of an observation (each sizes its tensors)
+MAX_DISTANCE = 1e5  # metres: radii and the coordinate bound
 
 
 @dataclass(frozen=True)
@@ -51,27 +54,18 @@ class ObservationConfig:
         size_bound: metres; agent lengths/widths are clipped to ``[0, size_bound]``.
     """
 
-    history_s: float = 2.0
-    max_agents: int = 16
-    max_lanes: int = 32
-    points_per_lane: int = 20
-    agent_radius: float = 60.0
-    lane_radius: float = 60.0
-    coordinate_bound: float = 200.0
-    velocity_bound: float = 60.0
-    size_bound: float = 50.0
+    history_s: float = field(default=2.0, metadata=limits(0, 60))
+    max_agents: int = field(default=16, metadata=limits(1, MAX_SLOTS))
+    max_lanes: int = field(default=32, metadata=limits(1, MAX_SLOTS))
+    points_per_lane: int = field(default=20, metadata=limits(2, MAX_SLOTS))
+    agent_radius: float = field(default=60.0, metadata=limits(0, MAX_DISTANCE, open_low=True))
+    lane_radius: float = field(default=60.0, metadata=limits(0, MAX_DISTANCE, open_low=True))
+    coordinate_bound: float = field(default=200.0, metadata=limits(0, MAX_DISTANCE, open_low=True))
+    velocity_bound: float = field(default=60.0, metadata=limits(0, 1000, open_low=True))
+    size_bound: float = field(default=50.0, metadata=limits(0, 1000, open_low=True))
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.history_s) and self.history_s >= 0):
-            raise ValueError(f"ObservationConfig.history_s must be >= 0 s, got {self.history_s!r}")
-        for name, low in (("max_agents", 1), ("max_lanes", 1), ("points_per_lane", 2)):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < low:
-                raise ValueError(f"ObservationConfig.{name} must be an int >= {low}, got {v!r}")
-        for name in ("agent_radius", "lane_radius", "coordinate_bound", "velocity_bound", "size_bound"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"ObservationConfig.{name} must be a finite positive number, got {v!r}")
+        check_fields(self)  # types, finite numbers, ranges (ConfigError naming the field) before any allocation
 
     def history_steps(self, dt: float) -> int:
         """``T_h`` at time step ``dt``."""

@@ -14,13 +14,17 @@ from typing import Any
 import torch
 from rectify.devices import check_device
 from rectify.envs import core, schema
-from rectify.envs.gym_env import (
-    ACTION_BOUND,
-    _is_int,
+from rectify.envs.args import (
+    check_action_tensor,
+    check_batch_size,
     check_env_arguments,
-    load_source,
+    check_flag,
+    check_seed,
+    end_labels,
     make_sim_config,
+    reward,
 )
+from rectify.envs.gym_env import ACTION_BOUND, load_source
 from rectify.envs.observation import ObservationConfig, observation_bounds
 from rectify.envs.rollout import step as sim_step
 from rectify.envs.schema import ACTION_KEYS, LABELS, SCENARIO_INDEX
@@ -28,13 +32,6 @@ from rectify.errors import ActionError, ConfigError, EpisodeFinishedError
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
-
-
-def _check_seed(seed) -> int:
-    """A seed for ``torch.Generator``: an int in [0, 2**63) (:class:`ConfigError` naming ``seed``)."""
-    if not _is_int(seed) or not 0 <= seed < 2**63:
-        raise ConfigError(f"seed must be an int in [0, 2**63), got {seed!r}")
-    return int(seed)
 
 
 class TargetReplayTorchEnv(EnvBase):
@@ -91,18 +88,12 @@ class TargetReplayTorchEnv(EnvBase):
                  observation: ObservationConfig | Mapping | None = None, collision_penalty: float = 10.0,
                  offroad_penalty: float = 0.0, scenarios: Any = None, device: str | torch.device = "cpu",
                  seed: int = 0, agents: str = "log", terminal_observation: bool = True) -> None:
-        bs = [batch_size] if _is_int(batch_size) else (
-            list(batch_size) if isinstance(batch_size, (Sequence, torch.Size)) and not isinstance(batch_size, str) else None)
-        if bs is None or len(bs) != 1 or not _is_int(bs[0]) or bs[0] < 1:
-            raise ConfigError(f"batch_size must be an int B >= 1 or [B], got {batch_size!r}")
-        bs = [int(bs[0])]
+        bs = check_batch_size(batch_size)
         check_env_arguments(num_modes, mode_selection, collision_penalty, offroad_penalty, h_step=h_step,
                             h_pred=h_pred, data=data, split=split, device=device, agents=agents)
-        if not isinstance(detach, bool):
-            raise ConfigError(f"detach must be a bool, got {detach!r}")
-        if not isinstance(terminal_observation, bool):
-            raise ConfigError(f"terminal_observation must be a bool, got {terminal_observation!r}")
-        seed = _check_seed(seed)
+        check_flag("detach", detach)
+        check_flag("terminal_observation", terminal_observation)
+        seed = check_seed(seed)
         device = check_device(device, name="device")
         super().__init__(device=torch.device(device), batch_size=torch.Size(bs))
         self.config = make_sim_config(h_step, h_pred, mode_selection, detach, observation, agents=agents)
@@ -183,7 +174,7 @@ class TargetReplayTorchEnv(EnvBase):
 
     # ------------------------------------------------------------------ EnvBase hooks
     def _set_seed(self, seed: int | None) -> None:
-        self._generator = torch.Generator().manual_seed(_check_seed(seed) if seed is not None else 0)
+        self._generator = torch.Generator().manual_seed(check_seed(seed) if seed is not None else 0)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         bsz = self.batch_size[0]
@@ -220,12 +211,11 @@ class TargetReplayTorchEnv(EnvBase):
         collision = result.collision.any(-1, keepdim=True)
         offroad = result.offroad.any(-1, keepdim=True)
         displacement = result.displacement.mean(-1, keepdim=True).to(torch.float32)
-        reward = (-displacement - self.collision_penalty * collision.to(torch.float32)
-                  - self.offroad_penalty * offroad.to(torch.float32))
+        step_reward = reward(displacement, collision, offroad, self.collision_penalty, self.offroad_penalty)
         done = torch.full_like(collision, core.is_done(new_sim, self.config))
         out = self._observation()
         out.update({"collision": collision, "offroad": offroad, "displacement": displacement,
-                    "reward": reward, "done": done, "terminated": done.clone()})
+                    "reward": step_reward, "done": done, "terminated": done.clone()})
         return out
 
     # ------------------------------------------------------------------ helpers
@@ -239,9 +229,7 @@ class TargetReplayTorchEnv(EnvBase):
             obs, _ = core.observe(sim, self.config)
         if done:
             self._labels = None
-            lab = {"gt_future": torch.zeros(bsz, hz.pred_steps, 2, device=dev),
-                   "gt_mask": torch.zeros(bsz, hz.pred_steps, dtype=torch.bool, device=dev),
-                   "sample_index": torch.full((bsz,), hz.num_samples, dtype=torch.int64, device=dev)}
+            lab = end_labels(bsz, hz.pred_steps, hz.num_samples, dev)
         else:
             self._labels = core.labels(sim, self.config)
             # copies: a caller editing the returned labels in place must not change the env's state
@@ -256,16 +244,9 @@ class TargetReplayTorchEnv(EnvBase):
         missing = [k for k in ACTION_KEYS if k not in keys]
         if missing:
             raise ActionError(f"the input TensorDict lacks the action keys {missing} (at its root)")
-        traj, scores = tensordict.get("trajectories"), tensordict.get("scores")
-        expected = {"trajectories": self.action_spec["trajectories"].shape, "scores": self.action_spec["scores"].shape}
-        for key, value in (("trajectories", traj), ("scores", scores)):
-            if not value.dtype.is_floating_point:
-                raise ActionError(f"action {key!r} must be floating point (float32), got {value.dtype}")
-            if value.shape != expected[key]:
-                raise ActionError(f"action {key!r} must have shape {list(expected[key])}, got {list(value.shape)}")
-        if not bool(torch.isfinite(traj).all()) or not bool(torch.isfinite(scores).all()):
-            raise ActionError("the action holds NaN or inf; the state was not changed")
-        return traj.to(self.device, torch.float32), scores.to(self.device, torch.float32)
+        # the rules of rectify.envs.args, shared with the Gym shell (device, dtype, shape, finite)
+        return tuple(check_action_tensor(key, tensordict.get(key), self.action_spec[key].shape, self.device)
+                     for key in ACTION_KEYS)
 
 
 __all__ = ["LABELS", "TargetReplayTorchEnv"]

@@ -124,13 +124,24 @@ def classify_collisions(scenario, executed_xy: torch.Tensor, executed_yaw: torch
         offroad: ``[B, T_pred]`` bool (off the drivable area counts as spanning lanes), optional.
         collision_kinds: counted :class:`AgentKind` values (default: all but the target).
     """
+    first = first_collisions(scenario, executed_xy, executed_yaw, collision, offroad, collision_kinds)
+    return first[:, 2].to(torch.int8)
+
+
+def first_collisions(scenario, executed_xy: torch.Tensor, executed_yaw: torch.Tensor, collision: torch.Tensor,
+                     offroad: torch.Tensor | None = None,
+                     collision_kinds: Sequence[int] | None = None) -> torch.Tensor:
+    """``[B, 3]`` int64 ``(step, agent, type code)`` of each rollout's first collision: the step
+    after ``current`` (0-based), the agent the scenario's type is that of (its at-fault agent, else
+    the first hit; -1 where the float64 re-check finds none) and the code of
+    :func:`classify_collisions`; ``(-1, -1, 0)`` where the rollout did not collide."""
     executed_xy = executed_xy.detach().cpu().double()
     executed_yaw = executed_yaw.detach().cpu().double()
     collision = collision.detach().cpu().bool()
     b = collision.shape[0]
-    codes = torch.zeros(b, dtype=torch.int8)
+    out = torch.tensor([-1, -1, NONE], dtype=torch.int64).repeat(b, 1)
     if not bool(collision.any()):
-        return codes
+        return out
     sc = scenario.to("cpu")
     for i in collision.any(-1).nonzero().flatten().tolist():
         step = int(collision[i].nonzero()[0, 0])
@@ -152,14 +163,17 @@ def classify_collisions(scenario, executed_xy: torch.Tensor, executed_yaw: torch
         off = bool(offroad[i, step]) if offroad is not None else False
         multi = off or spans_two_lanes(box_corners(target_box), sc.lanes[i].double(), sc.lanes_mask[i],
                                        sc.lane_successors[i])
+        hits = hit.nonzero().flatten().tolist()
         types = [classify_agent(target_box, target_speed, agents[a], float(torch.linalg.vector_norm(sc.vel[i, a, t])),
-                                multi_lane=multi) for a in hit.nonzero().flatten().tolist()]
+                                multi_lane=multi) for a in hits]
         if not types:  # the simulator saw an overlap the float64 re-check does not: call it lateral
-            types = [LATERAL_MULTI_LANE if multi else LATERAL]
-        faulty = [c for c in types if c in AT_FAULT_TYPES]
-        codes[i] = faulty[0] if faulty else types[0]
-    return codes
+            out[i] = torch.tensor([step, -1, LATERAL_MULTI_LANE if multi else LATERAL])
+            continue
+        faulty = [j for j, c in enumerate(types) if c in AT_FAULT_TYPES]
+        j = faulty[0] if faulty else 0
+        out[i] = torch.tensor([step, hits[j], types[j]])
+    return out
 
 
 __all__ = ["AT_FAULT_TYPES", "COLLISION_TYPES", "REAR_ANGLE_DEG", "REAR_AXLE_FRACTION", "STOPPED_SPEED_MPS",
-           "at_fault", "classify_agent", "classify_collisions", "spans_two_lanes"]
+           "at_fault", "classify_agent", "classify_collisions", "first_collisions", "spans_two_lanes"]

@@ -35,9 +35,10 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import torch
-from rectify.envs.core import SimConfig, observe, reset
+from rectify.config_checks import check_fields, limits
+from rectify.envs.core import MAX_HORIZON_S, MAX_MODES, SimConfig, observe, reset
 from rectify.envs.rollout import predict, rollout
-from rectify.errors import CheckpointError
+from rectify.errors import CheckpointError, ConfigError
 from rectify.eval.collisions import classify_collisions
 from rectify.eval.metrics import MISS_THRESHOLD_M, MetricAccumulator, displacement_errors
 from rectify.geometry.frames import from_frame
@@ -67,42 +68,27 @@ class EvalConfig:
         agents: surrounding agents, ``"log"`` (replay) or ``"reactive"`` (``SimConfig.agents``).
     """
 
-    eval_h_steps: tuple[float, ...] = EVAL_H_STEPS
-    k: int = 5
-    batch_size: int = 64
+    eval_h_steps: tuple[float, ...] = field(default=EVAL_H_STEPS, metadata=limits(
+        0, MAX_HORIZON_S, open_low=True, unique=True, length=(1, None)))
+    k: int = field(default=5, metadata=limits(0, MAX_MODES))
+    batch_size: int = field(default=64, metadata=limits(1, 65_536))
     device: str = "cpu"
     mode_matching: Literal["slot", "nearest"] = "slot"
-    collision_kinds: tuple[int, ...] = DEFAULT_COLLISION_KINDS
-    h_pred: float = H_PRED_DEFAULT
-    miss_threshold: float = MISS_THRESHOLD_M
-    num_scenarios: int | None = None
+    collision_kinds: tuple[int, ...] = field(default=DEFAULT_COLLISION_KINDS,
+                                             metadata={"choices": tuple(int(a) for a in AgentKind)})
+    h_pred: float = field(default=H_PRED_DEFAULT, metadata=limits(0, MAX_HORIZON_S, open_low=True))
+    miss_threshold: float = field(default=MISS_THRESHOLD_M, metadata=limits(0, 1e6, open_low=True))
+    num_scenarios: int | None = field(default=None, metadata=limits(1, 10**8))
     agents: Literal["log", "reactive"] = "log"
 
     def __post_init__(self) -> None:
-        if not self.eval_h_steps:
-            raise ValueError("EvalConfig.eval_h_steps must name at least one H_step")
+        check_fields(self)  # types, finite numbers, ranges (ConfigError naming the field) before any work
         object.__setattr__(self, "eval_h_steps", tuple(float(h) for h in self.eval_h_steps))
-        if len(set(self.eval_h_steps)) != len(self.eval_h_steps):
-            raise ValueError(f"EvalConfig.eval_h_steps has duplicates: {self.eval_h_steps}")
         for h in self.eval_h_steps:
-            if not (math.isfinite(h) and 0 < h <= self.h_pred):
-                raise ValueError(f"EvalConfig.eval_h_steps: {h} s must lie in (0, h_pred={self.h_pred}]")
-        if not isinstance(self.k, int) or self.k < 0:
-            raise ValueError(f"EvalConfig.k must be a non-negative int, got {self.k!r}")
-        if not isinstance(self.batch_size, int) or self.batch_size < 1:
-            raise ValueError(f"EvalConfig.batch_size must be a positive int, got {self.batch_size!r}")
-        if self.agents not in ("log", "reactive"):
-            raise ValueError(f"EvalConfig.agents must be 'log' or 'reactive', got {self.agents!r}")
-        if self.mode_matching not in ("slot", "nearest"):
-            raise ValueError(f"EvalConfig.mode_matching must be 'slot' or 'nearest', got {self.mode_matching!r}")
-        kinds = tuple(int(k) for k in self.collision_kinds)
-        if any(k not in {int(a) for a in AgentKind} for k in kinds):
-            raise ValueError(f"EvalConfig.collision_kinds must hold AgentKind values, got {self.collision_kinds}")
-        object.__setattr__(self, "collision_kinds", kinds)
-        if not self.miss_threshold > 0:
-            raise ValueError(f"EvalConfig.miss_threshold must be positive, got {self.miss_threshold!r}")
-        if self.num_scenarios is not None and (not isinstance(self.num_scenarios, int) or self.num_scenarios < 1):
-            raise ValueError(f"EvalConfig.num_scenarios must be a positive int or None, got {self.num_scenarios!r}")
+            if h > self.h_pred:
+                raise ConfigError(f"EvalConfig.eval_h_steps: {h:g} s must lie in "
+                                  f"(0, h_pred={self.h_pred:g}]")
+        object.__setattr__(self, "collision_kinds", tuple(int(k) for k in self.collision_kinds))
 
 
 @dataclass
@@ -142,6 +128,8 @@ class _RolloutResult:
     predictions: list[torch.Tensor] = field(default_factory=list)  # S × [B, M, T, 2] (k = 1 row, scenario frame)
     scores: list[torch.Tensor] = field(default_factory=list)  # S × [B, M]
     replan_xy: list[torch.Tensor] = field(default_factory=list)  # S × [B, 2]
+    modes: list[torch.Tensor] = field(default_factory=list)  # S × [B] the mode the k = 1 row executed
+    agent_track: torch.Tensor | None = None  # [B, A, T, 5] reactive agents' simulated tracks (k = 1 row)
 
 
 # ---------------------------------------------------------------------------- predictors
@@ -317,12 +305,15 @@ def _rollout(predictor: Callable, scenario: Scenario, h_step: float, config: Eva
             result.predictions.append(_from_frame(traj[sel], origin[sel], yaw[sel]).cpu())
             result.scores.append(scores[sel].cpu())
             result.replan_xy.append(origin[sel].cpu())
+            result.modes.append(mode[sel].cpu())
         # the chosen mode as a single-mode action: the core only executes it
         return chosen.unsqueeze(1), torch.ones(n, 1, dtype=scores.dtype, device=device)
 
     for step in rollout(None, expanded, sim, predict_fn=predict_fn, act=act):
         for key in chunks:
             chunks[key].append(getattr(step.result, key))
+    if record and step.next_state.agents is not None:
+        result.agent_track = step.next_state.agents.track[::rows].detach().cpu()
     for key, parts in chunks.items():
         full = torch.cat(parts, dim=1)
         setattr(result, key, full.reshape(b, rows, *full.shape[1:]))
@@ -354,11 +345,13 @@ def _outcome_extras(batch: Scenario, r: _RolloutResult, config: EvalConfig, inde
 
 def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfig = EvalConfig(), *,
                           indices: Sequence[int] | None = None, progress: bool = True,
-                          ) -> dict[str, MetricAccumulator]:
+                          rollout_log: Any = None) -> dict[str, MetricAccumulator]:
     """Like :func:`evaluate` but returns the mergeable accumulators (one per ``h_step`` key).
 
     ``indices`` selects a shard of the scenarios (default: the first ``config.num_scenarios``),
-    so processes can evaluate disjoint shards and ``merge`` the accumulators.
+    so processes can evaluate disjoint shards and ``merge`` the accumulators. ``rollout_log``: a
+    :class:`rectify.eval.rollout_log.RolloutRecorder` that keeps the k = 1 rollouts of the
+    scenarios it logs (their batches are recorded; the metrics are the same).
     """
     if indices is None:
         indices = range(_num(scenarios, config))
@@ -375,8 +368,12 @@ def evaluate_accumulators(predictor: Callable, scenarios: Any, config: EvalConfi
         for start, batch in zip(range(0, len(indices), config.batch_size),
                                 iter_batches(scenarios, indices, config.batch_size)):
             first = _first_prediction(predictor, batch, config)
+            idx = indices[start:start + len(batch)]
+            record = rollout_log is not None and rollout_log.wants(idx)
             for h in config.eval_h_steps:
-                r = _rollout(predictor, batch, h, config, first=first)
+                r = _rollout(predictor, batch, h, config, first=first, record=record)
+                if record:
+                    rollout_log.add(h_step_key(h), batch, r, idx, config.collision_kinds)
                 accs[h_step_key(h)].update(r.displacement[:, 0], r.collision[:, 0], r.offroad[:, 0],
                                            r.displacement[:, 1:] if config.k else None,
                                            **_outcome_extras(batch, r, config, indices[start:start + len(batch)]))

@@ -18,15 +18,18 @@ collision type) and a ``"<metric>_ci95": [lo, hi]`` bootstrap interval over scen
 
 from __future__ import annotations
 
+import math
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from rectify.envs.agents import AGENT_MODES
+from rectify.errors import OutcomesError
 from rectify.eval import stats
 from rectify.eval.collisions import AT_FAULT_TYPES, COLLISION_TYPES
-from rectify.io import atomic_write
+from rectify.io import atomic_write, read_npz
 
 OUTCOMES_FILE = "outcomes.npz"
 FIELDS = ("collided", "collision_type", "offroad", "ADE_1", "FDE_1", "miss_1", "minADE_k", "minFDE_k", "miss_k")
@@ -147,8 +150,14 @@ class Outcomes:
 
     @classmethod
     def load(cls, path: str | Path) -> Outcomes:
-        with np.load(Path(path), allow_pickle=False) as z:
-            return cls({key: z[key] for key in z.files}, source=str(path))
+        """Read an ``outcomes.npz``; a file that is not a regular file, over :data:`MAX_OUTCOMES_BYTES`,
+        truncated, bit-flipped (zip CRC) or whose arrays disagree with its model and H_step lists is
+        one :class:`~rectify.errors.OutcomesError` line naming the file and the array."""
+        path = Path(path)
+        arrays = read_npz(path, "outcomes", max_bytes=MAX_OUTCOMES_BYTES, limit_name="MAX_OUTCOMES_BYTES",
+                          error=OutcomesError, hint="evaluate again")
+        check_outcome_arrays(arrays, str(path))
+        return cls(arrays, source=str(path))
 
     @classmethod
     def merge(cls, parts: Sequence[Outcomes]) -> Outcomes:
@@ -160,6 +169,8 @@ class Outcomes:
         for p in parts[1:]:
             if p.h_steps != first.h_steps or not np.array_equal(p.scenario_index, first.scenario_index):
                 raise ValueError(f"{p.source}: other scenarios or H_steps than {first.source}")
+            if p.k != first.k or set(p.arrays) != set(first.arrays):
+                raise ValueError(f"{p.source}: k {p.k} and fields {sorted(p.arrays)} differ from {first.source}'s")
         for name in first.arrays:
             arrays[name] = np.concatenate([p.arrays[name] for p in parts])
         return cls(arrays, source=first.source)
@@ -235,6 +246,61 @@ class Outcomes:
         return {f: a[rows, hi] for f, a in self.arrays.items()}
 
 
+#: The most an ``outcomes.npz`` may hold (uncompressed bytes of its arrays): a file, or an array
+#: header, claiming more is refused before anything is allocated.
+MAX_OUTCOMES_BYTES = 4 << 30
+_KINDS = {"collided": "b", "offroad": "b", "miss_1": "b", "miss_k": "b", "collision_type": "i",
+          "ADE_1": "f", "FDE_1": "f", "minADE_k": "f", "minFDE_k": "f"}
+
+
+def check_outcome_arrays(arrays: Mapping[str, np.ndarray], source: str) -> None:
+    """The arrays of an ``outcomes.npz`` agree with each other: ``models [M]`` and ``h_steps [H]``
+    (unique names; H_steps positive numbers), ``scenario_index`` / ``scenario_id [N]``, ``k >= 0``,
+    and every outcome field ``[M, H, N]`` of its dtype (``minADE_k`` … only with ``k > 0``).
+    One :class:`~rectify.errors.OutcomesError` naming the file and the array."""
+    def bad(what: str) -> OutcomesError:
+        return OutcomesError(f"outcomes {source}: {what}: evaluate again")
+
+    missing = [key for key in ("models", "h_steps", "scenario_index", "scenario_id", "k") if key not in arrays]
+    if missing:
+        raise bad(f"no array {missing[0]!r}")
+    models, hs = np.asarray(arrays["models"]), np.asarray(arrays["h_steps"])
+    for key, names in (("models", models), ("h_steps", hs)):
+        if names.ndim != 1 or names.dtype.kind != "U" or names.size == 0:
+            raise bad(f"{key} must be a non-empty list of names, got {names.dtype} {list(names.shape)}")
+        if len(set(names.tolist())) != names.size:
+            raise bad(f"{key} names one entry twice")
+    for h in hs.tolist():
+        try:
+            ok = math.isfinite(float(h)) and float(h) > 0
+        except ValueError:
+            ok = False
+        if not ok:
+            raise bad(f"h_steps holds {h!r}, not a positive number of seconds")
+    index, ids, k = (np.asarray(arrays[key]) for key in ("scenario_index", "scenario_id", "k"))
+    if index.ndim != 1 or index.dtype.kind not in "iu":
+        raise bad(f"scenario_index must be integers [N], got {index.dtype} {list(index.shape)}")
+    if ids.shape != index.shape:
+        raise bad(f"scenario_id has shape {list(ids.shape)}, scenario_index {list(index.shape)}")
+    if k.ndim != 0 or k.dtype.kind not in "iu" or int(k) < 0:
+        raise bad(f"k must be an integer >= 0, got {k.tolist()!r}")
+    want = (models.size, hs.size, index.size)
+    for name in FIELDS:
+        if name.endswith("_k") and not int(k):
+            continue
+        if name not in arrays:
+            raise bad(f"no array {name!r}")
+        a = np.asarray(arrays[name])
+        if a.shape != want:
+            raise bad(f"{name} has shape {list(a.shape)}, but the file lists {want[0]} models × {want[1]} H_steps × "
+                      f"{want[2]} scenarios")
+        if a.dtype.kind != _KINDS[name]:
+            raise bad(f"{name} has dtype {a.dtype}")
+    types = np.asarray(arrays["collision_type"])
+    if types.size and (types.min() < -1 or types.max() >= len(COLLISION_TYPES)):
+        raise bad(f"collision_type holds codes outside -1…{len(COLLISION_TYPES) - 1}")
+
+
 def group_of(name: str) -> str:
     """``"CL@2/s1"`` → ``"CL@2"``; names without a ``/s<int>`` suffix are their own group."""
     head, sep, tail = name.rpartition("/s")
@@ -246,6 +312,26 @@ def agents_suffix(agents: str) -> str:
     agents), ``"_reactive"`` otherwise: ``outcomes.npz`` / ``outcomes_reactive.npz`` of
     ``rectify eval``, ``OL_s0.npz`` / ``OL_s0_reactive.npz`` of ``rectify reproduce``'s cache."""
     return "" if agents == "log" else f"_{agents}"
+
+
+# Characters a model name may keep in a file name; anything else (a space, ``:``, ``\\`` …) → ``-``
+_UNSAFE_IN_NAME = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def file_stem(name: str) -> str:
+    """A model or seed-group name as a file-name stem: ``/`` → ``_``, ``@`` → ``_h``, ``+`` dropped
+    (``CL@2/s1`` → ``CL_h2_s1``, reproduce's cache files), any other character that is unsafe in a
+    file name → ``-``; never empty, never hidden or a path (``..`` stays inside its folder)."""
+    stem = name.replace("/", "_").replace("@", "_h").replace("+", "")
+    stem = _UNSAFE_IN_NAME.sub("-", stem).lstrip(".")
+    return stem or "_"
+
+
+def compare_file_name(baseline: str, model: str, agents: str = "log") -> str:
+    """``compare_<baseline>_vs_<model><agents suffix>.json``: the file of one paired comparison of
+    a run (``compare_OL_vs_CL.json``, ``compare_OL_vs_CL_reactive.json``), one per pair and mode,
+    so that comparing another pair never meets the file of a previous one."""
+    return f"compare_{file_stem(baseline)}_vs_{file_stem(model)}{agents_suffix(agents)}.json"
 
 
 def load_eval_dir(folder: str | Path, agents: str = "log") -> Outcomes:
@@ -276,5 +362,5 @@ def metrics_with_ci(outcomes: Outcomes, *, seed: int = 0, n_boot: int = stats.N_
                 for h in outcomes.h_steps} for m in outcomes.models}
 
 
-__all__ = ["OUTCOMES_FILE", "Outcomes", "agents_suffix", "group_of", "load_eval_dir", "metric_fields", "metrics_from_outcomes", "metrics_with_ci",
+__all__ = ["OUTCOMES_FILE", "Outcomes", "agents_suffix", "compare_file_name", "file_stem", "group_of", "load_eval_dir", "metric_fields", "metrics_from_outcomes", "metrics_with_ci",
            "outcomes_from_accumulators", "write_outcomes"]

@@ -26,6 +26,7 @@ from rectify.errors import HorizonError
 from rectify.eval.collisions import AT_FAULT_TYPES, COLLISION_TYPES
 from rectify.eval.evaluate import iter_batches, rollout_traces
 from rectify.eval.metrics import metric_names
+from rectify.eval.stats import reduction_pct  # noqa: F401 (re-exported; defined once, in stats)
 from rectify.geometry.boxes import box_corners, obb_overlap
 from rectify.horizons import Horizons
 from rectify.io import atomic_write, atomic_write_text
@@ -492,11 +493,6 @@ def aggregate_runs(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
     mean, std = walk(list(runs))
     return {"mean": mean, "std": std}
-
-
-def reduction_pct(baseline: float, ours: float) -> float:
-    """``100 · (baseline − ours) / baseline`` (NaN when the baseline is 0)."""
-    return 100.0 * (baseline - ours) / baseline if baseline else float("nan")
 
 
 def format_mean_std(mean: float, std: float, digits: int = 2) -> str:

@@ -26,10 +26,15 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from rectify.errors import CheckpointError
-from rectify.io import atomic_write
+from rectify.config_file import build_config, values_from_dict
+from rectify.errors import CheckpointError, ConfigError, OutputError
+from rectify.io import WRITE_ERRNOS, atomic_write, check_regular_file, write_error
+from rectify.policies.lmformer import LMFormerConfig
 
 FORMAT_VERSION = 2
+#: The largest checkpoint :func:`load_checkpoint` reads (a paper-size LMFormer-D with its optimizer
+#: state is well under 1 GiB); a larger file is refused before it is opened.
+MAX_CHECKPOINT_BYTES = 8 << 30
 CHECKSUM_KEY = "checksum"
 CHECKSUM_ALGORITHM = "sha256"
 
@@ -67,9 +72,39 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     path = Path(path)
     payload = {**{k: v for k, v in payload.items() if k != CHECKSUM_KEY}, "format_version": FORMAT_VERSION}
     payload[CHECKSUM_KEY] = {"algorithm": CHECKSUM_ALGORITHM, "digest": tensor_checksum(payload)}
-    with atomic_write(path, "wb") as f:
-        torch.save(payload, f)
+    sink = _Sink()
+    try:
+        with atomic_write(path, "wb") as f:
+            sink.f = f
+            torch.save(payload, sink)
+    except RuntimeError:  # torch wraps a failed write ("enforce fail at inline_container.cc")
+        if sink.error is not None:
+            raise write_error(sink.error, path) from None
+        raise
+    except OSError as e:
+        if isinstance(e, OutputError) or e.errno not in WRITE_ERRNOS:
+            raise
+        raise write_error(e, path) from None
     return path
+
+
+class _Sink:
+    """The file ``torch.save`` writes to, remembering the OSError of a failed write (torch turns it
+    into a RuntimeError that no longer says why)."""
+
+    def __init__(self) -> None:
+        self.f = None
+        self.error: OSError | None = None
+
+    def write(self, data) -> int:
+        try:
+            return self.f.write(data)
+        except OSError as e:
+            self.error = e
+            raise
+
+    def flush(self) -> None:
+        self.f.flush()
 
 
 def _torch_reason(e: BaseException) -> str:
@@ -96,9 +131,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     with an :class:`UnverifiedCheckpointWarning`.
     """
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist" if not path.exists() else
-                              f"checkpoint {path} is not a file")
+    check_regular_file(path, "checkpoint", max_bytes=MAX_CHECKPOINT_BYTES, limit_name="MAX_CHECKPOINT_BYTES",
+                       error=CheckpointError)
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # torch raises many types on truncated/corrupt/unsafe files
@@ -112,6 +146,9 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(f"checkpoint {path} has format v{version}; this rectify reads ≤ v{FORMAT_VERSION}")
     if not isinstance(payload["model"], Mapping) or not all(torch.is_tensor(v) for v in payload["model"].values()):
         raise CheckpointError(f"checkpoint {path} is corrupt: 'model' must map weight names to tensors")
+    if not isinstance(payload["config"], Mapping):
+        raise CheckpointError(f"checkpoint {path} is corrupt: 'config' must be a dict of model settings, got "
+                              f"{type(payload['config']).__name__}")
     stored = payload.get(CHECKSUM_KEY)
     if version < 2 and stored is None:
         warnings.warn(f"checkpoint {path} was written before checksums (format v{version}): its tensors are not "
@@ -125,6 +162,27 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(f"checkpoint {path} is corrupt: its tensors do not match the stored checksum "
                               f"(changed after writing)")
     return payload
+
+
+def check_model_config(config: Any, path: str | Path) -> None:
+    """A checkpoint's ``config`` is checked as a ``--config`` file is (:func:`rectify.config_file.values_from_dict`,
+    then the class's own checks): a dict of :class:`~rectify.policies.lmformer.LMFormerConfig` fields, or,
+    for a user predictor (``{"predictor": "pkg.mod:Class", ...}``), its import path and the keyword
+    arguments it was built with. One line naming the file and the field."""
+    if not isinstance(config, Mapping):
+        raise CheckpointError(f"checkpoint {path} is corrupt: 'config' must be a dict of model settings, got "
+                              f"{type(config).__name__}")
+    if "predictor" in config:
+        spec = config["predictor"]
+        if not isinstance(spec, str) or ":" not in spec:
+            raise CheckpointError(f"checkpoint {path} is corrupt: config.predictor must be 'package.module:Class', "
+                                  f"got {spec!r}")
+        return
+    source = f"checkpoint {path} config"
+    try:
+        build_config(LMFormerConfig, values_from_dict(LMFormerConfig, dict(config), source=source), source=source)
+    except ConfigError as e:
+        raise CheckpointError(str(e)) from None
 
 
 def check_state_dict_dtypes(model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor], path: str | Path) -> None:

@@ -36,11 +36,14 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
+from rectify.config_checks import check_fields, limits
+from rectify.config_file import build_config, values_from_dict
 from rectify.envs.schema import OBSERVATION_KEYS  # the keys LMFormer-D reads: the whole observation
+from rectify.errors import ConfigError
 from rectify.policies.layers import (
     MLP,
     FeedForward,
@@ -80,39 +83,26 @@ class LMFormerConfig:
         lane_bias_points: trajectory points used for the lane-aware distance bias.
     """
 
-    hidden_dim: int = 128
-    num_heads: int = 8
-    decoder_layers: int = 3
-    encoder_layers: int = 0
-    num_modes: int = 5
-    pred_steps: int = 12
-    history_steps: int = 5
-    max_agents: int = 16
-    max_lanes: int = 32
-    points_per_lane: int = 20
-    ffn_mult: int = 4
-    dropout: float = 0.1
-    min_scale: float = 1e-2
-    lane_bias_points: int = 4
+    hidden_dim: int = field(default=128, metadata=limits(1, 8192))
+    num_heads: int = field(default=8, metadata=limits(1, 256))
+    decoder_layers: int = field(default=3, metadata=limits(1, 64))
+    encoder_layers: int = field(default=0, metadata=limits(0, 64))
+    num_modes: int = field(default=5, metadata=limits(1, 1024))
+    pred_steps: int = field(default=12, metadata=limits(1, 10_000))
+    history_steps: int = field(default=5, metadata=limits(1, 10_000))
+    max_agents: int = field(default=16, metadata=limits(1, 4096))
+    max_lanes: int = field(default=32, metadata=limits(1, 4096))
+    points_per_lane: int = field(default=20, metadata=limits(2, 4096))
+    ffn_mult: int = field(default=4, metadata=limits(1, 64))
+    dropout: float = field(default=0.1, metadata=limits(0, 1, open_high=True))
+    min_scale: float = field(default=1e-2, metadata=limits(0, 1000, open_low=True))
+    lane_bias_points: int = field(default=4, metadata=limits(1, 10_000))
 
     def __post_init__(self) -> None:
-        positive = ("hidden_dim", "num_heads", "decoder_layers", "num_modes", "pred_steps",
-                    "history_steps", "max_agents", "max_lanes", "ffn_mult", "lane_bias_points")
-        for name in positive:
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"LMFormerConfig.{name} must be a positive int, got {value!r}")
-        if not isinstance(self.encoder_layers, int) or self.encoder_layers < 0:
-            raise ValueError(f"LMFormerConfig.encoder_layers must be an int >= 0, got {self.encoder_layers!r}")
-        if self.points_per_lane < 2:
-            raise ValueError(f"LMFormerConfig.points_per_lane must be >= 2, got {self.points_per_lane}")
+        check_fields(self)  # types, finite numbers, ranges (ConfigError naming the field) before any allocation
         if self.hidden_dim % self.num_heads:
-            raise ValueError(f"LMFormerConfig.hidden_dim ({self.hidden_dim}) must be divisible by "
-                             f"num_heads ({self.num_heads})")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"LMFormerConfig.dropout must be in [0, 1), got {self.dropout}")
-        if not self.min_scale > 0.0:
-            raise ValueError(f"LMFormerConfig.min_scale must be > 0, got {self.min_scale}")
+            raise ConfigError(f"LMFormerConfig.hidden_dim ({self.hidden_dim}) must be divisible by "
+                              f"num_heads ({self.num_heads})")
 
     def to_dict(self) -> dict:
         """Plain dict (checkpoints hold only plain values)."""
@@ -154,6 +144,33 @@ def preset(name: str) -> LMFormerConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown LMFormer preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name]
+
+
+#: the fields the data sets (:meth:`LMFormerConfig.matching` and the prediction horizon)
+DATA_SIZED = ("pred_steps", "history_steps", "max_agents", "max_lanes", "points_per_lane")
+#: the hyperparameters a run may set on top of its preset (``rectify train --model-config KEY=VALUE``)
+HYPERPARAMETERS = tuple(f.name for f in dataclasses.fields(LMFormerConfig) if f.name not in DATA_SIZED)
+
+
+def with_overrides(config: LMFormerConfig, overrides: Mapping[str, object], *,
+                   source: str = "--model-config") -> LMFormerConfig:
+    """``config`` with ``overrides`` (a :data:`HYPERPARAMETERS` name → value) applied; each value is
+    checked against the field's type hint (JSON rules: an int is a float, a float is not an int, a bool
+    is neither) and the result against :class:`LMFormerConfig`'s own checks.
+
+    Raises:
+        ConfigError: one line starting with ``source``: an unknown or data-sized key (naming the known
+            keys), a value of the wrong type, or an invalid value or combination.
+    """
+    known = ", ".join(HYPERPARAMETERS)
+    for key in overrides:
+        if key in DATA_SIZED:
+            raise ConfigError(f"{source}: {key} is set from the data and the horizon, not by an override; "
+                              f"the LMFormerConfig keys are {known}")
+        if key not in HYPERPARAMETERS:
+            raise ConfigError(f"{source}: unknown key {key!r}; the LMFormerConfig keys are {known}")
+    values = values_from_dict(LMFormerConfig, dict(overrides), source=source)
+    return build_config(LMFormerConfig, {**dataclasses.asdict(config), **values}, source=source)
 
 
 def _safe_norm(x: Tensor, dim: int = -1, keepdim: bool = False) -> Tensor:

@@ -3,8 +3,9 @@
 ``policies`` owns building and loading predictors, so training, evaluation and the experiments
 share one code path and none of them imports another for it:
 
-- :func:`build_predictor`: the model to train (an LMFormer preset sized to the data, or a user
-  class ``"package.module:Class"``) and the plain-dict config that rebuilds it;
+- :func:`build_predictor`: the model to train (an LMFormer preset, its hyperparameters overridden
+  by :func:`model_overrides`, sized to the data, or a user class ``"package.module:Class"``) and the
+  plain-dict config that rebuilds it;
 - :func:`load_predictor_class`: import such a user class;
 - :func:`load_predictor_checkpoint`: the LMFormer-D saved in a checkpoint
   (:mod:`rectify.policies.checkpoint`), in eval mode.
@@ -19,9 +20,9 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
-from rectify.errors import CheckpointError, RectifyError
+from rectify.errors import CheckpointError, ConfigError, RectifyError
 from rectify.policies.checkpoint import check_state_dict_dtypes, load_checkpoint
-from rectify.policies.lmformer import LMFormerConfig, LMFormerD, preset
+from rectify.policies.lmformer import LMFormerConfig, LMFormerD, preset, with_overrides
 
 
 def load_predictor_class(spec: str) -> type:
@@ -41,13 +42,26 @@ def load_predictor_class(spec: str) -> type:
         raise RectifyError(f"module {module_name!r} has no attribute {attr!r}") from None
 
 
+def model_overrides(model: str, overrides: Mapping[str, object], *, source: str = "--model-config") -> dict:
+    """``overrides`` of the LMFormer preset ``model``'s hyperparameters, checked
+    (:func:`~rectify.policies.lmformer.with_overrides`: one-line :class:`ConfigError`) and typed as the
+    config's fields (``dropout=0`` → ``0.0``), in the order given."""
+    config = with_overrides(preset(model), overrides, source=source)
+    return {k: getattr(config, k) for k in overrides}
+
+
 def build_predictor(model: str = "tiny", predictor: str | None = None, *, pred_steps: int, dt: float,
-                    num_modes: int = 5, observation: dict | None = None) -> tuple[torch.nn.Module, dict]:
+                    num_modes: int = 5, observation: dict | None = None,
+                    model_config: Mapping[str, object] | None = None) -> tuple[torch.nn.Module, dict]:
     """The model to train and the plain-dict config that rebuilds it from a checkpoint.
 
     ``predictor`` (``"package.module:Class"``) wins over the LMFormer preset ``model``;
-    ``observation`` (one batched observation of the data) sizes the preset to the data's history
-    length and observation slots (``LMFormerConfig.matching``)."""
+    ``model_config`` sets the preset's hyperparameters (``{"dropout": 0.0}``, checked:
+    :func:`model_overrides`); ``observation`` (one batched observation of the data) sizes the preset
+    to the data's history length and observation slots (``LMFormerConfig.matching``)."""
+    if predictor and model_config:
+        raise ConfigError(f"--model-config sets LMFormer hyperparameters; it does not apply to --predictor "
+                          f"{predictor} (got {', '.join(model_config)})")
     if predictor:
         cls = load_predictor_class(predictor)
         if not callable(cls):
@@ -71,12 +85,12 @@ def build_predictor(model: str = "tiny", predictor: str | None = None, *, pred_s
         if observation is not None:
             _probe_predictor(built, observation, predictor)
         return built, {"predictor": predictor, **kwargs}
-    model_config = preset(model)
+    config = with_overrides(preset(model), model_config or {})
     if observation is not None:
-        model_config = model_config.matching(observation, pred_steps)
+        config = config.matching(observation, pred_steps)
     else:
-        model_config = dataclasses.replace(model_config, pred_steps=pred_steps)
-    return LMFormerD(model_config), model_config.to_dict()
+        config = dataclasses.replace(config, pred_steps=pred_steps)
+    return LMFormerD(config), config.to_dict()
 
 
 def _probe_predictor(model: torch.nn.Module, observation: dict, spec: str) -> None:
@@ -130,4 +144,4 @@ def load_predictor_checkpoint(path: str | Path, *, device: str | torch.device = 
     return model.to(device).eval(), name
 
 
-__all__ = ["build_predictor", "load_predictor_checkpoint", "load_predictor_class"]
+__all__ = ["build_predictor", "load_predictor_checkpoint", "load_predictor_class", "model_overrides"]

@@ -9,7 +9,6 @@ readers (:func:`read_table`, :func:`require_columns`) name the file and column o
 
 from __future__ import annotations
 
-import math
 import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -17,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import shapely
+from rectify.config_checks import limits
 from rectify.errors import DatasetError
 from rectify.scenarios.build import build_scenario
 from rectify.scenarios.lanes import LaneGraph, split_lanes
@@ -33,22 +33,16 @@ class LogWindowConfig(WindowConfig):
     future, dt, stride, target travel, lane pieces, map margin, raster) plus what the Argoverse 2
     and DeepScenario adapters add (shared by both)."""
 
-    max_gap_s: float = field(default=0.5, metadata={"help": "interpolate a track across gaps up to this long (s)"})
-    max_targets_per_window: int = field(default=0, metadata={
-        "help": "keep the N targets that travel furthest per window; 0 = every eligible target"})
-    min_target_on_road: float = field(default=0.8, metadata={
-        "help": "share of a target's window positions that must lie on the map's drivable area "
-                "(sample maps are cropped: a target driving off the map would count as off-road); 0 disables"})
+    max_gap_s: float = field(default=0.5, metadata=limits(
+        0, 60, open_low=True, help="interpolate a track across gaps up to this long (s)"))
+    max_targets_per_window: int = field(default=0, metadata=limits(0, 10_000, help=(
+        "keep the N targets that travel furthest per window; 0 = every eligible target")))
+    min_target_on_road: float = field(default=0.8, metadata=limits(0, 1, help=(
+        "share of a target's window positions that must lie on the map's drivable area "
+        "(sample maps are cropped: a target driving off the map would count as off-road); 0 disables")))
 
     def __post_init__(self) -> None:
-        super().__post_init__()
-        name = type(self).__name__
-        if not (isinstance(self.max_gap_s, (int, float)) and math.isfinite(self.max_gap_s) and self.max_gap_s > 0):
-            raise ValueError(f"{name}.max_gap_s must be a positive number, got {self.max_gap_s!r}")
-        if not (isinstance(self.min_target_on_road, (int, float)) and 0 <= self.min_target_on_road <= 1):
-            raise ValueError(f"{name}.min_target_on_road must lie in [0, 1], got {self.min_target_on_road!r}")
-        if not isinstance(self.max_targets_per_window, int) or self.max_targets_per_window < 0:
-            raise ValueError(f"{name}.max_targets_per_window must be an integer >= 0, got {self.max_targets_per_window!r}")
+        super().__post_init__()  # every field's type and range, WindowConfig's and these (check_fields)
 
 
 @dataclass

@@ -64,7 +64,7 @@ import numpy as np
 import torch
 from rectify import __version__
 from rectify.errors import DatasetError
-from rectify.io import atomic_dir, atomic_write_json
+from rectify.io import atomic_dir, atomic_write_json, check_regular_file
 from rectify.progress import Progress
 from rectify.scenarios.schema import (
     _FIELDS,
@@ -91,6 +91,18 @@ SPLIT_FILES = ("meta.jsonl", "sizes.npy", "index.npy", "data.bin")
 WRITER_MARK = ".writer.json"  # inside a DIR.tmp-* folder while it is written: pid, start time, host
 VERIFY_MODES = ("size", "sizes", "full")
 _HASH_BLOCK = 1 << 22
+#: What an untrusted dataset may ask a reader to allocate or believe, checked before anything is
+#: read or decoded (one-line DatasetErrors naming the file, the record and the field):
+#: the manifest's size, one scenario's decoded record, a batch's padded tensors, the time step,
+#: and the physical bounds of a record's values (scenario-local metres, m/s).
+MAX_MANIFEST_BYTES = 64 << 20
+MAX_RECORD_BYTES = 1 << 30
+MAX_BATCH_BYTES = 8 << 30
+DT_RANGE = (1e-3, 60.0)
+MAX_COORDINATE_M = 1e6
+MAX_SPEED_MPS = 1e4
+MAX_AGENT_SIZE_M = 1e3
+MAX_RASTER_RESOLUTION_M = 1e3
 _NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64, torch.int64: np.int64,
               torch.bool: np.bool_, torch.uint8: np.uint8}
 # per tensor field, in record order: name, numpy dtype, item size, dims as indices into a sizes
@@ -457,16 +469,21 @@ class ScenarioSet:
                     raise DatasetError(f"{self.path / 'data.bin'}: record {i} field {name} is corrupted "
                                        f"(CRC-32 mismatch): re-run rectify prepare")
             else:
-                try:
-                    raw = zlib.decompress(chunk)
+                n = math.prod(shape)
+                try:  # never more than the record's own size asks for (no zlib bomb)
+                    d = zlib.decompressobj()
+                    raw = d.decompress(chunk, itemsize * n + 1)
                 except zlib.error as e:
                     raise DatasetError(f"{self.path / 'data.bin'}: record {i} field {name} is corrupted ({e}): "
                                        f"re-run rectify prepare") from e
+                if not d.eof and len(raw) == itemsize * n:
+                    raw += b"?"  # more data than the shape holds: refused below
             n = math.prod(shape)
             if len(raw) != itemsize * n:
                 raise DatasetError(f"{self.path / 'data.bin'}: record {i} field {name} holds {len(raw)} bytes, "
                                    f"expected {list(shape)} of {np_dtype.__name__}: re-run rectify prepare")
             out.append(np.frombuffer(raw, dtype=np_dtype).reshape(shape))
+        _check_record(self.path / "data.bin", i, dict(zip(TENSOR_FIELDS, out)))
         return out
 
     def __getitem__(self, index: int) -> Scenario:
@@ -489,6 +506,10 @@ class ScenarioSet:
         rows = idx.tolist()
         self._check_dt(rows)
         dims = (*(max(col) for col in zip(*(self._size_rows[i] for i in rows))), 2)
+        need = len(rows) * sum(itemsize * math.prod(dims[d] for d in dim_idx) for _, _, itemsize, dim_idx, _ in _LAYOUT)
+        if need > MAX_BATCH_BYTES:
+            raise DatasetError(f"{self.path}: a batch of {len(rows)} scenarios padded to {dict(zip(SIZE_DIMS, dims))} "
+                               f"needs {need} bytes, over MAX_BATCH_BYTES ({MAX_BATCH_BYTES}); use smaller batches")
         arrays = [np.full((len(rows), *(dims[d] for d in dim_idx)), _PAD_VALUE.get(name, 0), dtype=np_dtype)
                   for name, np_dtype, _, dim_idx, _ in _LAYOUT]
         for b, i in enumerate(rows):
@@ -574,11 +595,19 @@ class PreparedDataset:
         metas, dts = [], []
         try:
             with open(files["meta.jsonl"], encoding="utf-8") as f:
-                for line in f:
+                for n, line in enumerate(f):
                     d = json.loads(line)
                     metas.append(ScenarioMeta.from_dict(d))
-                    dts.append(float(d["dt"]))
-        except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
+                    dt = d["dt"]
+                    if (not isinstance(dt, (int, float)) or isinstance(dt, bool) or not math.isfinite(dt)
+                            or not DT_RANGE[0] <= dt <= DT_RANGE[1]):
+                        raise DatasetError(f"{files['meta.jsonl']}: line {n + 1} field dt must be a number of seconds "
+                                           f"in {DT_RANGE[0]:g}…{DT_RANGE[1]:g} (DT_RANGE), got {json.dumps(dt)}: "
+                                           f"re-run rectify prepare")
+                    dts.append(float(dt))
+        except DatasetError:
+            raise
+        except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError) as e:
             raise DatasetError(f"{files['meta.jsonl']}: unreadable scenario metadata ({e}); "
                                f"re-run rectify prepare") from e
         if len(metas) != count:
@@ -596,9 +625,82 @@ class PreparedDataset:
                                    f"({data_size} bytes): re-run rectify prepare")
             if (sizes < 0).any():
                 raise DatasetError(f"{files['sizes.npy']}: negative sizes: re-run rectify prepare")
+            self._check_sizes(name, files, sizes, index)
         elif data_size:
             raise DatasetError(f"{files['data.bin']}: {data_size} bytes for an empty split: re-run rectify prepare")
         return ScenarioSet(folder, name, count, metas, dts, sizes, index)
+
+
+    def _check_sizes(self, name: str, files: dict, sizes: np.ndarray, index: np.ndarray) -> None:
+        """Each record's sizes within the manifest's ``max_sizes``, its decoded bytes within
+        :data:`MAX_RECORD_BYTES`, and its raw chunks exactly as long as its sizes say (a sizes row
+        claiming 10^9 agents is refused here, before anything is allocated)."""
+        where = files["sizes.npy"]
+        limits = self.manifest.get("split_info", {}).get(name, {}).get("max_sizes")
+        if isinstance(limits, dict):
+            for k, d in enumerate(SIZE_DIMS):
+                cap = limits.get(d)
+                if isinstance(cap, int) and not isinstance(cap, bool) and (sizes[:, k] > cap).any():
+                    row = int(np.argmax(sizes[:, k] > cap))
+                    raise DatasetError(f"{where}: scenario {row} has {d}={int(sizes[row, k])}, more than the manifest's "
+                                       f"max_sizes.{d} = {cap}: re-run rectify prepare")
+        dims = np.concatenate([sizes.astype(np.float64), np.full((len(sizes), 1), 2.0)], axis=1)
+        need = sum(itemsize * np.prod(dims[:, list(dim_idx)], axis=1) for _, _, itemsize, dim_idx, _ in _LAYOUT)
+        if (need > MAX_RECORD_BYTES).any():
+            row = int(np.argmax(need > MAX_RECORD_BYTES))
+            raise DatasetError(f"{where}: scenario {row} claims sizes {dict(zip(SIZE_DIMS, sizes[row].tolist()))}, "
+                               f"{need[row]:.3g} bytes decoded, over MAX_RECORD_BYTES ({MAX_RECORD_BYTES}): "
+                               f"re-run rectify prepare")
+        lengths = np.diff(index, axis=1)
+        for k, (field_name, _, itemsize, dim_idx, is_raw) in enumerate(_LAYOUT):
+            if is_raw:
+                want = itemsize * np.prod(dims[:, list(dim_idx)], axis=1).astype(np.int64) + 4
+                if (lengths[:, k] != want).any():
+                    row = int(np.argmax(lengths[:, k] != want))
+                    raise DatasetError(f"{where}: scenario {row}'s sizes do not match its {field_name} record "
+                                       f"({int(lengths[row, k])} bytes, the sizes say {int(want[row])}): "
+                                       f"re-run rectify prepare")
+
+
+def _check_record(where: Path, i: int, a: dict[str, np.ndarray]) -> None:
+    """A decoded record's values are physically possible (checksums only say the bytes are as
+    written, not that a writer wrote sense): finite coordinates, speeds and sizes within the named
+    bounds at valid entries, a non-empty raster of the record's own shape, lane edges between real
+    lanes only. One DatasetError naming the record and the field."""
+    def bad(field_name: str, what: str) -> DatasetError:
+        return DatasetError(f"{where}: record {i} field {field_name} {what}: re-run rectify prepare")
+
+    def within(field_name: str, values: np.ndarray, limit: float, unit: str) -> None:
+        if values.size and not (np.isfinite(values).all() and np.abs(values).max() <= limit):
+            worst = values[~np.isfinite(values)][:1] if not np.isfinite(values).all() else [np.abs(values).max()]
+            raise bad(field_name, f"holds {float(worst[0]):.3g} {unit}, outside ±{limit:g} (or not finite)")
+
+    valid = a["valid"]
+    within("xy", a["xy"][valid], MAX_COORDINATE_M, "m")
+    within("vel", a["vel"][valid], MAX_SPEED_MPS, "m/s")
+    present = valid.any(-1)
+    size = a["size"][present]
+    if size.size and not (np.isfinite(size).all() and (size > 0).all() and size.max() <= MAX_AGENT_SIZE_M):
+        raise bad("size", f"must lie in (0, {MAX_AGENT_SIZE_M:g}] m for every present agent")
+    within("lanes", a["lanes"][a["lanes_mask"]], MAX_COORDINATE_M, "m")
+    within("lane_speed_limit", a["lane_speed_limit"], MAX_SPEED_MPS, "m/s")
+    within("drivable_polygons", a["drivable_polygons"][a["drivable_polygons_mask"]], MAX_COORDINATE_M, "m")
+    within("raster_origin", a["raster_origin"], MAX_COORDINATE_M, "m")
+    res = float(a["raster_resolution"])
+    if not (math.isfinite(res) and 0 < res <= MAX_RASTER_RESOLUTION_M):
+        raise bad("raster_resolution", f"is {res:g}, outside (0, {MAX_RASTER_RESOLUTION_M:g}] m per cell")
+    h, w = (int(v) for v in a["raster_shape"])
+    rows, row_bytes = a["drivable_bits"].shape
+    if not (1 <= h <= rows and 1 <= w <= 8 * row_bytes):
+        raise bad("raster_shape", f"is {[h, w]}: the raster must have at least one cell and fit drivable_bits "
+                                  f"{[rows, 8 * row_bytes]}")
+    real = a["lanes_mask"].any(-1)
+    for field_name in ("lane_successors", "lane_neighbors"):
+        edges = a[field_name]
+        if edges.size and (edges & ~(real[:, None] & real[None, :])).any():
+            j = [int(x) for x in np.argwhere(edges & ~(real[:, None] & real[None, :]))[0]]
+            raise bad(field_name, f"links lanes {j[0]} → {j[1]}, but only {int(real.sum())} of its "
+                                  f"{real.size} lanes have points")
 
 
 def _reopen_split(root: str, name: str) -> ScenarioSet:
@@ -686,6 +788,8 @@ def open_dataset(path: str | Path, *, verify: str = "size") -> PreparedDataset:
     if not mpath.is_file():
         raise DatasetError(f"{root}: not a prepared dataset (no {MANIFEST}; an interrupted "
                            f"rectify prepare leaves none): re-run rectify prepare")
+    check_regular_file(mpath, "manifest", max_bytes=MAX_MANIFEST_BYTES, limit_name="MAX_MANIFEST_BYTES",
+                       error=DatasetError)
     try:
         manifest = json.loads(mpath.read_text(encoding="utf-8"))
     except (OSError, ValueError) as e:

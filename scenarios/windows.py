@@ -11,11 +11,12 @@ knows a dataset format.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from rectify.config_checks import check_fields, limits
+from rectify.errors import ConfigError
 from rectify.geometry.raster import DEFAULT_RESOLUTION
 from rectify.scenarios.schema import AgentKind
 from rectify.scenarios.tracks import Tracks
@@ -40,30 +41,30 @@ class WindowConfig:
         raster_resolution: metres per drivable-raster cell.
     """
 
-    history_s: float = field(default=2.0, metadata={"help": "history seconds up to and including now"})
-    future_s: float = field(default=6.0, metadata={"help": "logged future seconds after now"})
-    dt: float = field(default=0.5, metadata={"help": "seconds per step of the prepared scenarios"})
-    stride_s: float = field(default=1.0, metadata={"help": "seconds between window starts within a scene"})
-    min_target_travel_m: float = field(default=2.0, metadata={
-        "help": "a vehicle is a target candidate when its path over the window is at least this long (m)"})
-    lane_piece_m: float = field(default=30.0, metadata={"help": "cut centerlines into pieces of at most this length (m)"})
-    lane_spacing_m: float = field(default=1.0, metadata={"help": "resample lane pieces to points at most this far apart (m)"})
-    map_margin_m: float = field(default=50.0, metadata={"help": "map margin around the target's track (m)"})
-    raster_resolution: float = field(default=DEFAULT_RESOLUTION, metadata={"help": "metres per drivable-raster cell"})
+    history_s: float = field(default=2.0, metadata=limits(0, 60, help="history seconds up to and including now"))
+    future_s: float = field(default=6.0, metadata=limits(0, 60, open_low=True, help="logged future seconds after now"))
+    dt: float = field(default=0.5, metadata=limits(0.01, 10, help="seconds per step of the prepared scenarios"))
+    stride_s: float = field(default=1.0, metadata=limits(
+        0, 3600, open_low=True, help="seconds between window starts within a scene"))
+    min_target_travel_m: float = field(default=2.0, metadata=limits(0, 10_000, help=(
+        "a vehicle is a target candidate when its path over the window is at least this long (m)")))
+    lane_piece_m: float = field(default=30.0, metadata=limits(
+        0.5, 10_000, help="cut centerlines into pieces of at most this length (m)"))
+    lane_spacing_m: float = field(default=1.0, metadata=limits(
+        0.05, 1000, help="resample lane pieces to points at most this far apart (m)"))
+    map_margin_m: float = field(default=50.0, metadata=limits(0, 500, help="map margin around the target's track (m)"))
+    raster_resolution: float = field(default=DEFAULT_RESOLUTION, metadata=limits(
+        0.1, 10, help="metres per drivable-raster cell"))
 
     def __post_init__(self) -> None:
-        for name in ("dt", "stride_s", "future_s", "lane_piece_m", "lane_spacing_m", "raster_resolution"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"WindowConfig.{name} must be a positive number, got {v!r}")
-        for name in ("history_s", "min_target_travel_m", "map_margin_m"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"WindowConfig.{name} must be a non-negative number, got {v!r}")
+        # types, finite numbers and the ranges above (ConfigError naming field, flag, value, range): before
+        # any allocation, so a hostile size (--raster-resolution 1e-9) never reaches the rasterizer
+        check_fields(self, flags=True)
         for name in ("history_s", "future_s", "stride_s"):
             v = getattr(self, name)
             if abs(round(v / self.dt) * self.dt - v) > 1e-6:
-                raise ValueError(f"WindowConfig.{name}={v} must be a multiple of dt={self.dt}")
+                raise ConfigError(f"{type(self).__name__}.{name} (--{name.replace('_', '-')}) must be a multiple of "
+                                  f"dt={self.dt:g}, got {v!r}")
 
     @property
     def history_steps(self) -> int:

@@ -1,8 +1,11 @@
-"""Shared test setup: ``tests/`` on ``sys.path`` (so ``from factories import make_scenario`` works)
-and every test starting and ending with the same global RNG state (tests must not leak seeds)."""
+"""Shared test setup: ``tests/`` on ``sys.path`` (so ``from factories import make_scenario`` works),
+every test starting and ending with the same global RNG state (tests must not leak seeds), and the
+``device`` fixture: ``RECTIFY_TEST_DEVICE`` (default ``cpu``; ``cuda`` in ``make gpu-check``). A test
+that takes it is marked ``device`` (``pytest -m device`` selects the tests that run on it)."""
 
 from __future__ import annotations
 
+import os
 import random
 import sys
 from pathlib import Path
@@ -14,6 +17,28 @@ import torch
 _TESTS = str(Path(__file__).resolve().parent)
 if _TESTS not in sys.path:
     sys.path.insert(0, _TESTS)
+
+
+TEST_DEVICE_ENV = "RECTIFY_TEST_DEVICE"
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", f"device: runs on the device the device fixture gives ({TEST_DEVICE_ENV})")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if "device" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.device)
+
+
+@pytest.fixture(scope="session")
+def device() -> torch.device:
+    """The device of the device-aware tests: ``RECTIFY_TEST_DEVICE`` (default ``cpu``), checked
+    (``cuda`` without CUDA is an error naming the variable, never a silent CPU run)."""
+    from rectify.devices import check_device
+
+    return check_device(os.environ.get(TEST_DEVICE_ENV, "cpu"), name=TEST_DEVICE_ENV)
 
 
 @pytest.fixture(autouse=True)

@@ -94,3 +94,12 @@ def test_another_kind_of_config_is_never_replaced(tmp_path):
     assert (tmp_path / CONFIG_FILE).read_bytes() == before
     write_config(tmp_path, Other(depth=5))  # the same kind is replaced (a resumed run's new settings)
     assert json.loads((tmp_path / CONFIG_FILE).read_text()) == {"depth": 5}
+
+
+@pytest.mark.parametrize("depth", [20, 10_000, 100_000])
+def test_a_deeply_nested_file_is_one_line(tmp_path, depth):
+    path = tmp_path / "c.json"
+    path.write_text('{"seeds": ' + "[" * depth + "]" * depth + "}")
+    with pytest.raises(ConfigError) as e:
+        read_config(path, Toy)
+    assert "levels" in str(e.value) and str(path) in str(e.value) and "\n" not in str(e.value)

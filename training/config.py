@@ -4,10 +4,10 @@ device (``rectify.devices``) loads torch only when a config is built."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+from rectify.config_checks import SEED, check_fields, limits
 from rectify.devices import check_device
 from rectify.errors import ConfigError
 
@@ -20,6 +20,12 @@ LAMBDAS = ("uniform", "linear-decay")
 RESUME_MAY_CHANGE = frozenset({"steps", "device", "progress", "tensorboard", "checkpoint_every", "val_every",
                                "out", "resume", "overwrite"})
 #: What a run folder holds; ``overwrite`` removes these and refuses to delete anything else.
+#: upper bounds of the sizes a run may ask for (refused before anything is allocated)
+MAX_SECONDS = 60.0  # a horizon (s)
+MAX_BATCH = 65_536  # rollouts per step
+MAX_STEPS = 10**9  # optimisation steps (and cadences)
+MAX_SCENARIOS = 10**8  # scenarios (the synthetic generator writes at most 1e8)
+MAX_WORKERS = 256  # worker processes
 RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "metrics.csv.tmp", "tensorboard", "config.json")
 
 
@@ -37,6 +43,9 @@ class TrainConfig:
         split: dataset split to train on.
         val_split: dataset split to validate on.
         model: LMFormer-D preset (``tiny``, ``default``, ``lmformer``) when no predictor is given.
+        model_config: the preset's hyperparameters to change, as KEY=VALUE (``dropout=0
+            num_modes=6 hidden_dim=32``; the keys are LMFormerConfig's fields less those the data
+            sets); in config.json an object, recorded in the checkpoint, read back on resume.
         predictor: ``package.module:Class`` of another trainable predictor (see the README's
             predictor contract and :func:`rectify.policies.registry.load_predictor_class`).
         init: a checkpoint to start from (e.g. closed-loop fine-tuning of an OL model).
@@ -78,37 +87,39 @@ class TrainConfig:
     """
 
     mode: Literal["ol", "cl", "cl-diff"] = "cl"
-    train_h_step: float = 2.0
-    h_pred: float = 6.0
+    train_h_step: float = field(default=2.0, metadata=limits(0, MAX_SECONDS, open_low=True))
+    h_pred: float = field(default=6.0, metadata=limits(0, MAX_SECONDS, open_low=True))
     data: str = "synthetic"
     split: str = "train"
     val_split: str = "val"
     model: str = "tiny"
+    # checked against LMFormerConfig by rectify.policies.registry.model_overrides (it needs torch)
+    model_config: dict[str, bool | int | float | str] = field(default_factory=dict)
     predictor: str | None = None
     init: str | None = None
-    batch_size: int = 32
-    steps: int = 300
-    lr: float = 1e-3
-    min_lr_ratio: float = 0.05
-    weight_decay: float = 1e-4
-    warmup_steps: int = 20
-    grad_clip: float = 5.0
-    lambdas: str = "uniform"
+    batch_size: int = field(default=32, metadata=limits(1, MAX_BATCH))
+    steps: int = field(default=300, metadata=limits(1, MAX_STEPS))
+    lr: float = field(default=1e-3, metadata=limits(0, 10, open_low=True))
+    min_lr_ratio: float = field(default=0.05, metadata=limits(0, 1))
+    weight_decay: float = field(default=1e-4, metadata=limits(0, 10))
+    warmup_steps: int = field(default=20, metadata=limits(0, MAX_STEPS))
+    grad_clip: float = field(default=5.0, metadata=limits(0, 1e9, open_low=True))
+    lambdas: str = field(default="uniform", metadata={"choices": LAMBDAS})
     classification: Literal["cross_entropy", "mixture"] = "cross_entropy"
     cl_engine: Literal["collector", "unroll"] = "collector"
     agents: Literal["log", "reactive"] = "log"
-    collector_workers: int = 0
+    collector_workers: int = field(default=0, metadata=limits(0, MAX_WORKERS))
     storage: Literal["memory", "memmap"] = "memory"
-    reuse: int = 1
-    seed: int = 0
+    reuse: int = field(default=1, metadata=limits(1, 1000))
+    seed: int = field(default=0, metadata=SEED)
     device: str = "cpu"
     compile: bool = False
     # where the run goes (metadata "config_file": False): not in config.json, never read from --config
     out: str = field(default="runs/train", metadata={"config_file": False})
     name: str | None = None
-    checkpoint_every: int = 100
-    val_every: int = 100
-    val_scenarios: int = 64
+    checkpoint_every: int = field(default=100, metadata=limits(1, MAX_STEPS))
+    val_every: int = field(default=100, metadata=limits(1, MAX_STEPS))
+    val_scenarios: int = field(default=64, metadata=limits(0, MAX_SCENARIOS))
     resume: bool = field(default=False, metadata={"config_file": False})
     overwrite: bool = field(default=False, metadata={"config_file": False})
     progress: bool = True
@@ -119,44 +130,13 @@ class TrainConfig:
         def bad(name: str, why: str):
             return ConfigError(f"TrainConfig.{name} (--{name.replace('_', '-')}) {why}, got {getattr(self, name)!r}")
 
-        if self.mode not in MODES:
-            raise bad("mode", f"must be one of {MODES}")
-        for name in ("batch_size", "steps", "checkpoint_every", "val_every", "reuse", "warmup_steps",
-                     "val_scenarios", "collector_workers", "seed"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool):
-                raise bad(name, "must be an int")
-        for name in ("batch_size", "steps", "checkpoint_every", "val_every", "reuse"):
-            if getattr(self, name) < 1:
-                raise bad(name, "must be >= 1")
-        for name in ("warmup_steps", "val_scenarios", "seed"):
-            if getattr(self, name) < 0:
-                raise bad(name, "must be >= 0")
-        for name in ("lr", "train_h_step", "h_pred", "grad_clip", "min_lr_ratio", "weight_decay"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-                raise bad(name, "must be a finite number")
-        for name in ("lr", "train_h_step", "h_pred", "grad_clip"):
-            if not getattr(self, name) > 0:
-                raise bad(name, "must be > 0")
-        if not 0.0 <= self.min_lr_ratio <= 1.0:
-            raise bad("min_lr_ratio", "must lie in [0, 1] (the cosine decays to min_lr_ratio * lr)")
-        if self.weight_decay < 0:
-            raise bad("weight_decay", "must be >= 0")
-        if self.collector_workers == 1 or self.collector_workers < 0:
+        check_fields(self, flags=True)  # types, finite numbers, the fields' ranges and choices
+        if self.collector_workers == 1:
             raise bad("collector_workers", "must be 0 (in-process) or >= 2 (worker processes)")
-        if not isinstance(self.compile, bool):
-            raise bad("compile", "must be true or false")
-        if self.cl_engine not in ("collector", "unroll"):
-            raise bad("cl_engine", "must be 'collector' or 'unroll'")
-        if self.classification not in ("cross_entropy", "mixture"):
-            raise bad("classification", "must be 'cross_entropy' or 'mixture'")
-        if self.storage not in ("memory", "memmap"):
-            raise bad("storage", "must be 'memory' or 'memmap'")
-        if self.lambdas not in LAMBDAS:
-            raise bad("lambdas", f"must be one of {LAMBDAS}")
-        if self.agents not in ("log", "reactive"):
-            raise bad("agents", "must be 'log' or 'reactive'")
+        if not isinstance(self.model_config, dict) or not all(isinstance(k, str) for k in self.model_config):
+            raise bad("model_config", "must map LMFormerConfig field names to values")
+        if self.model_config and self.predictor is not None:
+            raise bad("model_config", "sets LMFormer hyperparameters and does not apply to --predictor")
         if self.predictor is None:
             if self.model not in MODEL_PRESETS:
                 raise bad("model", f"must be an LMFormer preset, one of {sorted(MODEL_PRESETS)}")

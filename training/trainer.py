@@ -25,16 +25,21 @@ Reading order (a cleanrl-style loop, top to bottom in :meth:`Trainer.fit`):
    (``best.pt``).
 
 Distributed: under ``torchrun --nproc_per_node=N`` (``WORLD_SIZE > 1``) each rank takes a shard of
-the step's scenarios and DDP averages gradients (gloo on CPU, nccl on CUDA); rank 0 logs and saves.
+the step's scenarios and DDP averages gradients (gloo on CPU, nccl on CUDA: the backend follows the
+device, and ``--device cuda`` is each rank's ``cuda:LOCAL_RANK``); rank 0 logs and saves.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import dataclasses
+import hashlib
 import json
 import math
 import os
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -54,10 +59,11 @@ from rectify.errors import (
     TrainingDivergedError,
 )
 from rectify.eval.evaluate import EvalConfig, evaluate
-from rectify.io import atomic_write
+from rectify.io import atomic_write, write_error
 from rectify.losses import ClosedLoopNLL
 from rectify.policies.checkpoint import (
     check_finite_weights,
+    check_model_config,
     check_state_dict_dtypes,
     load_checkpoint,
     save_checkpoint,
@@ -70,6 +76,8 @@ from rectify.training.config import MODES, RESUME_MAY_CHANGE, RUN_FILES, TrainCo
 from tensordict import TensorDict
 from torch.nn.parallel import DistributedDataParallel
 
+# set (to anything) to print one line per rank and step with the SHA-256 of the rank's weights
+DIGEST_ENV = "RECTIFY_WEIGHTS_DIGEST"
 CSV_FIELDS = ("step", "loss", "loss_regression", "loss_classification", "lr", "grad_norm", "samples",
               "samples_per_s", "val_loss", "val_collision_pct", "val_minADE_5")
 
@@ -98,10 +106,12 @@ class Trainer:
     def __init__(self, config: TrainConfig, *, predictor: torch.nn.Module | None = None,
                  train_scenarios: Any = None, val_scenarios: Any = None) -> None:
         self.config = config
-        self.device = check_device(config.device, name="TrainConfig.device (--device)")
+        # under torchrun with --device cuda every rank takes its own GPU (cuda:LOCAL_RANK)
+        self.device = _rank_device(check_device(config.device, name="TrainConfig.device (--device)"))
         self.out = Path(config.out)
         # the run folder is checked (and a resumed run's setup compared) before any data is loaded
         resume_from = self._prepare_run_folder()
+        config = self.config  # a resume without model_config has taken the run's own (_adopt_model_config)
         self.train_set = train_scenarios if train_scenarios is not None else load_scenarios(config.data, config.split)
         if len(self.train_set) == 0:
             raise DatasetError(f"the training split {config.split!r} of {config.data} has no scenarios")
@@ -109,7 +119,11 @@ class Trainer:
         if self.val_set is None and config.val_scenarios > 0:
             try:
                 self.val_set = load_scenarios(config.data, config.val_split)
-            except RectifyError:
+            except DatasetError as e:
+                # a dataset without the default "val" split (one split "all") trains without validation;
+                # a split the run names that the dataset lacks is refused (it names the dataset's splits)
+                if config.val_split != TrainConfig.val_split or "no split" not in str(e):
+                    raise DatasetError(f"--val-split: {e}") from None
                 self.val_set = None
         dt = _dt(self.train_set)
         self.sim_config = core.SimConfig.for_training(config.train_h_step, h_pred=config.h_pred,
@@ -122,7 +136,7 @@ class Trainer:
             # the initial weights are a function of the seed alone, never of the caller's global RNG
             with rng_scope(derive_seed(config.seed, "init")):
                 predictor, self.model_config = build_predictor(config.model, config.predictor, pred_steps=self.horizons.pred_steps, dt=dt,
-                                                               observation=obs)
+                                                               observation=obs, model_config=config.model_config)
         else:
             self.model_config = predictor.config.to_dict() if hasattr(getattr(predictor, "config", None), "to_dict") else {}
         self.model = predictor.to(self.device)
@@ -136,10 +150,13 @@ class Trainer:
             self.optimizer, _lr_lambda(config.warmup_steps, config.steps, config.min_lr_ratio))
         self.step = 0
         self.best_val = math.inf
-        self.rank, self.world = _dist_rank_world()
+        # process CPU and wall seconds of the training loop up to self.step (rectify reproduce's
+        # training-cost table); NaN once resumed from a checkpoint that does not record them
+        self.cpu_s = self.wall_s = 0.0
+        self.rank, self.world = _dist_rank_world(self.device)
         self.ddp = None
         if self.world > 1:
-            self.ddp = DistributedDataParallel(self.model)
+            self.ddp = DistributedDataParallel(self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
         # the forward whose loss is optimised (rollouts and validation run self.model eagerly):
         # compiled once per batch shape, which is constant over a run's steps
         self._loss_forward = self.ddp or self.model
@@ -150,7 +167,7 @@ class Trainer:
             self._load_weights(config.init)
         if resume_from is not None:
             self._resume(self.out / "last.pt", resume_from)
-        elif config.resume:
+        elif config.resume and self.rank == 0:
             self._truncate_csv(0)  # a run stopped before its first checkpoint starts again from step 0
 
     def _prepare_run_folder(self) -> dict | None:
@@ -167,11 +184,13 @@ class Trainer:
             if (out / CONFIG_FILE).is_file():  # a run stopped before its first checkpoint has only this
                 read_config(out / CONFIG_FILE, TrainConfig)  # one line naming a bad key or value
                 stored = json.loads((out / CONFIG_FILE).read_text())
+                self._adopt_model_config(stored)
                 self._check_same_setup(out / CONFIG_FILE, stored)
             last = out / "last.pt"
-            if not last.is_file():
+            if not os.path.lexists(last):  # a FIFO, a device or a dangling link is refused by load_checkpoint
                 return None
             ckpt = load_checkpoint(last, map_location="cpu")
+            check_model_config(ckpt["config"], last)
             self._check_resume_config(last, ckpt)
             return ckpt
         if not cfg.overwrite:
@@ -196,7 +215,15 @@ class Trainer:
         if not isinstance(stored, dict):
             raise RunMismatchError(f"cannot resume from {path}: it records no train_config, so its setup cannot be "
                                    f"checked; use another --out or --overwrite")
+        self._adopt_model_config(stored)
         self._check_same_setup(path, stored)
+
+    def _adopt_model_config(self, stored: dict) -> None:
+        """A resume that gives no ``model_config`` continues with the run's own (``stored``: its
+        ``config.json`` or checkpoint ``train_config``); one that gives other values is refused by
+        :meth:`_check_same_setup`."""
+        if not self.config.model_config and isinstance(stored.get("model_config"), dict):
+            self.config = dataclasses.replace(self.config, model_config=dict(stored["model_config"]))
 
     def _check_same_setup(self, path: Path, stored: dict) -> None:
         """``stored`` (a checkpoint's ``train_config`` or the run's ``config.json``) must equal this
@@ -227,13 +254,16 @@ class Trainer:
         self.model.train()
         try:
             while self.step < cfg.steps:
-                t0 = time.perf_counter()
+                t0, cpu0 = time.perf_counter(), time.process_time()
                 # every step's random draws (dropout, anything torchrl draws while collecting) come
                 # from a stream of (seed, step): the same seed gives the same run, and a resumed run
                 # continues exactly as the uninterrupted one would have
                 with rng_scope(derive_seed(cfg.seed, "step", self.step), self.device):
                     row = self.train_step()
                 self._check_finite(row)  # before anything is logged or saved: last.pt stays the last good one
+                if os.environ.get(DIGEST_ENV):  # a debug line per rank: DDP keeps every rank's weights equal
+                    print(f"rectify-weights rank={self.rank} step={self.step} sha256={weights_digest(self.model)}",
+                          file=sys.stderr, flush=True)
                 row["samples_per_s"] = row["samples"] / max(time.perf_counter() - t0, 1e-9)
                 if self.step % cfg.val_every == 0 or self.step == cfg.steps:
                     with rng_scope(derive_seed(cfg.seed, "validate", self.step), self.device):
@@ -241,6 +271,8 @@ class Trainer:
                     if row.get("val_loss", math.inf) < self.best_val and self.rank == 0:
                         self.best_val = row["val_loss"]
                         self.save(self.out / "best.pt")
+                self.cpu_s += time.process_time() - cpu0
+                self.wall_s += time.perf_counter() - t0
                 if self.rank == 0:
                     self._log(row, writer)
                     if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
@@ -336,7 +368,7 @@ class Trainer:
                 CollectorConfig(rollouts_per_iteration=per_rank, h_step=self.config.train_h_step,
                                 h_pred=self.config.h_pred, num_modes=self.num_modes,
                                 workers=self.config.collector_workers, storage=self.config.storage,
-                                device=self.config.device, observation=self.sim_config.observation,
+                                device=str(self.device), observation=self.sim_config.observation,
                                 agents=self.config.agents),
                 seed=self.config.seed * 7_717 + self.rank,
                 scenario_plan=None if self.config.collector_workers else self.batch_indices)
@@ -373,7 +405,7 @@ class Trainer:
             detached = core.SimConfig.for_training(cfg.train_h_step, h_pred=cfg.h_pred, detach=True)
             val_loss = float(self.loss_fn(unroll(self.model, scenario, detached))["loss"])
             metrics = evaluate(self.model, self.val_set, EvalConfig(eval_h_steps=(cfg.train_h_step,), k=self.num_modes,
-                                                                    batch_size=n, device=cfg.device, num_scenarios=n,
+                                                                    batch_size=n, device=str(self.device), num_scenarios=n,
                                                                     agents=cfg.agents),
                                progress=False)
         finally:
@@ -385,13 +417,15 @@ class Trainer:
     def state_dict(self) -> dict:
         return {"model": self.model.state_dict(), "config": self.model_config, "name": self.config.run_name,
                 "train_config": config_dict(self.config), "optimizer": self.optimizer.state_dict(),
-                "scheduler": self.scheduler.state_dict(), "step": self.step, "best_val": self.best_val}
+                "scheduler": self.scheduler.state_dict(), "step": self.step, "best_val": self.best_val,
+                "cpu_s": self.cpu_s, "wall_s": self.wall_s}
 
     def save(self, path: Path) -> Path:
         return save_checkpoint(path, self.state_dict())
 
     def _load_weights(self, path: str | Path) -> None:
         ckpt = load_checkpoint(path, map_location=self.device)
+        check_model_config(ckpt["config"], path)  # like a --config file: one line naming the field
         check_state_dict_dtypes(self.model, ckpt["model"], path)
         check_finite_weights(ckpt["model"], path)
         try:
@@ -413,19 +447,27 @@ class Trainer:
         if not 0 <= self.step:
             raise CheckpointError(f"cannot resume from {path}: step {self.step} is negative")
         self.best_val = float(ckpt.get("best_val", math.inf))
+        self.cpu_s, self.wall_s = float(ckpt.get("cpu_s", math.nan)), float(ckpt.get("wall_s", math.nan))
         # no RNG state to restore: every step's draws derive from (seed, step) (rectify.seeding)
-        self._truncate_csv(self.step)
+        if self.rank == 0:  # rank 0 alone writes metrics.csv (another rank's rewrite could drop its new rows)
+            self._truncate_csv(self.step)
 
     # ------------------------------------------------------------------ logging
     def _log(self, row: dict, writer) -> None:
         path = self.out / "metrics.csv"
         path.parent.mkdir(parents=True, exist_ok=True)
         new = not path.exists()
-        with path.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
-            if new:
-                w.writeheader()
-            w.writerow(row)
+        size = 0 if new else path.stat().st_size
+        try:
+            with path.open("a", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
+                if new:
+                    w.writeheader()
+                w.writerow(row)
+        except OSError as e:  # a full disk mid-row: the file keeps its complete rows only
+            with contextlib.suppress(OSError):
+                os.truncate(path, size) if not new else path.unlink()
+            raise write_error(e, path) from None
         if writer is not None:
             for k, v in row.items():
                 if k != "step" and v is not None:
@@ -461,13 +503,39 @@ def _dt(scenarios: Any) -> float:
     return float(scenarios.dt) if hasattr(scenarios, "dt") else float(scenarios[0].dt)
 
 
-def _dist_rank_world() -> tuple[int, int]:
+def weights_digest(model: torch.nn.Module) -> str:
+    """SHA-256 of ``model``'s state dict (names, dtypes, shapes and bytes): equal iff bit-identical."""
+    h = hashlib.sha256()
+    for name, t in model.state_dict().items():
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def _rank_device(device: torch.device) -> torch.device:
+    """Under torchrun (``WORLD_SIZE > 1``) a ``cuda`` without an index is this rank's GPU,
+    ``cuda:LOCAL_RANK`` (made the current device, as NCCL needs); any other device is kept."""
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or device.type != "cuda" or device.index is not None:
+        return device
+    device = check_device(torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))),
+                          name="TrainConfig.device (--device) under torchrun: LOCAL_RANK")
+    torch.cuda.set_device(device)
+    return device
+
+
+def _backend(device: torch.device) -> str:
+    """The process group's backend follows the training device: nccl for CUDA tensors, gloo otherwise."""
+    return "nccl" if device.type == "cuda" else "gloo"
+
+
+def _dist_rank_world(device: torch.device) -> tuple[int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return 0, 1
 
     if not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        dist.init_process_group(_backend(device))
     return dist.get_rank(), dist.get_world_size()
 
 

@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 import shapely
+from rectify.config_checks import check_fields
 from rectify.errors import DatasetError, DependencyNotInstalled
 from rectify.scenarios.lanes import LaneGraph
 from rectify.scenarios.logs import (
@@ -349,6 +350,9 @@ class AV2PrepareConfig:
 
     dir: str = field(metadata={"help": "folder searched recursively for the data"})
     options: AV2Config = AV2Config()
+
+    def __post_init__(self) -> None:
+        check_fields(self, flags=True)  # one line naming the field before anything is read
 
 
 def prepare(config: AV2PrepareConfig, *, progress: bool = False) -> PreparedSplits:

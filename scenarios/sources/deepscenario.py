@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from rectify.config_checks import check_fields
 from rectify.errors import DatasetError
 from rectify.scenarios.logs import (
     LogWindowConfig,
@@ -160,6 +161,9 @@ class DeepScenarioPrepareConfig:
 
     dir: str = field(metadata={"help": "DeepScenario folder (holds data_meta.json, annotations/, map/)"})
     options: DeepScenarioConfig = DeepScenarioConfig()
+
+    def __post_init__(self) -> None:
+        check_fields(self, flags=True)  # one line naming the field before anything is read
 
 
 def prepare(config: DeepScenarioPrepareConfig, *, progress: bool = False) -> PreparedSplits:

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 import shapely.geometry as sg
+from rectify.config_checks import check_fields
 from rectify.errors import DatasetError, DependencyNotInstalled
 from rectify.scenarios.build import build_scenario
 from rectify.scenarios.lanes import LaneGraph
@@ -305,11 +306,7 @@ class NuScenesPrepareConfig:
     options: WindowConfig = field(default=WindowConfig(), metadata={"skip": ("stride_s",)})
 
     def __post_init__(self) -> None:
-        if self.version not in VERSIONS:
-            raise ValueError(f"NuScenesPrepareConfig.version must be one of {', '.join(VERSIONS)}, got {self.version!r}")
-        bad = [s for s in self.split if s not in SPLITS]
-        if bad:
-            raise ValueError(f"NuScenesPrepareConfig.split: unknown split {bad[0]!r}; expected one of {', '.join(SPLITS)}")
+        check_fields(self, flags=True)  # version and split among their choices; one line naming the field
 
 
 def prepare(config: NuScenesPrepareConfig, *, progress: bool = False) -> PreparedSplits:

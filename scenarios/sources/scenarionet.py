@@ -24,22 +24,45 @@ Conversion (documented choices)
       than its width has them swapped.
     * Kinds: VEHICLE, PEDESTRIAN, CYCLIST map directly; TRAFFIC_CONE, TRAFFIC_BARRIER and
       anything else become STATIC.
+    * Map features carry a ``polyline``, a ``polygon`` or both (converters write areas as
+      polygons, lines as polylines); either is read wherever the other is missing: a polygon's
+      boundary where a line is needed, a polyline of 3+ points as an area's outline. A feature of
+      a used type with neither is malformed (its file is skipped, see below). Types (MetaDrive's
+      names): see :data:`LANE_TYPES`, :data:`EDGE_TYPES`, :data:`SIDEWALK_TYPES`,
+      :data:`ON_ROAD_AREA_TYPES`; road markings, stop signs and any other type are skipped and
+      counted in the report.
     * Lanes: ``LANE_*`` features' ``polyline`` (xy of ``[N, 2|3]``); connectivity from
       ``entry_lanes``/``exit_lanes``/``left_neighbor``/``right_neighbor`` when present, else
-      successors inferred geometrically (end within 1 m of a start, heading within 60°).
+      successors inferred geometrically (end within 1 m of a start, heading within 60°). A lane
+      with a polygon only is drivable area but no lane to follow.
     * Drivable area, first that applies: (1) the closed ``boundary_<i>`` polylines that
       ScenarioNet's nuScenes converter writes — the outline (exteriors and holes) of the union of
       nuScenes' ``drivable_area`` layer, typed as a white road line — combined by the even-odd
-      rule; (2) faces bounded by ``ROAD_EDGE_*`` polylines that contain lane points (Waymo-style
-      files); (3) the union of the lanes' ``polygon`` (a 1.75 m buffer of the centerline for
-      lanes without one), closed over slivers narrower than 1 m.
+      rule; (2) faces bounded by road edges (``ROAD_EDGE_BOUNDARY``/``MEDIAN``, a sidewalk given
+      as a line) that contain lane points (Waymo-style files); (3) the union of the lanes'
+      ``polygon`` (a 1.75 m buffer of the centerline for lanes without one), closed over slivers
+      narrower than 1 m. Then sidewalk areas (``ROAD_EDGE_SIDEWALK`` polygons: nuScenes'
+      walkways) are cut out — off-road — and crosswalks, speed bumps and driveways added: vehicles
+      drive over them, even where one crosses a sidewalk.
+    * Robustness: a file that is not a regular file (a FIFO is refused without blocking), is over
+      :data:`MAX_PICKLE_FILE_BYTES`, asks for more than :data:`MAX_PICKLE_ARRAY_BYTES` of arrays,
+      or is malformed is skipped with a one-line error naming it (and the feature id and field of
+      a bad map feature); the others still convert. ``rectify prepare`` prints the skipped files
+      and a summary line, and stores the :class:`ScenarioNetReport` as ``config.report`` of the
+      dataset's ``manifest.json``.
 """
 
 from __future__ import annotations
 
 import collections
 import functools
+import io
+import math
+import os
 import pickle
+import stat
+import sys
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,6 +83,16 @@ from rectify.scenarios.windows import WindowConfig, choose_targets, target_bound
 SOURCE = "scenarionet"
 DEFAULT_WINDOW = WindowConfig()
 NUSCENES_EGO_SIZE = EGO_SIZE  # Renault ZOE (nuScenes ego): length, width in metres
+
+#: Largest scenario pickle read (bytes). ScenarioNet files are a few MB (nuScenes 1.5-4 MB); the
+#: whole file is read into memory before unpickling, so every length a pickle declares is bounded
+#: by what it holds instead of by what it asks for.
+MAX_PICKLE_FILE_BYTES = 1 << 30
+#: Most bytes the numpy arrays of one pickle may ask numpy to allocate, all arrays together. An
+#: array's pickle states its shape and dtype before its data; an object array (or ``_reconstruct``
+#: of a shape) is allocated from the shape alone, so a few bytes of pickle could ask for a 1 TiB
+#: array (a MemoryError, or worse, the machine's memory). Real files use well under 1% of this.
+MAX_PICKLE_ARRAY_BYTES = 1 << 30
 
 # The only globals a pickle of numpy arrays in builtin containers needs (numpy 1.x writes
 # ``numpy.core``, numpy 2 ``numpy._core``); builtins.set/frozenset appear in protocol < 4 pickles.
@@ -91,10 +124,13 @@ class _SafeUnpickler(pickle.Unpickler):
     def __init__(self, file, path: Path):
         super().__init__(file)
         self._path = path
+        self.budget = _ArrayBudget(path)
 
     def find_class(self, module: str, name: str):
         if module == "__builtin__":  # protocol < 3 pickles written by Python 2 name builtins so
             module = "builtins"
+        if module in ("numpy.core.multiarray", "numpy._core.multiarray") and name == "_reconstruct":
+            return functools.partial(_reconstruct, self.budget)
         if module in ("numpy.core.multiarray", "numpy._core.multiarray") and name in _NUMPY_GLOBALS:
             return getattr(_multiarray(), name)
         if (module, name) in _ALLOWED:
@@ -110,6 +146,92 @@ class _SafeUnpickler(pickle.Unpickler):
 
     def persistent_load(self, pid):
         raise UnsafePickleError(f"{self._path}: refusing persistent id {pid!r} in pickle")
+
+
+def _human_bytes(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024 or unit == "PiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n} B"
+
+
+class _ArrayBudget:
+    """What the arrays of one pickle have asked to allocate so far, against MAX_PICKLE_ARRAY_BYTES."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.used = path, 0
+
+    def take(self, shape, dtype, what: str) -> None:
+        if not (isinstance(shape, tuple) and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0
+                                                 for n in shape)):
+            raise UnsafePickleError(f"{self.path}: refusing {what} with shape {shape!r} in pickle "
+                                    "(expected a tuple of non-negative integers)")
+        if not isinstance(dtype, np.dtype):
+            raise UnsafePickleError(f"{self.path}: refusing {what} with dtype {type(dtype).__name__} in pickle")
+        nbytes = math.prod(shape) * max(dtype.itemsize, 1)  # Python ints: no overflow
+        if self.used + nbytes > MAX_PICKLE_ARRAY_BYTES:
+            raise UnsafePickleError(
+                f"{self.path}: refusing a pickle that asks for {_human_bytes(self.used + nbytes)} of numpy arrays "
+                f"(shape {list(shape)} of {dtype}); the limit is {_human_bytes(MAX_PICKLE_ARRAY_BYTES)} "
+                "(MAX_PICKLE_ARRAY_BYTES)")
+        self.used += nbytes
+
+
+class _Array(np.ndarray):
+    """An ndarray while it is being unpickled: its ``__setstate__`` (the BUILD of the array's
+    shape, dtype and data) charges the budget before numpy allocates anything. ``load_pickle``
+    turns every one back into a plain ``np.ndarray`` (a view, no copy)."""
+
+    def __setstate__(self, state):
+        budget = self.__dict__.get("_budget")
+        if budget is None or not (isinstance(state, tuple) and len(state) in (4, 5)):
+            path = budget.path if budget is not None else "pickle"
+            raise UnsafePickleError(f"{path}: refusing an ndarray state of {type(state).__name__} in pickle")
+        shape, dtype = state[-4], state[-3]
+        if isinstance(shape, list):
+            shape = tuple(shape)
+        budget.take(shape, dtype, "numpy array")
+        # an object array's data is a list of its items: numpy allocates the shape's pointers first
+        if dtype.hasobject and not (isinstance(state[-1], list) and len(state[-1]) == math.prod(shape)):
+            raise UnsafePickleError(f"{budget.path}: refusing an object array whose items do not match "
+                                    f"its shape {list(shape)} in pickle")
+        super().__setstate__(state)
+
+
+def _reconstruct(budget: _ArrayBudget, *args):
+    # numpy writes ``_reconstruct(ndarray, (0,), b"b")`` then BUILDs the real shape and data
+    if len(args) != 3 or args[0] is not np.ndarray:
+        raise _refuse(budget.path, "numpy _reconstruct", args)
+    try:
+        dtype = np.dtype(args[2])
+    except (TypeError, ValueError) as e:
+        raise DatasetError(f"{budget.path}: inconsistent array in pickle ({e})") from e
+    shape = tuple(args[1]) if isinstance(args[1], (tuple, list)) else args[1]
+    budget.take(shape, dtype, "numpy _reconstruct")
+    arr = _multiarray()._reconstruct(_Array, shape, dtype)
+    arr._budget = budget
+    return arr
+
+
+def _plain(x, depth: int = 0):
+    """``x`` with every :class:`_Array` a plain ``np.ndarray`` (containers rebuilt or updated in place)."""
+    if isinstance(x, _Array):
+        x.__dict__.pop("_budget", None)
+        return x.view(np.ndarray)
+    if isinstance(x, dict):
+        for k, v in x.items():
+            if isinstance(v, (_Array, dict, list, tuple)):
+                x[k] = _plain(v, depth + 1)
+        return x
+    if isinstance(x, list):
+        for i, v in enumerate(x):
+            if isinstance(v, (_Array, dict, list, tuple)):
+                x[i] = _plain(v, depth + 1)
+        return x
+    if isinstance(x, tuple) and any(isinstance(v, (_Array, dict, list, tuple)) for v in x):
+        return type(x)(_plain(v, depth + 1) for v in x) if type(x) is tuple else x
+    return x
 
 
 def _refuse(path: Path, what: str, args) -> UnsafePickleError:
@@ -184,16 +306,71 @@ def _multiarray():
     return ma
 
 
-def load_pickle(path: str | Path) -> dict:
-    """Load a ScenarioNet pickle with the restricted unpickler; the top level must be a dict."""
-    path = Path(path)
+def _kind_of(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                       (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def read_regular_file(path: Path, limit: int | None = None) -> bytes:
+    """The bytes of ``path``, refused unless it is a regular file of at most ``limit`` bytes
+    (default :data:`MAX_PICKLE_FILE_BYTES`).
+
+    Opened non-blocking and checked on the open descriptor (no race between check and read): a
+    FIFO named ``*.pkl`` would otherwise block the reader forever waiting for a writer."""
+    limit = MAX_PICKLE_FILE_BYTES if limit is None else limit
     try:
-        with open(path, "rb") as f:
-            data = _SafeUnpickler(f, path).load()
-    except UnsafePickleError:
-        raise
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
     except FileNotFoundError as e:
         raise DatasetError(f"{path}: file not found") from e
+    except IsADirectoryError as e:
+        raise DatasetError(f"{path}: not a regular file (a directory)") from e
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot open ({e.strerror or e})") from e
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise DatasetError(f"{path}: not a regular file ({_kind_of(st.st_mode)}); refusing to read it")
+        if st.st_size > limit:
+            raise DatasetError(f"{path}: {_human_bytes(st.st_size)} is over the limit of {_human_bytes(limit)} "
+                               "for one scenario pickle (MAX_PICKLE_FILE_BYTES)")
+    except BaseException:
+        os.close(fd)
+        raise
+    with os.fdopen(fd, "rb", buffering=0) as f:
+        try:
+            raw = f.read(limit + 1)  # the file may have grown since fstat
+        except OSError as e:
+            raise DatasetError(f"{path}: cannot read ({e.strerror or e})") from e
+    if len(raw) > limit:
+        raise DatasetError(f"{path}: over the limit of {_human_bytes(limit)} for one scenario pickle "
+                           "(MAX_PICKLE_FILE_BYTES)")
+    return raw
+
+
+def load_pickle(path: str | Path) -> dict:
+    """Load a ScenarioNet pickle with the restricted unpickler; the top level must be a dict.
+
+    Refused with a :class:`~rectify.errors.DatasetError` naming the file: anything but a regular
+    file (read without blocking), a file over :data:`MAX_PICKLE_FILE_BYTES`, arrays asking for
+    more than :data:`MAX_PICKLE_ARRAY_BYTES` (:class:`~rectify.errors.UnsafePickleError`)."""
+    path = Path(path)
+    raw = read_regular_file(path)
+    try:
+        # from memory: a length the pickle declares cannot exceed what the file holds
+        data = _SafeUnpickler(io.BytesIO(raw), path).load()
+        data = _plain(data)
+    except UnsafePickleError:
+        raise
+    except DatasetError:
+        raise
+    except MemoryError:
+        raise DatasetError(f"{path}: the pickle asks for more memory than this machine has; refusing it") from None
+    except RecursionError:
+        raise DatasetError(f"{path}: not a readable pickle (nested too deeply)") from None
     except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError) as e:
         raise DatasetError(f"{path}: not a readable pickle ({type(e).__name__}: {e})") from e
     if not isinstance(data, dict):
@@ -296,25 +473,100 @@ def _id_list(v) -> list[str]:
     return [str(v)]
 
 
-def parse_map(data: dict, path: Path) -> tuple[LaneGraph, list[np.ndarray], list[np.ndarray], list[np.ndarray],
-                                               list[np.ndarray]]:
-    """Lanes (global), lane polygons, centerlines of lanes without a polygon, road-edge polylines
-    and closed drivable-area boundary rings."""
+# Map feature types of ScenarioNet's converters (``metadrive.type.MetaDriveType``), by what the
+# simulator makes of them. Any feature may carry a ``polyline``, a ``polygon`` or both: the
+# converters write areas as polygons and lines as polylines, but not every conversion agrees.
+#: Lanes: the lane graph (from the ``polyline``, the centreline) and the drivable area (``polygon``).
+LANE_TYPES = frozenset({"LANE_SURFACE_STREET", "LANE_SURFACE_UNSTRUCTURE", "LANE_UNKNOWN", "LANE_FREEWAY",
+                        "LANE_BIKE_LANE"})
+#: Road edges (``BOUNDARY_UNKNOWN`` is ``"UNKNOWN"``): lines bounding the drivable area (Waymo-style files).
+EDGE_TYPES = frozenset({"ROAD_EDGE_BOUNDARY", "ROAD_EDGE_MEDIAN", "UNKNOWN"})
+#: Sidewalks: an area off the road (a ``polygon``); a ``polyline`` alone is the kerb, a road edge.
+SIDEWALK_TYPES = frozenset({"ROAD_EDGE_SIDEWALK"})
+#: Areas vehicles drive over: drivable, even where they cross a sidewalk (a driveway's kerb cut).
+ON_ROAD_AREA_TYPES = frozenset({"CROSSWALK", "SPEED_BUMP", "DRIVEWAY"})
+#: Written by the converters but not used by the simulator (road markings, stop signs' positions):
+#: skipped and counted, like any type not named here.
+UNUSED_TYPES = frozenset({"UNKNOWN_LINE", "ROAD_LINE_BROKEN_SINGLE_WHITE", "ROAD_LINE_SOLID_SINGLE_WHITE",
+                          "ROAD_LINE_SOLID_DOUBLE_WHITE", "ROAD_LINE_BROKEN_SINGLE_YELLOW",
+                          "ROAD_LINE_BROKEN_DOUBLE_YELLOW", "ROAD_LINE_SOLID_SINGLE_YELLOW",
+                          "ROAD_LINE_SOLID_DOUBLE_YELLOW", "ROAD_LINE_PASSING_DOUBLE_YELLOW", "STOP_SIGN"})
+
+
+def feature_role(ftype: str, fid: str = "") -> str:
+    """``"lane"``, ``"ring"`` (a ``boundary_<i>`` drivable-area outline of the nuScenes converter),
+    ``"edge"``, ``"sidewalk"``, ``"on_road"`` or ``"unused"``."""
+    if ftype in LANE_TYPES or (ftype.startswith("LANE_") and not ftype.startswith("LANE_STATE")):
+        return "lane"
+    if fid.startswith("boundary_"):
+        return "ring"
+    if ftype in SIDEWALK_TYPES:
+        return "sidewalk"
+    if ftype in EDGE_TYPES or ftype.startswith("ROAD_EDGE_"):
+        return "edge"
+    if ftype in ON_ROAD_AREA_TYPES:
+        return "on_road"
+    return "unused"
+
+
+@dataclass
+class MapParts:
+    """The map of one file in the global frame, as the simulator uses it."""
+
+    lanes: LaneGraph
+    lane_polygons: list[np.ndarray] = field(default_factory=list)  # rings [N, 2] of lanes with a polygon
+    bare_centerlines: list[np.ndarray] = field(default_factory=list)  # lanes without a polygon (buffered)
+    edges: list[np.ndarray] = field(default_factory=list)  # road-edge polylines [N, 2]
+    rings: list[np.ndarray] = field(default_factory=list)  # closed drivable-area outlines (even-odd)
+    on_road: list[np.ndarray] = field(default_factory=list)  # crosswalk / speed-bump / driveway rings
+    off_road: list[np.ndarray] = field(default_factory=list)  # sidewalk rings
+    skipped: collections.Counter = field(default_factory=collections.Counter)  # "<TYPE>" or "<TYPE> (why)" -> n
+
+
+def _closed(ring: np.ndarray) -> np.ndarray:
+    return ring if np.linalg.norm(ring[0] - ring[-1]) < 1e-3 else np.concatenate([ring, ring[:1]])
+
+
+def parse_map(data: dict, path: Path) -> MapParts:
+    """Lanes, lane polygons, centerlines of lanes without a polygon, road edges, drivable-area
+    rings and the on- and off-road areas of a file's ``map_features``.
+
+    A feature the simulator uses needs a ``polyline`` or a ``polygon`` (either, or both); one with
+    neither raises a :class:`~rectify.errors.DatasetError` naming the file, the feature id and the
+    field. Where a line is needed and only a polygon is given, the polygon's boundary is the line;
+    where an area is needed and only a polyline of 3+ points is given, it is the area's outline.
+    Features of other types, and shapes too small to use (an area of < 3 points), are skipped and
+    counted in :attr:`MapParts.skipped`."""
     features = _get(data, "map_features", path, "", dict)
-    center, polys, bare, edges, rings = {}, [], [], [], []
+    parts = MapParts(LaneGraph.from_ids({}, {}, {}, None, {}))
+    center: dict[str, np.ndarray] = {}
     succ, neigh, speed = {}, {}, {}
     for fid, f in features.items():
+        where = f"map_features[{fid!r}]"
         if not isinstance(f, dict):
-            raise DatasetError(f"{path}: field map_features[{fid!r}] must be a dict")
+            raise DatasetError(f"{path}: field {where} must be a dict")
         ftype = str(f.get("type", ""))
-        if ftype.startswith("LANE"):
-            line = _array(_get(f, "polyline", path, f"map_features[{fid!r}]."), path,
-                          f"map_features[{fid!r}].polyline", (2,), None)
-            center[str(fid)] = line[:, :2]
-            if f.get("polygon") is not None and len(f["polygon"]) >= 3:
-                polys.append(_array(f["polygon"], path, f"map_features[{fid!r}].polygon", (2,), None)[:, :2])
-            elif len(line) >= 2:
-                bare.append(line[:, :2])
+        role = feature_role(ftype, str(fid))
+        if role == "unused":
+            parts.skipped[ftype or "(no type)"] += 1
+            continue
+        line = None if f.get("polyline") is None else _array(f["polyline"], path, f"{where}.polyline", (2,), None)[:, :2]
+        poly = None if f.get("polygon") is None else _array(f["polygon"], path, f"{where}.polygon", (2,), None)[:, :2]
+        if line is None and poly is None:
+            raise DatasetError(f"{path}: map feature {fid!r} ({ftype}) has neither field {where}.polyline nor "
+                               f"{where}.polygon")
+        if poly is not None and len(poly) < 3:
+            poly = None  # too small for an area: the polyline, if any, stands alone
+            parts.skipped[f"{ftype} (polygon of < 3 points)"] += 1
+        if role == "lane":
+            if poly is not None:
+                parts.lane_polygons.append(poly)
+            if line is None:  # an area without a centreline: drivable, but no lane to follow
+                parts.skipped[f"{ftype} (polygon only: drivable area, no lane)"] += 1
+                continue
+            center[str(fid)] = line
+            if poly is None and len(line) >= 2:
+                parts.bare_centerlines.append(line)
             if "exit_lanes" in f:
                 succ[str(fid)] = _id_list(f.get("exit_lanes"))
             neigh[str(fid)] = _id_list(f.get("left_neighbor")) + _id_list(f.get("right_neighbor"))
@@ -322,17 +574,62 @@ def parse_map(data: dict, path: Path) -> tuple[LaneGraph, list[np.ndarray], list
                 speed[str(fid)] = float(f["speed_limit_mph"]) * 0.44704
             elif f.get("speed_limit_kmh"):
                 speed[str(fid)] = float(f["speed_limit_kmh"]) / 3.6
-        elif str(fid).startswith("boundary_") and "polyline" in f:
-            ring = _array(f["polyline"], path, f"map_features[{fid!r}].polyline", (2,), None)[:, :2]
+        elif role == "ring":
+            ring = _closed(poly) if poly is not None else line
             if len(ring) >= 4 and np.linalg.norm(ring[0] - ring[-1]) < 1e-3:
-                rings.append(ring)
-        elif ftype.startswith("ROAD_EDGE"):
-            edges.append(_array(_get(f, "polyline", path, f"map_features[{fid!r}]."), path,
-                                f"map_features[{fid!r}].polyline", (2,), None)[:, :2])
-    graph = LaneGraph.from_ids(center, succ, neigh, None, speed)
+                parts.rings.append(ring)
+            else:  # an open boundary line is a marking, not an outline
+                parts.skipped[f"{ftype} (open boundary line)"] += 1
+        elif role == "edge":
+            if line is not None and len(line) >= 2:
+                parts.edges.append(line)
+            elif poly is not None:
+                parts.edges.append(_closed(poly))  # the area's boundary is the edge
+            else:
+                parts.skipped[f"{ftype} (line of < 2 points)"] += 1
+        else:  # an area: sidewalk (off the road) or on the road
+            area = poly
+            if area is None and line is not None and len(line) >= 3:
+                closed = len(line) >= 4 and np.linalg.norm(line[0] - line[-1]) < 1e-3
+                # an open sidewalk line is its kerb (below); a crosswalk's corners need not close
+                area = line if closed or role == "on_road" else None
+            if area is not None:
+                (parts.off_road if role == "sidewalk" else parts.on_road).append(area)
+            elif role == "sidewalk" and line is not None and len(line) >= 2:
+                parts.edges.append(line)  # a sidewalk given as its kerb line: a road edge
+            else:
+                parts.skipped[f"{ftype} (area of < 3 points)"] += 1
+    parts.lanes = LaneGraph.from_ids(center, succ, neigh, None, speed)
     if not succ:  # no connectivity in the file: infer it from geometry
-        graph.successors = infer_successors(graph.centerlines)
-    return graph, polys, bare, edges, rings
+        parts.lanes.successors = infer_successors(parts.lanes.centerlines)
+    return parts
+
+
+def _union(rings: list[np.ndarray]):
+    geoms = []
+    for ring in rings:
+        g = sg.Polygon(ring)
+        geoms.append(g if g.is_valid else shapely.make_valid(g))
+    return shapely.union_all(geoms) if geoms else sg.Polygon()
+
+
+def with_areas(area, on_road, off_road, bounds: tuple[float, float, float, float] | None = None):
+    """``(area − off_road) ∪ on_road``, polygonal; clipped to ``bounds`` first when given (the
+    per-window areas of road-edge maps)."""
+    if off_road.is_empty and on_road.is_empty:
+        return area
+    if bounds is not None:
+        box = sg.box(*bounds)
+        on_road, off_road = on_road.intersection(box), off_road.intersection(box)
+    if not off_road.is_empty:
+        area = area.difference(off_road)
+    if not on_road.is_empty:
+        area = area.union(on_road)
+    if isinstance(area, (sg.Polygon, sg.MultiPolygon)):
+        return area
+    # a difference or union may leave lines or points where shapes touch: only areas are drivable
+    polys = [g for g in getattr(area, "geoms", []) if isinstance(g, (sg.Polygon, sg.MultiPolygon))]
+    return shapely.union_all(polys) if polys else sg.Polygon()
 
 
 def rings_area(rings: list[np.ndarray]):
@@ -356,8 +653,12 @@ def find_files(directory: str | Path) -> list[Path]:
 
 
 def scenarios_from_file(path: str | Path, cfg: WindowConfig = DEFAULT_WINDOW, *,
-                        ego_as_target: bool = False) -> Iterator[Scenario]:
-    """Every (window, target) scenario of one ScenarioNet file, in time then track order."""
+                        ego_as_target: bool = False,
+                        skipped_features: collections.Counter | None = None) -> Iterator[Scenario]:
+    """Every (window, target) scenario of one ScenarioNet file, in time then track order.
+
+    Raises :class:`~rectify.errors.DatasetError` naming the file and field of what is malformed.
+    ``skipped_features`` (when given) counts the map features the simulator does not use."""
     path = Path(path)
     data = load_pickle(path)
     raw, sdc = parse_tracks(data, path)
@@ -366,7 +667,10 @@ def scenarios_from_file(path: str | Path, cfg: WindowConfig = DEFAULT_WINDOW, *,
     grid = t0 + np.arange(int(np.floor((raw.times[-1] - t0) / cfg.dt + 1e-6)) + 1) * cfg.dt
     xy, yaw, vel, valid = resample_tracks(raw.times, raw.xy, raw.yaw, raw.valid, grid, vel=raw.vel)
     tracks = Tracks(xy, yaw, vel, valid, raw.size, raw.kind, raw.ids, grid)
-    lanes, lane_polys, bare, edges, rings = parse_map(data, path)
+    parts = parse_map(data, path)
+    if skipped_features is not None:
+        skipped_features.update(parts.skipped)
+    lanes, edges = parts.lanes, parts.edges
     pieces = split_lanes(lanes, cfg.lane_piece_m, cfg.lane_spacing_m)
     index = {k: i for i, k in enumerate(tracks.ids)}
     ttp = meta.get("tracks_to_predict")
@@ -375,12 +679,13 @@ def scenarios_from_file(path: str | Path, cfg: WindowConfig = DEFAULT_WINDOW, *,
         candidates = [index[str(v.get("track_id", k)) if isinstance(v, dict) else str(k)]
                       for k, v in ttp.items() if (str(v.get("track_id", k)) if isinstance(v, dict) else str(k)) in index]
     exclude = () if ego_as_target or sdc not in index else (index[sdc],)
-    if rings:
-        area_full = rings_area(rings)
+    on_road, off_road = _union(parts.on_road), _union(parts.off_road)
+    if parts.rings:
+        area_full = with_areas(rings_area(parts.rings), on_road, off_road)
     elif edges:
         area_full = None  # built per window from the road-edge arrangement
     else:
-        area_full = lanes_union(lane_polys, bare)
+        area_full = with_areas(lanes_union(parts.lane_polygons, parts.bare_centerlines), on_road, off_road)
     scene_id = str(meta.get("scenario_id", data.get("id", path.stem)))
     map_name = str(meta.get("map", ""))
     for start in window_starts(len(grid), cfg):
@@ -388,7 +693,7 @@ def scenarios_from_file(path: str | Path, cfg: WindowConfig = DEFAULT_WINDOW, *,
             bounds = target_bounds(tracks, target, start, cfg)
             if area_full is None:
                 pts = np.concatenate(lanes.centerlines) if len(lanes) else np.zeros((0, 2))
-                area = area_from_edges(edges, pts, bounds)
+                area = with_areas(area_from_edges(edges, pts, bounds), on_road, off_road, bounds)
             else:
                 area = area_full
             yield build_scenario(tracks, target, start, cfg, lanes=pieces, area=area, source=SOURCE,
@@ -396,10 +701,82 @@ def scenarios_from_file(path: str | Path, cfg: WindowConfig = DEFAULT_WINDOW, *,
                                  map_name=map_name, bounds=bounds, presplit=True)
 
 
+# What a malformed file may raise besides DatasetError on its way through numpy, shapely and the
+# scenario builder: it skips that file (named in the report), never the conversion.
+_FILE_ERRORS = (DatasetError, ValueError, TypeError, KeyError, IndexError, AttributeError, ArithmeticError,
+                shapely.errors.ShapelyError, MemoryError, RecursionError)
+#: Skipped files listed one per line on stderr by ``rectify prepare``; the rest are in the manifest.
+SHOWN_SKIPPED_FILES = 20
+
+
+@dataclass
+class ScenarioNetReport:
+    """What a conversion made of its files: scenarios, files skipped (each with its error) and map
+    features the simulator does not use (by type). Stored in the prepared dataset's
+    ``manifest.json`` as ``config.report``."""
+
+    files: int = 0  # files converted
+    scenarios: int = 0
+    skipped_files: dict[str, str] = field(default_factory=dict)  # path -> the one-line error
+    skipped_features: collections.Counter = field(default_factory=collections.Counter)
+
+    def to_dict(self) -> dict:
+        return {"files_converted": self.files, "scenarios": self.scenarios, "files_skipped": len(self.skipped_files),
+                "skipped_files": dict(self.skipped_files),
+                "map_features_skipped": dict(sorted(self.skipped_features.items()))}
+
+    def summary(self) -> str:
+        total = self.files + len(self.skipped_files)
+        parts = [f"{SOURCE}: {self.scenarios} scenarios from {self.files} of {total} files"]
+        if self.skipped_files:
+            parts.append(f"skipped {len(self.skipped_files)} unreadable file(s), first: "
+                         f"{next(iter(self.skipped_files.values()))}")
+        if self.skipped_features:
+            shown = ", ".join(f"{k} {v}" for k, v in sorted(self.skipped_features.items()))
+            parts.append(f"map features not used: {shown}")
+        return "; ".join(parts)
+
+
+def _error_line(path: Path, e: BaseException) -> str:
+    if isinstance(e, DatasetError):
+        return str(e).splitlines()[0] if str(e) else f"{path}: {type(e).__name__}"
+    if isinstance(e, MemoryError):
+        return f"{path}: asks for more memory than this machine has"
+    return f"{path}: not a readable ScenarioNet scenario ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+
+
+def scenarios_from_files(files: list[Path], cfg: WindowConfig = DEFAULT_WINDOW, *, ego_as_target: bool = False,
+                         report: ScenarioNetReport | None = None) -> Iterator[Scenario]:
+    """The scenarios of every file, skipping (and recording in ``report``) each file that cannot
+    be read or converted: one bad file never loses the others. A file's scenarios are made in full
+    before any is yielded, so a file that fails half-way contributes none. Raises
+    :class:`~rectify.errors.DatasetError` when no file at all could be converted."""
+    report = report if report is not None else ScenarioNetReport()
+    for p in files:
+        counts: collections.Counter = collections.Counter()
+        try:
+            made = list(scenarios_from_file(p, cfg, ego_as_target=ego_as_target, skipped_features=counts))
+        except _FILE_ERRORS as e:
+            report.skipped_files[str(p)] = _error_line(Path(p), e)
+            continue
+        report.files += 1
+        report.scenarios += len(made)
+        report.skipped_features.update(counts)
+        yield from made
+    if files and not report.files:
+        raise DatasetError(f"none of the {len(files)} ScenarioNet file(s) could be converted; first: "
+                           f"{next(iter(report.skipped_files.values()))}")
+
+
 def load_scenarios(directory: str | Path, cfg: WindowConfig = DEFAULT_WINDOW, *,
-                   ego_as_target: bool = False) -> list[Scenario]:
-    """All scenarios of every pickle below ``directory``."""
-    return [s for p in find_files(directory) for s in scenarios_from_file(p, cfg, ego_as_target=ego_as_target)]
+                   ego_as_target: bool = False, report: ScenarioNetReport | None = None) -> list[Scenario]:
+    """All scenarios of every pickle below ``directory``; unreadable files are skipped, recorded in
+    ``report`` and named in a warning."""
+    report = report if report is not None else ScenarioNetReport()
+    out = list(scenarios_from_files(find_files(directory), cfg, ego_as_target=ego_as_target, report=report))
+    if report.skipped_files:
+        warnings.warn(report.summary(), stacklevel=2)
+    return out
 
 
 # ----------------------------------------------------------------------------------- `rectify prepare scenarionet`
@@ -418,11 +795,21 @@ def prepare(config: ScenarioNetPrepareConfig, *, progress: bool = False) -> Prep
     files = find_files(config.dir)  # fail early, before any writing
     ego = bool(config.ego_as_target)
 
-    def gen() -> Iterator[Scenario]:
-        for p in files:
-            yield from scenarios_from_file(p, cfg, ego_as_target=ego)
-
     meta = {"dir": str(config.dir), "files": len(files), "ego_as_target": ego, **cfg.to_dict()}
+
+    def gen() -> Iterator[Scenario]:
+        report = ScenarioNetReport()  # afresh on every pass over the split
+        yield from scenarios_from_files(files, cfg, ego_as_target=ego, report=report)
+        # the storage writes the manifest (with this config) after the last scenario: the report
+        # lands in manifest.json as config.report
+        meta["report"] = report.to_dict()
+        for line in list(report.skipped_files.values())[:SHOWN_SKIPPED_FILES]:
+            print(f"skipped {line}", file=sys.stderr)
+        if len(report.skipped_files) > SHOWN_SKIPPED_FILES:
+            print(f"skipped {len(report.skipped_files) - SHOWN_SKIPPED_FILES} more file(s): see config.report "
+                  "in the dataset's manifest.json", file=sys.stderr)
+        print(report.summary(), file=sys.stderr)
+
     return PreparedSplits(source=SOURCE, splits={"all": _Lazy(gen)}, eval_split="all", config=meta)
 
 
@@ -436,5 +823,8 @@ class _Lazy:
         return iter(self._fn())
 
 
-__all__ = ["NUSCENES_EGO_SIZE", "SOURCE", "ScenarioNetPrepareConfig", "find_files", "load_pickle", "load_scenarios",
-           "parse_map", "parse_tracks", "prepare", "scenarios_from_file"]
+__all__ = ["EDGE_TYPES", "LANE_TYPES", "MAX_PICKLE_ARRAY_BYTES", "MAX_PICKLE_FILE_BYTES", "NUSCENES_EGO_SIZE",
+           "ON_ROAD_AREA_TYPES", "SIDEWALK_TYPES", "SOURCE", "UNUSED_TYPES", "MapParts", "ScenarioNetPrepareConfig",
+           "ScenarioNetReport", "feature_role", "find_files", "load_pickle", "load_scenarios", "parse_map",
+           "parse_tracks", "prepare", "read_regular_file", "scenarios_from_file", "scenarios_from_files",
+           "with_areas"]

@@ -37,6 +37,7 @@ EXPECTED = {  # section -> figures every run must contain (the issue's items)
     "synthetic": ("scenarios_per_s_w1",),
     "storage": ("bytes_per_scenario", "bytes_per_scenario_drivable_bits", "v1_padded_bytes_per_scenario",
                 "batch32_ms_t1"),
+    "rollouts": ("bytes_per_record_tiny_log", "bytes_per_record_tiny_reactive"),
     "reproduce": ("train_s_j1", "train_s_j2", "wall_s_j1", "wall_s_j2"),
     "cli": ("help_top", "help_train", "help_max_s"),
 }

@@ -131,3 +131,103 @@ def test_compare_reads_reproduces_per_model_outcome_files(eval_dir, tmp_path, ca
     # --agents reactive finds only the reactive file: constant velocity has none
     assert main(["compare", str(cache), "--agents", "reactive", "--out", str(tmp_path / "r.json"), *argv]) == 1
     assert "'constant-velocity' is not in" in capsys.readouterr().err
+
+
+@pytest.fixture
+def three_models(eval_dir, tmp_path):
+    """A reproduce-style OUT/eval of three models: the run's two and a third with every collision flipped."""
+    from rectify.eval.outcomes import Outcomes, write_outcomes
+
+    whole = Outcomes.load(eval_dir / "outcomes.npz")
+    cache = tmp_path / "eval"
+    cache.mkdir()
+    for name, source, flip in (("constant-velocity", "constant-velocity", False),
+                               ("lane-following", "lane-following", False), ("CL@2/s0", "lane-following", True)):
+        per = {}
+        for h in whole.h_steps:
+            fields = {f: v[0] for f, v in whole.get(source, h).items()}
+            if flip:
+                fields["collided"] = ~fields["collided"].astype(bool)
+            per[h] = {**fields, "index": whole.scenario_index}
+        stem = name.replace("/", "_").replace("@", "_h")
+        write_outcomes(cache / f"{stem}.npz", {name: per}, k=whole.k, scenario_ids=whole.scenario_id.tolist())
+    return cache
+
+
+def test_pairwise_comparisons_of_three_models_leave_three_files(three_models, capsys):
+    pairs = [("constant-velocity", "lane-following"), ("constant-velocity", "CL@2/s0"), ("lane-following", "CL@2/s0")]
+    for baseline, model in pairs:
+        assert main(["compare", str(three_models), "--baseline", baseline, "--model", model,
+                     "--bootstrap", "100"]) == 0, capsys.readouterr().err
+    files = sorted(p.name for p in three_models.glob("compare*.json"))
+    assert files == ["compare_constant-velocity_vs_CL_h2_s0.json", "compare_constant-velocity_vs_lane-following.json",
+                     "compare_lane-following_vs_CL_h2_s0.json"]
+    for baseline, model in pairs:
+        from rectify.eval.outcomes import compare_file_name
+        doc = json.loads((three_models / compare_file_name(baseline, model)).read_text())
+        assert (doc["baseline"], doc["model"]) == (baseline, model)
+    assert not (three_models / "compare.json").exists()
+
+
+def test_the_same_pair_again_replaces_its_file_atomically(three_models, capsys):
+    argv = ["compare", str(three_models), "--baseline", "lane-following", "--model", "CL@2/s0"]
+    assert main(argv + ["--bootstrap", "100"]) == 0
+    out = three_models / "compare_lane-following_vs_CL_h2_s0.json"
+    assert json.loads(out.read_text())["bootstrap"] == 100
+    assert main(argv + ["--bootstrap", "300", "--metric", "ADE_1"]) == 0  # no --overwrite needed
+    doc = json.loads(out.read_text())
+    assert doc["bootstrap"] == 300 and list(doc["metrics"]) == ["ADE_1"]
+    assert sorted(p.name for p in three_models.iterdir() if p.suffix != ".npz") == [out.name]  # no temp file left
+    # the reactive comparison of the same pair is another file (none here: no reactive outcomes)
+    from rectify.eval.outcomes import compare_file_name
+    assert compare_file_name("lane-following", "CL@2/s0", "reactive") == "compare_lane-following_vs_CL_h2_s0_reactive.json"
+
+
+def test_a_file_of_another_pair_with_the_same_name_is_not_replaced(three_models, capsys):
+    # "CL@2/s0" and "CL_h2_s0" map to one file name: the second comparison must not take the first's file
+    out = three_models / "compare_lane-following_vs_CL_h2_s0.json"
+    out.write_text(json.dumps({"baseline": "lane-following", "model": "CL_h2_s0", "agents": "log"}))
+    argv = ["compare", str(three_models), "--baseline", "lane-following", "--model", "CL@2/s0", "--bootstrap", "100"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "holds another comparison" in err and err.count("\n") == 1
+    assert json.loads(out.read_text())["model"] == "CL_h2_s0"
+    assert main(argv + ["--overwrite"]) == 0
+    assert json.loads(out.read_text())["model"] == "CL@2/s0"
+
+
+def test_file_stem_keeps_names_inside_their_folder():
+    from rectify.eval.outcomes import compare_file_name, file_stem
+
+    assert file_stem("CL@2/s1") == "CL_h2_s1" and file_stem("OL+ft") == "OLft"
+    assert file_stem("../../etc") == "_.._etc" and file_stem("a b:c\\d") == "a-b-c-d" and file_stem("") == "_"
+    name = compare_file_name("../x", "y z")
+    assert name == "compare__x_vs_y-z.json"
+
+
+@pytest.mark.parametrize("value, message", [("1000000000", "--bootstrap must be between 100 and 100,000"),
+                                            ("99", "--bootstrap must be between 100 and 100,000"),
+                                            ("1e9", "--bootstrap: invalid int value"),
+                                            ])
+def test_bootstrap_replicates_are_bounded_with_one_line(eval_dir, tmp_path, capsys, value, message):
+    argv = ["compare", str(eval_dir), "--baseline", "constant-velocity", "--model", "lane-following",
+            "--out", str(tmp_path / "b.json"), "--bootstrap", value]
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's own one-line error
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc != 0 and message in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "b.json").exists()
+
+
+def test_bootstrap_draws_are_bounded_by_the_number_of_scenarios(eval_dir, tmp_path, capsys, monkeypatch):
+    from rectify.cli import compare as cmp
+
+    monkeypatch.setattr(cmp, "MAX_BOOTSTRAP_DRAWS", 1000)  # 4 scenarios: at most 250 replicates
+    argv = ["compare", str(eval_dir), "--baseline", "constant-velocity", "--model", "lane-following",
+            "--out", str(tmp_path / "b.json")]
+    assert main(argv + ["--bootstrap", "300"]) == 1
+    err = capsys.readouterr().err
+    assert "pass at most --bootstrap 250" in err and err.count("\n") == 1
+    assert main(argv + ["--bootstrap", "250"]) == 0

@@ -66,7 +66,7 @@ def test_an_option_given_overrides_the_file(first_run, tmp_path):
 @pytest.mark.parametrize("change,message", [
     ({"stepz": 3}, "unknown key 'stepz'"),
     ({"lr": "fast"}, "lr must be a finite number"),
-    ({"lr": -1}, "TrainConfig.lr (--lr) must be > 0"),
+    ({"lr": -1}, "TrainConfig.lr (--lr) must be a number in (0, 10], got -1"),
     ({"mode": "rl"}, "mode must be one of"),
     ({"out": "elsewhere"}, "'out' says where the run goes"),
 ], ids=["unknown-key", "wrong-type", "bad-value", "bad-choice", "out-in-file"])
@@ -99,6 +99,7 @@ def test_resume_checks_config_json_and_old_checkpoints_still_resume(first_run, t
     # a run stopped before its first checkpoint holds config.json only: a changed setup is refused
     (run / "last.pt").unlink()
     (run / "best.pt").unlink()
+    (run / "metrics.csv").unlink()  # with it, --resume refuses to start over (tests/cli/test_data_loss.py)
     assert main(_train(run, tiny_dataset_path, "--lr", "0.002", "--seed", "5", "--resume")) == 1
     line = _last_line(capsys)
     assert "config.json" in line and "seed 3 → 5" in line
@@ -142,5 +143,5 @@ def test_eval_writes_its_config_and_replays_it(tmp_path, tiny_dataset_path, caps
 def test_eval_never_replaces_another_commands_config(first_run, tiny_dataset_path, capsys):
     before = (first_run / "config.json").read_bytes()
     assert main(_eval(first_run, tiny_dataset_path, "--overwrite")) == 1
-    assert "another kind of run" in _last_line(capsys)
+    assert "is a training run folder" in _last_line(capsys)  # rectify.io.check_output
     assert (first_run / "config.json").read_bytes() == before

@@ -153,3 +153,54 @@ def test_a_stale_options_file_entry_is_not_used(tmp_path, monkeypatch):
     assert prepare_cmd._snapshot_options("synthetic") is None
     assert prepare_cmd._snapshot_options("av2") is not None
     assert "--num" in _source_help("synthetic", help_only=True)  # imported instead
+
+
+def _all_parsers(help_only: bool) -> dict[str, argparse.ArgumentParser]:
+    """``rectify`` and every parser below it, built as :func:`rectify.cli.main.build_parser` does; a
+    lazily filled sub-parser (``prepare <source>``) is filled as ``--help`` (``help_only``: from
+    cli/prepare_options.json when it is current) or a run (the source imported) fills it."""
+    out: dict[str, argparse.ArgumentParser] = {}
+    todo = [("rectify", build_parser())]
+    while todo:
+        name, parser = todo.pop()
+        out[name] = parser
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for child, sp in action.choices.items():
+                    fill = getattr(action, "populate", {}).pop(child, None)
+                    if fill is not None:
+                        fill(help_only=help_only)
+                    todo.append((f"{name} {child}", sp))
+    return out
+
+
+def _described(text: str | None) -> str:
+    """An option's own description: its help less the shown default, case and spacing."""
+    text = re.sub(r"\(default: [^)]*\)", "", text or "")
+    return " ".join(text.split()).rstrip(" .;:").lower()
+
+
+@pytest.mark.parametrize("help_only", [True, False], ids=["help", "run"])
+def test_every_option_of_every_command_has_its_own_description(help_only):
+    """No option's help is empty and no two options of one command share one (issue: ``rectify prepare
+    synthetic --help`` described --history-s and --future-s with the same text)."""
+    parsers = _all_parsers(help_only)
+    assert {"rectify train", "rectify eval", "rectify reproduce"} <= set(parsers)
+    assert {f"rectify prepare {s}" for s in prepare_cmd.SOURCES} <= set(parsers)
+    problems = []
+    for name, parser in parsers.items():
+        seen: dict[str, str] = {}
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction) or not action.option_strings:
+                continue
+            if action.help == argparse.SUPPRESS:
+                continue
+            flag = action.option_strings[-1]
+            text = _described(action.help)
+            if not text:
+                problems.append(f"{name} {flag}: no description")
+            elif text in seen:
+                problems.append(f"{name} {flag}: the same description as {seen[text]}: {action.help!r}")
+            else:
+                seen[text] = flag
+    assert not problems, "\n".join(problems)

@@ -45,8 +45,8 @@ def test_a_field_a_preset_sets_shows_the_presets_default_the_others_the_dataclas
             assert "(default: the preset's, quick: " in action.help, (name, action.help)
         elif name in {f.name for f in dataclasses.fields(ReproduceConfig)}:
             assert "the preset's" not in action.help and "(default: " in action.help, (name, action.help)
-    assert options["finetune_steps"].help.endswith("(default: the preset's, quick: 400; cpu: 6400; paper: 20000)")
-    assert options["seeds"].help.endswith("(default: the preset's, quick: 0,1; cpu: 0,1,2; paper: 0,1,2)")
+    assert options["finetune_steps"].help.endswith("(default: the preset's, quick: 400; cpu: 6400; cost: 6400; paper: 20000)")
+    assert options["seeds"].help.endswith("(default: the preset's, quick: 0,1; cpu: 0,1,2; cost: 0,1,2,3; paper: 0,1,2)")
     assert options["curve_seeds"].help.endswith("(default: 2)")
     assert options["eval_h_steps"].help.endswith("(default: 6.0,3.0,2.0,1.5,1.0,0.5)")
     assert options["eval_scenarios"].help.endswith("(default: the whole evaluation split).")  # the docstring's
@@ -71,7 +71,7 @@ def test_flags_give_config_values(argv, expected):
 
 @pytest.mark.parametrize("argv, message", [
     (["--seeds", "0,,1"], "empty item"),
-    (["--synthetic-sizes", "16,8"], "synthetic_sizes must be (train, val, test)"),
+    (["--synthetic-sizes", "16,8"], "synthetic_sizes (--synthetic-sizes) must be a list of 3 integers"),
     (["--eval-agents", "reactive"], "eval_agents must be 'log' or 'log,reactive'"),
     (["--model", "huge"], "model (--model) must be an LMFormer preset"),
     (["--lambdas", "exponential"], "invalid choice"),

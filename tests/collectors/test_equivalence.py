@@ -57,8 +57,11 @@ def test_both_engines_build_the_same_loss_input_and_gradient(trainers):
     # one layout: flat B · S samples, rollout-major, rollout_id and nested labels
     assert d_col.batch_size == d_unr.batch_size == torch.Size([3 * 4])
     torch.testing.assert_close(d_col.get(ROLLOUT_ID), d_unr.get(ROLLOUT_ID))
-    for key in NESTED_LABEL_KEYS:  # the same scenarios, the same closed-loop states
-        torch.testing.assert_close(d_col.get(key), d_unr.get(key), rtol=1e-5, atol=1e-5, msg=str(key))
+    # the same scenarios, the same closed-loop states: within float32 resolution of a coordinate
+    # tens of metres from the origin (eps · 100 m ≈ 1e-5 m), since the engines order the frame change
+    # differently (seen: 2e-5 m apart on an AMD EPYC host; 0.1 mm would still be a different state)
+    for key in NESTED_LABEL_KEYS:
+        torch.testing.assert_close(d_col.get(key), d_unr.get(key), rtol=1e-5, atol=1e-4, msg=str(key))
     l_col, l_unr = col.loss_fn(d_col)["loss"], unr.loss_fn(d_unr)["loss"]
     torch.testing.assert_close(l_col, l_unr, rtol=1e-4, atol=1e-5)  # the loss scale too: mean over rollouts
     g_col, g_unr = _grads(col.model, l_col), _grads(unr.model, l_unr)

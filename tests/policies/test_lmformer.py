@@ -23,13 +23,15 @@ TINY_EVAL = dataclasses.replace(TINY, dropout=0.0)
 TINY_FULL = dataclasses.replace(TINY, dropout=0.0, encoder_layers=1)
 
 
-def _obs(batch: int, seed: int = 0, cfg: LMFormerConfig = TINY, **kw) -> dict[str, torch.Tensor]:
-    return random_observation(batch, cfg, generator=torch.Generator().manual_seed(seed), **kw)
+def _obs(batch: int, seed: int = 0, cfg: LMFormerConfig = TINY, device: torch.device | str = "cpu",
+         **kw) -> dict[str, torch.Tensor]:
+    obs = random_observation(batch, cfg, generator=torch.Generator().manual_seed(seed), **kw)
+    return {k: v.to(device) for k, v in obs.items()}
 
 
-def _model(cfg: LMFormerConfig, seed: int = 0) -> LMFormerD:
+def _model(cfg: LMFormerConfig, seed: int = 0, device: torch.device | str = "cpu") -> LMFormerD:
     torch.manual_seed(seed)
-    return LMFormerD(cfg).eval()
+    return LMFormerD(cfg).eval().to(device)
 
 
 def _assert_same(a: dict, b: dict, atol: float = 1e-5) -> None:
@@ -42,15 +44,15 @@ def cfg(request) -> LMFormerConfig:
     return request.param
 
 
-def test_outputs_follow_the_contract(cfg):
-    model = _model(cfg)
-    out = model(_obs(6, cfg=cfg), return_layers=True)
+def test_outputs_follow_the_contract(cfg, device):
+    model = _model(cfg, device=device)
+    out = model(_obs(6, cfg=cfg, device=device), return_layers=True)
     b, m, t = 6, cfg.num_modes, cfg.pred_steps
     assert out["loc"].shape == (b, m, t, 2) and out["scale"].shape == (b, m, t, 2)
     assert out["logits"].shape == (b, m) and out["scores"].shape == (b, m)
     assert out["trajectories"] is out["loc"]
     torch.testing.assert_close(out["scores"], torch.softmax(out["logits"], -1))
-    torch.testing.assert_close(out["scores"].sum(-1), torch.ones(b))
+    torch.testing.assert_close(out["scores"].sum(-1), torch.ones(b, device=device))
     assert bool((out["scale"] >= cfg.min_scale).all())
     assert out["layer_loc"].shape == (b, cfg.decoder_layers, m, t, 2)
     torch.testing.assert_close(out["layer_loc"][:, -1], out["loc"])
@@ -143,24 +145,24 @@ def test_rows_without_agents_or_lanes_give_finite_outputs(cfg):
     assert bool(torch.isfinite(empty["loc"]).all())
 
 
-def test_fused_and_math_attention_agree(cfg):
-    model = _model(cfg)
-    obs = _obs(3, seed=8, cfg=cfg)
+def test_fused_and_math_attention_agree(cfg, device):
+    model = _model(cfg, device=device)
+    obs = _obs(3, seed=8, cfg=cfg, device=device)
     fused = model(obs)
     with math_attention():
         explicit = model(obs)
     _assert_same(fused, explicit)
 
 
-def test_every_parameter_receives_a_gradient(cfg):
+def test_every_parameter_receives_a_gradient(cfg, device):
     torch.manual_seed(0)
-    model = LMFormerD(dataclasses.replace(cfg, dropout=0.1)).train()
-    obs = _obs(8, seed=9, cfg=cfg)
+    model = LMFormerD(dataclasses.replace(cfg, dropout=0.1)).train().to(device)
+    obs = _obs(8, seed=9, cfg=cfg, device=device)
     out = model(obs)
     g = torch.Generator().manual_seed(1)
-    labels = {"gt_future": torch.randn(8, cfg.pred_steps, 2, generator=g).cumsum(1),
-              "gt_mask": torch.ones(8, cfg.pred_steps, dtype=torch.bool),
-              "sample_index": torch.zeros(8, dtype=torch.long)}
+    labels = {"gt_future": torch.randn(8, cfg.pred_steps, 2, generator=g).cumsum(1).to(device),
+              "gt_mask": torch.ones(8, cfg.pred_steps, dtype=torch.bool, device=device),
+              "sample_index": torch.zeros(8, dtype=torch.long, device=device)}
     ClosedLoopNLL()(loss_input(out, labels))["loss"].backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)]
     assert not missing, f"no gradient for {missing}"
@@ -247,16 +249,16 @@ def test_overfits_a_small_batch():
     assert ade < 0.1, f"best-mode ADE after {step + 1} steps: {ade:.3f} m"
 
 
-def test_runs_on_the_sim_core_observation_and_trains_on_its_labels():
+def test_runs_on_the_sim_core_observation_and_trains_on_its_labels(device):
     core = pytest.importorskip("rectify.envs.core")
     factories = pytest.importorskip("factories")
     from rectify.scenarios.schema import Scenario
 
-    scenario = Scenario.stack([factories.make_scenario(num_agents=n) for n in (1, 3, 6)])
+    scenario = Scenario.stack([factories.make_scenario(num_agents=n) for n in (1, 3, 6)]).to(device)
     sim = core.SimConfig(h_step=2.0)
     state = core.reset(scenario, sim)
     obs, _ = core.observe(state, sim)
-    model = _model(TINY_EVAL)
+    model = _model(TINY_EVAL, device=device)
     out = model(obs)
     assert out["trajectories"].shape == (3, TINY.num_modes, TINY.pred_steps, 2)
     loss = ClosedLoopNLL()(loss_input(out, core.labels(state, sim)))["loss"]
@@ -273,10 +275,10 @@ def test_accepts_a_tensordict_observation():
     _assert_same(model(obs), model(TensorDict(obs, batch_size=[3])))
 
 
-def test_gradients_into_the_observation_are_finite(cfg):
+def test_gradients_into_the_observation_are_finite(cfg, device):
     """CL+Diff keeps the observation in the graph: padded zeros must not produce NaN gradients."""
-    model = _model(cfg)
-    obs = _obs(4, seed=14, cfg=cfg)
+    model = _model(cfg, device=device)
+    obs = _obs(4, seed=14, cfg=cfg, device=device)
     obs["agents_mask"][0] = False
     obs["lanes_valid"][1] = False
     leaves = {k: v.clone().requires_grad_(True) for k, v in obs.items() if v.dtype.is_floating_point}

@@ -25,17 +25,19 @@ horizon's last step the simulator takes the one-sided form, as the rule does at 
 from __future__ import annotations
 
 import functools
-import multiprocessing as mp
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 import shapely
 import torch
+from rectify.errors import ConfigError
 from rectify.geometry.frames import wrap_angle
 from rectify.geometry.kinematics import track_headings
 from rectify.geometry.raster import DEFAULT_RESOLUTION, pack_bits, raster_window
 from rectify.horizons import steps_in
+from rectify.processes import spawn_context
 from rectify.scenarios.schema import AgentKind, Scenario, ScenarioMeta
 from rectify.scenarios.sources.synthetic.maps import (
     LEFT,
@@ -51,6 +53,28 @@ INTERACTION_RADIUS = 15.0  # m: some agent must come this close to the target in
 MANOEUVRES: tuple[str, ...] = ("turn", "lane_change", "stop", "any")
 
 
+#: The range each numeric knob of :class:`SyntheticConfig` may take: ``(low, high, low_open)``. The
+#: upper bounds keep one scenario's allocations small (the raster is at most
+#: ``(2 * raster_margin + track extent) / raster_resolution`` cells a side) and the traffic
+#: simulation's agent count bounded; they lie far beyond any setting the generator was tuned for.
+LIMITS: dict[str, tuple[float, float, bool]] = {
+    "dt": (0.0, 10.0, True),
+    "history_s": (0.0, 60.0, True),
+    "future_s": (0.0, 60.0, True),
+    "density": (0.0, 10.0, True),
+    "speed_spread": (0.0, 10.0, True),
+    "stop_sign_prob": (0.0, 1.0, False),
+    "parking_prob": (0.0, 1.0, False),
+    "parked_density": (0.0, 10.0, False),
+    "stopped_prob": (0.0, 1.0, False),
+    "pedestrian_density": (0.0, 100.0, False),
+    "warmup_s": (0.0, 600.0, False),
+    "raster_margin": (0.0, 500.0, False),
+    "raster_resolution": (0.1, 10.0, False),
+    "agent_radius": (0.0, 1000.0, True),
+}
+
+
 @dataclass(frozen=True)
 class SyntheticConfig:
     """Knobs of the synthetic generator (difficulty and sampling).
@@ -58,7 +82,8 @@ class SyntheticConfig:
     Attributes:
         seed: base seed; scenario ``i`` uses ``np.random.default_rng([seed, i])``.
         dt: logged time step (s), a multiple of the 0.1 s simulation step.
-        history_s, future_s: seconds of history (ending at ``current``) and of logged future.
+        history_s: seconds of logged history before and including ``current`` (the observation).
+        future_s: seconds of logged future after ``current`` (the labels and the replayed agents).
         density: traffic density multiplier (initial spacing and inflow).
         speed_spread: spread of desired speeds around the limit (1 = default sigma 12%).
         family_weights: sampling weight of each map family, in the order of ``MAP_FAMILIES``.
@@ -95,28 +120,29 @@ class SyntheticConfig:
     agent_radius: float = 80.0
 
     def __post_init__(self) -> None:
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"SyntheticConfig.seed must be a non-negative int, got {self.seed!r}")
-        if not (self.dt > 0 and abs(self.dt / SIM_DT - round(self.dt / SIM_DT)) < 1e-6):
-            raise ValueError(f"SyntheticConfig.dt must be a positive multiple of {SIM_DT} s, got {self.dt}")
-        for name in ("history_s", "future_s"):
+        """Refuse a value outside :data:`LIMITS` (finite numbers only) before anything is generated:
+        :class:`~rectify.errors.ConfigError` naming the field, the value and the allowed range."""
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**63:
+            raise ConfigError(f"SyntheticConfig.seed must be an int in [0, 2**63), got {self.seed!r}")
+        for name, (low, high, low_open) in LIMITS.items():
             value = getattr(self, name)
-            if value <= 0:
-                raise ValueError(f"SyntheticConfig.{name} must be positive, got {value}")
-            steps_in(value, self.dt, name=f"SyntheticConfig.{name}")
-        for name in ("density", "speed_spread", "raster_resolution", "agent_radius"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"SyntheticConfig.{name} must be positive, got {getattr(self, name)}")
-        for name in ("parking_prob", "stopped_prob", "stop_sign_prob"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ValueError(f"SyntheticConfig.{name} must lie in [0, 1], got {getattr(self, name)}")
-        for name in ("parked_density", "pedestrian_density", "warmup_s", "raster_margin"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"SyntheticConfig.{name} must be >= 0, got {getattr(self, name)}")
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            if not ok or not ((value > low) if low_open else (value >= low)) or value > high:
+                allowed = f"{'(' if low_open else '['}{low:g}, {high:g}]"
+                raise ConfigError(f"SyntheticConfig.{name} must be a finite number in {allowed}, got {value!r}")
+        if abs(self.dt / SIM_DT - round(self.dt / SIM_DT)) > 1e-6:
+            raise ConfigError(f"SyntheticConfig.dt must be a positive multiple of {SIM_DT} s, got {self.dt}")
+        for name in ("history_s", "future_s"):
+            try:
+                steps_in(getattr(self, name), self.dt, name=f"SyntheticConfig.{name}")
+            except ValueError as e:
+                raise ConfigError(str(e)) from None
         for name, n in (("family_weights", len(MAP_FAMILIES)), ("manoeuvre_weights", len(MANOEUVRES))):
             w = tuple(getattr(self, name))
-            if len(w) != n or any(x < 0 for x in w) or sum(w) <= 0:
-                raise ValueError(f"SyntheticConfig.{name} needs {n} non-negative weights with a positive sum, got {w}")
+            if (len(w) != n or any(not isinstance(x, (int, float)) or not math.isfinite(x) or x < 0 for x in w)
+                    or sum(w) <= 0):
+                raise ConfigError(f"SyntheticConfig.{name} needs {n} finite non-negative weights with a positive "
+                                  f"sum, got {w}")
             object.__setattr__(self, name, tuple(float(x) for x in w))
 
     @property
@@ -435,9 +461,10 @@ def generate(config: SyntheticConfig, num: int, *, start: int = 0, workers: int 
              progress: bool = False) -> Iterator[Scenario]:
     """Scenarios ``start … start + num - 1`` in order; ``workers > 1`` uses a process pool.
 
-    Work is handed out one scene group at a time (see ``GROUP_SIZE``). Workers are forked where
-    the platform allows (fast start; the work is numpy only, no torch threads involved), spawned
-    elsewhere. Results do not depend on ``workers``.
+    Work is handed out one scene group at a time (see ``GROUP_SIZE``). Workers are spawned through
+    :func:`rectify.processes.spawn_context`, which does not re-run the caller's ``__main__``: the
+    first ``gym.make`` builds the default dataset here, from an unguarded script as well. Results
+    do not depend on ``workers``.
     """
     if num < 0 or workers < 1:
         raise ValueError(f"generate: num must be >= 0 and workers >= 1, got num={num}, workers={workers}")
@@ -456,7 +483,7 @@ def generate(config: SyntheticConfig, num: int, *, start: int = 0, workers: int 
         else:
             # spawn, never fork: a fork of a process whose torch/OpenMP threads hold a lock can
             # deadlock in the child (seen in the test suite); spawned workers start clean
-            pool = mp.get_context("spawn").Pool(workers)
+            pool = spawn_context().Pool(workers)
             results = pool.imap(_worker, jobs, chunksize=max(1, min(8, len(jobs) // (workers * 8))))
         try:
             for batch in results:

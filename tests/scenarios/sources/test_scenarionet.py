@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import pickle
 from pathlib import Path
 
@@ -171,6 +172,7 @@ def test_protocol_5_arrays_and_bytes_round_trip(tmp_path):
         for k in ("a", "f", "e"):
             np.testing.assert_array_equal(out[k], data[k])
             assert out[k].dtype == data[k].dtype and out[k].shape == data[k].shape
+            assert type(out[k]) is np.ndarray  # not the checked stand-in used while unpickling
         assert out["b"] == data["b"] and out["i"] == 7
 
 
@@ -295,7 +297,9 @@ def test_ego_placeholder_left_for_other_datasets_but_swapped(tmp_path):
     (lambda d: d["tracks"]["a"]["state"].__setitem__("position", np.zeros((5, 3))), "tracks['a'].state.position"),
     (lambda d: d["tracks"]["a"]["state"].__setitem__("velocity", "fast"), "tracks['a'].state.velocity"),
     (lambda d: d.__setitem__("tracks", {}), "tracks is empty"),
-    (lambda d: d["map_features"]["lane1"].pop("polyline"), "map_features['lane1'].polyline"),
+    # a lane with a polygon only is drivable area; with neither field it is malformed
+    (lambda d: [d["map_features"]["lane1"].pop(k) for k in ("polyline", "polygon")], "map_features['lane1'].polyline"),
+    (lambda d: d["map_features"]["lane1"].__setitem__("polygon", "wide"), "map_features['lane1'].polygon"),
     (lambda d: d.__setitem__("metadata", []), "metadata"),
 ])
 def test_malformed_files_name_the_file_and_field(tmp_path, mutate, field):
@@ -448,3 +452,290 @@ def test_real_drivable_and_collision_shares(real_scenarios):
     assert all_share >= 0.76
     # logged target futures never overlap a vehicle/pedestrian/cyclist box: measured 1.0
     assert collision_free_share(real_scenarios) >= 0.99
+
+
+# ----------------------------------------------------------------------------------- map features: polyline, polygon or both
+_SQUARE = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]])
+_LINE = np.array([[0.0, 0.0], [2.0, 0.0], [4.0, 0.5]])
+ALL_TYPES = sorted(sn.LANE_TYPES | sn.EDGE_TYPES | sn.SIDEWALK_TYPES | sn.ON_ROAD_AREA_TYPES | sn.UNUSED_TYPES)
+SHAPES = ("polyline", "polygon", "both")
+
+
+def _feature(ftype: str, shape: str, at: float) -> dict:
+    f = {"type": ftype}
+    if shape in ("polyline", "both"):
+        f["polyline"] = np.c_[_LINE + [at, 0.0], np.zeros(len(_LINE))]  # [N, 3] as the converters write
+    if shape in ("polygon", "both"):
+        f["polygon"] = _SQUARE + [at, 0.0]
+    return f
+
+
+def test_the_converters_types_are_metadrives():
+    # MetaDriveType's map feature names (metadrive/type.py), every one given a role
+    assert {"LANE_SURFACE_STREET", "LANE_SURFACE_UNSTRUCTURE", "LANE_BIKE_LANE", "LANE_FREEWAY", "LANE_UNKNOWN"} == sn.LANE_TYPES
+    for ftype, role in [("ROAD_EDGE_BOUNDARY", "edge"), ("ROAD_EDGE_MEDIAN", "edge"), ("UNKNOWN", "edge"),
+                        ("ROAD_EDGE_SIDEWALK", "sidewalk"), ("CROSSWALK", "on_road"), ("SPEED_BUMP", "on_road"),
+                        ("DRIVEWAY", "on_road"), ("STOP_SIGN", "unused"), ("ROAD_LINE_SOLID_DOUBLE_YELLOW", "unused"),
+                        ("UNKNOWN_LINE", "unused"), ("LANE_SURFACE_STREET", "lane"), ("TRAFFIC_LIGHT", "unused"),
+                        ("OBSTACLE", "unused"), ("", "unused")]:
+        assert sn.feature_role(ftype) == role, ftype
+    assert sn.feature_role("ROAD_LINE_SOLID_SINGLE_WHITE", "boundary_3") == "ring"
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_every_feature_type_reads_a_polyline_a_polygon_or_both(tmp_path, shape):
+    data = _scene()
+    feats = data["map_features"]
+    for i, ftype in enumerate(ALL_TYPES):
+        feats[f"{ftype}-{shape}"] = _feature(ftype, shape, 2000.0 + 10 * i)  # far from the scene's lanes
+    feats["stop"] = {"type": "STOP_SIGN", "lane": ["lane1"], "position": np.array([1000.0, 500.0, 0.0])}
+    parts = sn.parse_map(data, tmp_path / "x.pkl")
+    n = {role: sum(sn.feature_role(t) == role for t in ALL_TYPES) for role in ("lane", "edge", "sidewalk", "on_road")}
+    n_center = len(parts.lanes.centerlines) - 2  # less the scene's two lanes
+    if shape == "polyline":
+        assert n_center == n["lane"] and len(parts.bare_centerlines) == n["lane"]
+        assert len(parts.lane_polygons) == 2  # the scene's
+        # an open sidewalk polyline is its kerb: a road edge; a crosswalk's 3 corners are its outline
+        assert len(parts.edges) == n["edge"] + n["sidewalk"] and parts.off_road == []
+        assert len(parts.on_road) == n["on_road"]
+    elif shape == "polygon":
+        assert n_center == 0 and len(parts.lane_polygons) == 2 + n["lane"]
+        assert parts.skipped["LANE_SURFACE_STREET (polygon only: drivable area, no lane)"] == 1
+        # a polygon where a line is needed: its closed boundary
+        assert len(parts.edges) == n["edge"] and all(np.allclose(e[0], e[-1]) and len(e) == 5 for e in parts.edges)
+        assert len(parts.off_road) == n["sidewalk"] and len(parts.on_road) == n["on_road"]
+    else:
+        assert n_center == n["lane"] and len(parts.lane_polygons) == 2 + n["lane"] and parts.bare_centerlines == []
+        assert len(parts.edges) == n["edge"] and all(len(e) == 3 for e in parts.edges)  # the polyline
+        assert len(parts.off_road) == n["sidewalk"] and len(parts.on_road) == n["on_road"]
+        assert all(len(a) == 4 for a in parts.off_road + parts.on_road)  # the polygon
+    # unused types are skipped and counted, never an error (the stop sign has no shape at all)
+    assert parts.skipped["STOP_SIGN"] == 2 and parts.skipped["ROAD_LINE_SOLID_SINGLE_WHITE"] == 2
+    assert sum(v for k, v in parts.skipped.items() if "(" not in k) == len(sn.UNUSED_TYPES) + 2
+    # and the file converts, whatever the shapes
+    assert len(list(sn.scenarios_from_file(_write(tmp_path, data)))) == 3
+
+
+def _unitraj_scene():
+    """A UniTraj-style nuScenes conversion (ScenarioNet's converter): the drivable area as a
+    boundary ring that here also covers a walkway beside the lanes, the walkway as a polygon-only
+    ROAD_EDGE_SIDEWALK, a polygon-only CROSSWALK across it, SPEED_BUMP on a lane."""
+    data = _scene()
+    f = data["map_features"]
+    f["boundary_0"] = {"type": "ROAD_LINE_SOLID_SINGLE_WHITE",
+                       "polyline": np.array([[900, 490], [1200, 490], [1200, 508], [900, 508], [900, 490]], float)}
+    f["walkway"] = {"type": "ROAD_EDGE_SIDEWALK", "polygon": np.array([[900, 503], [1200, 503], [1200, 507], [900, 507]], float)}
+    f["crossing"] = {"type": "CROSSWALK", "polygon": np.array([[1055, 494], [1059, 494], [1059, 507], [1055, 507]], float)}
+    f["bump"] = {"type": "SPEED_BUMP", "polygon": np.array([[1070, 498], [1071, 498], [1071, 502], [1070, 502]], float)}
+    f["stop"] = {"type": "STOP_SIGN", "lane": ["lane1"], "position": np.array([1080.0, 500.0, 0.0])}
+    return data
+
+
+def _on_road(scenario, points_global):
+    bb = Scenario.stack([scenario])
+    off = torch.tensor(scenario.meta[0].global_offset)
+    q = (torch.tensor(points_global, dtype=torch.float32) - off)[None]
+    return drivable_lookup(bb.drivable_bits, bb.raster_origin, bb.raster_resolution, bb.raster_shape, q)[0].tolist()
+
+
+def _in_polygons(scenario, points_global):
+    off = np.asarray(scenario.meta[0].global_offset)
+    rings = [sg.Polygon(ring[mask].numpy()) for ring, mask in
+             zip(scenario.drivable_polygons, scenario.drivable_polygons_mask) if int(mask.sum()) >= 3]
+    return [sum(r.contains(sg.Point(*(np.asarray(p) - off))) for r in rings) % 2 == 1 for p in points_global]
+
+
+def test_a_unitraj_conversion_with_polygon_only_sidewalks_prepares_and_sidewalks_are_off_road(tmp_path):
+    from rectify.cli.main import main
+    from rectify.scenarios import load_scenarios
+    from rectify.scenarios.storage import open_dataset
+
+    src = tmp_path / "unitraj"
+    src.mkdir()
+    _write(src, _unitraj_scene(), "sd_nuscenes_scene-x.pkl")
+    out = tmp_path / "ds"
+    assert main(["prepare", "scenarionet", "--dir", str(src), "--out", str(out), "--no-progress"]) == 0
+    scen = list(load_scenarios(str(out)))
+    assert len(scen) == 3
+    s = scen[1]  # origin (1050, 500)
+    # lane; sidewalk; sidewalk under the crosswalk (drivable); lane under the speed bump; inside the
+    # ring but beyond the walkway (y 507.5: drivable, the ring says so); outside the ring
+    pts = [[1050.0, 500.0], [1045.0, 505.0], [1057.0, 505.0], [1070.5, 500.0], [1045.0, 507.6], [1045.0, 509.0]]
+    assert _on_road(s, pts) == [True, False, True, True, True, False]
+    # and the prepared polygons (even-odd rings) say the same as the raster
+    assert _in_polygons(s, pts) == [True, False, True, True, True, False]
+    report = open_dataset(out).config["report"]
+    assert report["files_converted"] == 1 and report["files_skipped"] == 0 and report["scenarios"] == 3
+    assert report["map_features_skipped"] == {"ROAD_LINE_SOLID_SINGLE_WHITE": 1, "STOP_SIGN": 1}
+
+
+def test_without_boundary_rings_sidewalk_areas_are_cut_from_the_lanes_union(tmp_path):
+    data = _scene()
+    # a crude lane polygon reaching over the walkway (y 502..504): the walkway is off-road still
+    data["map_features"]["lane1"]["polygon"] = [[950, 498], [1150, 498], [1150, 504], [950, 504]]
+    data["map_features"]["walkway"] = {"type": "ROAD_EDGE_SIDEWALK",
+                                       "polygon": np.array([[900, 502], [1200, 502], [1200, 506], [900, 506]], float)}
+    s = list(sn.scenarios_from_file(_write(tmp_path, data)))[1]
+    assert _on_road(s, [[1050.0, 500.0], [1050.0, 503.0]]) == [True, False]
+
+
+def test_road_edge_maps_take_sidewalk_polygons_and_crosswalks_per_window(tmp_path):
+    data = _scene()
+    f = data["map_features"]
+    f["edge_south"] = {"type": "ROAD_EDGE_BOUNDARY", "polyline": np.array([[900.0, 494.0], [1200.0, 494.0]])}
+    # the northern kerb given as the sidewalk's polygon only: its boundary bounds the road
+    f["walk"] = {"type": "ROAD_EDGE_SIDEWALK", "polygon": np.array([[900, 503], [1200, 503], [1200, 507], [900, 507]], float)}
+    f["drive"] = {"type": "DRIVEWAY", "polygon": np.array([[1060, 502], [1064, 502], [1064, 508], [1060, 508]], float)}
+    s = list(sn.scenarios_from_file(_write(tmp_path, data)))[1]
+    assert _on_road(s, [[1050.0, 500.0], [1050.0, 505.0], [1062.0, 505.0], [1050.0, 493.0]]) == [True, False, True, False]
+
+
+# ----------------------------------------------------------------------------------- one bad file never loses a conversion
+def _huge_array_pickle(path: Path, how: str) -> Path:
+    ma = sn._multiarray()
+
+    class Huge:  # pickles as the calls below; nothing here runs while loading
+        def __reduce__(self):
+            if how == "reconstruct":  # numpy allocates the shape it is given: 1 TiB
+                return ma._reconstruct, (np.ndarray, (1 << 40,), b"b")
+            # an object array's state: numpy allocates 2**37 pointers (1 TiB) before reading the items
+            return ma._reconstruct, (np.ndarray, (0,), b"b"), (1, (1 << 37,), np.dtype(object), False, [1.0])
+
+    path.write_bytes(pickle.dumps({"tracks": Huge()}, protocol=2))
+    return path
+
+
+@pytest.mark.parametrize("how", ["reconstruct", "object-state"])
+def test_a_pickle_asking_for_a_huge_array_is_refused_naming_the_file(tmp_path, how):
+    path = _huge_array_pickle(tmp_path / "huge.pkl", how)
+    with pytest.raises(UnsafePickleError) as e:
+        sn.load_pickle(path)
+    msg = str(e.value)
+    assert str(path) in msg and "MAX_PICKLE_ARRAY_BYTES" in msg and "1.0 TiB" in msg and "\n" not in msg
+
+
+def test_array_budget_is_for_all_arrays_of_a_file_together(tmp_path, monkeypatch):
+    monkeypatch.setattr(sn, "MAX_PICKLE_ARRAY_BYTES", 1000)
+    one = _write(tmp_path, {"a": np.zeros(100)}, "one.pkl", protocol=2)  # 800 B
+    assert sn.load_pickle(one)["a"].shape == (100,)
+    two = _write(tmp_path, {"a": np.zeros(100), "b": np.zeros(100)}, "two.pkl", protocol=2)
+    with pytest.raises(UnsafePickleError, match="two.pkl.*1.6 KiB.*MAX_PICKLE_ARRAY_BYTES"):
+        sn.load_pickle(two)
+
+
+def test_file_size_limit(tmp_path, monkeypatch):
+    path = _write(tmp_path, {"a": np.zeros(1000)}, "big.pkl")
+    monkeypatch.setattr(sn, "MAX_PICKLE_FILE_BYTES", 1000)
+    with pytest.raises(DatasetError, match=r"big.pkl.*over the limit.*MAX_PICKLE_FILE_BYTES"):
+        sn.load_pickle(path)
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes are POSIX")
+def test_a_fifo_is_refused_without_blocking(tmp_path):
+    import signal
+
+    fifo = tmp_path / "sd_pipe.pkl"
+    os.mkfifo(fifo)
+
+    def hung(*_):
+        raise AssertionError("load_pickle blocked on a FIFO")
+
+    old = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(20)
+    try:
+        with pytest.raises(DatasetError, match=r"sd_pipe.pkl: not a regular file \(a FIFO"):
+            sn.load_pickle(fifo)
+        (tmp_path / "dir.pkl").mkdir()
+        with pytest.raises(DatasetError, match=r"dir.pkl: not a regular file \(a directory\)"):
+            sn.load_pickle(tmp_path / "dir.pkl")
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes are POSIX")
+def test_prepare_skips_only_the_bad_files_and_reports_them(tmp_path, capsys):
+    import signal
+
+    from rectify.cli.main import main
+    from rectify.scenarios.storage import open_dataset
+
+    src = tmp_path / "conv"
+    src.mkdir()
+    _write(src, _scene(), "sd_good.pkl")
+    _write(src, _unitraj_scene(), "sd_unitraj.pkl")
+    bad = _scene()
+    bad["map_features"]["walkway-7"] = {"type": "ROAD_EDGE_SIDEWALK"}  # neither a polyline nor a polygon
+    _write(src, bad, "sd_malformed.pkl")
+    _huge_array_pickle(src / "sd_huge.pkl", "reconstruct")
+    os.mkfifo(src / "sd_fifo.pkl")
+    (src / "sd_corrupt.pkl").write_bytes(b"\x80\x04\x95garbage")
+    out = tmp_path / "ds"
+    old = signal.signal(signal.SIGALRM, lambda *_: (_ for _ in ()).throw(AssertionError("prepare hung")))
+    signal.alarm(60)
+    try:
+        rc = main(["prepare", "scenarionet", "--dir", str(src), "--out", str(out), "--no-progress"])
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    err = capsys.readouterr().err
+    assert rc == 0 and "Traceback" not in err
+    ds = open_dataset(out)
+    assert ds.splits["all"] == 6  # the two good files' 3 windows each
+    report = ds.config["report"]
+    assert report["files_converted"] == 2 and report["files_skipped"] == 4 and report["scenarios"] == 6
+    skipped = report["skipped_files"]
+    assert sorted(Path(p).name for p in skipped) == ["sd_corrupt.pkl", "sd_fifo.pkl", "sd_huge.pkl", "sd_malformed.pkl"]
+    malformed = skipped[str(src / "sd_malformed.pkl")]
+    assert str(src / "sd_malformed.pkl") in malformed and "'walkway-7'" in malformed
+    assert "map_features['walkway-7'].polyline" in malformed and "polygon" in malformed
+    assert "FIFO" in skipped[str(src / "sd_fifo.pkl")] and "MAX_PICKLE_ARRAY_BYTES" in skipped[str(src / "sd_huge.pkl")]
+    # stderr names each skipped file on one line, then the summary
+    lines = [ln for ln in err.splitlines() if ln.startswith("skipped ")]
+    assert len(lines) == 4 and all(v in err for v in skipped.values())
+    assert "scenarionet: 6 scenarios from 2 of 6 files; skipped 4" in err
+
+
+def test_a_conversion_of_only_bad_files_fails_with_one_line(tmp_path, capsys):
+    from rectify.cli.main import main
+
+    src = tmp_path / "conv"
+    src.mkdir()
+    (src / "sd_corrupt.pkl").write_bytes(b"\x80\x04\x95garbage")
+    out = tmp_path / "ds"
+    assert main(["prepare", "scenarionet", "--dir", str(src), "--out", str(out), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "none of the 1 ScenarioNet file(s) could be converted" in err[-1] and "sd_corrupt.pkl" in err[-1]
+    assert not out.exists()
+
+
+def test_load_scenarios_skips_bad_files_with_a_warning(tmp_path):
+    _write(tmp_path, _scene(), "sd_good.pkl")
+    bad = _scene()
+    bad["map_features"]["x"] = {"type": "CROSSWALK", "polygon": None, "polyline": None}
+    _write(tmp_path, bad, "sd_bad.pkl")
+    report = sn.ScenarioNetReport()
+    with pytest.warns(UserWarning, match=r"3 scenarios from 1 of 2 files; skipped 1"):
+        scen = sn.load_scenarios(tmp_path, report=report)
+    assert len(scen) == 3 and list(report.skipped_files) == [str(tmp_path / "sd_bad.pkl")]
+    assert "map feature 'x' (CROSSWALK) has neither field" in report.skipped_files[str(tmp_path / "sd_bad.pkl")]
+
+
+@pytest.mark.shared_data
+def test_real_files_repickled_with_polygon_only_sidewalks_prepare(tmp_path):
+    # the real scenes plus, on each, polygon-only walkways and crosswalks: they convert, the
+    # target windows are unchanged in number, and a walkway square is off the road
+    if not SHARED.is_dir():
+        pytest.skip(missing_reason(SHARED))
+    src = SHARED / "sd_nuscenes_v1.0-mini_scene-0655.pkl"
+    data = sn.load_pickle(src)
+    ref = list(sn.scenarios_from_file(src))
+    lane = next(f for f in data["map_features"].values() if f["type"] == "LANE_SURFACE_STREET")
+    x, y = np.asarray(lane["polyline"])[0, :2]
+    square = np.array([[x - 1, y - 1], [x + 1, y - 1], [x + 1, y + 1], [x - 1, y + 1]])
+    data["map_features"]["walk"] = {"type": "ROAD_EDGE_SIDEWALK", "polygon": square}
+    data["map_features"]["cross"] = {"type": "CROSSWALK", "polygon": square + 50}
+    got = list(sn.scenarios_from_file(_write(tmp_path, data, src.name)))
+    assert len(got) == len(ref) == 14
+    parts = sn.parse_map(data, src)
+    assert len(parts.off_road) == 1 and len(parts.on_road) == 1
