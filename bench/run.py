@@ -6,8 +6,9 @@ training step, ``default`` and ``tiny``, vs the matmul peak measured in the same
 ``training`` (5: samples/s per mode, CL vs S × OL), ``collector`` (6: collector vs raw inference
 and vs the bare loop; 9: memmap replay-buffer memory), ``env`` (gym / torchrl env steps),
 ``eval`` (7: rollouts/s at H_step 0.5 s), ``synthetic`` (8: generation rate), ``reproduce``
-(issue 13.3: ``reproduce`` wall time serial vs ``--jobs 2`` on a tiny budget), ``cli`` (``--help``
-latency of every command, issue 17).
+(issue 13.3: ``reproduce`` wall time serial vs ``--jobs 2`` on a tiny budget), ``entry`` (the first
+``gym.make`` from an unguarded script and stdin against a guarded script, fresh caches), ``cli``
+(``--help`` latency of every command, issue 17).
 
 Each section's script exposes ``run(quick) -> dict``; this driver calls it ``repeats`` times (1 in
 ``--smoke``, 2 in ``--quick``, 3 by default) under explicit torch thread counts and turns every
@@ -46,7 +47,7 @@ from common import FULL, QUICK, SMOKE, figure, machine_info, num_threads, pick, 
 from rectify.io import atomic_write_text  # noqa: E402
 
 SECTIONS = ("machine", "core", "geometry", "policy", "training", "collector", "env", "eval", "synthetic", "storage",
-            "rollouts", "reproduce", "cli")
+            "rollouts", "entry", "reproduce", "cli")
 SCHEMA_VERSION = 1
 
 
@@ -348,6 +349,23 @@ def section_rollouts(level: str) -> dict:
                                                           "aim": "<= 20,000 bytes/record"}}
 
 
+def section_entry(level: str) -> dict:
+    """The README's first snippet on a fresh cache from an unguarded script and stdin, against a
+    guarded script (alternating rounds): each ratio's aim is <= 1.2."""
+    import bench_entry_points
+
+    splits = pick(level, {"train": 16, "val": 16, "test": 16}, bench_entry_points.QUICK_SPLITS, None)
+    raw = bench_entry_points.run(level != FULL, rounds=pick(level, 1, 1, 2), splits=splits)
+    figures = {f"first_make_s_{how.replace('-', '_')}": figure(v, "s", None, note="fresh interpreter, fresh cache")
+               for how, v in raw["wall_s"].items()}
+    ratios = {f"{how.replace('-', '_')}_vs_guarded": ratio(figures, f"first_make_s_{how.replace('-', '_')}",
+                                                            "first_make_s_guarded_script",
+                                                            note="same run, alternating rounds; aim <= 1.2")
+              for how in ("script", "stdin")}
+    return {"figures": figures, "ratios": ratios,
+            "config": {"splits": raw["splits"], "rounds": raw["rounds"], "load_average_1min": raw["load_average_1min"]}}
+
+
 def section_cli(level: str) -> dict:
     import bench_cli
 
@@ -504,6 +522,10 @@ def summary(results: dict) -> str:
          f"{v('rollouts/bytes_per_record_tiny_log')} / {v('rollouts/bytes_per_record_constant-velocity_log')} / "
          f"{v('rollouts/bytes_per_record_tiny_reactive')} / {v('rollouts/bytes_per_record_constant-velocity_reactive')} "
          "bytes", "<= 20,000 bytes"),
+        ("first gym.make on a fresh cache: guarded script / unguarded script / stdin (default dataset)",
+         f"{v('entry/first_make_s_guarded_script', '{:.1f}')} / {v('entry/first_make_s_script', '{:.1f}')} / "
+         f"{v('entry/first_make_s_stdin', '{:.1f}')} s: {r('entry/script_vs_guarded')}x / {r('entry/stdin_vs_guarded')}x",
+         "<= 1.2x"),
         ("13.3 reproduce wall time, serial / --jobs 2 (tiny budget; training stages alone in brackets)",
          f"{v('reproduce/wall_s_j1', '{:.1f}')} s / {v('reproduce/wall_s_j2', '{:.1f}')} s = "
          f"{r('reproduce/speedup_j2')}x ({v('reproduce/train_s_j1', '{:.1f}')} s / {v('reproduce/train_s_j2', '{:.1f}')} s "

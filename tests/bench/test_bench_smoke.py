@@ -47,7 +47,10 @@ EXPECTED = {  # section -> figures every run must contain (the issue's items)
 def results(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("bench") / "results.json"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, str(BENCH / "run.py"), "--smoke", "--out", str(out)], cwd=REPO,
+    # every section but "entry" (three fresh interpreters building a dataset: a minute of the suite
+    # for code paths tests/test_processes.py already runs from each entry point)
+    proc = subprocess.run([sys.executable, str(BENCH / "run.py"), "--smoke", "--out", str(out),
+                           "--only", *EXPECTED], cwd=REPO,
                           capture_output=True, text=True, timeout=420, env=env)  # reproduce: +2 worker starts
     assert proc.returncode == 0, f"bench/run.py --smoke failed:\n{proc.stderr[-3000:]}"
     assert "| section | figure |" in proc.stdout  # the markdown table is printed
