@@ -8,7 +8,6 @@ Contract (docs/CONTRACTS.md, "Time and horizons"): ``H_step`` must be a positive
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 
 from rectify.errors import HorizonError

@@ -12,7 +12,12 @@ import torch
 from factories import make_scenario
 from rectify.errors import RolloutLogError
 from rectify.eval.evaluate import EvalConfig, evaluate_accumulators, make_baseline
-from rectify.eval.rollout_log import ROLLOUT_VERSION, RolloutRecorder, read_rollout_log, select_scenarios
+from rectify.eval.rollout_log import (
+    ROLLOUT_VERSION,
+    RolloutRecorder,
+    read_rollout_log,
+    select_scenarios,
+)
 from rectify.scenarios.schema import Scenario
 
 
