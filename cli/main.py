@@ -26,6 +26,7 @@ SUBCOMMANDS: dict[str, str] = {
     "reproduce": "rectify.cli.reproduce",
     "audit": "rectify.cli.audit",
     "view": "rectify.cli.view",
+    "render": "rectify.cli.render",
 }
 
 

@@ -87,6 +87,41 @@ def _rollout_logs(folder: Path) -> list[RolloutLog]:
     return [read_rollout_log(p) for p in sorted(d.glob("*.npz"))] if d.is_dir() else []
 
 
+def folder_config(folder: Path) -> dict:
+    """The folder's ``config.json`` (``{}`` without one); one that is not JSON is one :class:`InputFileError` line."""
+    path = Path(folder) / "config.json"
+    if not path.is_file():
+        return {}
+    try:
+        config = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError):
+        raise InputFileError(f"{path} is not JSON") from None
+    return config if isinstance(config, dict) else {}
+
+
+def dataset_of(config: Mapping[str, Any], data: str | None = None, split: str | None = None) -> tuple[str, str | None]:
+    """``(data, split)`` of the rollout logs' maps: the given ones, else the ones ``config`` names
+    (``synthetic`` and its eval split without)."""
+    return (data or config.get("data") or "synthetic"), (split if split is not None else config.get("split"))
+
+
+def logged_scenario(scenarios, log: RolloutLog, sid: str, data: str):
+    """Scenario ``sid`` of ``log`` from the dataset it was evaluated on (``scenarios``, a split; a
+    batch of one), checked: a position out of range or another id there is one
+    :class:`InputFileError` line asking for the evaluation's dataset (``--data``)."""
+    where = [str(s) for s in log.scenario_id].index(sid)
+    index_in_split = int(log.scenario_index[where])
+    if not 0 <= index_in_split < len(scenarios):
+        raise InputFileError(f"rollout log {log.source} names scenario #{index_in_split}, but {data} "
+                             f"has {len(scenarios)}: pass the evaluation's dataset with --data")
+    sc = scenarios.batch([index_in_split]) if hasattr(scenarios, "batch") else scenarios[index_in_split]
+    meta = sc.meta[0] if isinstance(sc.meta, (list, tuple)) else sc.meta
+    if str(getattr(meta, "scenario_id", sid)) != sid:
+        raise InputFileError(f"{data} scenario #{index_in_split} is {meta.scenario_id!r}, the rollout log "
+                             f"names {sid!r}: pass the evaluation's dataset with --data")
+    return sc
+
+
 # ----------------------------------------------------------------------------- the index
 def _index(outcomes: Mapping[str, Outcomes], logged: set[str], title: str) -> dict:
     first = next(iter(outcomes.values()))
@@ -354,12 +389,7 @@ def build_site(folder: str | Path, out: str | Path, *, data: str | None = None, 
     kind = source_kind(folder)
     outcomes = _outcomes(folder, kind)
     logs = _rollout_logs(folder)
-    config: dict = {}
-    if (folder / "config.json").is_file():
-        try:
-            config = json.loads((folder / "config.json").read_text())
-        except (ValueError, UnicodeDecodeError):
-            raise InputFileError(f"{folder / 'config.json'} is not JSON") from None
+    config = folder_config(folder)
     first = next(iter(outcomes.values()))
     ids = [str(s) for s in first.scenario_id]
     logged = sorted({str(s) for lg in logs for s in lg.scenario_id} & set(ids), key=ids.index)
@@ -377,22 +407,11 @@ def build_site(folder: str | Path, out: str | Path, *, data: str | None = None, 
         atomic_write_text(tmp / "scenarios.html", page(title, "scenarios", SCENARIOS_HTML), fsync=False)
         atomic_write_text(tmp / "scenario.html", page(title, "scenario", SCENARIO_HTML), fsync=False)
         if logged:
-            load = load or load_scenarios
-            data = data or config.get("data") or "synthetic"
-            split = split if split is not None else config.get("split")
-            scenarios = load(data, split)
+            data, split = dataset_of(config, data, split)
+            scenarios = (load or load_scenarios)(data, split)
             for k, sid in enumerate(logged):
                 mine = [lg for lg in logs if sid in {str(s) for s in lg.scenario_id}]
-                where = [str(s) for s in mine[0].scenario_id].index(sid)
-                index_in_split = int(mine[0].scenario_index[where])
-                if not 0 <= index_in_split < len(scenarios):
-                    raise InputFileError(f"rollout log {mine[0].source} names scenario #{index_in_split}, but {data} "
-                                         f"has {len(scenarios)}: pass the evaluation's dataset with --data")
-                sc = scenarios.batch([index_in_split]) if hasattr(scenarios, "batch") else scenarios[index_in_split]
-                meta = sc.meta[0] if isinstance(sc.meta, (list, tuple)) else sc.meta
-                if str(getattr(meta, "scenario_id", sid)) != sid:
-                    raise InputFileError(f"{data} scenario #{index_in_split} is {meta.scenario_id!r}, the rollout log "
-                                         f"names {sid!r}: pass the evaluation's dataset with --data")
+                sc = logged_scenario(scenarios, mine[0], sid, data)
                 pos = ids.index(sid)
                 scene = _scene(pos, sc, mine, sid, outcomes)
                 atomic_write_text(tmp / "data" / "scenes" / f"{pos}.js",
@@ -405,4 +424,5 @@ def build_site(folder: str | Path, out: str | Path, *, data: str | None = None, 
     return info
 
 
-__all__ = ["MARKER", "VIEWER_FORMAT", "VIEWER_VERSION", "build_site", "markdown_html", "source_kind"]
+__all__ = ["MARKER", "VIEWER_FORMAT", "VIEWER_VERSION", "build_site", "dataset_of", "folder_config", "logged_scenario",
+           "markdown_html", "source_kind"]
