@@ -1,5 +1,5 @@
 """The parser walk of the commands whose options are plain argparse (not derived from a config
-dataclass): compare, show-scenario, audit, view. Each numeric option gets each hostile value of
+dataclass): compare, show-scenario, audit, view, render. Each numeric option gets each hostile value of
 :data:`test_parser_walk.HOSTILE`; the command, run in-process as ``rectify`` runs it, must either
 refuse in one stderr line with a non-zero exit, or succeed and write only finite numbers."""
 
@@ -18,7 +18,7 @@ def eval_dir(tiny_dataset_path, tmp_path_factory):
     out = tmp_path_factory.mktemp("walk-eval") / "run"
     assert main(["eval", "--data", str(tiny_dataset_path), "--predictor", "constant-velocity", "lane-following",
                  "--eval-h-steps", "6,2", "--k", "2", "--num-scenarios", "4", "--batch-size", "3",
-                 "--panels", "0", "--no-progress", "--out", str(out)]) == 0
+                 "--panels", "0", "--save-rollouts", "1", "--no-progress", "--out", str(out)]) == 0
     return out
 
 
@@ -30,12 +30,17 @@ def _argv(command: str, option: str, value: str, tiny_dataset_path, eval_dir, tm
         return ["show-scenario", str(tiny_dataset_path), "--out", str(tmp_path / "s.png"), option, value]
     if command == "audit":
         return ["audit", "--data", str(tiny_dataset_path), "--num-scenarios", "2", option, value]
+    if command == "render":  # one scenario logged; two models and two H_steps: name them
+        h = [] if option == "--h-step" else ["--h-step", "2"]
+        return ["render", str(eval_dir), "--model", "constant-velocity", *h, "--no-progress",
+                "--out", str(tmp_path / "r.gif"), option, value]
     return ["view", str(eval_dir), "--out", str(tmp_path / "site"), option, value]
 
 
 OPTIONS = [("compare", "--bootstrap"), ("compare", "--seed"), ("show-scenario", "--index"),
            ("show-scenario", "--time-index"), ("audit", "--num-scenarios"), ("audit", "--h-step"),
-           ("audit", "--seed"), ("view", "--port")]
+           ("audit", "--seed"), ("view", "--port"), ("render", "--fps"), ("render", "--size"),
+           ("render", "--h-step")]
 
 
 @pytest.mark.slow
