@@ -1,6 +1,7 @@
 """The claims of a reproduction, computed from its outcomes into one structured dict
 (``OUT/claims.json``): the paper's claims with their paired 95% intervals and verdicts, the power of
-the run, the at-fault shares, the reactive-agents comparison and the budget-matched arms.
+the run, the at-fault shares, the reactive-agents comparison, the budget-matched arms, the
+data-scarcity axis and the shift axis.
 :mod:`rectify.experiments.render` turns the dict into ``claims.md`` and ``tables.md``; nothing here
 writes words about the paper.
 
@@ -346,6 +347,51 @@ def compute_scarcity(cfg: ReproduceConfig, outcomes: Mapping[str, Outcomes]) -> 
     return result
 
 
+# ----------------------------------------------------------------------------- the shift axis
+def compute_shift(cfg: ReproduceConfig, nominal: Outcomes, shifted: Mapping[float, Outcomes], *,
+                  nominal_density: float) -> dict[str, Any]:
+    """CL's collision (and off-road) reduction and difference against OL at equal steps and, with the
+    ``ol-samples`` arm, at equal samples and updates, at the main training H_step and each of
+    ``curve_h_steps``, on the nominal test set (``nominal``: the run's log-replay outcomes, traffic
+    density ``nominal_density``) and on each shifted test set (``shifted``: outcomes per density,
+    :mod:`rectify.experiments.shift`), rows in order of density. Each comparison pairs the seeds
+    present for both models on that set (``seeds``); a model not evaluated on a set is left out of
+    its row and named in ``not_evaluated``."""
+    h_t = main_h_step(cfg)
+    cl = f"{CL}@{h_t:g}"
+    wanted = [OL] + ([f"{ARM_NAMES['ol-samples']}@{h_t:g}"] if "ol-samples" in cfg.arms else [])
+    sets = [("nominal", nominal_density, nominal)] + [("shifted", d, shifted[d]) for d in cfg.shift_densities
+                                                      if d in shifted]
+    sets.sort(key=lambda x: (x[1], x[0] != "nominal"))
+    result: dict[str, Any] = {"method": METHOD, "train_h_step": h_t, "cl": cl, "baselines": wanted,
+                              "budget": {g: BUDGET_HELD[g.split("@")[0]] for g in wanted},
+                              "nominal_density": nominal_density, "densities": list(cfg.shift_densities),
+                              "missing_densities": [d for d in cfg.shift_densities if d not in shifted],
+                              "h_steps": []}
+    for h in cfg.curve_h_steps:
+        rows = []
+        for label, density, o in sets:
+            if h_step_key(h) not in o.h_steps or cl not in o.groups():
+                continue
+            seeds = {g: paired_seeds(o, [g, cl]) for g in wanted if g in o.groups()}
+            seeds = {g: x for g, x in seeds.items() if x}
+            row: dict[str, Any] = {"test_set": label, "density": density, "scenarios": int(o.scenario_index.size),
+                                   "k": o.k, "seeds": seeds, "not_evaluated": [g for g in wanted if g not in seeds],
+                                   "collision_pct": {cl: float(_values(o, cl, h).mean())},
+                                   "offroad_pct": {cl: float(_values(o, cl, h, "offroad").mean())},
+                                   "cl_vs": {}, "offroad_cl_vs": {}}
+            for g, paired in seeds.items():
+                a, b = _values(o, g, h, seeds=paired), _values(o, cl, h, seeds=paired)
+                row["cl_vs"][g] = compare(a, b)
+                row["collision_pct"][g] = float(a.mean())
+                a, b = _values(o, g, h, "offroad", seeds=paired), _values(o, cl, h, "offroad", seeds=paired)
+                row["offroad_cl_vs"][g] = compare(a, b)
+                row["offroad_pct"][g] = float(a.mean())
+            rows.append(row)
+        result["h_steps"].append({"h_step": h, "rows": rows})
+    return result
+
+
 def jsonable(obj: Any) -> Any:
     """``obj`` with tuples as lists, numpy scalars as Python numbers and non-finite floats as ``None``."""
     if isinstance(obj, Mapping):
@@ -360,4 +406,4 @@ def jsonable(obj: Any) -> Any:
 
 
 __all__ = ["CLAIMS_FILE", "METHOD", "combine", "compare", "compute_arms", "compute_claims", "compute_reactive",
-           "compute_scarcity", "jsonable", "multi_h", "paired_seeds", "planned_mde_pct"]
+           "compute_scarcity", "compute_shift", "jsonable", "multi_h", "paired_seeds", "planned_mde_pct"]

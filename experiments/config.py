@@ -24,6 +24,8 @@ _H_STEPS = limits(0, H_PRED, open_low=True, metavar="H", unique=True)
 MAX_SEEDS = 1000  # seeds a table or the curve trains
 MAX_THREADS = MAX_WORKERS  # threads and worker processes
 MAX_K = 64  # per-mode rollouts
+#: the synthetic generator's density range (``SyntheticConfig.density`` in (0, 10]; the generator checks it too)
+MAX_DENSITY = 10.0
 #: ``ReproduceConfig.arms``' choices (:mod:`rectify.experiments.plan`)
 ARMS = ("ol-samples", "ol-time")
 
@@ -91,6 +93,15 @@ class ReproduceConfig:
             curve_h_steps on the run's test set (:mod:`rectify.experiments.scarcity`); tables.md
             gives CL's advantage against the training-set size. Empty: none. Adding sizes resumes a run.
         scarcity_seeds: the data-scarcity models train the first at most this many of ``seeds``.
+        shift_densities: the shift axis: held-out synthetic test sets whose traffic differs from the
+            training data's (generator density 0.8), e.g. 0.4,1.25,2.0, each generated from ``test_seed``
+            at that density into ``OUT/test-data-density-<D>``. Every main model (OL, CL, CL+Diff and the
+            arms) is evaluated on each, nothing is trained: log replay, curve_h_steps, the best-mode
+            rollout only (collisions and off-road); tables.md's Shift section gives CL's advantage on
+            each beside the nominal test set (:mod:`rectify.experiments.shift`). Synthetic data only;
+            empty: none. Adding densities resumes a run.
+        shift_scenarios: scenarios of each shifted test set; none given: test_scenarios, else the
+            synthetic test split's size.
         report_only: rebuild the report (``claims.json``, ``tables.md``, ``claims.md``, metrics, plots)
             from the evaluations stored in ``OUT/eval`` without training or evaluating anything (no
             panels: they need checkpoints); models without stored outcomes are left out and named.
@@ -129,6 +140,9 @@ class ReproduceConfig:
     ol_time_ratio: float | None = field(default=None, metadata=limits(0, 1000, open_low=True, metavar="R"))
     train_sizes: tuple[int, ...] = field(default=(), metadata=limits(1, MAX_SCENARIOS, metavar="N", unique=True))
     scarcity_seeds: int = field(default=3, metadata=limits(1, MAX_SEEDS, metavar="N"))
+    shift_densities: tuple[float, ...] = field(default=(), metadata=limits(0, MAX_DENSITY, open_low=True, metavar="D",
+                                                                            unique=True))
+    shift_scenarios: int | None = field(default=None, metadata=limits(1, MAX_SCENARIOS, metavar="N"))
     report_only: bool = False
 
     def __post_init__(self) -> None:
@@ -163,6 +177,12 @@ class ReproduceConfig:
         if self.test_scenarios is not None and self.data != "synthetic":
             raise ConfigError("ReproduceConfig.test_scenarios draws a held-out synthetic test set: "
                               "data must be 'synthetic'")
+        if self.shift_densities and self.data != "synthetic":
+            raise ConfigError("ReproduceConfig.shift_densities (--shift-densities) draws synthetic test sets at "
+                              "other traffic densities than the training data's: data must be 'synthetic'")
+        if self.shift_densities and not set(self.curve_h_steps) <= set(self.eval_h_steps):
+            raise ConfigError(f"ReproduceConfig.curve_h_steps {self.curve_h_steps} must be among eval_h_steps "
+                              f"{self.eval_h_steps} (the shift axis's nominal row reuses the run's evaluations)")
         if self.model not in MODEL_PRESETS:
             raise ConfigError(f"ReproduceConfig.model (--model) must be an LMFormer preset, one of "
                               f"{sorted(MODEL_PRESETS)}, got {self.model!r}")
@@ -190,9 +210,13 @@ PRESETS: dict[str, ReproduceConfig] = {
     # fingerprint: rectify reproduce --preset cpu --seeds 0,1,2,3 resumes into the same folder) and
     # both budget-matched OL arms, OL at CL's samples and updates and OL at CL's time; and the
     # data-scarcity axis: CL, OL and OL-samples on the first 500 and 2,000 training scenarios
-    # (3 seeds). Neither enters the fingerprint.
+    # (3 seeds); the shift axis: every main model on 2,000 held-out scenarios at traffic densities
+    # 0.4, 1.25 and 2.0 (training: 0.8); every model under log replay and reactive agents (reactive_k
+    # 0: the best-mode rollout, all that the reactive tables read). None of these enters the fingerprint.
     "cost": ReproduceConfig(seeds=(0, 1, 2, 3), finetune_steps=6400, table1=False, test_scenarios=4000, test_seed=1,
-                            threads=1, arms=("ol-samples", "ol-time"), train_sizes=(500, 2000)),
+                            threads=1, arms=("ol-samples", "ol-time"), train_sizes=(500, 2000),
+                            eval_agents=("log", "reactive"), reactive_k=0, shift_densities=(0.4, 1.25, 2.0),
+                            shift_scenarios=2000),
     # The paper's setting, for a GPU (--device cuda): ~1.2M LMFormer-D, three training H_steps, three seeds.
     "paper": ReproduceConfig(synthetic_sizes=(20000, 2000, 2000), seeds=(0, 1, 2), train_h_steps=(3.0, 2.0, 1.5),
                              model="default", pretrain_steps=20000, finetune_steps=20000, batch_size=64, lr=1e-3,

@@ -28,7 +28,8 @@ RUN_FILE = "run.json"
 #: added beside the existing ones (each cached under its own name): changing them resumes the run
 NOT_FINGERPRINTED = ("device", "threads", "jobs", "threads_per_job", "panels",
                      "eval_agents", "reactive_k", "curve_steps", "curve_seeds", "curve_h_steps",
-                     "arms", "ol_time_ratio", "train_sizes", "scarcity_seeds", "report_only")
+                     "arms", "ol_time_ratio", "train_sizes", "scarcity_seeds", "shift_densities",
+                     "shift_scenarios", "report_only")
 
 
 def fingerprint(cfg: ReproduceConfig) -> dict[str, Any]:

@@ -6,12 +6,14 @@ Every stage is skipped when its output already exists, so an interrupted run res
 and a run whose setup differs is refused rather than resumed onto stale stages:
 
 1. **Data** — the synthetic default (prepared once into ``OUT/data``) or a prepared folder; with
-   ``test_scenarios``, a held-out synthetic test set in ``OUT/test-data``.
+   ``test_scenarios``, a held-out synthetic test set in ``OUT/test-data``; with ``shift_densities``,
+   one at each of those traffic densities in ``OUT/test-data-density-<D>`` (:mod:`rectify.experiments.shift`).
 2. **Training** (:mod:`rectify.experiments.plan`; ``--jobs`` trainings at once,
    :mod:`rectify.experiments.schedule`) — checkpoints in ``OUT/runs``.
 3. **Evaluation** — every model (and the two rule baselines) at the evaluation ``H_step``s under
    each of ``eval_agents``, cached as ``OUT/eval/<model>[_<agents>].json`` beside its ``.npz`` outcomes;
-   the learning curve's under ``OUT/eval/curve``.
+   the learning curve's under ``OUT/eval/curve``, the data-scarcity models' under ``OUT/eval/scarcity``,
+   the shift axis's under ``OUT/eval/shift-density-<D>``.
 4. **Report** — the claims computed once (:mod:`rectify.experiments.claims`, ``OUT/claims.json``) and
    rendered (:mod:`rectify.experiments.render`) into ``OUT/tables.md`` and ``OUT/claims.md``;
    ``OUT/metrics.json``, ``OUT/results.json``, ``OUT/training_summary.csv`` (what each training
@@ -46,7 +48,7 @@ from rectify.eval.outcomes import (
 )
 from rectify.eval.report import REFERENCE_MODELS, plot_metric_vs_h_step, write_qualitative_panels
 from rectify.experiments import claims as cl
-from rectify.experiments import costs, curve, render, scarcity
+from rectify.experiments import costs, curve, render, scarcity, shift
 from rectify.experiments.config import ReproduceConfig
 from rectify.experiments.fingerprint import check_fingerprint, fingerprint, write_json
 from rectify.experiments.plan import ARM_NAMES, CL, DIFF, OL, PRETRAIN, Planner, main_h_step, model_name
@@ -157,10 +159,15 @@ class Reproduction(_Announcer):
     def num_stages(self) -> int:
         """Data + every training run + every evaluation (models, constant velocity, lane following,
         under each agent mode) + the curve's and the data-scarcity trainings and evaluations (none of
-        a pre-training) + report."""
+        a pre-training) + the shift axis's evaluations + report."""
         trainings, evaluated, extra = self._planned_stages()
         extra_evals = sum(1 for s in extra if not _is_pretraining(s.name))
-        return 1 + len(trainings) + evaluated * len(self.config.eval_agents) + len(extra) + extra_evals + 1
+        return (1 + len(trainings) + evaluated * len(self.config.eval_agents) + len(extra) + extra_evals
+                + self._shift_evaluations(trainings) + 1)
+
+    def _shift_evaluations(self, trainings: Sequence[Stage]) -> int:
+        """The shift axis's evaluations: every main model on each shifted test set."""
+        return len(self.config.shift_densities) * sum(1 for s in trainings if shift.is_main_model(s.name))
 
     def planned_cost(self) -> float:
         """Prior cost of every stage (:data:`_COST_S`, seconds of one thread): the ETA's weights."""
@@ -173,17 +180,32 @@ class Reproduction(_Announcer):
         total += sum(_training_cost(stage) for stage in trainings + curve_trainings)
         total += evaluated * sum(self._eval_cost(agents, cfg.eval_h_steps, self._eval_k(agents)) for agents in cfg.eval_agents)
         total += extra_evals * self._eval_cost("log", cfg.curve_h_steps)
+        total += self.shift_cost(trainings)
         return total + _COST_S["report"]
+
+    def shift_cost(self, trainings: Sequence[Stage] | None = None) -> float:
+        """Prior cost of the shift axis (:data:`_COST_S`): generating its test sets and evaluating
+        every main model on each (log replay, ``curve_h_steps``, best mode only)."""
+        cfg = self.config
+        if not cfg.shift_densities:
+            return 0.0
+        trainings = self.plan(cfg.data) if trainings is None else trainings
+        data = _COST_S["scenario"] * shift.num_scenarios(cfg) * len(cfg.shift_densities)
+        evals = self._shift_evaluations(trainings) * self._eval_cost("log", cfg.curve_h_steps, shift.SHIFT_K,
+                                                                    shift.evaluated_scenarios(cfg))
+        return data + evals
 
     def _eval_k(self, agents: str) -> int:
         """Per-mode rollouts of an evaluation under ``agents``: 5 under log replay, ``reactive_k`` else."""
         return 5 if agents == "log" else self.config.reactive_k
 
-    def _eval_cost(self, agents: str, h_steps, k: int = 5) -> float:
+    def _eval_cost(self, agents: str, h_steps, k: int = 5, n: int | None = None) -> float:
+        """Prior cost of one evaluation of ``n`` scenarios (default: the run's test set)."""
         cfg = self.config
-        n = cfg.test_scenarios or (cfg.synthetic_sizes[2] if cfg.data == "synthetic" else 1000)
-        if cfg.eval_scenarios:
-            n = min(n, cfg.eval_scenarios)
+        if n is None:
+            n = cfg.test_scenarios or (cfg.synthetic_sizes[2] if cfg.data == "synthetic" else 1000)
+            if cfg.eval_scenarios:
+                n = min(n, cfg.eval_scenarios)
         rollouts = (1 + k) / 6  # the best-mode rollout and k per-mode ones, against the prior's k = 5
         return (_COST_S["evaluated_scenario_h"] * n * len(h_steps) * rollouts
                 * (_REACTIVE_EVAL if agents == "reactive" else 1.0))
@@ -216,6 +238,7 @@ class Reproduction(_Announcer):
         if cfg.curve_steps:
             self.learning_curve(data)
         self.scarcity_outcomes = self.data_scarcity(data) if cfg.train_sizes else {}
+        self.shift_outcomes = self.shift_axis(data, checkpoints) if cfg.shift_densities else {}
         summary = self.report(data, checkpoints, results)
         summary["wall_s"] = time.perf_counter() - t0
         self.log(f"reproduce: done in {summary['wall_s'] / 60:.1f} min → {self.out}; it holds:")
@@ -259,6 +282,16 @@ class Reproduction(_Announcer):
         scarcity_dir = cache / "scarcity"
         if cfg.train_sizes and scarcity_dir.is_dir():
             self.scarcity_outcomes = {f.stem: Outcomes.load(f) for f in sorted(scarcity_dir.glob("*.npz"))}
+        self.shift_outcomes = {}
+        for density in cfg.shift_densities:
+            folder = cache / shift.kind(density)
+            files = [eval_file(folder, n) for n in names if shift.is_main_model(n)]
+            present = [f.with_suffix(".npz") for f in files if f.with_suffix(".npz").is_file()]
+            if len(present) < len(files):
+                self.log(f"report-only: {len(files) - len(present)} of {len(files)} models have no evaluation at "
+                         f"traffic density {density:g}: they are left out of the shift table")
+            if present:
+                self.shift_outcomes[density] = Outcomes.merge([Outcomes.load(f) for f in present])
         summary = self.report(cfg.data, {}, self.results_by_agents["log"])
         summary["wall_s"] = time.perf_counter() - t0
         self.log(f"reproduce --report-only: done in {summary['wall_s']:.0f} s → {self.out}")
@@ -360,10 +393,11 @@ class Reproduction(_Announcer):
         self.outcomes = self.outcomes_by_agents.get("log")
         return self.results_by_agents.get("log", {})
 
-    def _run_evaluations(self, todo: Sequence[tuple[str, tuple]], verb: str) -> None:
+    def _run_evaluations(self, todo: Sequence[tuple[str, tuple]], verb: str, n: int | None = None) -> None:
         """Run :func:`evaluate_model` for each ``(label, args)``: serially, each announced as it
-        starts, or :meth:`jobs` at a time in workers, each announced as it ends."""
-        cost = {label: self._eval_cost(args[3].agents, args[3].eval_h_steps, args[3].k) for label, args in todo}
+        starts, or :meth:`jobs` at a time in workers, each announced as it ends (``n``: scenarios
+        each evaluates, for the ETA; default the run's test set)."""
+        cost = {label: self._eval_cost(args[3].agents, args[3].eval_h_steps, args[3].k, n) for label, args in todo}
         if self.jobs() == 1:
             for label, args in todo:
                 self._announce(f"{verb} {label}", cost=cost[label])
@@ -394,41 +428,66 @@ class Reproduction(_Announcer):
         models = {name: path for name, path in ckpts.items() if not _is_pretraining(name)}
         return self._evaluate_at_curve_h_steps(data, models, "scarcity")
 
-    def _evaluate_at_curve_h_steps(self, data: str, ckpts: Mapping[str, Path], kind: str) -> dict[str, Outcomes]:
-        """Evaluate the checkpoints at ``curve_h_steps`` under log replay, cached in ``OUT/eval/<kind>``."""
+    def shift_axis(self, data: str, checkpoints: Mapping[str, Path]) -> dict[float, Outcomes]:
+        """The shift axis (:mod:`rectify.experiments.shift`): each shifted test set generated once,
+        every main model evaluated on it (nothing trained; cached like every stage); returns the
+        merged outcomes per density."""
         cfg = self.config
-        test_data = self.prepare_test_data(data)
-        eval_cfg = curve.curve_eval_config(cfg.curve_h_steps, cfg.device, cfg.eval_scenarios)
+        models = {name: path for name, path in checkpoints.items() if shift.is_main_model(name)}
+        out = {}
+        for density in cfg.shift_densities:
+            test_data = self.prepare_test_data(data, density)
+            per = self._evaluate_at_curve_h_steps(data, models, shift.kind(density), test_data=test_data,
+                                                  k=shift.SHIFT_K, scenarios=shift.evaluated_scenarios(cfg))
+            out[density] = Outcomes.merge(list(per.values()))
+        return out
+
+    def _evaluate_at_curve_h_steps(self, data: str, ckpts: Mapping[str, Path], kind: str, *,
+                                   test_data: str | None = None, k: int = 5,
+                                   scenarios: int | None = None) -> dict[str, Outcomes]:
+        """Evaluate the checkpoints at ``curve_h_steps`` under log replay with ``k`` per-mode rollouts,
+        on ``test_data`` (default: the run's test set), cached in ``OUT/eval/<kind>``; ``scenarios``:
+        the count a cached evaluation must hold (a test set of another size is evaluated again)."""
+        cfg = self.config
+        test_data = test_data or self.prepare_test_data(data)
+        eval_cfg = dataclasses.replace(curve.curve_eval_config(cfg.curve_h_steps, cfg.device, cfg.eval_scenarios),
+                                       k=k)
         cache = self.out / "eval" / kind
         cache.mkdir(parents=True, exist_ok=True)
         todo = []
         for name, ckpt in ckpts.items():
             file = eval_file(cache, name)
-            if _evaluated_at(file, eval_cfg.eval_h_steps, eval_cfg.k):
+            if _evaluated_at(file, eval_cfg.eval_h_steps, eval_cfg.k, scenarios):
                 self._announce(f"{kind}: evaluating {name}", cached=True,
-                               cost=self._eval_cost("log", eval_cfg.eval_h_steps, eval_cfg.k))
+                               cost=self._eval_cost("log", eval_cfg.eval_h_steps, eval_cfg.k, scenarios))
             else:
                 todo.append((name, (name, str(ckpt), test_data, eval_cfg, str(file), self.jobs() == 1)))
-        self._run_evaluations(todo, f"{kind}: evaluating")
+        self._run_evaluations(todo, f"{kind}: evaluating", scenarios)
         return {name: Outcomes.load(eval_file(cache, name).with_suffix(".npz")) for name in ckpts}
 
-    def prepare_test_data(self, data: str) -> str:
+    def prepare_test_data(self, data: str, density: float | None = None) -> str:
         """The evaluation data: ``data``, or the held-out synthetic test set of ``test_scenarios``
-        scenarios from generator seed ``test_seed`` (prepared once into ``OUT/test-data``)."""
+        scenarios from generator seed ``test_seed`` (prepared once into ``OUT/test-data``); with
+        ``density``, the shift axis's set of :func:`shift.num_scenarios` scenarios from the same seed
+        at that traffic density (once into ``OUT/test-data-density-<D>``; a folder holding another
+        count or density, e.g. after ``shift_scenarios`` changed, is generated again)."""
         cfg = self.config
-        if cfg.test_scenarios is None:
+        if density is None and cfg.test_scenarios is None:
             return data
 
-        path = self.out / "test-data"
+        if density is None:
+            path, n, generator, what = self.out / "test-data", cfg.test_scenarios, SyntheticConfig(seed=cfg.test_seed), ""
+        else:
+            path, n = shift.data_folder(self.out, density), shift.num_scenarios(cfg)
+            generator, what = SyntheticConfig(seed=cfg.test_seed, density=density), f" at traffic density {density:g}"
         try:
-            open_dataset(path)
-            return str(path)
+            ds = open_dataset(path)
+            if density is None or (ds.splits == {"test": n} and ds.config.get("generator") == _jsonable(generator)):
+                return str(path)
         except DatasetError:
             pass
-        self.log(f"reproduce: generating {cfg.test_scenarios} held-out test scenarios (generator seed "
-                 f"{cfg.test_seed}) → {path}")
-        prepared = synthetic_default_prepared({"test": cfg.test_scenarios}, SyntheticConfig(seed=cfg.test_seed),
-                                              workers=min(2, os.cpu_count() or 1))
+        self.log(f"reproduce: generating {n} held-out test scenarios (generator seed {cfg.test_seed}){what} → {path}")
+        prepared = synthetic_default_prepared({"test": n}, generator, workers=min(2, os.cpu_count() or 1))
         write_dataset(path, prepared, progress=True, overwrite=True)
         return str(path)
 
@@ -475,7 +534,8 @@ class Reproduction(_Announcer):
 
     def compute_claims(self, data: str, results: Mapping[str, dict]) -> dict[str, Any]:
         """Every statistic of the report (:mod:`rectify.experiments.claims`): the paper's claims, the
-        arms under each agent mode, the reactive comparison, and the measured training costs."""
+        arms under each agent mode, the reactive comparison, the data-scarcity and shift axes, and the
+        measured training costs."""
         cfg = self.config
         found = cl.compute_claims(cfg, self.outcomes, results)
         found["arms"] = {agents: cl.compute_arms(cfg, o) for agents, o in self.outcomes_by_agents.items()} \
@@ -490,6 +550,14 @@ class Reproduction(_Announcer):
                 if not cfg.report_only:
                     raise
                 self.log("report-only: the data-scarcity models are not all evaluated: no scarcity table")
+        if cfg.shift_densities:
+            try:
+                found["shift"] = cl.compute_shift(cfg, self.outcomes, getattr(self, "shift_outcomes", {}),
+                                                  nominal_density=SyntheticConfig().density)
+            except KeyError:  # --report-only of a run whose shift evaluations are partial
+                if not cfg.report_only:
+                    raise
+                self.log("report-only: the shift evaluations cannot be paired: no shift table")
         rows = costs.training_summary(self.plan(data) + self.planner(data).scarcity())
         if rows or not cfg.report_only:  # --report-only without checkpoints keeps the stored summary
             costs.write_summary(self.out / costs.SUMMARY_FILE, rows)
@@ -509,6 +577,8 @@ class Reproduction(_Announcer):
             tables += "\n\n" + render.render_costs(found["training_cost"])
         if "scarcity" in found:
             tables += "\n\n" + render.render_scarcity(found["scarcity"])
+        if "shift" in found:
+            tables += "\n\n" + render.render_shift(found["shift"])
         if "reactive" in found:
             section = render.render_reactive(found["reactive"])
             tables += "\n\n" + section
@@ -568,18 +638,24 @@ def check_budgets(stages: Sequence[Stage]) -> None:
 
 
 # ---------------------------------------------------------------------------- one evaluation
-def _evaluated_at(file: Path, h_steps: Sequence[float], k: int = 5) -> bool:
+def _evaluated_at(file: Path, h_steps: Sequence[float], k: int = 5, scenarios: int | None = None) -> bool:
     """An evaluation cached in ``file`` (with its outcomes) at exactly these H_steps, with at least
-    ``k`` per-mode rollouts (one of more rollouts holds everything a smaller ``k`` reports)."""
+    ``k`` per-mode rollouts (one of more rollouts holds everything a smaller ``k`` reports) and, when
+    given, of exactly ``scenarios`` scenarios."""
     if not (file.is_file() and file.with_suffix(".npz").is_file()):
         return False
     try:
         if set(json.loads(file.read_text())) != {h_step_key(h) for h in h_steps}:
             return False
         with np.load(file.with_suffix(".npz"), allow_pickle=False) as z:
-            return int(z["k"]) >= k
+            return int(z["k"]) >= k and (scenarios is None or int(z["scenario_index"].size) == scenarios)
     except (OSError, ValueError, KeyError):
         return False
+
+
+def _jsonable(config) -> dict:
+    """A generator config as its prepared dataset records it (``dataclasses.asdict`` through JSON)."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
 
 
 def eval_file(cache: Path, name: str, agents: str = "log") -> Path:

@@ -214,6 +214,39 @@ def render_scarcity(sc: Mapping[str, Any]) -> str:
     return "\n".join(out).rstrip()
 
 
+def render_shift(sh: Mapping[str, Any]) -> str:
+    """The shift axis's table per eval H_step (:func:`~rectify.experiments.claims.compute_shift`):
+    CL's advantage on each shifted test set beside the nominal one, at equal steps and samples."""
+    h, nominal = sh["train_h_step"], sh["nominal_density"]
+    out = [f"## Shift: CL's advantage where the traffic differs from training (train H_step = {h:g} s)", "",
+           f"The run's models, trained at traffic density {nominal:g} (the synthetic generator's default), evaluated "
+           "without retraining on held-out test sets generated from the run's test seed at other densities (the "
+           "initial spacing and inflow of vehicles), beside the nominal test set: log replay, best-mode rollout. "
+           f"{sh['cl']} against OL at equal steps and, with the ol-samples arm, OL-samples at equal samples and "
+           "updates; collisions (%) are means over the seeds paired; difference OL − CL in points and reduction "
+           f"100 · (1 − CL / OL) with paired 95% intervals (`{sh.get('method', METHOD)}`) and their verdicts "
+           "(*supported*: CL collides less). Off-road (%): CL / baseline.", ""]
+    if sh.get("missing_densities"):
+        out += ["Not evaluated at densities " + ", ".join(f"{d:g}" for d in sh["missing_densities"]) + ".", ""]
+    for block in sh["h_steps"]:
+        out += [f"### Eval H_step {block['h_step']:g} s", "",
+                "| Test set | Density | Scenarios | Budget held equal | Baseline | Seeds paired | CL (%) | Baseline (%) | "
+                "Difference (points) [95%] | Reduction [95%] | Verdict | Off-road CL / baseline (%) |",
+                "|---|--:|--:|---|---|---|--:|--:|--:|--:|---|--:|"]
+        for r in block["rows"]:
+            label = "nominal (training density)" if r["test_set"] == "nominal" else "shifted"
+            head = f"| {label} | {r['density']:g} | {r['scenarios']:,} | "
+            for g, c in r["cl_vs"].items():
+                off = r["offroad_cl_vs"][g]
+                out.append(head + f"{_budget(g)} | {g} | {_seeds_text(r['seeds'][g], [])} | {c['model']:.2f} | "
+                           f"{c['baseline']:.2f} | {fmt_diff(c)} | {fmt_ci(c['reduction_pct'], c['ci95'])} | "
+                           f"{c['verdict']} | {off['model']:.2f} / {off['baseline']:.2f} |")
+            for g in r["not_evaluated"]:
+                out.append(head + f"{_budget(g)} | {g} | not evaluated | | | | | | |")
+        out.append("")
+    return "\n".join(out).rstrip()
+
+
 def render_costs(rows: Sequence[Mapping[str, Any]]) -> str:
     """The training-cost table: per kind of fine-tuning (seeds summed) its steps, samples, CPU and
     wall time, and the ratio to CL's (:func:`rectify.experiments.pipeline.cost_by_group`)."""
@@ -394,4 +427,4 @@ def render_reactive(r: Mapping[str, Any]) -> str:
 
 
 __all__ = ["build_tables", "fmt_ci", "fmt_diff", "render_arms", "render_arms_claims", "render_claims", "render_costs",
-           "render_reactive", "render_scarcity"]
+           "render_reactive", "render_scarcity", "render_shift"]

@@ -62,6 +62,8 @@ def test_a_field_a_preset_sets_shows_the_presets_default_the_others_the_dataclas
     (["--no-table1", "--lambdas", "linear-decay", "--lr", "0.01"], {"table1": False, "lambdas": "linear-decay",
                                                                     "lr": 0.01}),
     (["--preset", "paper", "--table1-seeds", "2"], {"table1_seeds": 2}),
+    (["--shift-densities", "0.4,1.25,2", "--shift-scenarios", "500"], {"shift_densities": (0.4, 1.25, 2.0),
+                                                                        "shift_scenarios": 500}),
 ])
 def test_flags_give_config_values(argv, expected):
     args = build_parser().parse_args(["reproduce", *argv])
@@ -75,6 +77,8 @@ def test_flags_give_config_values(argv, expected):
     (["--eval-agents", "reactive"], "eval_agents must be 'log' or 'log,reactive'"),
     (["--model", "huge"], "model (--model) must be an LMFormer preset"),
     (["--lambdas", "exponential"], "invalid choice"),
+    (["--shift-densities", "0"], "ReproduceConfig.shift_densities[0] (--shift-densities) must be a number in (0, 10]"),
+    (["--shift-densities", "0.4", "--data", "somewhere"], "shift_densities (--shift-densities) draws synthetic"),
 ])
 def test_a_bad_flag_is_one_line_and_a_non_zero_exit(tmp_path, capsys, argv, message):
     try:

@@ -65,7 +65,8 @@ def test_adding_arms_keeps_every_stage_and_adds_theirs_after_their_seeds_models(
 
 def test_the_cost_preset_is_the_cpu_preset_with_four_seeds_and_both_arms():
     cost = PRESETS["cost"]
-    assert dataclasses.replace(cost, arms=(), train_sizes=()) == dataclasses.replace(PRESETS["cpu"], seeds=(0, 1, 2, 3))
+    added = dict(arms=(), train_sizes=(), shift_densities=(), shift_scenarios=None, eval_agents=("log",), reactive_k=5)
+    assert dataclasses.replace(cost, **added) == dataclasses.replace(PRESETS["cpu"], seeds=(0, 1, 2, 3))
     assert cost.arms == ("ol-samples", "ol-time") and cost.ol_time_ratio is None
     assert cost.train_sizes == (500, 2000) and cost.scarcity_seeds == 3
 
