@@ -24,7 +24,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
-from rectify.losses import ClosedLoopNLL, loss_input
+from rectify.losses import ClosedLoopNLL, loss_input, total_loss
 from rectify.policies import LMFormerD, count_parameters, preset, random_observation
 from rectify.policies.flops import lmformer_cost
 from rectify.policies.layers import math_attention
@@ -75,7 +75,7 @@ def make_train_step(model: torch.nn.Module, forward: Callable, obs: dict, labels
 
     def step() -> torch.Tensor:
         optimizer.zero_grad(set_to_none=True)
-        loss = loss_fn(loss_input(forward(obs), labels))["loss"]
+        loss = total_loss(loss_fn(loss_input(forward(obs), labels)))
         loss.backward()
         optimizer.step()
         return loss.detach()
@@ -88,7 +88,7 @@ def train_step_flops(model: torch.nn.Module, obs: dict, labels: dict, loss_fn) -
     multiply-add, attention through the explicit path); AdamW's element-wise update is not counted."""
     counter = FlopCounterMode(display=False)
     with math_attention(), counter:
-        loss_fn(loss_input(model(obs), labels))["loss"].backward()
+        total_loss(loss_fn(loss_input(model(obs), labels))).backward()
     model.zero_grad(set_to_none=True)
     return int(counter.get_total_flops())
 

@@ -1,5 +1,26 @@
-"""Training objectives: the weighted closed-loop Laplace NLL (paper Eq. 1)."""
+"""Training objectives: the weighted closed-loop Laplace NLL (paper Eq. 1).
 
-from rectify.losses.nll import ClosedLoopNLL, best_mode, laplace_nll, loss_input
+- :class:`ClosedLoopNLL` — the objective, a ``torchrl.objectives.LossModule``
+  (:mod:`.closed_loop`; it imports torchrl, so it is loaded on first access: ``import
+  rectify.losses`` must not switch multiprocessing to spawn);
+- :func:`loss_input` — the loss's one input layout from a prediction and its labels;
+  :func:`total_loss` — the sum of a loss output's ``loss_*`` entries; :func:`laplace_nll`,
+  :func:`best_mode` (:mod:`.nll`, torchrl-free).
+"""
 
-__all__ = ["ClosedLoopNLL", "best_mode", "laplace_nll", "loss_input"]
+from __future__ import annotations
+
+import importlib
+
+from rectify.losses.nll import best_mode, laplace_nll, loss_input, total_loss
+
+_TORCHRL = ("ClosedLoopNLL",)  # rectify.losses.closed_loop
+__all__ = [*_TORCHRL, "best_mode", "laplace_nll", "loss_input", "total_loss"]
+
+
+def __getattr__(name: str):
+    if name in _TORCHRL:  # `import rectify.losses` must not import torchrl
+        value = getattr(importlib.import_module("rectify.losses.closed_loop"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'rectify.losses' has no attribute {name!r}")

@@ -25,10 +25,11 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import rectify.losses
 import torch
 from rectify.envs import core
 from rectify.envs.rollout import rollout
-from rectify.losses import ClosedLoopNLL, loss_input
+from rectify.losses import loss_input, total_loss
 
 PATHS = ("observation", "labels", "agents")
 
@@ -46,14 +47,14 @@ def audit_rollout(predictor: torch.nn.Module, scenario: Any, config: core.SimCon
         ``{"max_leak": float, "paths": {path: max norm}, "pairs": [{"s": s, "s_prev": s', path: norm}],
         "own_gradient_min": float}``; the ``agents`` norms are None under log replay.
     """
-    loss_fn = ClosedLoopNLL()
+    loss_fn = rectify.losses.ClosedLoopNLL()  # a torchrl LossModule, loaded on first use
     predictions: list[torch.Tensor] = []
     pairs: list[dict] = []
     own: list[float] = []
     for step in rollout(predictor, scenario, config):
         s, obs, lab, out = step.sample_index, step.observation, step.labels, step.prediction
         lab_cut = {k: v.detach() for k, v in lab.items()}
-        loss_live = loss_fn(_loss_input(out, lab_cut))["loss"]
+        loss_live = total_loss(loss_fn(_loss_input(out, lab_cut)))
         state, agents = step.state, step.state.agents
         # Path "observation": this sample's prediction from the live observation, labels fixed
         # (and the agents' tracks, when they are simulated: their share is the "agents" path).
@@ -61,7 +62,7 @@ def audit_rollout(predictor: torch.nn.Module, scenario: Any, config: core.SimCon
             predictor, loss_fn, state.replace(agents=agents.detach()), config, lab_cut)
         # Path "labels": a prediction from the observation cut off the graph, labels live.
         out_cut = predictor({k: v.detach() for k, v in obs.items()})
-        loss_lab = loss_fn(_loss_input(out_cut, lab))["loss"]
+        loss_lab = total_loss(loss_fn(_loss_input(out_cut, lab)))
         # Path "agents": the observation of the live agents, the target's own state cut off.
         loss_ag = None if agents is None else _loss_from(
             predictor, loss_fn, state.replace(target_xy=state.target_xy.detach(), target_yaw=state.target_yaw.detach(),
@@ -81,7 +82,7 @@ def audit_rollout(predictor: torch.nn.Module, scenario: Any, config: core.SimCon
 def _loss_from(predictor, loss_fn, state: core.SimState, config: core.SimConfig, lab) -> torch.Tensor:
     """The loss of the prediction from ``state``'s observation (labels as given)."""
     obs, _ = core.observe(state, config)
-    return loss_fn(_loss_input(predictor(obs), lab))["loss"]
+    return total_loss(loss_fn(_loss_input(predictor(obs), lab)))
 
 
 def audit(predictor: torch.nn.Module, scenario: Any, *, h_step: float = 2.0, h_pred: float = 6.0,

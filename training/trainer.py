@@ -17,7 +17,8 @@ Reading order (a cleanrl-style loop, top to bottom in :meth:`Trainer.fit`):
    - ``cl-diff``: the in-graph rollout with ``detach=False``: the loss of later samples also flows
      back through the executed states into earlier predictions;
 
-3. :class:`~rectify.losses.ClosedLoopNLL` (λ_s-weighted, mean over rollouts), AdamW, gradient
+3. :class:`~rectify.losses.ClosedLoopNLL` (a TorchRL ``LossModule``: λ_s-weighted, mean over
+   rollouts; the step back-propagates the sum of its ``loss_*`` entries), AdamW, gradient
    clipping, a warm-up + cosine schedule;
 4. logs (CSV, TensorBoard when installed, a progress bar); every ``val_every`` steps ("epoch") a
    validation loss and a quick closed-loop collision rate on the validation split; atomic
@@ -45,6 +46,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import rectify.losses
 import torch
 import torch.distributed as dist
 from rectify.collectors.rollout import unroll
@@ -60,7 +62,7 @@ from rectify.errors import (
 )
 from rectify.eval.evaluate import EvalConfig, evaluate
 from rectify.io import atomic_write, write_error
-from rectify.losses import ClosedLoopNLL
+from rectify.losses import total_loss
 from rectify.policies.checkpoint import (
     check_finite_weights,
     check_model_config,
@@ -141,8 +143,9 @@ class Trainer:
             self.model_config = predictor.config.to_dict() if hasattr(getattr(predictor, "config", None), "to_dict") else {}
         self.model = predictor.to(self.device)
         self.num_modes = int(getattr(self.model, "num_modes", 5))
-        self.loss_fn = ClosedLoopNLL(lambdas=config.lambdas, num_samples=self.horizons.num_samples,
-                                     classification=config.classification)
+        # a torchrl LossModule: loaded here, so that importing the trainer does not import torchrl
+        self.loss_fn = rectify.losses.ClosedLoopNLL(lambdas=config.lambdas, num_samples=self.horizons.num_samples,
+                                                    classification=config.classification)
         # fused: one kernel per step instead of a loop over parameters (~5x faster on CPU here)
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay,
                                            fused=self.device.type in ("cpu", "cuda"))
@@ -323,14 +326,15 @@ class Trainer:
             data = self.step_samples(self.step) if losses is None else self._replay()
             samples += data.batch_size[0]  # the one loss layout: flat samples
             losses = self.loss_fn(data)
+            loss = total_loss(losses)  # the sum of the loss_* entries (w_cls is in loss_classification)
             self.optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
+            loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
             self.optimizer.step()
         lr = self.scheduler.get_last_lr()[0]
         self.scheduler.step()
         self.step += 1
-        return {"step": self.step, "loss": float(losses["loss"].detach()), "loss_regression": float(losses["loss_regression"].detach()),
+        return {"step": self.step, "loss": float(loss.detach()), "loss_regression": float(losses["loss_regression"].detach()),
                 "loss_classification": float(losses["loss_classification"].detach()), "lr": lr,
                 "grad_norm": float(grad_norm), "samples": samples}
 
@@ -403,7 +407,7 @@ class Trainer:
         try:
             scenario = self.val_set.batch(list(range(n))).to(self.device)
             detached = core.SimConfig.for_training(cfg.train_h_step, h_pred=cfg.h_pred, detach=True)
-            val_loss = float(self.loss_fn(unroll(self.model, scenario, detached))["loss"])
+            val_loss = float(total_loss(self.loss_fn(unroll(self.model, scenario, detached))))
             metrics = evaluate(self.model, self.val_set, EvalConfig(eval_h_steps=(cfg.train_h_step,), k=self.num_modes,
                                                                     batch_size=n, device=str(self.device), num_scenarios=n,
                                                                     agents=cfg.agents),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from rectify.collectors.collector import ClosedLoopCollector, CollectorConfig, frames_as_loss_input
-from rectify.losses import ClosedLoopNLL
+from rectify.losses import ClosedLoopNLL, total_loss
 from rectify.policies.lmformer import LMFormerD, preset
 
 
@@ -66,7 +66,7 @@ def test_frames_feed_the_loss_with_a_gradient(tiny_dataset):
     model = _model()
     collector = ClosedLoopCollector(model, tiny_dataset.split("train"), CollectorConfig(rollouts_per_iteration=2), seed=0)
     data = frames_as_loss_input(collector.collect(0), model)
-    loss = ClosedLoopNLL()(data)["loss"]  # the default keys read the collector's layout
+    loss = total_loss(ClosedLoopNLL()(data))  # the default keys read the collector's layout
     loss.backward()
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
     collector.shutdown()

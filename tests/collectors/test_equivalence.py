@@ -17,6 +17,7 @@ import pytest
 import torch
 from rectify.cli.main import main
 from rectify.envs.schema import NESTED_LABEL_KEYS, ROLLOUT_ID
+from rectify.losses import total_loss
 from rectify.training.trainer import TrainConfig, Trainer
 
 TOY = str(Path(__file__).resolve().parents[1] / "training")
@@ -62,7 +63,7 @@ def test_both_engines_build_the_same_loss_input_and_gradient(trainers):
     # differently (seen: 2e-5 m apart on an AMD EPYC host; 0.1 mm would still be a different state)
     for key in NESTED_LABEL_KEYS:
         torch.testing.assert_close(d_col.get(key), d_unr.get(key), rtol=1e-5, atol=1e-4, msg=str(key))
-    l_col, l_unr = col.loss_fn(d_col)["loss"], unr.loss_fn(d_unr)["loss"]
+    l_col, l_unr = total_loss(col.loss_fn(d_col)), total_loss(unr.loss_fn(d_unr))
     torch.testing.assert_close(l_col, l_unr, rtol=1e-4, atol=1e-5)  # the loss scale too: mean over rollouts
     g_col, g_unr = _grads(col.model, l_col), _grads(unr.model, l_unr)
     for name in g_col:
@@ -71,7 +72,7 @@ def test_both_engines_build_the_same_loss_input_and_gradient(trainers):
     # ... and the differentiable rollout's gradient is a different one (the leak).
     diff = dataclasses.replace(unr.sim_config, detach=False)
     unr.sim_config = diff
-    g_diff = _grads(unr.model, unr.loss_fn(unr.step_samples(0))["loss"])
+    g_diff = _grads(unr.model, total_loss(unr.loss_fn(unr.step_samples(0))))
     assert any(not torch.allclose(g_diff[n], g_unr[n], rtol=1e-3, atol=1e-4) for n in g_unr)
 
 

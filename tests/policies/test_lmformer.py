@@ -7,7 +7,7 @@ import dataclasses
 
 import pytest
 import torch
-from rectify.losses import ClosedLoopNLL, loss_input
+from rectify.losses import ClosedLoopNLL, loss_input, total_loss
 from rectify.policies import (
     LMFORMER,
     PRESETS,
@@ -163,7 +163,7 @@ def test_every_parameter_receives_a_gradient(cfg, device):
     labels = {"gt_future": torch.randn(8, cfg.pred_steps, 2, generator=g).cumsum(1).to(device),
               "gt_mask": torch.ones(8, cfg.pred_steps, dtype=torch.bool, device=device),
               "sample_index": torch.zeros(8, dtype=torch.long, device=device)}
-    ClosedLoopNLL()(loss_input(out, labels))["loss"].backward()
+    total_loss(ClosedLoopNLL()(loss_input(out, labels))).backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)]
     assert not missing, f"no gradient for {missing}"
     assert all(bool(torch.isfinite(p.grad).all()) for p in model.parameters())
@@ -235,7 +235,7 @@ def test_overfits_a_small_batch():
     ade = float("inf")
     for step in range(steps):
         out = model(obs)
-        loss = loss_fn(loss_input(out, labels))["loss"]
+        loss = total_loss(loss_fn(loss_input(out, labels)))
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -261,7 +261,7 @@ def test_runs_on_the_sim_core_observation_and_trains_on_its_labels(device):
     model = _model(TINY_EVAL, device=device)
     out = model(obs)
     assert out["trajectories"].shape == (3, TINY.num_modes, TINY.pred_steps, 2)
-    loss = ClosedLoopNLL()(loss_input(out, core.labels(state, sim)))["loss"]
+    loss = total_loss(ClosedLoopNLL()(loss_input(out, core.labels(state, sim))))
     assert bool(torch.isfinite(loss))
     state, result = core.execute_prediction(state, out["trajectories"], out["scores"], sim)
     assert result.mode.shape == (3,)

@@ -49,11 +49,11 @@ def _labels(obs: dict, cfg, seed: int) -> dict:
 
 def compute(name: str, seed: int, obs: dict, labels: dict) -> dict:
     """The model's outputs, loss and gradient summary on ``obs`` (weights from ``seed``)."""
-    from rectify.losses import ClosedLoopNLL, loss_input
+    from rectify.losses import ClosedLoopNLL, loss_input, total_loss
 
     model = _model(name, seed)
     out = model(obs, return_layers=True)
-    loss = ClosedLoopNLL(layer_weight=0.5)(loss_input(out, labels))["loss"]
+    loss = total_loss(ClosedLoopNLL(layer_weight=0.5)(loss_input(out, labels)))
     loss.backward()
     g = torch.Generator().manual_seed(seed + 1000)
     norms, projections = {}, {}
