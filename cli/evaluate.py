@@ -4,7 +4,7 @@
                  [--data synthetic|DIR] [--split S] [--eval-h-steps 6,3,2,1.5,1,0.5] [--k 5]
                  --out DIR [--name N ...] [--num-scenarios N] [--device cpu] [--batch-size 64]
                  [--mode-matching slot|nearest] [--panels 2] [--drift H] [--agents log,reactive]
-                 [--no-progress]
+                 [--no-progress] [--ray [ADDRESS]]
 
 Checkpoints and built-in predictors may be mixed; all models are evaluated on the same scenarios
 and reported side by side. ``DIR`` receives ``config.json`` (every setting but --out and
@@ -21,7 +21,8 @@ current motion (:func:`rectify.eval.closed_loop_drift`). ``--agents log,reactive
 every model with the surrounding agents replaying their logs (``log``, the default: the files
 above) and reacting (``reactive``: IDM braking for deviations ahead, :mod:`rectify.envs.agents`),
 whose results go to ``metrics_reactive.json`` / ``.md`` / ``.csv`` in the same layout; panels
-and drift use the first mode listed.
+and drift use the first mode listed. ``--ray [ADDRESS]`` evaluates the scenarios in shards on Ray
+(:mod:`rectify.eval.ray_eval`; the extra ``rectify[ray]``), with the results of one process.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from rectify.cli.args import (
     dataclass_from_args,
 )
 from rectify.config_checks import limits
-from rectify.errors import RectifyError
+from rectify.errors import DependencyNotInstalled, RectifyError
 from rectify.horizons import EVAL_H_STEPS
 from rectify.io import atomic_write_text, check_output, staged_dir, staged_path
 from rectify.modes import AGENT_MODES
@@ -164,7 +165,25 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "reads back (options given here override it).")
     add_config_option(p)
     add_dataclass_options(p, EvalRunConfig)
+    # not an EvalRunConfig field: where the work runs, not what is evaluated (config.json stays the
+    # serial run's, and so do the results)
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="shard the scenarios across Ray tasks: on the running cluster at ADDRESS "
+                        "(host:port of its head, or auto), or without ADDRESS on a local Ray instance; each "
+                        "shard runs with this process's torch thread count and the outcomes are "
+                        "bit-identical to a run in one process; needs the extra rectify[ray]")
     return p
+
+
+def _ray_module():
+    """:mod:`rectify.eval.ray_eval`, or one line naming the extra when Ray is not installed."""
+    try:
+        from rectify.eval import ray_eval
+    except ModuleNotFoundError as e:
+        if (e.name or "").split(".")[0] != "ray":
+            raise
+        raise DependencyNotInstalled("--ray needs Ray, which is not installed: pip install 'rectify[ray]'") from None
+    return ray_eval
 
 
 def _models(run: EvalRunConfig, dt: float) -> list[tuple[str, object]]:
@@ -296,6 +315,10 @@ def run(args: argparse.Namespace) -> int:
 
     out = check_output_path(args.out)  # before any work
     run = dataclass_from_args(EvalRunConfig, args)
+    ray_address = getattr(args, "ray", None)  # None: one process; "": a local Ray instance
+    ray_eval = _ray_module() if ray_address is not None else None
+    if ray_address:
+        ray_eval.check_address(ray_address)  # an unreachable head: one line now, not a hang in ray.init
     configs = run.eval_configs()
     agent_modes = run.agent_modes
     config = configs[agent_modes[0]]
@@ -318,9 +341,13 @@ def run(args: argparse.Namespace) -> int:
           file=sys.stderr)
 
     recorders = _rollout_recorders(run, models, scenarios, n, dt)
-    accumulators_by_mode = {mode: {name: evaluate_accumulators(model, scenarios, cfg, progress=run.progress,
-                                                               rollout_log=recorders.get((mode, name)))
-                                   for name, model in models} for mode, cfg in configs.items()}
+    if ray_eval is not None:  # the same batches in shards on Ray: the same accumulators
+        accumulators_by_mode = ray_eval.evaluate_on_ray(models, scenarios, configs, range(n), address=ray_address,
+                                                        recorders=recorders, progress=run.progress)
+    else:
+        accumulators_by_mode = {mode: {name: evaluate_accumulators(model, scenarios, cfg, progress=run.progress,
+                                                                   rollout_log=recorders.get((mode, name)))
+                                       for name, model in models} for mode, cfg in configs.items()}
     # every file goes to a temporary sibling of out and is moved in only once all are written: a
     # failure (a full disk, an error, an interrupt) leaves out as it was (rectify.io.staged_dir)
     with staged_dir(out) as stage:

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Create (or update) a virtual environment with rectify installed in it.
 #   scripts/install.sh [VENV_DIR] [full|core]
-# full (default): every extra (nuscenes, av2, deepscenario, tensorboard, video, dev), editable install.
+# full (default): every extra (nuscenes, av2, deepscenario, tensorboard, video, ray, dev), editable install.
 # core: the core package plus the test tools only (numpy 2), a regular (non-editable) install.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,7 +20,7 @@ PIP=("$VENV/bin/python" -m pip --disable-pip-version-check -q)
 case "$FLAVOUR" in
     full)
         # All extras resolved in ONE pip command (one by one has broken numpy here).
-        "${PIP[@]}" install -e ".[nuscenes,av2,deepscenario,tensorboard,video,dev]"
+        "${PIP[@]}" install -e ".[nuscenes,av2,deepscenario,tensorboard,video,ray,dev]"
         # av2's own requirements pull a CUDA torch and opencv-python: install it without them;
         # the packages it really needs come with the av2 extra above.
         "${PIP[@]}" install --no-deps "av2>=0.2"
