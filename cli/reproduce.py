@@ -9,7 +9,8 @@ Examples::
     rectify reproduce --preset quick --jobs 2 --threads-per-job 1 --out results/quick   # 2 trainings at once
     rectify reproduce --preset cpu --out results/cpu --curve-steps 400,1600,3200        # + the learning curve
     rectify reproduce --preset cpu --out results/cpu --eval-agents log,reactive         # + reactive agents
-    rectify reproduce --preset cost --out results/cost --jobs 1 --threads 1             # cpu, 4 seeds + OL at CL's samples/time + data scarcity
+    rectify reproduce --preset cost --out results/cost --jobs 1 --threads 1             # cpu, 4 seeds + OL at CL's samples/time + data scarcity + shifts
+    rectify reproduce --preset quick --model-config dropout=0 num_modes=6 --out results/quick-m6   # other LMFormer hyperparameters
 
 A run that is interrupted resumes where it stopped when started again with the same --out; a
 different setup (config, rectify version, generator code or dataset) in that --out is refused.
@@ -65,12 +66,30 @@ def config_from_args(args: argparse.Namespace) -> ReproduceConfig:
     return dataclass_from_args(ReproduceConfig, args, base=PRESETS[args.preset])
 
 
+def _checked_model_config(config: ReproduceConfig, args: argparse.Namespace) -> ReproduceConfig:
+    """``--model-config`` checked against the presets the run trains, as ``rectify train`` checks it
+    (one line; it names the ``--config`` file when the file's own values are wrong)."""
+    from rectify.config_file import read_config
+    from rectify.errors import ConfigError
+    from rectify.experiments.plan import checked_model_config
+
+    try:
+        return checked_model_config(config)
+    except ConfigError:
+        file = getattr(args, "config_file", None)
+        from_file = read_config(file, ReproduceConfig).get("model_config") if file else None
+        if from_file:
+            checked_model_config(dataclasses.replace(config, model_config=from_file),
+                                 source=f"config file {file}: model_config")
+        raise
+
+
 def run(args: argparse.Namespace) -> int:
     from rectify.devices import check_device
     from rectify.experiments.reproduce import Reproduction
 
     check_output_path(args.out)  # before any work
-    config = config_from_args(args)
+    config = _checked_model_config(config_from_args(args), args)
     check_output(args.out, command="reproduce", own="reproduction",
                  inputs=[config.data] if config.data != "synthetic" else [])
     check_device(config.device, name="--device")

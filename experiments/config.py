@@ -41,6 +41,10 @@ class ReproduceConfig:
         train_h_steps: training ``H_step``s in s of the closed-loop models (paper: 3, 2, 1.5).
         eval_h_steps: evaluation ``H_step``s in s (paper: 6, 3, 2, 1.5, 1, 0.5).
         model: LMFormer-D preset (``tiny`` on a CPU, ``default`` ~1.2M as the paper).
+        model_config: hyperparameters of the ``model`` preset to change in every training of the run (Table I's
+            LMFormer too), as KEY=VALUE (``dropout=0 num_modes=6``; the keys of ``rectify train
+            --model-config``: LMFormerConfig's fields less those the data sets), checked as train checks
+            them before anything runs. Part of the fingerprint when given (it changes every model).
         pretrain_steps: open-loop pre-training steps per seed.
         finetune_steps: fine-tuning steps of each of OL, CL and CL+Diff.
         batch_size: rollouts per training step.
@@ -116,6 +120,8 @@ class ReproduceConfig:
     train_h_steps: tuple[float, ...] = field(default=(2.0,), metadata=_H_STEPS)
     eval_h_steps: tuple[float, ...] = field(default=EVAL_H_STEPS, metadata=_H_STEPS)
     model: str = "tiny"
+    # checked against LMFormerConfig by rectify.experiments.plan.checked_model_config (it needs torch)
+    model_config: dict[str, bool | int | float | str] = field(default_factory=dict)
     pretrain_steps: int = field(default=800, metadata=limits(1, MAX_STEPS))
     finetune_steps: int = field(default=400, metadata=limits(1, MAX_STEPS))
     batch_size: int = field(default=32, metadata=limits(1, MAX_BATCH))

@@ -38,6 +38,8 @@ def fingerprint(cfg: ReproduceConfig) -> dict[str, Any]:
     if cfg.test_scenarios is None:  # runs from before the held-out test set keep their fingerprint
         fields.pop("test_scenarios")
         fields.pop("test_seed")
+    if not cfg.model_config:  # runs from before --model-config keep theirs; overrides change every model
+        fields.pop("model_config")
     fp: dict[str, Any] = {"config": fields, "rectify_version": __version__}
     if cfg.data == "synthetic":
         fp["synthetic_code"] = synthetic_code_digest()

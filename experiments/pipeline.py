@@ -51,13 +51,24 @@ from rectify.experiments import claims as cl
 from rectify.experiments import costs, curve, render, scarcity, shift
 from rectify.experiments.config import ReproduceConfig
 from rectify.experiments.fingerprint import check_fingerprint, fingerprint, write_json
-from rectify.experiments.plan import ARM_NAMES, CL, DIFF, OL, PRETRAIN, Planner, main_h_step, model_name
+from rectify.experiments.plan import (
+    ARM_NAMES,
+    CL,
+    DIFF,
+    OL,
+    PRETRAIN,
+    Planner,
+    checked_model_config,
+    main_h_step,
+    model_name,
+    table1_preset,
+)
 from rectify.experiments.schedule import Stage, default_jobs, run_stages, run_tasks
 from rectify.horizons import h_step_key
 from rectify.io import atomic_write_text
 from rectify.policies.checkpoint import load_checkpoint
 from rectify.policies.flops import lmformer_cost
-from rectify.policies.lmformer import preset
+from rectify.policies.lmformer import preset, with_overrides
 from rectify.policies.registry import load_predictor_checkpoint
 from rectify.progress import format_duration
 from rectify.scenarios import load_scenarios, synthetic_default_prepared
@@ -124,7 +135,7 @@ class Reproduction(_Announcer):
     """Runs the stages into ``out``; each stage's result is cached on disk."""
 
     def __init__(self, config: ReproduceConfig, out: str | Path, *, log=None) -> None:
-        self.config = config
+        self.config = checked_model_config(config)  # --model-config checked and typed before anything runs
         self.out = Path(out)
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
 
@@ -586,11 +597,10 @@ class Reproduction(_Announcer):
         return tables, claims
 
     def _table1_cost(self) -> dict[str, dict]:
-        names = {"LMFormer-D": self.config.model,
-                 "LMFormer": "lmformer" if self.config.model == "default" else f"{self.config.model}-lmformer"}
+        names = {"LMFormer-D": self.config.model, "LMFormer": table1_preset(self.config)}
         out = {}
         for label, p in names.items():
-            c = lmformer_cost(preset(p))
+            c = lmformer_cost(with_overrides(preset(p), self.config.model_config))
             out[label] = {"params": c["params"], "gflops": c["gflops"], "gmacs": c["gmacs"]}
         return out
 

@@ -23,12 +23,14 @@ checkpoint with the settings of CL (learning rate, warm-up, cosine schedule over
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
 from rectify.experiments import curve
 from rectify.experiments.config import ReproduceConfig
 from rectify.experiments.schedule import Stage
+from rectify.policies.registry import model_overrides
 from rectify.training.config import TrainConfig
 
 OL, CL, DIFF = "OL", "CL", "CL+Diff"
@@ -70,6 +72,33 @@ def ol_time_steps(cfg: ReproduceConfig, h_step: float) -> int:
     return max(1, round(ratio * cfg.finetune_steps))
 
 
+def trained_presets(cfg: ReproduceConfig) -> list[str]:
+    """The LMFormer presets the run trains: ``model``, and Table I's LMFormer with ``table1``."""
+    return [cfg.model] + ([table1_preset(cfg)] if cfg.table1 else [])
+
+
+def table1_preset(cfg: ReproduceConfig) -> str:
+    """Table I's full LMFormer (with encoder) of the run's size."""
+    return "lmformer" if cfg.model == "default" else f"{cfg.model}-lmformer"
+
+
+def checked_model_config(cfg: ReproduceConfig, source: str = "ReproduceConfig.model_config (--model-config)"
+                         ) -> ReproduceConfig:
+    """``cfg`` with its ``model_config`` checked against every preset it trains and typed as
+    ``rectify train --model-config``'s (:func:`~rectify.policies.registry.model_overrides`:
+    ``dropout=0`` → ``0.0``), so the trainings, ``config.json`` and the fingerprint hold one value.
+
+    Raises:
+        ConfigError: one line starting with ``source`` (an unknown key, a wrong type, an invalid value).
+    """
+    if not cfg.model_config:
+        return cfg
+    typed = {}
+    for model in trained_presets(cfg):
+        typed = model_overrides(model, cfg.model_config, source=source)
+    return dataclasses.replace(cfg, model_config=typed)
+
+
 def _cadence(steps: int) -> dict[str, int]:
     """Checkpoint and validation cadence of a training of ``steps`` (four checkpoints, two validations)."""
     return dict(checkpoint_every=max(50, steps // 4), val_every=max(50, steps // 2))
@@ -93,9 +122,9 @@ class Planner:
 
     def stage(self, name: str, run_dir: Path, after: str | None = None, **overrides) -> Stage:
         cfg = self.config
-        settings = dict(data=self.data, model=cfg.model, batch_size=cfg.batch_size, lr=cfg.lr, device=cfg.device,
-                        out=str(run_dir), name=name, val_scenarios=64, tensorboard=False, resume=True,
-                        progress=self.progress)
+        settings = dict(data=self.data, model=cfg.model, model_config=dict(cfg.model_config), batch_size=cfg.batch_size,
+                        lr=cfg.lr, device=cfg.device, out=str(run_dir), name=name, val_scenarios=64, tensorboard=False,
+                        resume=True, progress=self.progress)
         return Stage(name, TrainConfig(**{**settings, **overrides}), after)
 
     def finetuning(self, pre: Stage, steps: int, seed: int, cadence: dict[str, int]) -> dict:
@@ -128,7 +157,7 @@ class Planner:
             if cfg.table1 and i < cfg.table1_seeds:
                 stages.append(self.stage(
                     model_name("LMFormer", seed), runs / f"lmformer-s{seed}", mode="ol",
-                    model="lmformer" if cfg.model == "default" else f"{cfg.model}-lmformer",
+                    model=table1_preset(cfg),
                     steps=cfg.pretrain_steps + cfg.finetune_steps, seed=seed, **common))
         return stages
 
@@ -201,5 +230,6 @@ class Planner:
         return points, s, h_tr, stages
 
 
-__all__ = ["ARM_NAMES", "BUDGET_HELD", "CL", "DIFF", "OL", "PRETRAIN", "Planner", "main_h_step", "model_name",
-           "ol_time_steps", "samples_per_rollout", "scarcity_name", "subset_folder"]
+__all__ = ["ARM_NAMES", "BUDGET_HELD", "CL", "DIFF", "OL", "PRETRAIN", "Planner", "checked_model_config",
+           "main_h_step", "model_name", "ol_time_steps", "samples_per_rollout", "scarcity_name", "subset_folder",
+           "table1_preset", "trained_presets"]

@@ -88,3 +88,67 @@ def test_a_bad_flag_is_one_line_and_a_non_zero_exit(tmp_path, capsys, argv, mess
     err = capsys.readouterr().err
     assert code != 0 and message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
     assert not (tmp_path / "out").exists()  # refused before any work
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--model-config", "bogus=1"], "ReproduceConfig.model_config (--model-config): unknown key 'bogus'; the "
+                                    "LMFormerConfig keys are"),
+    (["--model-config", "hidden_dim=30"], "ReproduceConfig.model_config (--model-config): LMFormerConfig.hidden_dim "
+                                          "(30) must be divisible by num_heads"),
+    (["--model-config", "num_modes=2.5"], "num_modes must be an"),
+    (["--model-config", "pred_steps=3"], "pred_steps is set from the data"),
+])
+def test_a_bad_model_config_is_one_line_before_any_work(tmp_path, capsys, argv, message):
+    assert main(["reproduce", *argv, "--out", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_config_files_bad_model_config_names_the_file(tmp_path, capsys):
+    import json
+
+    file = tmp_path / "config.json"
+    file.write_text(json.dumps({"model_config": {"num_mode": 3}}))
+    assert main(["reproduce", "--config", str(file), "--out", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert f"config file {file}: model_config: unknown key 'num_mode'" in err and len(err.splitlines()) == 1, err
+
+
+def test_a_model_config_reaches_every_training_typed_as_trains(tmp_path):
+    from rectify.experiments.reproduce import Reproduction
+
+    args = build_parser().parse_args(["reproduce", "--model-config", "dropout=0", "num_modes=6", "--arms",
+                                      "ol-samples,ol-time", "--train-sizes", "100", "--curve-steps", "2"])
+    cfg = config_from_args(args)
+    assert cfg.model_config == {"dropout": 0, "num_modes": 6} and cfg.table1  # quick: Table I's LMFormer too
+    r = Reproduction(cfg, tmp_path)
+    assert r.config.model_config == {"dropout": 0.0, "num_modes": 6}  # typed as rectify train types it
+    assert isinstance(r.config.model_config["dropout"], float)
+    planner = r.planner("data")
+    stages = r.plan("data") + planner.scarcity() + planner.curve()[3]
+    assert {s.config.model for s in stages} == {"tiny", "tiny-lmformer"} and len(stages) > 10
+    for s in stages:
+        assert s.config.model_config == {"dropout": 0.0, "num_modes": 6}, s.name
+    # without one every training's config is what it was
+    plain = Reproduction(dataclasses.replace(cfg, model_config={}), tmp_path)
+    assert [dataclasses.replace(s.config, model_config={}) for s in stages] == \
+        [s.config for s in plain.plan("data") + plain.planner("data").scarcity() + plain.planner("data").curve()[3]]
+
+
+def test_an_empty_model_config_leaves_the_fingerprint_and_a_set_one_changes_it(tmp_path):
+    import json
+    from pathlib import Path
+
+    from rectify.errors import RunMismatchError
+    from rectify.experiments.fingerprint import check_fingerprint, fingerprint
+
+    doc = json.loads((Path(__file__).resolve().parents[2] / "docs" / "results" / "cost" / "run.json").read_text())
+    cost = PRESETS["cost"]
+    assert cost.model_config == {} and fingerprint(cost)["config"] == doc["config"]
+    assert "model_config" not in fingerprint(cost)["config"]
+    wide = fingerprint(dataclasses.replace(cost, model_config={"dropout": 0.0}))
+    assert wide["config"] == {**doc["config"], "model_config": {"dropout": 0.0}}
+    check_fingerprint(tmp_path, fingerprint(cost))  # a run without overrides, then resumed with one: refused
+    with pytest.raises(RunMismatchError, match=r"changed: config\.model_config"):
+        check_fingerprint(tmp_path, wide)

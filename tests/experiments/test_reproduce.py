@@ -300,6 +300,7 @@ def test_the_fingerprint_is_the_one_from_before_config_files(preset, tmp_path):
     if cfg.test_scenarios is None:
         old.pop("test_scenarios")
         old.pop("test_seed")
+    old.pop("model_config")  # added after these runs: left out while empty (--model-config)
     assert fp["config"] == json.loads(json.dumps(old))
     # and it is config.json's dict less how the run is executed
     assert fp["config"].items() <= config_dict(cfg).items()
