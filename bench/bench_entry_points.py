@@ -74,10 +74,12 @@ def run(quick: bool = False, rounds: int | None = None, splits: dict[str, int] |
         for how in ENTRY_POINTS:
             walls[how].append(measure(how, splits))
     med = {how: statistics.median(v) for how, v in walls.items()}
+    best = {how: min(v) for how, v in walls.items()}  # best of N: the least disturbed by other load
     return {
         "splits": splits or "default", "rounds": n, "load_average_1min": [load0, os.getloadavg()[0]],
-        "wall_s": walls, "median_wall_s": med,
+        "wall_s": walls, "median_wall_s": med, "min_wall_s": best,
         "ratio_to_guarded": {how: med[how] / med["guarded-script"] for how in ENTRY_POINTS},
+        "min_ratio_to_guarded": {how: best[how] / best["guarded-script"] for how in ENTRY_POINTS},
         "target": "each ratio <= 1.2",
     }
 
