@@ -51,7 +51,7 @@ from rectify.config_checks import check_fields, limits
 from rectify.envs.agents import AGENT_MODES, AgentSim, init_agents, reactive_step, with_agents
 from rectify.envs.observation import ObservationConfig, build_observation
 from rectify.errors import ActionError, ConfigError, EpisodeFinishedError, HorizonError
-from rectify.geometry.boxes import obb_overlap
+from rectify.geometry.boxes import obb_overlap, pack_boxes
 from rectify.geometry.frames import expand_frame, rotate, to_frame
 from rectify.geometry.kinematics import DEFAULT_SPEED_THRESHOLD, hold_heading, motion_direction
 from rectify.geometry.raster import drivable_lookup
@@ -414,10 +414,10 @@ def execute_prediction(state: SimState, trajectories: Tensor, scores: Tensor, co
 
 def _collisions(scenario: Scenario, xy: Tensor, yaw: Tensor, steps: Tensor, config: SimConfig) -> Tensor:
     """[B, k] bool: target box at the executed poses vs every valid agent of a counted kind."""
-    bsz, k = steps.shape
+    bsz = steps.shape[0]
     ar = torch.arange(bsz, device=xy.device)
     size = scenario.size[ar, scenario.target]  # [B, 2]
-    target_box = torch.cat((xy, size[:, None].expand(-1, k, -1), yaw[..., None]), dim=-1)  # [B, k, 5]
+    target_box = pack_boxes(xy, size[:, None], yaw)  # [B, k, 5]
     a_idx = steps[:, None, :].expand(-1, scenario.num_agents, -1)  # [B, A, k]
     a_xy = scenario.xy.gather(2, a_idx[..., None].expand(-1, -1, -1, 2))
     a_yaw = scenario.yaw.gather(2, a_idx)
@@ -426,7 +426,7 @@ def _collisions(scenario: Scenario, xy: Tensor, yaw: Tensor, steps: Tensor, conf
     for kind in config.collision_kinds:
         counted |= scenario.kind == int(kind)
     counted[ar, scenario.target] = False
-    a_box = torch.cat((a_xy, scenario.size[:, :, None].expand(-1, -1, k, -1), a_yaw[..., None]), dim=-1)
+    a_box = pack_boxes(a_xy, scenario.size[:, :, None], a_yaw)  # [B, A, k, 5]
     hit = obb_overlap(target_box[:, None], a_box) & a_valid & counted[..., None]
     return hit.any(1)
 

@@ -25,7 +25,8 @@ from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import PathPatch
 from matplotlib.path import Path as MplPath
-from rectify.geometry.boxes import box_corners
+from rectify.geometry.boxes import box_corners, pack_boxes
+from rectify.geometry.contact import heading_point
 from rectify.geometry.raster import unpack_bits
 from rectify.scenarios.schema import AgentKind, Scenario
 
@@ -176,7 +177,7 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
         dev = np.linalg.norm(xy[:, : t + 1] - log_xy[:, : t + 1], axis=-1) * valid[:, : t + 1]
         off = [a for a in np.nonzero(dev.max(-1) > 0.05)[0] if a != tgt and valid[a, t]]
         if off:
-            corners = box_corners(np.concatenate([log_xy[off, t], size[off], log_yaw[off, t][:, None]], -1))
+            corners = box_corners(pack_boxes(log_xy[off, t], size[off], log_yaw[off, t]))
             ax.add_collection(PolyCollection(corners, facecolors="none", edgecolors=LOG_AGENT_COLOR,
                                              linewidths=0.8, linestyles="--", zorder=3.9), autolim=False)
             ax.add_collection(LineCollection([log_xy[a, : t + 1][valid[a, : t + 1]] for a in off],
@@ -186,12 +187,12 @@ def draw_scenario(ax, scenario: Scenario, *, time_index: int | None = None, pred
                                              colors=REACTIVE_COLOR, linewidths=1.2, zorder=2.2), autolim=False)
     shown = np.nonzero(valid[:, t])[0]
     if len(shown):
-        corners = box_corners(np.concatenate([xy[shown, t], size[shown], yaw[shown, t][:, None]], -1))
+        corners = box_corners(pack_boxes(xy[shown, t], size[shown], yaw[shown, t]))
         faces = [TARGET_COLOR if a == tgt else KIND_COLORS.get(int(kind[a]), "#333333") for a in shown]
         ax.add_collection(PolyCollection(corners, facecolors=faces, edgecolors="#222222", linewidths=0.6,
                                          zorder=4), autolim=False)
-        # heading tick: a line from the centre to the front
-        front = (corners[:, 0] + corners[:, 3]) / 2
+        # heading tick: a line from the centre to the front edge's centre (the classifier's "front")
+        front = np.stack(heading_point(xy[shown, t, 0], xy[shown, t, 1], yaw[shown, t], size[shown, 0] / 2), -1)
         ax.add_collection(LineCollection(np.stack([xy[shown, t], front], 1), colors="#222222",
                                          linewidths=0.6, zorder=4.1), autolim=False)
 

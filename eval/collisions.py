@@ -33,11 +33,11 @@ collision.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
-from rectify.geometry.boxes import box_corners, obb_overlap
+from rectify.geometry.boxes import box_corners, obb_overlap, pack_boxes
+from rectify.geometry.contact import heading_point, is_behind, point_polyline_distance
 
 COLLISION_TYPES = ("none", "stopped_target", "stopped_agent", "rear", "front", "lateral", "lateral_multi_lane")
 NONE, STOPPED_TARGET, STOPPED_AGENT, REAR, FRONT, LATERAL, LATERAL_MULTI_LANE = range(len(COLLISION_TYPES))
@@ -55,27 +55,13 @@ def at_fault(codes: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def _point_polyline_distance(points: torch.Tensor, lanes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """``[Q, L]`` distance of ``points [Q, 2]`` to every polyline ``lanes [L, P, 2]`` (valid ``mask [L, P]``)."""
-    a, b = lanes[:, :-1], lanes[:, 1:]  # [L, P-1, 2]
-    seg_ok = mask[:, :-1] & mask[:, 1:]
-    ab = b - a
-    ap = points[:, None, None] - a[None]  # [Q, L, P-1, 2]
-    denom = (ab * ab).sum(-1).clamp(min=1e-12)
-    t = ((ap * ab[None]).sum(-1) / denom[None]).clamp(0, 1)
-    closest = a[None] + t[..., None] * ab[None]
-    d = torch.linalg.vector_norm(points[:, None, None] - closest, dim=-1)
-    d = torch.where(seg_ok[None], d, torch.full_like(d, math.inf))
-    return d.amin(-1)
-
-
 def spans_two_lanes(corners: torch.Tensor, lanes: torch.Tensor, lanes_mask: torch.Tensor,
                     successors: torch.Tensor) -> bool:
     """Whether a box (``corners [4, 2]``) spans two lanes: its corners' nearest lane centrelines
     are not all the same lane or lanes connected as successors (either way)."""
     if lanes.shape[0] == 0 or not bool(lanes_mask.any()):
         return False
-    nearest = _point_polyline_distance(corners, lanes, lanes_mask).argmin(-1).tolist()
+    nearest = point_polyline_distance(corners, lanes, lanes_mask).argmin(-1).tolist()
     first = nearest[0]
     for other in nearest[1:]:
         if other != first and not (bool(successors[first, other]) or bool(successors[other, first])):
@@ -96,19 +82,42 @@ def classify_agent(target_box: torch.Tensor, target_speed: float, agent_box: tor
         return STOPPED_TARGET
     if agent_speed <= STOPPED_SPEED_MPS:
         return STOPPED_AGENT
+    # Python floats, so the geometry takes its math path: torch's cos / acos round differently in the
+    # last bit, and the committed outcomes' types were computed this way (same ops, same order).
     x, y, length, width, yaw = (float(v) for v in target_box)
-    c, s = math.cos(yaw), math.sin(yaw)
-    rear_x, rear_y = x - REAR_AXLE_FRACTION * length * c, y - REAR_AXLE_FRACTION * length * s
-    dx, dy = float(agent_box[0]) - rear_x, float(agent_box[1]) - rear_y
-    norm = math.hypot(dx, dy)
-    if norm > 0:
-        angle = math.degrees(math.acos(max(-1.0, min(1.0, (dx * c + dy * s) / norm))))
-        if angle > REAR_ANGLE_DEG:
-            return REAR
-    bumper = target_box.new_tensor([x + length / 2 * c, y + length / 2 * s, 0.0, width, yaw])  # a segment
+    rear_x, rear_y = heading_point(x, y, yaw, -REAR_AXLE_FRACTION * length)
+    if is_behind(rear_x, rear_y, yaw, float(agent_box[0]), float(agent_box[1]), REAR_ANGLE_DEG):
+        return REAR
+    front_x, front_y = heading_point(x, y, yaw, length / 2)
+    bumper = target_box.new_tensor([front_x, front_y, 0.0, width, yaw])  # the front edge: a zero-length box
     if bool(obb_overlap(bumper, agent_box.to(bumper.dtype))):
         return FRONT
     return LATERAL_MULTI_LANE if multi_lane else LATERAL
+
+
+def agents_hit(scenario, t: int, target_box: torch.Tensor, collision_kinds: Sequence[int] | None = None, *,
+               row: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The agents a target box strictly overlaps at step ``t`` of a single scenario (or of batch
+    row ``row`` of a batched one).
+
+    Returns ``(hit [A] bool, boxes [A, 5])``: every agent's box at ``t`` in ``target_box``'s dtype
+    (float64 for the classification, float32 for the report, as the simulator sees them), and
+    which of them are valid then, not the target, of ``collision_kinds`` (all kinds when None)
+    and overlap ``target_box [5]`` (:func:`rectify.geometry.boxes.obb_overlap`).
+    """
+    xy, size, yaw, valid, kind, target = (scenario.xy, scenario.size, scenario.yaw, scenario.valid, scenario.kind,
+                                          scenario.target)
+    if row is not None:
+        xy, size, yaw, valid, kind, target = xy[row], size[row], yaw[row], valid[row], kind[row], target[row]
+    agents = pack_boxes(xy[:, t], size, yaw[:, t]).to(target_box.dtype)  # [A, 5]
+    hit = obb_overlap(target_box.expand_as(agents), agents) & valid[:, t]
+    if collision_kinds is not None:
+        counted = torch.zeros_like(hit)
+        for k in collision_kinds:
+            counted |= kind == int(k)
+        hit &= counted
+    hit[int(target)] = False
+    return hit, agents
 
 
 def classify_collisions(scenario, executed_xy: torch.Tensor, executed_yaw: torch.Tensor, collision: torch.Tensor,
@@ -152,14 +161,7 @@ def first_collisions(scenario, executed_xy: torch.Tensor, executed_yaw: torch.Te
         prev = executed_xy[i, step - 1] if step > 0 else sc.xy[i, target, int(sc.current[i])].double()
         target_speed = float(torch.linalg.vector_norm(xy - prev)) / float(sc.dt)
         target_box = torch.tensor([float(xy[0]), float(xy[1]), length, width, yaw], dtype=torch.float64)
-        agents = torch.cat([sc.xy[i, :, t], sc.size[i], sc.yaw[i, :, t, None]], -1).double()  # [A, 5]
-        hit = obb_overlap(target_box.expand_as(agents), agents) & sc.valid[i, :, t]
-        if collision_kinds is not None:
-            counted = torch.zeros_like(hit)
-            for kind in collision_kinds:
-                counted |= sc.kind[i] == int(kind)
-            hit &= counted
-        hit[target] = False
+        hit, agents = agents_hit(sc, t, target_box, collision_kinds, row=i)
         off = bool(offroad[i, step]) if offroad is not None else False
         multi = off or spans_two_lanes(box_corners(target_box), sc.lanes[i].double(), sc.lanes_mask[i],
                                        sc.lane_successors[i])
@@ -176,4 +178,4 @@ def first_collisions(scenario, executed_xy: torch.Tensor, executed_yaw: torch.Te
 
 
 __all__ = ["AT_FAULT_TYPES", "COLLISION_TYPES", "REAR_ANGLE_DEG", "REAR_AXLE_FRACTION", "STOPPED_SPEED_MPS",
-           "at_fault", "classify_agent", "classify_collisions", "first_collisions", "spans_two_lanes"]
+           "agents_hit", "at_fault", "classify_agent", "classify_collisions", "first_collisions", "spans_two_lanes"]

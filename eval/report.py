@@ -23,11 +23,11 @@ from typing import Any
 import numpy as np
 import torch
 from rectify.errors import HorizonError
-from rectify.eval.collisions import AT_FAULT_TYPES, COLLISION_TYPES
+from rectify.eval.collisions import AT_FAULT_TYPES, COLLISION_TYPES, agents_hit
 from rectify.eval.evaluate import iter_batches, rollout_traces
 from rectify.eval.metrics import metric_names
 from rectify.eval.stats import reduction_pct  # noqa: F401 (re-exported; defined once, in stats)
-from rectify.geometry.boxes import box_corners, obb_overlap
+from rectify.geometry.boxes import box_corners, pack_boxes
 from rectify.horizons import Horizons
 from rectify.io import atomic_write, atomic_write_text
 
@@ -254,27 +254,20 @@ def plot_drift(stats: Mapping[str, Sequence[Any]], path: str | Path) -> Path:
     return path
 
 
-def _box(center, yaw, size) -> np.ndarray:
-    """Corners ``[4, 2]`` of one box (:func:`rectify.geometry.boxes.box_corners`)."""
-    return box_corners(np.array([center[0], center[1], size[0], size[1], yaw], dtype=np.float64))
-
-
 def _draw_collision(ax, scenario, executed: np.ndarray, heading: float, step: int, size) -> None:
     """The first collision: the agents the target overlaps then (orange, dashed), the target there
     (dark red) and a cross. ``executed [1 + T_pred, 2]`` starts at the current position."""
     from matplotlib.patches import Polygon
 
     t = int(scenario.current) + 1 + step
-    xy, yaw, valid = scenario.xy.numpy(), scenario.yaw.numpy(), scenario.valid.numpy()
-    sizes, target = scenario.size.numpy(), int(scenario.target)
+    xy, yaw, sizes = scenario.xy.numpy(), scenario.yaw.numpy(), scenario.size.numpy()
+    # the simulator's float32 view of the overlap, every agent kind
     me = torch.tensor([*executed[step + 1], *np.asarray(size), heading], dtype=torch.float32)
-    others = torch.cat([scenario.xy[:, t], scenario.size, scenario.yaw[:, t, None]], -1)
-    hit = obb_overlap(me.expand_as(others), others).numpy()
-    for a in range(xy.shape[0]):
-        if a != target and valid[a, t] and hit[a]:
-            ax.add_patch(Polygon(_box(xy[a, t], yaw[a, t], sizes[a]), closed=True, fill=False,
-                                 edgecolor="tab:orange", lw=1.2, ls="--", zorder=8))
-    ax.add_patch(Polygon(_box(executed[step + 1], heading, size), closed=True, fill=False,
+    hit, _ = agents_hit(scenario, t, me)
+    for a in hit.nonzero().flatten().tolist():
+        ax.add_patch(Polygon(box_corners(pack_boxes(xy[a, t], sizes[a], yaw[a, t])), closed=True, fill=False,
+                             edgecolor="tab:orange", lw=1.2, ls="--", zorder=8))
+    ax.add_patch(Polygon(box_corners(pack_boxes(executed[step + 1], size, heading)), closed=True, fill=False,
                          edgecolor="darkred", lw=1.2, zorder=9))
     ax.plot(*executed[step + 1], marker="x", color="k", ms=5, mew=1.2, alpha=0.8, zorder=10)
 
@@ -381,7 +374,7 @@ def plot_qualitative(scenario, traces: Mapping[str, Mapping[str, Any]], path: st
                 rp = tr.replan_xy.numpy()
                 ax.scatter(rp[:, 0], rp[:, 1], s=10, color="tab:red", edgecolor="k", lw=0.4, zorder=7)
                 end_yaw = float(tr.executed_yaw[-1])
-                ax.add_patch(Polygon(_box(ex[-1], end_yaw, size), closed=True, facecolor="tab:red",
+                ax.add_patch(Polygon(box_corners(pack_boxes(ex[-1], size, end_yaw)), closed=True, facecolor="tab:red",
                                      alpha=0.5, edgecolor="k", lw=0.6, zorder=6))
                 flags = []
                 if bool(tr.collision.any()):
@@ -394,7 +387,7 @@ def plot_qualitative(scenario, traces: Mapping[str, Mapping[str, Any]], path: st
             else:
                 status = "not evaluated"
             ax.plot(fut[:, 0], fut[:, 1], color="k", ls="--", lw=1.2, zorder=5, label="log")
-            ax.add_patch(Polygon(_box(log_xy[t_now], float(log_yaw[t_now]), size), closed=True,
+            ax.add_patch(Polygon(box_corners(pack_boxes(log_xy[t_now], size, float(log_yaw[t_now]))), closed=True,
                                  facecolor="tab:green", edgecolor="k", lw=0.6, zorder=6))
             ax.set_xlim(centre[0] - half, centre[0] + half)
             ax.set_ylim(centre[1] - half, centre[1] + half)

@@ -50,7 +50,7 @@ from rectify.errors import RectifyError, RolloutLogError
 from rectify.eval.collisions import COLLISION_TYPES
 from rectify.eval.rollout_log import ROLLOUT_FORMAT, ROLLOUTS_DIR, RolloutLog, read_rollout_log
 from rectify.eval.viewer import dataset_of, folder_config, logged_scenario
-from rectify.geometry.boxes import box_corners
+from rectify.geometry.boxes import box_corners, pack_boxes
 from rectify.io import atomic_write, check_regular_file
 from rectify.scenarios import load_scenarios
 
@@ -203,7 +203,8 @@ def load_rollout(folder: str | Path, *, model: str | None = None, h_step: float 
 
 # ----------------------------------------------------------------------------- drawing
 def _box(x: float, y: float, yaw: float, size) -> np.ndarray:
-    return box_corners(np.array([x, y, float(size[0]), float(size[1]), yaw], np.float64))
+    """Corners ``[4, 2]`` of one box (float64, :mod:`rectify.geometry.boxes`)."""
+    return box_corners(pack_boxes((x, y), size, yaw))
 
 
 class RolloutFrames:

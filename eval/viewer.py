@@ -38,7 +38,8 @@ from rectify.eval.collisions import COLLISION_TYPES
 from rectify.eval.outcomes import Outcomes, load_eval_dir
 from rectify.eval.rollout_log import ROLLOUTS_DIR, RolloutLog, read_rollout_log
 from rectify.eval.viewer_site import SCENARIO_HTML, SCENARIOS_HTML, SITE_CSS, SITE_JS, page
-from rectify.geometry.boxes import box_corners
+from rectify.geometry.boxes import pack_boxes
+from rectify.geometry.contact import box_gap
 from rectify.io import atomic_dir, atomic_write_text, folder_kind
 from rectify.scenarios import load_scenarios
 
@@ -147,36 +148,6 @@ def _index(outcomes: Mapping[str, Outcomes], logged: set[str], title: str) -> di
 
 
 # ----------------------------------------------------------------------------- scenario files
-def _box_gap(target: np.ndarray, agents: np.ndarray) -> np.ndarray:
-    """Gap (m, 0 when overlapping) between one box ``[5]`` (x, y, l, w, yaw) and boxes ``[A, 5]``."""
-    tc = box_corners(np.asarray(target, np.float64)[None])[0]  # [4, 2]
-    ac = box_corners(np.asarray(agents, np.float64))  # [A, 4, 2]
-
-    def point_seg(p, a, b):  # p [..., 2], a/b [..., 2]
-        ab = b - a
-        t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0, 1)
-        return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
-
-    def inside(p, corners):  # p [A, 4, 2] points in convex corners [A, 4, 2]
-        signs = []
-        for k in range(4):
-            a, b = corners[:, k][:, None], corners[:, (k + 1) % 4][:, None]
-            signs.append(np.cross(b - a, p - a))
-        s = np.stack(signs, -1)
-        return (s >= 0).all(-1) | (s <= 0).all(-1)
-
-    n = ac.shape[0]
-    tcb = np.broadcast_to(tc, (n, 4, 2))
-    d = np.full(n, np.inf)
-    for k in range(4):
-        a, b = ac[:, k], ac[:, (k + 1) % 4]
-        d = np.minimum(d, point_seg(tcb, a[:, None], b[:, None]).min(-1))
-        ta, tb = np.broadcast_to(tc[k], (n, 2)), np.broadcast_to(tc[(k + 1) % 4], (n, 2))
-        d = np.minimum(d, point_seg(ac, ta[:, None], tb[:, None]).min(-1))
-    overlap = inside(tcb, ac).any(-1) | inside(ac, tcb).any(-1)
-    return np.where(overlap, 0.0, d)
-
-
 def _map(scenario, lo: np.ndarray, hi: np.ndarray) -> dict:
     lanes = []
     lxy, lmask = np.asarray(scenario.lanes[0]), np.asarray(scenario.lanes_mask[0])
@@ -225,8 +196,8 @@ def _scene(position: int, scenario, logs: list[RolloutLog], sid: str, outcomes: 
                     axy, ayaw = r["agent_xy"][others, k - 1], r["agent_yaw"][others, k - 1]
                 else:
                     axy, ayaw = xy[others, t], yaw[others, t]
-                boxes = np.concatenate([axy, size[others], ayaw[:, None]], -1)
-                gap.append(round(float(_box_gap(np.array([*path[k], *size[tgt], pyaw[k]]), boxes).min()), 2))
+                boxes = pack_boxes(axy, size[others], ayaw)
+                gap.append(round(float(box_gap(pack_boxes(path[k], size[tgt], pyaw[k]), boxes).min()), 2))
             entry = {"xy": _r(path.reshape(-1)), "yaw": _r(pyaw, 3), "speed": _r(speed), "disp": _r(disp),
                      "gap": gap, "collision": r["collision"].astype(int).tolist(),
                      "offroad": r["offroad"].astype(int).tolist(), "first": r["first_collision"],

@@ -1,6 +1,7 @@
-"""Oriented boxes: corners and the exact strict-overlap test used for collisions.
+"""Oriented boxes: the box layout, corners and the exact strict-overlap test used for collisions.
 
-Boxes are ``[..., 5]`` tensors ``(x, y, length, width, yaw)``: centre in metres, ``length`` along
+Boxes are ``[..., 5]`` tensors ``(x, y, length, width, yaw)`` (:func:`pack_boxes` lays them out
+from positions, sizes and headings): centre in metres, ``length`` along
 the heading, ``width`` across it, ``yaw`` in radians counter-clockwise from the x-axis. Every
 function is pure torch, broadcasts over the leading dims, runs on any device and has no Python
 loop over boxes.
@@ -24,6 +25,41 @@ import numpy as np
 import torch
 
 TOUCH_TOLERANCE = 1e-6  # metres: projected overlap at most this is "touching", not a collision
+
+
+def pack_boxes(xy, size, yaw):
+    """Boxes ``[..., 5]`` ``(x, y, length, width, yaw)`` from ``xy [..., 2]``, ``size [..., 2]``
+    ``(length, width)`` and ``yaw [...]``, their leading dims broadcast: the one box layout.
+
+    Tensors give a tensor (``torch.cat``: the values are copied, never rounded; mixed dtypes
+    promote as ``torch.cat`` does); anything else (arrays, sequences, floats) a numpy array.
+    """
+    if torch.is_tensor(xy):
+        if not (torch.is_tensor(size) and torch.is_tensor(yaw)):
+            size, yaw = torch.as_tensor(size, device=xy.device), torch.as_tensor(yaw, device=xy.device)
+        lead = _broadcast_shape(xy.shape[:-1], size.shape[:-1], yaw.shape)
+        # expand only what needs it: the simulator step calls this twice (no-op views cost time at B = 1)
+        parts = [v if v.shape[:-1] == lead else v.expand(*lead, 2) for v in (xy, size)]
+        parts.append((yaw if yaw.shape == lead else yaw.expand(lead))[..., None])
+        return torch.cat(parts, dim=-1)
+    xy, size, yaw = np.asarray(xy), np.asarray(size), np.asarray(yaw)
+    lead = np.broadcast_shapes(xy.shape[:-1], size.shape[:-1], yaw.shape)
+    return np.concatenate([np.broadcast_to(xy, (*lead, 2)), np.broadcast_to(size, (*lead, 2)),
+                           np.broadcast_to(yaw, lead)[..., None]], axis=-1)
+
+
+def _broadcast_shape(*shapes) -> tuple[int, ...]:
+    """numpy's broadcast of ``shapes`` (``torch.broadcast_shapes`` costs ~10x more per call)."""
+    n = max(map(len, shapes))
+    out = [1] * n
+    for sh in shapes:
+        for i, d in enumerate(sh, n - len(sh)):
+            if d != out[i]:
+                if out[i] != 1 and d != 1:
+                    raise ValueError(f"pack_boxes: leading shapes {[tuple(v) for v in shapes]} do not broadcast")
+                if d != 1:
+                    out[i] = d
+    return tuple(out)
 
 
 def box_corners(boxes: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
@@ -106,4 +142,4 @@ def _check_boxes(boxes: torch.Tensor, name: str) -> None:
         )
 
 
-__all__ = ["TOUCH_TOLERANCE", "box_corners", "obb_overlap"]
+__all__ = ["TOUCH_TOLERANCE", "box_corners", "obb_overlap", "pack_boxes"]

@@ -124,3 +124,20 @@ def test_stopped_threshold_is_inclusive(speed):
     assert C.classify_agent(box, speed, other, 5.0, multi_lane=False) == C.STOPPED_TARGET
     assert C.classify_agent(box, 5.0, other, speed, multi_lane=False) == C.STOPPED_AGENT
     assert C.classify_agent(box, 5.0, other, 5.0, multi_lane=False) == C.FRONT
+
+
+def test_agents_hit_excludes_the_target_filters_kinds_and_reads_a_batch_row():
+    sc = _scene()
+    single = make_scenario(num_agents=3)
+    t = int(single.current) + 1  # the lead (agent 1) is at x = 25
+    box = torch.tensor([23.0, 0.0, 4.8, 2.0, 0.0], dtype=torch.float64)
+    hit, boxes = C.agents_hit(single, t, box)
+    assert hit.tolist() == [False, True, False] and boxes.shape == (3, 5) and boxes.dtype == torch.float64
+    row_hit, row_boxes = C.agents_hit(sc, t, box, row=0)
+    assert torch.equal(row_hit, hit) and torch.equal(row_boxes, boxes)
+    other_kinds = [k for k in range(10) if k != int(single.kind[1])]
+    assert not C.agents_hit(single, t, box, other_kinds)[0].any()
+    # the target's own box at its own position is not a hit on itself
+    own = torch.cat([single.xy[0, t], single.size[0], single.yaw[0, t, None]]).float()
+    hit32, boxes32 = C.agents_hit(single, t, own)
+    assert not hit32[0] and boxes32.dtype == torch.float32

@@ -1,4 +1,4 @@
-"""obb_overlap / box_corners: hand-computed cases, a shapely oracle on 12,000 pairs, properties."""
+"""obb_overlap / box_corners / pack_boxes: hand-computed cases, a shapely oracle on 12,000 pairs, properties."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import shapely
 import torch
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
-from rectify.geometry import box_corners, obb_overlap
+from rectify.geometry import box_corners, obb_overlap, pack_boxes
 
 BAND = 1e-4  # metres: the near-touching band inside which the oracle and SAT may disagree
 
@@ -83,6 +83,25 @@ def test_bad_shapes_are_rejected():
         obb_overlap(np.zeros(5), torch.zeros(5))
     with pytest.raises(ValueError, match="eps"):
         obb_overlap(torch.zeros(5), torch.zeros(5), eps=-1.0)
+
+
+def test_pack_boxes_is_the_layout_the_simulator_built_by_hand():
+    g = torch.Generator().manual_seed(0)
+    xy, size, yaw = torch.randn(3, 4, 2, generator=g), torch.rand(3, 2, generator=g), torch.randn(3, 4, generator=g)
+    by_hand = torch.cat((xy, size[:, None].expand(-1, 4, -1), yaw[..., None]), dim=-1)  # envs/core.py before
+    packed = pack_boxes(xy, size[:, None], yaw)
+    assert packed.shape == (3, 4, 5) and packed.dtype == torch.float32
+    assert torch.equal(packed, by_hand)
+
+
+def test_pack_boxes_of_arrays_and_scalars():
+    out = pack_boxes(np.array([1.0, 2.0], np.float32), (4.0, 2.0), 0.5)
+    assert isinstance(out, np.ndarray) and out.shape == (5,)
+    assert out.tolist() == [1.0, 2.0, 4.0, 2.0, 0.5]
+    many = pack_boxes(np.zeros((3, 2)), np.ones(2), np.arange(3.0))
+    assert many.shape == (3, 5) and many[:, 2:4].tolist() == [[1.0, 1.0]] * 3 and many[:, 4].tolist() == [0, 1, 2]
+    assert np.array_equal(box_corners(pack_boxes((1.0, 2.0), (4.0, 2.0), 0.0)),
+                          [[3.0, 3.0], [-1.0, 3.0], [-1.0, 1.0], [3.0, 1.0]])
 
 
 # ---------------------------------------------------------------- shapely oracle
