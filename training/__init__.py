@@ -1,6 +1,11 @@
 """Training: :class:`Trainer` / :class:`TrainConfig` — the three modes (``ol``, ``cl`` detached,
 ``cl-diff``) — and :func:`audit`, the gradient-leak measurement of both simulators.
 
+The trainer's parts, one job each: :mod:`~rectify.training.run_folder` (what ``--out`` holds,
+``--resume``/``--overwrite``, checkpoints in), :mod:`~rectify.training.loggers` (``metrics.csv``
+and torchrl's loggers), :mod:`~rectify.training.validation`, :mod:`~rectify.training.distributed`
+(torchrun ranks and DDP); :mod:`~rectify.training.trainer` holds the loop.
+
 Loaded on first access (PEP 562): ``import rectify.training.config`` (the torch-free
 :class:`TrainConfig` that ``rectify train --help`` is built from) must not import torch, and
 ``import rectify.training`` does not import torchrl: the trainer loads the collector engine

@@ -16,17 +16,22 @@ MODES = ("ol", "cl", "cl-diff")
 #: module needs no torch; tests/training/test_config.py keeps them equal)
 MODEL_PRESETS = ("default", "tiny", "lmformer", "tiny-lmformer")
 LAMBDAS = ("uniform", "linear-decay")
+#: where a run's metrics go (``--logger``): ``metrics.csv`` (always), TensorBoard, W&B, MLflow
+#: (through torchrl's loggers: :mod:`rectify.training.loggers`)
+LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
 #: TrainConfig fields a resumed run may change: they do not change what the run computes.
-RESUME_MAY_CHANGE = frozenset({"steps", "device", "progress", "tensorboard", "checkpoint_every", "val_every",
-                               "out", "resume", "overwrite"})
-#: What a run folder holds; ``overwrite`` removes these and refuses to delete anything else.
+RESUME_MAY_CHANGE = frozenset({"steps", "device", "progress", "tensorboard", "logger", "checkpoint_every",
+                               "val_every", "out", "resume", "overwrite"})
 #: upper bounds of the sizes a run may ask for (refused before anything is allocated)
 MAX_SECONDS = 60.0  # a horizon (s)
 MAX_BATCH = 65_536  # rollouts per step
 MAX_STEPS = 10**9  # optimisation steps (and cadences)
 MAX_SCENARIOS = 10**8  # scenarios (the synthetic generator writes at most 1e8)
 MAX_WORKERS = 256  # worker processes
-RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "metrics.csv.tmp", "tensorboard", "config.json")
+#: What a run folder holds (:mod:`rectify.training.run_folder`); ``overwrite`` removes these and
+#: refuses to delete anything else.
+RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "metrics.csv.tmp", "tensorboard", "wandb", "mlflow",
+             "config.json")
 
 
 @dataclass(frozen=True)
@@ -83,7 +88,13 @@ class TrainConfig:
         overwrite: replace the run already in out (without resume or overwrite, a non-empty out
             is refused: two runs never mix in one folder).
         progress: show progress (a bar on a terminal, periodic lines in a log).
-        tensorboard: also write TensorBoard events (when tensorboard is installed).
+        tensorboard: also write TensorBoard events (when tensorboard is installed);
+            ``--no-tensorboard`` leaves them out, as leaving tensorboard out of ``--logger`` does.
+        logger: where the metrics go, through torchrl's loggers: ``csv`` (``metrics.csv``, always
+            included: --resume and rectify reproduce read it), ``tensorboard`` (``tensorboard/``,
+            skipped when tensorboard is not installed), ``wandb`` (``wandb/``; WANDB_PROJECT,
+            WANDB_MODE=offline, … as W&B reads them), ``mlflow`` (MLFLOW_TRACKING_URI, else
+            ``mlflow/mlflow.db``); wandb or mlflow without its package is a one-line error.
     """
 
     mode: Literal["ol", "cl", "cl-diff"] = "cl"
@@ -124,6 +135,8 @@ class TrainConfig:
     overwrite: bool = field(default=False, metadata={"config_file": False})
     progress: bool = True
     tensorboard: bool = True
+    logger: tuple[str, ...] = field(default=("csv", "tensorboard"),
+                                    metadata={"choices": LOGGERS, "unique": True, "metavar": "LOGGER"})
 
     def __post_init__(self) -> None:
         """Refuse every invalid value before anything runs (:class:`ConfigError` naming the field)."""
@@ -145,6 +158,8 @@ class TrainConfig:
         for name in ("data", "split", "val_split", "out"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise bad(name, "must be a non-empty string")
+        if "csv" not in self.logger:
+            raise bad("logger", "must include csv (metrics.csv: --resume and rectify reproduce read it)")
         if self.resume and self.overwrite:
             raise ConfigError("TrainConfig.resume and overwrite exclude each other: --resume continues the run "
                               "in --out, --overwrite replaces it")

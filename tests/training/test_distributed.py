@@ -117,16 +117,16 @@ def test_torchrun_cl_diff_keeps_ranks_equal(tmp_path, tiny_dataset):
 
 
 def test_rank_device_and_backend_follow_the_device(monkeypatch):
-    from rectify.training import trainer
+    from rectify.training import distributed
 
-    assert trainer._backend(torch.device("cpu")) == "gloo" and trainer._backend(torch.device("cuda", 1)) == "nccl"
+    assert distributed.backend(torch.device("cpu")) == "gloo" and distributed.backend(torch.device("cuda", 1)) == "nccl"
     monkeypatch.setenv("WORLD_SIZE", "2")
     monkeypatch.setenv("LOCAL_RANK", "1")
-    assert trainer._rank_device(torch.device("cpu")) == torch.device("cpu")
-    assert trainer._rank_device(torch.device("cuda", 0)) == torch.device("cuda", 0)  # an explicit index is kept
+    assert distributed.rank_device(torch.device("cpu")) == torch.device("cpu")
+    assert distributed.rank_device(torch.device("cuda", 0)) == torch.device("cuda", 0)  # an explicit index is kept
     current = []
-    monkeypatch.setattr(trainer, "check_device", lambda d, name: d)  # no GPU here: the mapping alone
+    monkeypatch.setattr(distributed, "check_device", lambda d, name: d)  # no GPU here: the mapping alone
     monkeypatch.setattr(torch.cuda, "set_device", current.append)
-    assert trainer._rank_device(torch.device("cuda")) == torch.device("cuda", 1) and current == [torch.device("cuda", 1)]
+    assert distributed.rank_device(torch.device("cuda")) == torch.device("cuda", 1) and current == [torch.device("cuda", 1)]
     monkeypatch.setenv("WORLD_SIZE", "1")
-    assert trainer._rank_device(torch.device("cuda")) == torch.device("cuda")  # one process: as given
+    assert distributed.rank_device(torch.device("cuda")) == torch.device("cuda")  # one process: as given
