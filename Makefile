@@ -19,8 +19,11 @@ $(CORE_VENV)/.installed: pyproject.toml scripts/install.sh
 install: $(VENV)/.installed
 install-core: $(CORE_VENV)/.installed
 
+# the quick reproduction, then its results viewer (results/quick-view/index.html) with the run's rollout
+# logs; the maps come from the run's own data (its config.json names the generator, not the folder)
 demo: $(VENV)/.installed
 	$(VENV)/bin/rectify reproduce --preset quick --out results/quick
+	$(VENV)/bin/rectify view results/quick --data results/quick/data --overwrite
 
 test: test-full test-core
 

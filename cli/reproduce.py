@@ -11,6 +11,7 @@ Examples::
     rectify reproduce --preset cpu --out results/cpu --eval-agents log,reactive         # + reactive agents
     rectify reproduce --preset cost --out results/cost --jobs 1 --threads 1             # cpu, 4 seeds + OL at CL's samples/time + data scarcity + shifts
     rectify reproduce --preset quick --model-config dropout=0 num_modes=6 --out results/quick-m6   # other LMFormer hyperparameters
+    rectify reproduce --preset cpu --out results/cpu --save-rollouts 200                # rollout logs of 200 scenarios per model (default auto)
 
 A run that is interrupted resumes where it stopped when started again with the same --out; a
 different setup (config, rectify version, generator code or dataset) in that --out is refused.

@@ -28,6 +28,25 @@ MAX_K = 64  # per-mode rollouts
 MAX_DENSITY = 10.0
 #: ``ReproduceConfig.arms``' choices (:mod:`rectify.experiments.plan`)
 ARMS = ("ol-samples", "ol-time")
+#: ``ReproduceConfig.save_rollouts``' words (a number of scenarios is the other kind of value)
+SAVE_ROLLOUTS = ("auto", "all", "none")
+
+
+def save_rollouts_value(value: object) -> str:
+    """``save_rollouts`` in its one spelling: ``"auto"``, ``"all"``, ``"none"`` (any case) or a whole
+    number of scenarios ``>= 1`` as its decimal string (``" 050"`` → ``"50"``).
+
+    Raises:
+        ConfigError: one line naming the field, its flag and the value.
+    """
+    text = str(value).strip().lower() if isinstance(value, str) else None
+    if text in SAVE_ROLLOUTS:
+        return text
+    n = int(text) if text is not None and text.isdigit() else 0
+    if not 1 <= n <= MAX_SCENARIOS:
+        raise ConfigError(f"ReproduceConfig.save_rollouts (--save-rollouts) must be auto, all, none or a number of "
+                          f"scenarios in [1, {MAX_SCENARIOS}], got {value!r}")
+    return str(n)
 
 
 @dataclass(frozen=True)
@@ -106,6 +125,15 @@ class ReproduceConfig:
             empty: none. Adding densities resumes a run.
         shift_scenarios: scenarios of each shifted test set; none given: test_scenarios, else the
             synthetic test split's size.
+        save_rollouts: closed-loop rollout logs of the run's evaluations for ``rectify view`` and
+            ``rectify render`` (docs/ROLLOUTS.md), written into ``OUT/rollouts`` after the evaluations
+            by re-running only the logged scenarios (:mod:`rectify.experiments.rollouts`). ``auto``: for
+            each seed, the scenarios where OL and CL at the main training H_step disagree about a
+            collision at any eval H_step under log replay (at most 300 per seed, chosen by the rule
+            of ``rectify eval --save-rollouts N``) for those two models, plus a fixed sample of 50 for
+            every evaluated model under each of ``eval_agents`` (about 14 MB for the cpu preset);
+            N: that fixed sample of N for every model; ``all``: every scenario; ``none``: no logs.
+            What a run shows, not what it computes: not fingerprinted; adding or changing it resumes a run.
         report_only: rebuild the report (``claims.json``, ``tables.md``, ``claims.md``, metrics, plots)
             from the evaluations stored in ``OUT/eval`` without training or evaluating anything (no
             panels: they need checkpoints); models without stored outcomes are left out and named.
@@ -149,6 +177,7 @@ class ReproduceConfig:
     shift_densities: tuple[float, ...] = field(default=(), metadata=limits(0, MAX_DENSITY, open_low=True, metavar="D",
                                                                             unique=True))
     shift_scenarios: int | None = field(default=None, metadata=limits(1, MAX_SCENARIOS, metavar="N"))
+    save_rollouts: str = field(default="auto", metadata={"metavar": "N|all|none|auto"})
     report_only: bool = False
 
     def __post_init__(self) -> None:
@@ -170,6 +199,7 @@ class ReproduceConfig:
             raise ConfigError(f"ReproduceConfig.curve_h_steps {self.curve_h_steps} must be among eval_h_steps "
                               f"{self.eval_h_steps} (the curve's last point reuses the run's evaluations)")
         object.__setattr__(self, "eval_agents", tuple(dict.fromkeys(self.eval_agents)))
+        object.__setattr__(self, "save_rollouts", save_rollouts_value(self.save_rollouts))
         if not self.eval_agents or set(self.eval_agents) - set(AGENT_MODES) or self.eval_agents[0] != "log":
             raise ConfigError(f"ReproduceConfig.eval_agents must be 'log' or 'log,reactive' (log first: the paper's "
                               f"tables), got {','.join(self.eval_agents) or 'nothing'}")
@@ -229,4 +259,4 @@ PRESETS: dict[str, ReproduceConfig] = {
                              table1_seeds=3, panels=4, device="cuda"),
 }
 
-__all__ = ["PRESETS", "ReproduceConfig"]
+__all__ = ["PRESETS", "SAVE_ROLLOUTS", "ReproduceConfig", "save_rollouts_value"]

@@ -29,7 +29,7 @@ RUN_FILE = "run.json"
 NOT_FINGERPRINTED = ("device", "threads", "jobs", "threads_per_job", "panels",
                      "eval_agents", "reactive_k", "curve_steps", "curve_seeds", "curve_h_steps",
                      "arms", "ol_time_ratio", "train_sizes", "scarcity_seeds", "shift_densities",
-                     "shift_scenarios", "report_only")
+                     "shift_scenarios", "save_rollouts", "report_only")
 
 
 def fingerprint(cfg: ReproduceConfig) -> dict[str, Any]:

@@ -14,7 +14,11 @@ and a run whose setup differs is refused rather than resumed onto stale stages:
    each of ``eval_agents``, cached as ``OUT/eval/<model>[_<agents>].json`` beside its ``.npz`` outcomes;
    the learning curve's under ``OUT/eval/curve``, the data-scarcity models' under ``OUT/eval/scarcity``,
    the shift axis's under ``OUT/eval/shift-density-<D>``.
-4. **Report** — the claims computed once (:mod:`rectify.experiments.claims`, ``OUT/claims.json``) and
+4. **Rollout logs** (``save_rollouts``, :mod:`rectify.experiments.rollouts`) — the scenarios the
+   outcomes select (where OL and CL disagree, a fixed sample) rolled out again for the models
+   concerned into ``OUT/rollouts`` (for ``rectify view`` / ``rectify render``), one file per model
+   and agent mode, each cached.
+5. **Report** — the claims computed once (:mod:`rectify.experiments.claims`, ``OUT/claims.json``) and
    rendered (:mod:`rectify.experiments.render`) into ``OUT/tables.md`` and ``OUT/claims.md``;
    ``OUT/metrics.json``, ``OUT/results.json``, ``OUT/training_summary.csv`` (what each training
    cost, :mod:`rectify.experiments.costs`), plots and qualitative panels.
@@ -48,7 +52,7 @@ from rectify.eval.outcomes import (
 )
 from rectify.eval.report import REFERENCE_MODELS, plot_metric_vs_h_step, write_qualitative_panels
 from rectify.experiments import claims as cl
-from rectify.experiments import costs, curve, render, scarcity, shift
+from rectify.experiments import costs, curve, render, rollouts, scarcity, shift
 from rectify.experiments.config import ReproduceConfig
 from rectify.experiments.fingerprint import check_fingerprint, fingerprint, write_json
 from rectify.experiments.plan import (
@@ -174,7 +178,7 @@ class Reproduction(_Announcer):
         trainings, evaluated, extra = self._planned_stages()
         extra_evals = sum(1 for s in extra if not _is_pretraining(s.name))
         return (1 + len(trainings) + evaluated * len(self.config.eval_agents) + len(extra) + extra_evals
-                + self._shift_evaluations(trainings) + 1)
+                + self._shift_evaluations(trainings) + (self.config.save_rollouts != "none") + 1)
 
     def _shift_evaluations(self, trainings: Sequence[Stage]) -> int:
         """The shift axis's evaluations: every main model on each shifted test set."""
@@ -192,7 +196,28 @@ class Reproduction(_Announcer):
         total += evaluated * sum(self._eval_cost(agents, cfg.eval_h_steps, self._eval_k(agents)) for agents in cfg.eval_agents)
         total += extra_evals * self._eval_cost("log", cfg.curve_h_steps)
         total += self.shift_cost(trainings)
+        total += self.rollouts_cost(evaluated)
         return total + _COST_S["report"]
+
+    def rollouts_cost(self, evaluated: int) -> float:
+        """Prior cost of the rollout logs (:data:`_COST_S`): before the evaluations the disagreements
+        are unknown, so ``auto`` counts the most it may log."""
+        cfg = self.config
+        if cfg.save_rollouts == "none":
+            return 0.0
+        n = cfg.test_scenarios or (cfg.synthetic_sizes[2] if cfg.data == "synthetic" else 1000)
+        n = min(n, cfg.eval_scenarios) if cfg.eval_scenarios else n
+        per_model = n if cfg.save_rollouts == "all" else min(
+            n, rollouts.AUTO_SAMPLE if cfg.save_rollouts == "auto" else int(cfg.save_rollouts))
+        total = sum(self._log_cost(agents, evaluated * per_model) for agents in cfg.eval_agents)
+        if cfg.save_rollouts == "auto":  # OL and CL of each seed, under log replay
+            total += self._log_cost("log", 2 * len(cfg.seeds) * min(n, rollouts.AUTO_DISAGREEMENTS))
+        return total
+
+    def _log_cost(self, agents: str, scenario_logs: int) -> float:
+        """Prior cost of ``scenario_logs`` rollout logs under ``agents``: re-running a scenario costs
+        what evaluating it did (the same ``k`` and H_steps; measured 0.17 s both at k = 5 under load)."""
+        return self._eval_cost(agents, self.config.eval_h_steps, self._eval_k(agents), scenario_logs)
 
     def shift_cost(self, trainings: Sequence[Stage] | None = None) -> float:
         """Prior cost of the shift axis (:data:`_COST_S`): generating its test sets and evaluating
@@ -250,6 +275,8 @@ class Reproduction(_Announcer):
             self.learning_curve(data)
         self.scarcity_outcomes = self.data_scarcity(data) if cfg.train_sizes else {}
         self.shift_outcomes = self.shift_axis(data, checkpoints) if cfg.shift_densities else {}
+        if cfg.save_rollouts != "none":
+            self.rollout_logs(data, checkpoints)
         summary = self.report(data, checkpoints, results)
         summary["wall_s"] = time.perf_counter() - t0
         self.log(f"reproduce: done in {summary['wall_s'] / 60:.1f} min → {self.out}; it holds:")
@@ -389,8 +416,7 @@ class Reproduction(_Announcer):
             if _evaluated_at(file, cfg.eval_h_steps, k):  # evaluations without outcomes are redone
                 self._announce(f"evaluating {label}", cached=True, cost=self._eval_cost(agents, cfg.eval_h_steps, k))
             else:
-                eval_cfg = EvalConfig(eval_h_steps=tuple(cfg.eval_h_steps), k=k, device=cfg.device,
-                                      num_scenarios=cfg.eval_scenarios, agents=agents)
+                eval_cfg = self._eval_config(agents)
                 path = models[name]
                 todo.append((label, (name, None if path is None else str(path), test_data, eval_cfg, str(file),
                                      self.jobs() == 1)))
@@ -403,6 +429,67 @@ class Reproduction(_Announcer):
                 [Outcomes.load(files[name, agents].with_suffix(".npz")) for name in models])
         self.outcomes = self.outcomes_by_agents.get("log")
         return self.results_by_agents.get("log", {})
+
+    def _eval_config(self, agents: str) -> EvalConfig:
+        """The main evaluations' config under ``agents`` (the rollout logs re-run with the same)."""
+        cfg = self.config
+        return EvalConfig(eval_h_steps=tuple(cfg.eval_h_steps), k=self._eval_k(agents), device=cfg.device,
+                          num_scenarios=cfg.eval_scenarios, agents=agents)
+
+    def rollout_logs(self, data: str, checkpoints: Mapping[str, Path]) -> dict[str, Any]:
+        """The rollout logs (:mod:`rectify.experiments.rollouts`): the scenarios the stored outcomes
+        select, rolled out again for the models concerned into ``OUT/rollouts``, one file per model and
+        agent mode, each checked against the outcomes and cached. Torch runs them at the evaluations'
+        thread count (:meth:`threads_per_job`), which an evaluation-batch re-run needs to be bit-identical."""
+        cfg = self.config
+        models: dict[str, Path | None] = {**checkpoints, **{ref: None for ref in REFERENCE_MODELS}}
+        wanted, summary = rollouts.selection(cfg, self.outcomes_by_agents, list(models))
+        hs = [h_step_key(h) for h in cfg.eval_h_steps]
+        made_from = {(agents, name): eval_file(self.out / "eval", name, agents).with_suffix(".npz")
+                     for agents, name in wanted}
+        digest = {key: rollouts.file_digest(path) for key, path in made_from.items()}
+        manifest = rollouts.read_manifest(self.out)
+        todo = {(agents, name): idx for (agents, name), idx in wanted.items()
+                if not rollouts.is_logged(rollouts.log_file(self.out, name, agents), name, agents, idx, hs,
+                                          digest[agents, name], manifest)}
+        what = (f"rollout logs: {len(wanted)} files ({sum(len(v) for v in wanted.values())} scenarios × "
+                f"{len(hs)} H_steps) → {rollouts.folder(self.out)}")
+        if not todo:
+            self._announce(what, cached=True, cost=sum(self._log_cost(a, len(v)) for (a, _), v in wanted.items()))
+            return summary
+        self._announce(what, cost=sum(self._log_cost(a, len(v)) for (a, _), v in todo.items()))
+        for pair, (found, logged) in summary["disagreements"].items():
+            self.log(f"rollout logs: {pair} disagree about a collision on {found} scenarios; {logged} logged")
+        test_data = self.prepare_test_data(data)
+        scenarios = load_scenarios(test_data)
+        rollouts.folder(self.out).mkdir(exist_ok=True)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(self.threads_per_job())
+        rerun = 0
+        try:
+            for (agents, name), idx in todo.items():
+                path = models[name]
+                done = rollouts.write_log(name, None if path is None else str(path), scenarios,
+                                          self._eval_config(agents), self.outcomes_by_agents[agents], idx,
+                                          rollouts.log_file(self.out, name, agents))
+                rerun += done["rerun_in_evaluation_batches"]
+                rollouts.record_log(self.out, rollouts.log_file(self.out, name, agents), {
+                    "model": name, "agents": agents, "outcomes": str(made_from[agents, name].relative_to(self.out)),
+                    "outcomes_sha256": digest[agents, name], **done}, save_rollouts=cfg.save_rollouts,
+                    disagreements=summary["disagreements"])
+                self.log(f"rollout logs: {name} ({agents} agents): {done['scenarios']} scenarios, "
+                         f"{done['bytes'] / 1e6:.2f} MB")
+                if done["differ"]:
+                    self.log(f"rollout logs: {done['differ']} of {done['scenarios']} logged scenarios of {name} "
+                             f"({agents} agents) differ from the stored outcomes even in the evaluation's own "
+                             f"batches (torch threads {torch.get_num_threads()} here: the evaluation ran with "
+                             f"others?)")
+        finally:
+            torch.set_num_threads(threads)
+        size = sum(rollouts.log_file(self.out, n, a).stat().st_size for a, n in wanted)
+        self.log(f"rollout logs: {len(wanted)} files, {size / 1e6:.1f} MB in {rollouts.folder(self.out)} ({rerun} "
+                 f"scenario logs re-run in the evaluation's own batches to reproduce its outcomes exactly)")
+        return summary
 
     def _run_evaluations(self, todo: Sequence[tuple[str, tuple]], verb: str, n: int | None = None) -> None:
         """Run :func:`evaluate_model` for each ``(label, args)``: serially, each announced as it

@@ -64,6 +64,9 @@ def test_a_field_a_preset_sets_shows_the_presets_default_the_others_the_dataclas
     (["--preset", "paper", "--table1-seeds", "2"], {"table1_seeds": 2}),
     (["--shift-densities", "0.4,1.25,2", "--shift-scenarios", "500"], {"shift_densities": (0.4, 1.25, 2.0),
                                                                         "shift_scenarios": 500}),
+    (["--save-rollouts", "ALL"], {"save_rollouts": "all"}),
+    (["--save-rollouts", " 050"], {"save_rollouts": "50"}),
+    (["--save-rollouts", "none"], {"save_rollouts": "none"}),
 ])
 def test_flags_give_config_values(argv, expected):
     args = build_parser().parse_args(["reproduce", *argv])
@@ -79,6 +82,10 @@ def test_flags_give_config_values(argv, expected):
     (["--lambdas", "exponential"], "invalid choice"),
     (["--shift-densities", "0"], "ReproduceConfig.shift_densities[0] (--shift-densities) must be a number in (0, 10]"),
     (["--shift-densities", "0.4", "--data", "somewhere"], "shift_densities (--shift-densities) draws synthetic"),
+    (["--save-rollouts", "0"], "ReproduceConfig.save_rollouts (--save-rollouts) must be auto, all, none or a number "
+                               "of scenarios in [1, 100000000], got '0'"),
+    (["--save-rollouts", "some"], "ReproduceConfig.save_rollouts (--save-rollouts) must be auto, all, none"),
+    (["--save-rollouts", "2.5"], "got '2.5'"),
 ])
 def test_a_bad_flag_is_one_line_and_a_non_zero_exit(tmp_path, capsys, argv, message):
     try:

@@ -57,8 +57,9 @@ def test_stages_are_counted_with_an_eta_and_the_outputs_listed(toy_run):
     cfg, out, _, logs = toy_run
     stages = [line for line in logs if line.startswith("stage ")]
     n = Reproduction(cfg, out).num_stages()
-    # data, 2 seeds x (pre-train, OL, CL, CL+Diff), 2 x 3 evaluations + constant velocity + lane following, report
-    assert n == 1 + 8 + 8 + 1 and len(stages) == n, stages
+    # data, 2 seeds x (pre-train, OL, CL, CL+Diff), 2 x 3 evaluations + constant velocity + lane following,
+    # the rollout logs, report
+    assert n == 1 + 8 + 8 + 1 + 1 and len(stages) == n, stages
     assert [line.split(":")[0] for line in stages] == [f"stage {i}/{n}" for i in range(1, n + 1)]
     assert "ETA" in stages[-1] and "ETA" not in stages[0]
     listed = logs[logs.index(next(line for line in logs if line.startswith("reproduce: done"))) + 1:]
@@ -192,9 +193,11 @@ def test_adding_reactive_agents_resumes_the_run_with_only_the_new_evaluations(to
     logs: list[str] = []
     Reproduction(both, copy, log=logs.append).run()
     stages = [line for line in logs if line.startswith("stage ")]
-    assert len(stages) == Reproduction(both, copy).num_stages() == 1 + 8 + 2 * 8 + 1
-    redone = [line for line in stages if not line.endswith("(cached)") and "report" not in line]
+    assert len(stages) == Reproduction(both, copy).num_stages() == 1 + 8 + 2 * 8 + 1 + 1
+    redone = [line for line in stages if not line.endswith("(cached)") and "report" not in line
+              and "rollout logs" not in line]
     assert len(redone) == 8 and all("reactive agents" in line for line in redone), redone
+    assert (copy / "rollouts" / "OL_s0_reactive.npz").is_file()  # the rollout logs add the reactive ones
     assert all(line.endswith("(cached)") for line in stages if "training" in line)
     reactive = json.loads((copy / "metrics_reactive.json").read_text())
     assert set(reactive) == set(json.loads((copy / "metrics.json").read_text()))
@@ -497,7 +500,7 @@ def test_the_data_scarcity_axis_trains_on_a_subset_and_reports_cls_advantage_by_
     logs: list[str] = []
     Reproduction(scarce, copy, log=logs.append).run()
     stages = [line for line in logs if line.startswith("stage ")]
-    assert len(stages) == Reproduction(scarce, copy).num_stages() == 1 + 8 + 8 + 4 + 3 + 1
+    assert len(stages) == Reproduction(scarce, copy).num_stages() == 1 + 8 + 8 + 4 + 3 + 1 + 1
     redone = [line.split(": ", 1)[1] for line in stages if not line.endswith("(cached)") and "report" not in line]
     assert all(line.startswith("scarcity: ") for line in redone), redone
     trained = sorted(line.split("training ")[1].split(" (")[0] for line in redone if ": training " in line)
