@@ -23,7 +23,7 @@ install-core: $(CORE_VENV)/.installed
 # logs; the maps come from the run's own data (its config.json names the generator, not the folder)
 demo: $(VENV)/.installed
 	$(VENV)/bin/rectify reproduce --preset quick --out results/quick
-	$(VENV)/bin/rectify view results/quick --data results/quick/data --overwrite
+	$(VENV)/bin/rectify view results/quick --overwrite
 
 test: test-full test-core
 

@@ -194,7 +194,8 @@ def load_rollout(folder: str | Path, *, model: str | None = None, h_step: float 
     the dataset the folder's ``config.json`` names; ``load(data, split)`` opens it, default
     :func:`rectify.scenarios.load_scenarios`)."""
     log, h, sid = find_rollout(folder, model=model, h_step=h_step, scenario=scenario, agents=agents)
-    data, split = dataset_of(folder_config(Path(log.source).parent.parent), data, split)
+    run = Path(log.source).parent.parent  # OUT/rollouts/<model>.npz
+    data, split = dataset_of(folder_config(run), data, split, run)
     sc = logged_scenario((load or load_scenarios)(data, split), log, sid, data)
     single = sc[0] if sc.is_batched else sc
     return Rollout(scenario=single, record=log.record(h, sid), model=log.model, agents=log.agents, h_step=h,

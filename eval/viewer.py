@@ -100,9 +100,17 @@ def folder_config(folder: Path) -> dict:
     return config if isinstance(config, dict) else {}
 
 
-def dataset_of(config: Mapping[str, Any], data: str | None = None, split: str | None = None) -> tuple[str, str | None]:
+def dataset_of(config: Mapping[str, Any], data: str | None = None, split: str | None = None,
+               folder: Path | None = None) -> tuple[str, str | None]:
     """``(data, split)`` of the rollout logs' maps: the given ones, else the ones ``config`` names
-    (``synthetic`` and its eval split without)."""
+    (``synthetic`` and its eval split without). A reproduction ``folder`` (its config has
+    ``synthetic_sizes``) of synthetic data evaluated on the data it prepared itself, not on the
+    cached default dataset that ``"synthetic"`` names elsewhere: ``folder/test-data`` with
+    ``test_scenarios``, else ``folder/data``."""
+    if data is None and folder is not None and "synthetic_sizes" in config and config.get("data", "synthetic") == "synthetic":
+        own = Path(folder) / ("test-data" if config.get("test_scenarios") else "data")
+        if own.is_dir():
+            data = str(own)
     return (data or config.get("data") or "synthetic"), (split if split is not None else config.get("split"))
 
 
@@ -378,7 +386,7 @@ def build_site(folder: str | Path, out: str | Path, *, data: str | None = None, 
         atomic_write_text(tmp / "scenarios.html", page(title, "scenarios", SCENARIOS_HTML), fsync=False)
         atomic_write_text(tmp / "scenario.html", page(title, "scenario", SCENARIO_HTML), fsync=False)
         if logged:
-            data, split = dataset_of(config, data, split)
+            data, split = dataset_of(config, data, split, folder)
             scenarios = (load or load_scenarios)(data, split)
             for k, sid in enumerate(logged):
                 mine = [lg for lg in logs if sid in {str(s) for s in lg.scenario_id}]

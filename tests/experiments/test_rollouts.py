@@ -280,7 +280,8 @@ def site(logged_run):
 
     _, out, _ = logged_run
     site = out.parent / "site"
-    assert main(["view", str(out), "--data", str(out / "data"), "--out", str(site)]) == 0
+    # no --data: a reproduction's maps come from its own prepared data, not the cached default
+    assert main(["view", str(out), "--out", str(site)]) == 0
     return site
 
 
