@@ -20,6 +20,7 @@ present for every model of a comparison enter it (a partial run compares what it
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -257,7 +258,7 @@ def compute_reactive(cfg: ReproduceConfig, log: Outcomes, reactive: Outcomes) ->
     models = [{"model": g, "cells": [_artefact(log, reactive, g, h) for h in hs]} for g in groups]
     seeds = paired_seeds(log, [OL, cl])
     seeds = [s for s in seeds if s in (paired_seeds(reactive, [OL, cl]) or [])] if seeds is not None else None
-    v = {agents: (lambda o: lambda name, h: _values(o, name, h, seeds=seeds))(o) for agents, o in modes.items()}
+    v = {agents: functools.partial(_values, o, seeds=seeds) for agents, o in modes.items()}  # v[agents](name, h)
     cl_vs_ol = {agents: [{"h_step": h, **compare(v[agents](OL, h), v[agents](cl, h))} for h in hs] for agents in modes}
     claim = {agents: {k: x for k, x in multi_h({h: (v[agents](OL, h), v[agents](cl, h)) for h in hs if h <= h_tr}).items()
                       if k != "cells"} for agents in modes}

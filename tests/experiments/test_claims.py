@@ -11,8 +11,8 @@ import pytest
 from rectify.eval import stats
 from rectify.eval.outcomes import Outcomes
 from rectify.experiments import claims as cl
-from rectify.experiments.reproduce import ReproduceConfig, Reproduction
 from rectify.experiments.render import render_arms, render_arms_claims, render_claims
+from rectify.experiments.reproduce import ReproduceConfig, Reproduction
 
 HS = ("6.0", "2.0", "0.5")
 
