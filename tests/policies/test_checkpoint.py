@@ -128,7 +128,9 @@ def test_refusing_an_unsafe_pickle_never_suggests_weights_only_false(tmp_path):
         load_checkpoint(tmp_path / "evil.pt")
     text = str(e.value)
     assert "weights_only" not in text and "safe_globals" not in text and "\n" not in text
-    assert "construct print" in text
+    # names what the pickle asks for: builtins' print, or whatever replaced it in this process
+    # (an imported ray swaps in ray.experimental.tqdm_ray.safe_print, and torch.save pickles that)
+    assert "asks to construct" in text and "print" in text
 
 
 def test_nan_weights_are_refused_by_check_finite_weights(tmp_path):
